@@ -1,0 +1,140 @@
+"""The simulated autopilot (the Pixhawk's role): takes attitude/thrust setpoints from the
+link, runs the attitude and rate loops at its own rate, mixes (eq 5 inverse) and drives the
+motors. It has its own link-loss failsafe, as a real autopilot does: when no setpoint has
+arrived for ``failsafe_s`` (default 1 s, PX4's COM_OF_LOSS_T) it levels and descends at a
+fixed thrust fraction, and disarms once on the floor.
+
+Attitude gains are chosen for a ~12 rad/s attitude loop over a ~30 rad/s rate loop with the
+20 ms motor lag (a stock PX4 tune of a 450-size frame is of that order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .control import (
+    OP_FAILSAFE_S,
+    OP_FAILSAFE_THRUST,
+    OP_KATT_RP,
+    OP_KATT_Y,
+    OP_KIRATE,
+    OP_KRATE_RP,
+    OP_KRATE_Y,
+    OP_RATE_MAX,
+    OP_SIZE,
+    attitude_control,
+)
+from .dynamics import X_GROUND, X_QW, X_WX, euler_to_quat, quat_to_euler
+from .link.simulated import LR_ARMED, LR_Q, LR_THRUST, receive
+from .mission import EV_FAILSAFE, EV_VEHICLE_DISARMED, log_event
+from .vehicle import VP_FMAX, VP_FMIN, VP_G, VP_JXX, VP_JYY, VP_JZZ, VP_KM, VP_L, VP_MASS, allocate
+
+SP_Q = 0  # active attitude setpoint (4)
+SP_THRUST = 4
+SP_ARMED = 5
+SP_LASTRX = 6  # time of the last packet [s]
+SP_RINT = 7  # rate-loop integral (3)
+SP_FAILSAFE = 10
+SP_GUST = 11  # simulator bookkeeping: index of the next gust event
+SP_OUTSIDE = 12  # simulator bookkeeping: vehicle outside the arena
+SP_SIZE = 13
+
+
+@dataclass(frozen=True)
+class AutopilotParams:
+    """Onboard attitude-loop gains and failsafe (per vehicle).
+
+    Attributes:
+        att_rp, att_yaw: attitude P gains [1/s].
+        rate_rp, rate_yaw: rate P gains [1/s] (angular-acceleration per rate error).
+        rate_i: rate integral gain [1/s^2].
+        rate_max_rad_s: rate setpoint limit [rad/s].
+        failsafe_s: link-loss time before the failsafe descent [s].
+        failsafe_thrust_frac: thrust during the failsafe descent, fraction of m g.
+    """
+
+    att_rp: float = 12.0
+    att_yaw: float = 4.0
+    rate_rp: float = 30.0
+    rate_yaw: float = 10.0
+    rate_i: float = 40.0
+    rate_max_rad_s: float = 6.0
+    failsafe_s: float = 1.0
+    failsafe_thrust_frac: float = 0.9
+
+
+def pack_autopilot(params: list[AutopilotParams]) -> np.ndarray:
+    """Pack into the (N, OP_SIZE) layout."""
+    op = np.zeros((len(params), OP_SIZE))
+    for i, p in enumerate(params):
+        op[i, OP_KATT_RP], op[i, OP_KATT_Y] = p.att_rp, p.att_yaw
+        op[i, OP_KRATE_RP], op[i, OP_KRATE_Y], op[i, OP_KIRATE] = p.rate_rp, p.rate_yaw, p.rate_i
+        op[i, OP_RATE_MAX] = p.rate_max_rad_s
+        op[i, OP_FAILSAFE_S], op[i, OP_FAILSAFE_THRUST] = p.failsafe_s, p.failsafe_thrust_frac
+    return op
+
+
+@njit(cache=True, nogil=True)
+def init_autopilot(sp) -> None:
+    """Disarmed, level setpoint, no packet yet."""
+    for i in range(sp.shape[0]):
+        for k in range(SP_SIZE):
+            sp[i, k] = 0.0
+        sp[i, SP_Q] = 1.0
+
+
+@njit(cache=True, nogil=True)
+def autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t: float, dt: float, ev, evn) -> None:
+    """One onboard tick at time t [s] for every vehicle: receive, failsafe, attitude loop,
+    allocation. Writes motor thrust commands (N, 4) [N] into ``fcmd``."""
+    n = x.shape[0]
+    for i in range(n):
+        slot = receive(lring, lcount, i, t)
+        if slot >= 0:
+            for a in range(4):
+                sp[i, SP_Q + a] = lring[i, slot, LR_Q + a]
+            sp[i, SP_THRUST] = lring[i, slot, LR_THRUST]
+            was = sp[i, SP_ARMED]
+            sp[i, SP_ARMED] = lring[i, slot, LR_ARMED]
+            sp[i, SP_LASTRX] = t
+            if was > 0.5 and sp[i, SP_ARMED] < 0.5:
+                log_event(ev, evn, t, i, EV_VEHICLE_DISARMED, 0.0)
+            if sp[i, SP_FAILSAFE] > 0.5 and sp[i, SP_ARMED] > 0.5:
+                sp[i, SP_ARMED] = 1.0  # keep the failsafe until the ground station disarms
+        armed = sp[i, SP_ARMED] > 0.5
+        if armed and sp[i, SP_FAILSAFE] < 0.5 and t - sp[i, SP_LASTRX] > op[i, OP_FAILSAFE_S]:
+            sp[i, SP_FAILSAFE] = 1.0
+            log_event(ev, evn, t, i, EV_FAILSAFE, 1.0)
+        qw, qx, qy, qz = sp[i, SP_Q], sp[i, SP_Q + 1], sp[i, SP_Q + 2], sp[i, SP_Q + 3]
+        thrust = sp[i, SP_THRUST]
+        if armed and sp[i, SP_FAILSAFE] > 0.5:
+            if x[i, X_GROUND] > 0.5:
+                sp[i, SP_ARMED] = 0.0
+                armed = False
+                log_event(ev, evn, t, i, EV_VEHICLE_DISARMED, 1.0)
+            else:
+                _, _, psi = quat_to_euler(x[i, X_QW], x[i, X_QW + 1], x[i, X_QW + 2], x[i, X_QW + 3])
+                qw, qx, qy, qz = euler_to_quat(0.0, 0.0, psi)
+                thrust = op[i, OP_FAILSAFE_THRUST] * vp[i, VP_MASS] * vp[i, VP_G]
+        if not armed:
+            for a in range(4):
+                fcmd[i, a] = 0.0
+            for a in range(3):
+                sp[i, SP_RINT + a] = 0.0
+            continue
+        if x[i, X_GROUND] > 0.5:
+            for a in range(3):
+                sp[i, SP_RINT + a] = 0.0
+        tx, ty, tz = attitude_control(
+            op, i, x[i, X_QW], x[i, X_QW + 1], x[i, X_QW + 2], x[i, X_QW + 3],
+            x[i, X_WX], x[i, X_WX + 1], x[i, X_WX + 2], qw, qx, qy, qz,
+            vp[i, VP_JXX], vp[i, VP_JYY], vp[i, VP_JZZ], sp, SP_RINT, dt)
+        f1, f2, f3, f4 = allocate(thrust, tx, ty, tz, vp[i, VP_L], vp[i, VP_KM],
+                                  vp[i, VP_FMIN], vp[i, VP_FMAX])
+        fcmd[i, 0] = f1
+        fcmd[i, 1] = f2
+        fcmd[i, 2] = f3
+        fcmd[i, 3] = f4

@@ -1,0 +1,170 @@
+"""The ``formflight`` command: simulate, compare, sweep, plot (and, for labs, sitl, fly)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from .scenario import ScenarioError
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+class UserError(Exception):
+    """A mistake in the user's input: printed as one line, exit status 2."""
+
+
+def _fmt(v: float, unit: str = "", digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v:.{digits}g}{unit}"
+
+
+def summary_tables(metrics: dict) -> list[Table]:
+    """Short human-readable summary of a metrics dict: formation table, per-vehicle table."""
+    f = Table(title=f"formation: {metrics['scenario']} (seed {metrics['seed']}), settled window")
+    for col in ("follower", "RMS [m]", "max [m]", "e_D RMS [m]", "e_α RMS [°]", "min sep [m]"):
+        f.add_column(col, justify="left" if col == "follower" else "right")
+    for name, d in metrics["formation"]["followers"].items():
+        f.add_row(name, _fmt(d["rms_error_m"]), _fmt(d["max_error_m"]), _fmt(d["rms_distance_error_m"]),
+                  _fmt(d["rms_angle_error_deg"]), _fmt(d["min_separation_m"]))
+    v = Table(title="paths and chattering")
+    for col in ("vehicle", "centre [m]", "radius [m]", "TV/s [m/s³]", "1-20Hz [m/s²]", "peak [Hz]",
+                "tilt>2Hz [°]"):
+        v.add_column(col, justify="left" if col == "vehicle" else "right")
+    for name, circ in metrics["circles"].items():
+        ch = metrics["chattering"][name]
+        c = circ["center_m"]
+        v.add_row(name, f"({c[0]:+.3f}, {c[1]:+.3f})", f"{circ['radius_m']:.3f}", _fmt(ch["accel_tv_per_s"]),
+                  _fmt(ch["accel_band_rms"]), _fmt(ch["spectral_peak_hz"]), _fmt(ch["tilt_hf_rms_deg"]))
+    return [f, v]
+
+
+def _progress(total_label: str) -> Progress:
+    return Progress(TextColumn(total_label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                    TimeRemainingColumn(), console=console, transient=True,
+                    disable=not console.is_terminal)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from .log import write_log
+    from .metrics import compute_metrics
+    from .plots import paper_figures
+    from .scenario import load_scenario, with_overrides
+    from .sim import simulate
+
+    sc = load_scenario(args.scenario)
+    overrides = {}
+    if args.duration is not None:
+        overrides["duration_s"] = args.duration
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if overrides:
+        sc = with_overrides(sc, overrides, source="command line")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with _progress(f"simulating {sc.name}") as prog:
+        task = prog.add_task("sim", total=1.0)
+        res = simulate(sc, log_hz=args.log_hz,
+                       progress=lambda done, total: prog.update(task, completed=done / total))
+    metrics = compute_metrics(res.log, res.wall_s, res.sim_s)
+    metrics["timing"]["physics_steps"] = res.physics_steps
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    files = write_log(res.log, out)
+    if not args.no_plots:
+        files += paper_figures(res.log, out)
+    for table in summary_tables(metrics):
+        console.print(table)
+    fl = metrics["flight"]
+    console.print(
+        f"simulated {res.sim_s:.1f} s ({sc.duration_s:g} s in formation) in {res.wall_s:.3f} s of compiled "
+        f"loop: real-time factor {metrics['timing']['real_time_factor']:.0f}x; "
+        f"all landed and disarmed: {'yes' if fl['all_landed_disarmed'] else 'NO'}"
+        + (f"; left the arena: {', '.join(fl['left_arena'])}" if fl["left_arena"] else ""))
+    console.print(f"wrote {out / 'metrics.json'} and {len(files)} more files to {out}/")
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from .log import read_log
+    from .metrics import compute_metrics
+    from .plots import paper_figures
+
+    path = Path(args.log)
+    if not path.exists():
+        raise UserError(f"LOG = {str(path)!r}: no such file or directory (give a log.npz or its folder)")
+    try:
+        log = read_log(path)
+    except (OSError, ValueError, KeyError) as exc:
+        raise UserError(f"LOG = {str(path)!r}: not a formflight log ({exc})") from None
+    out = Path(args.out)
+    position = log.meta.get("position", "true")
+    metrics = compute_metrics(log, position=position)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    paper_figures(log, out, position)
+    for table in summary_tables(metrics):
+        console.print(table)
+    console.print(f"wrote metrics.json and the paper's figures to {out}/")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="formflight", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="simulate a scenario: paper figures, metrics.json, logs")
+    s.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
+    s.add_argument("--out", default="out", help="output folder (default: out/)")
+    s.add_argument("--duration", type=float, help="formation-phase duration [s] (default: the scenario's)")
+    s.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
+    s.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    s.add_argument("--log-hz", type=float, help="log rate [Hz] (decimation; default: the scenario's)")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("plot", help="figures and metrics.json from a flight or simulation log")
+    s.add_argument("log", help="log.npz or the folder that holds it")
+    s.add_argument("--out", default="out", help="output folder (default: out/)")
+    s.set_defaults(func=cmd_plot)
+
+    try:
+        from .study import add_study_commands
+    except ImportError:  # pragma: no cover - study module absent in a stripped install
+        pass
+    else:
+        add_study_commands(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: parse, run, turn user mistakes into one clear line and exit status 2."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    t0 = time.perf_counter()
+    try:
+        rc = args.func(args)
+    except ScenarioError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        return 2
+    except UserError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        return 2
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        return 130
+    if getattr(args, "verbose", False):
+        err_console.print(f"done in {time.perf_counter() - t0:.1f} s")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,259 @@
+"""Position control (eqs 9-11), sliding-mode formation term (eqs 16-17), the mapping from
+acceleration to attitude and thrust (eqs 7-8, corrected) and the onboard attitude loop.
+
+The same compiled functions run in the simulator and in the ground station.
+
+Per horizontal axis, per control tick (CONTROL.md)::
+
+    e_p = p - r, e_v = v - r'                                   (eqs 9-10)
+    sigma = e_v + c e_p                                         (sliding surface)
+    u_nl = -K f(sigma), f = sigma / (|sigma| + delta)           (eqs 16-17; sat, sign optional)
+    a = r''_ff - Kp e_p - Ki int(e_p) - Kd e_v - Kdp e_p' - Kdv e_v' + u_nl   (eq 11 + u_nl)
+
+``e_p'`` and ``e_v'`` are differences of the sampled errors over the control period: Kdp is
+then equivalent to a larger Kd with other eq-12 weights, Kdv is double-differenced noise. Both
+are kept configurable so a study can show it. The integral is clamped (anti-windup:
+|Ki int e| <= i_limit). Altitude has its own PID of the same structure (no sliding term).
+
+Departures from the print: eq 8 reads ``y'' = -phi g`` (the print repeats theta); we use the
+exact thrust-vector form (body z along a + g e_z) rather than the small-angle eqs 7-8, with
+a tilt limit (default 25 deg).
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from .dynamics import quat_mul
+
+# ---- per-vehicle controller parameters: row of an (N, CP_SIZE) float64 array ----
+CP_KP, CP_KI, CP_KD, CP_KDP, CP_KDV = 0, 1, 2, 3, 4
+CP_C, CP_K, CP_DELTA, CP_SMC = 5, 6, 7, 8
+CP_ILIM = 9
+CP_KPZ, CP_KIZ, CP_KDZ, CP_ILIMZ = 10, 11, 12, 13
+CP_TILT, CP_AZMIN, CP_AZMAX = 14, 15, 16
+CP_MASS, CP_G, CP_YAW = 17, 18, 19
+CP_VMODE, CP_VTARGET, CP_L1, CP_L2, CP_L3 = 20, 21, 22, 23, 24
+CP_FF = 25
+CP_ROLE, CP_ALPHA, CP_DLF, CP_HEIGHT, CP_GEOM, CP_RHOMIN, CP_RHOMAX = 26, 27, 28, 29, 30, 31, 32
+CP_PADX, CP_PADY = 33, 34  # take-off pad [m; world]
+CP_SIZE = 35
+
+SMC_OFF, SMC_SMOOTH, SMC_SAT, SMC_SIGN = 0, 1, 2, 3
+SMC_NAMES = {"off": SMC_OFF, "smooth": SMC_SMOOTH, "sat": SMC_SAT, "sign": SMC_SIGN}
+FF_NONE, FF_PLAN, FF_DIFFERENCED = 0, 1, 2
+FF_NAMES = {"none": FF_NONE, "plan": FF_PLAN, "differenced": FF_DIFFERENCED}
+TARGET_BOTH, TARGET_REFERENCE = 0, 1
+TARGET_NAMES = {"both": TARGET_BOTH, "reference": TARGET_REFERENCE}
+ROLE_LEADER, ROLE_FOLLOWER = 0, 1
+
+# ---- position-loop memory (offsets inside a controller-state row, from ``base``) ----
+PL_INT = 0  # integral of e_p (3)
+PL_EP = 3  # previous e_p (3)
+PL_EV = 6  # previous e_v (3)
+PL_OK = 9  # previous errors valid
+PL_SIZE = 10
+
+# ---- onboard (autopilot) attitude-loop parameters: row of (N, OP_SIZE) ----
+OP_KATT_RP, OP_KATT_Y, OP_KRATE_RP, OP_KRATE_Y, OP_KIRATE, OP_RATE_MAX = 0, 1, 2, 3, 4, 5
+OP_FAILSAFE_S, OP_FAILSAFE_THRUST = 6, 7
+OP_SIZE = 8
+
+
+@njit(cache=True, nogil=True)
+def switching(mode: int, sigma: float, delta: float) -> float:
+    """Switching function of the sliding term: eq 17's smooth sigma/(|sigma|+delta) (default),
+    sat(sigma/delta) or sign(sigma). Output in [-1, 1]."""
+    if mode == SMC_SMOOTH:
+        return sigma / (abs(sigma) + delta)
+    if mode == SMC_SAT:
+        s = sigma / delta
+        return min(1.0, max(-1.0, s))
+    if mode == SMC_SIGN:
+        if sigma > 0.0:
+            return 1.0
+        if sigma < 0.0:
+            return -1.0
+        return 0.0
+    return 0.0
+
+
+@njit(cache=True, nogil=True)
+def position_control(mem, i: int, base: int, cp, dt: float,
+                     px: float, py: float, pz: float, vx: float, vy: float, vz: float,
+                     rx: float, ry: float, rz: float, rvx: float, rvy: float, rvz: float,
+                     rax: float, ray: float, raz: float, sliding: bool, integrate: bool):
+    """Eq 9-11 plus the eq 16-17 sliding term: acceleration command [m/s^2; world].
+
+    Args:
+        mem: controller-state array; row ``i``, ``PL_SIZE`` values from ``base`` hold the
+            integral and previous errors.
+        cp: controller parameters (N, CP_SIZE).
+        dt: control period [s] (for the integral and the damping-term differences).
+        p, v: estimated position [m] and velocity [m/s] (world).
+        r, rv, ra: reference position, velocity and feed-forward acceleration.
+        sliding: add u_nl on x and y (followers in formation).
+        integrate: run the integrators (airborne); otherwise they are held.
+
+    Returns:
+        (ax, ay, az, sigma_x, sigma_y).
+    """
+    ep = (px - rx, py - ry, pz - rz)
+    ev = (vx - rvx, vy - rvy, vz - rvz)
+    ra = (rax, ray, raz)
+    ok = mem[i, base + PL_OK] > 0.5
+    out0 = 0.0
+    out1 = 0.0
+    out2 = 0.0
+    sig0 = 0.0
+    sig1 = 0.0
+    for a in range(3):
+        if a < 2:
+            kp, ki, kd, lim = cp[i, CP_KP], cp[i, CP_KI], cp[i, CP_KD], cp[i, CP_ILIM]
+        else:
+            kp, ki, kd, lim = cp[i, CP_KPZ], cp[i, CP_KIZ], cp[i, CP_KDZ], cp[i, CP_ILIMZ]
+        if integrate and ki > 0.0:
+            s = mem[i, base + PL_INT + a] + ep[a] * dt
+            bound = lim / ki
+            mem[i, base + PL_INT + a] = min(bound, max(-bound, s))
+        dep = 0.0
+        dev = 0.0
+        if ok and dt > 0.0:
+            dep = (ep[a] - mem[i, base + PL_EP + a]) / dt
+            dev = (ev[a] - mem[i, base + PL_EV + a]) / dt
+        acc = (ra[a] - kp * ep[a] - ki * mem[i, base + PL_INT + a] - kd * ev[a]
+               - cp[i, CP_KDP] * dep - cp[i, CP_KDV] * dev)
+        if sliding and a < 2:
+            sigma = ev[a] + cp[i, CP_C] * ep[a]
+            acc -= cp[i, CP_K] * switching(int(cp[i, CP_SMC]), sigma, cp[i, CP_DELTA])
+            if a == 0:
+                sig0 = sigma
+            else:
+                sig1 = sigma
+        mem[i, base + PL_EP + a] = ep[a]
+        mem[i, base + PL_EV + a] = ev[a]
+        if a == 0:
+            out0 = acc
+        elif a == 1:
+            out1 = acc
+        else:
+            out2 = acc
+    mem[i, base + PL_OK] = 1.0
+    return out0, out1, out2, sig0, sig1
+
+
+@njit(cache=True, nogil=True)
+def reset_position_memory(mem, i: int, base: int) -> None:
+    """Clear integrals and previous errors (on the ground, before take-off)."""
+    for k in range(PL_SIZE):
+        mem[i, base + k] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def acceleration_to_attitude(ax: float, ay: float, az: float, yaw: float, mass: float,
+                             g: float, tilt_max: float, az_min: float, az_max: float):
+    """Acceleration command [m/s^2; world] -> attitude setpoint and thrust (eqs 7-8 corrected).
+
+    The body z axis is aligned with ``a + g e_z`` (exact form; for small angles this is
+    theta = (c_psi a_x + s_psi a_y)/g, phi = (s_psi a_x - c_psi a_y)/g), heading ``yaw``
+    [rad]. ``a_z`` is clamped to [az_min, az_max] first, then the horizontal part is limited
+    so the tilt stays within ``tilt_max`` [rad] (|a_xy| <= (g + a_z) tan tilt_max).
+    Thrust U1 = m |a + g e_z| = m (g + a_z) / (c_phi c_theta).
+
+    Returns:
+        (qw, qx, qy, qz, thrust [N], ax, ay, az) with the limited acceleration.
+    """
+    az = min(az_max, max(az_min, az))
+    fz = g + az
+    lim = fz * math.tan(tilt_max)
+    axy = math.sqrt(ax * ax + ay * ay)
+    if axy > lim:
+        s = lim / axy
+        ax *= s
+        ay *= s
+    n = math.sqrt(ax * ax + ay * ay + fz * fz)
+    zx, zy, zz = ax / n, ay / n, fz / n
+    # desired heading vector, projected: y_b = z_b x x_c
+    xc, yc = math.cos(yaw), math.sin(yaw)
+    ybx = zy * 0.0 - zz * yc
+    yby = zz * xc - zx * 0.0
+    ybz = zx * yc - zy * xc
+    ny = math.sqrt(ybx * ybx + yby * yby + ybz * ybz)
+    ybx, yby, ybz = ybx / ny, yby / ny, ybz / ny
+    xbx = yby * zz - ybz * zy
+    xby = ybz * zx - ybx * zz
+    xbz = ybx * zy - yby * zx
+    # rotation matrix [xb yb zb] -> quaternion (body -> world)
+    r00, r01, r02 = xbx, ybx, zx
+    r10, r11, r12 = xby, yby, zy
+    r20, r21, r22 = xbz, ybz, zz
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = 0.5 / math.sqrt(tr + 1.0)
+        qw = 0.25 / s
+        qx = (r21 - r12) * s
+        qy = (r02 - r20) * s
+        qz = (r10 - r01) * s
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        qw = (r21 - r12) / s
+        qx = 0.25 * s
+        qy = (r01 + r10) / s
+        qz = (r02 + r20) / s
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        qw = (r02 - r20) / s
+        qx = (r01 + r10) / s
+        qy = 0.25 * s
+        qz = (r12 + r21) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        qw = (r10 - r01) / s
+        qx = (r02 + r20) / s
+        qy = (r12 + r21) / s
+        qz = 0.25 * s
+    if qw < 0.0:
+        qw, qx, qy, qz = -qw, -qx, -qy, -qz
+    return qw, qx, qy, qz, mass * n, ax, ay, az
+
+
+@njit(cache=True, nogil=True)
+def attitude_control(op, i: int, qw: float, qx: float, qy: float, qz: float,
+                     wx: float, wy: float, wz: float,
+                     sw: float, sx: float, sy: float, sz: float,
+                     jxx: float, jyy: float, jzz: float, st, off: int, dt: float):
+    """Onboard attitude loop (the Pixhawk's role): attitude setpoint -> body torques [N m].
+
+    Quaternion error ``q_e = q^-1 q_sp`` (body frame) -> rate setpoint
+    ``w_sp = 2 K_att sign(q_e,w) q_e,xyz`` (limited), then a PI rate loop
+    ``tau = J (K_rate (w_sp - w) + I) + w x J w``. ``st[i, off:off+3]`` holds the rate
+    integral [rad/s^2] and is updated in place.
+
+    Args:
+        op: onboard parameters (N, OP_SIZE).
+        q: current attitude (body -> world); w: body rates [rad/s]; s*: setpoint quaternion.
+        dt: loop period [s].
+
+    Returns:
+        (tau_x, tau_y, tau_z) [N m; body].
+    """
+    ew, ex, ey, ez = quat_mul(qw, -qx, -qy, -qz, sw, sx, sy, sz)
+    if ew < 0.0:
+        ex, ey, ez = -ex, -ey, -ez
+    rmax = op[i, OP_RATE_MAX]
+    rx = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_RP] * ex))
+    ry = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_RP] * ey))
+    rz = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_Y] * ez))
+    ki = op[i, OP_KIRATE]
+    st[i, off + 0] = min(20.0, max(-20.0, st[i, off + 0] + ki * (rx - wx) * dt))
+    st[i, off + 1] = min(20.0, max(-20.0, st[i, off + 1] + ki * (ry - wy) * dt))
+    st[i, off + 2] = min(20.0, max(-20.0, st[i, off + 2] + ki * (rz - wz) * dt))
+    dwx = op[i, OP_KRATE_RP] * (rx - wx) + st[i, off + 0]
+    dwy = op[i, OP_KRATE_RP] * (ry - wy) + st[i, off + 1]
+    dwz = op[i, OP_KRATE_Y] * (rz - wz) + st[i, off + 2]
+    tx = jxx * dwx + (wy * jzz * wz - wz * jyy * wy)
+    ty = jyy * dwy + (wz * jxx * wx - wx * jzz * wz)
+    tz = jzz * dwz + (wx * jyy * wy - wy * jxx * wx)
+    return tx, ty, tz

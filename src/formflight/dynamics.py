@@ -1,0 +1,218 @@
+"""Rigid-body dynamics of a quadrotor (eqs 1-6), with ground contact.
+
+State of one vehicle, a row of an (N, X_SIZE) float64 array (world = mocap frame, z up):
+
+- position [m; world], velocity [m/s; world]
+- quaternion [qw, qx, qy, qz; body -> world]
+- body rates p, q, r [rad/s; body FLU] (eq 3: these are rates, not angles)
+- motor thrusts F1..F4 [N] (state of the first-order motor lag)
+- ground-contact flag (1 while resting on the floor)
+
+Two models:
+
+- ``MODEL_FULL`` (default): Newton-Euler, eq 1 with the identity ``m I3`` (the print's
+  ``m J3x3`` is a typo) written in the world frame for translation, ``J w' = tau - w x J w``
+  for rotation, quaternion kinematics (no gimbal lock).
+- ``MODEL_PAPER``: the simplified eq 6: translational rows of eq 6 (exact given the Euler
+  angles), rotational rows ``phi'' = U2/Jxx`` etc., i.e. Euler-angle accelerations driven
+  directly by the torques, gyroscopic coupling dropped. The body-rate slots then hold the
+  Euler-angle rates.
+
+Integration: motors exactly discretised, then translation with ``p += h v + h^2 a / 2,
+v += h a`` (exact for constant acceleration), rotation semi-implicit (rates first, then the
+quaternion, renormalised). Steps are at most the physics period (1 ms by default).
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from .vehicle import (
+    VP_DRAG_XY,
+    VP_DRAG_Z,
+    VP_FDX,
+    VP_FDY,
+    VP_FDZ,
+    VP_G,
+    VP_JXX,
+    VP_JYY,
+    VP_JZZ,
+    VP_KM,
+    VP_L,
+    VP_MASS,
+    VP_TAU,
+    VP_TDX,
+    VP_TDY,
+    VP_TDZ,
+    mix,
+    motor_lag_factor,
+)
+
+X_PX, X_PY, X_PZ = 0, 1, 2
+X_VX, X_VY, X_VZ = 3, 4, 5
+X_QW, X_QX, X_QY, X_QZ = 6, 7, 8, 9
+X_WX, X_WY, X_WZ = 10, 11, 12
+X_F1 = 13  # F1..F4 at 13..16
+X_GROUND = 17
+X_SIZE = 18
+
+MODEL_FULL = 0
+MODEL_PAPER = 1
+
+
+@njit(cache=True, nogil=True)
+def quat_to_euler(qw: float, qx: float, qy: float, qz: float):
+    """Quaternion (body -> world) -> ZYX Euler angles (roll phi, pitch theta, yaw psi) [rad].
+
+    Convention of eq 2: world -> body is R_x(phi) R_y(theta) R_z(psi) transposed, i.e.
+    body -> world = R_z(psi) R_y(theta) R_x(phi).
+    """
+    sinr = 2.0 * (qw * qx + qy * qz)
+    cosr = 1.0 - 2.0 * (qx * qx + qy * qy)
+    phi = math.atan2(sinr, cosr)
+    sinp = 2.0 * (qw * qy - qz * qx)
+    sinp = min(1.0, max(-1.0, sinp))
+    theta = math.asin(sinp)
+    siny = 2.0 * (qw * qz + qx * qy)
+    cosy = 1.0 - 2.0 * (qy * qy + qz * qz)
+    psi = math.atan2(siny, cosy)
+    return phi, theta, psi
+
+
+@njit(cache=True, nogil=True)
+def euler_to_quat(phi: float, theta: float, psi: float):
+    """ZYX Euler angles [rad] -> quaternion (qw, qx, qy, qz; body -> world)."""
+    cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+@njit(cache=True, nogil=True)
+def quat_body_z(qw: float, qx: float, qy: float, qz: float):
+    """Third column of R(q): the body z axis in the world frame (unit vector)."""
+    return (
+        2.0 * (qx * qz + qw * qy),
+        2.0 * (qy * qz - qw * qx),
+        1.0 - 2.0 * (qx * qx + qy * qy),
+    )
+
+
+@njit(cache=True, nogil=True)
+def quat_mul(aw, ax, ay, az, bw, bx, by, bz):
+    """Hamilton product a * b of two quaternions given as scalars (w, x, y, z)."""
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+@njit(cache=True, nogil=True)
+def step_vehicle(x, i: int, vp, fcmd, h: float, model: int,
+                 fx_ext: float, fy_ext: float, fz_ext: float) -> None:
+    """Advance vehicle ``i`` by ``h`` seconds in place.
+
+    Args:
+        x: state array (N, X_SIZE), updated in row ``i``.
+        vp: packed vehicle parameters (N, VP_SIZE).
+        fcmd: commanded motor thrusts (N, 4) [N] (motor-lag inputs).
+        h: step [s], > 0.
+        model: MODEL_FULL or MODEL_PAPER.
+        fx_ext, fy_ext, fz_ext: extra world-frame force this step [N] (gusts).
+    """
+    m = vp[i, VP_MASS]
+    g = vp[i, VP_G]
+    # motors: first-order lag, exact discretisation
+    a = motor_lag_factor(h, vp[i, VP_TAU])
+    for k in range(4):
+        x[i, X_F1 + k] += a * (fcmd[i, k] - x[i, X_F1 + k])
+    u1, u2, u3, u4 = mix(x[i, X_F1], x[i, X_F1 + 1], x[i, X_F1 + 2], x[i, X_F1 + 3],
+                         vp[i, VP_L], vp[i, VP_KM])
+    qw, qx, qy, qz = x[i, X_QW], x[i, X_QX], x[i, X_QY], x[i, X_QZ]
+    bx, by, bz = quat_body_z(qw, qx, qy, qz)
+    vx, vy, vz = x[i, X_VX], x[i, X_VY], x[i, X_VZ]
+    # translational (world frame), eq 1 / eq 6 rows 1-3
+    fx = u1 * bx - vp[i, VP_DRAG_XY] * vx + vp[i, VP_FDX] + fx_ext
+    fy = u1 * by - vp[i, VP_DRAG_XY] * vy + vp[i, VP_FDY] + fy_ext
+    fz = u1 * bz - vp[i, VP_DRAG_Z] * vz + vp[i, VP_FDZ] + fz_ext - m * g
+    ax, ay, az = fx / m, fy / m, fz / m
+
+    on_ground = x[i, X_GROUND] > 0.5
+    if on_ground and az <= 0.0:
+        # resting on the floor: the floor carries the vehicle, friction holds it
+        x[i, X_VX] = 0.0
+        x[i, X_VY] = 0.0
+        x[i, X_VZ] = 0.0
+        x[i, X_PZ] = 0.0
+        x[i, X_WX] = 0.0
+        x[i, X_WY] = 0.0
+        x[i, X_WZ] = 0.0
+        return
+
+    x[i, X_PX] += h * vx + 0.5 * h * h * ax
+    x[i, X_PY] += h * vy + 0.5 * h * h * ay
+    x[i, X_PZ] += h * vz + 0.5 * h * h * az
+    x[i, X_VX] = vx + h * ax
+    x[i, X_VY] = vy + h * ay
+    x[i, X_VZ] = vz + h * az
+
+    jxx, jyy, jzz = vp[i, VP_JXX], vp[i, VP_JYY], vp[i, VP_JZZ]
+    tx = u2 + vp[i, VP_TDX]
+    ty = u3 + vp[i, VP_TDY]
+    tz = u4 + vp[i, VP_TDZ]
+    wx, wy, wz = x[i, X_WX], x[i, X_WY], x[i, X_WZ]
+    if model == MODEL_FULL:
+        # J w' = tau - w x (J w)
+        dwx = (tx - (wy * jzz * wz - wz * jyy * wy)) / jxx
+        dwy = (ty - (wz * jxx * wx - wx * jzz * wz)) / jyy
+        dwz = (tz - (wx * jyy * wy - wy * jxx * wx)) / jzz
+        wx += h * dwx
+        wy += h * dwy
+        wz += h * dwz
+        # q' = 0.5 q * (0, w)
+        dw, dx, dy, dz = quat_mul(qw, qx, qy, qz, 0.0, wx, wy, wz)
+        qw += 0.5 * h * dw
+        qx += 0.5 * h * dx
+        qy += 0.5 * h * dy
+        qz += 0.5 * h * dz
+    else:
+        # eq 6, rows 4-6: Euler-angle accelerations = torque / inertia
+        phi, theta, psi = quat_to_euler(qw, qx, qy, qz)
+        wx += h * tx / jxx
+        wy += h * ty / jyy
+        wz += h * tz / jzz
+        phi += h * wx
+        theta += h * wy
+        psi += h * wz
+        qw, qx, qy, qz = euler_to_quat(phi, theta, psi)
+    n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    x[i, X_QW] = qw * n
+    x[i, X_QX] = qx * n
+    x[i, X_QY] = qy * n
+    x[i, X_QZ] = qz * n
+    x[i, X_WX] = wx
+    x[i, X_WY] = wy
+    x[i, X_WZ] = wz
+
+    # ground contact: the floor at z = 0 cannot be passed
+    if x[i, X_PZ] <= 0.0:
+        x[i, X_PZ] = 0.0
+        if x[i, X_VZ] < 0.0:
+            x[i, X_VZ] = 0.0
+        if az <= 0.0:
+            x[i, X_GROUND] = 1.0
+            # touchdown: level the airframe, keep its heading
+            _, _, psi = quat_to_euler(x[i, X_QW], x[i, X_QX], x[i, X_QY], x[i, X_QZ])
+            cw, sw, cx_, sx_ = euler_to_quat(0.0, 0.0, psi)
+            x[i, X_QW], x[i, X_QX], x[i, X_QY], x[i, X_QZ] = cw, sw, cx_, sx_
+    else:
+        x[i, X_GROUND] = 0.0

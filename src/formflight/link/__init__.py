@@ -1,0 +1,1 @@
+"""Command links from the ground station to the vehicles: simulated radio, MAVLink."""

@@ -1,0 +1,117 @@
+"""Flight and simulation logs: the per-tick record layout and its files.
+
+A log is a time vector ``t`` (T,) [s] and a record array (T, N, len(LOG_FIELDS)) float64, one
+row per vehicle per log tick, plus an event table. On disk (``write_log``):
+
+- ``log_<vehicle>.csv``: one per vehicle, one row per log tick: ``t`` then every field;
+  pandas ``read_csv`` and MATLAB ``readtable`` read it directly.
+- ``events.csv``: ``t, vehicle, event, value`` (phase changes, failsafes, guards).
+- ``log.npz``: the same arrays for fast reloading (``read_log``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+LOG_FIELDS: tuple[str, ...] = (
+    "phase",
+    "x", "y", "z", "vx", "vy", "vz",  # true state [m, m/s; world]
+    "roll", "pitch", "yaw", "p", "q", "r",  # true attitude [rad] and body rates [rad/s]
+    "x_meas", "y_meas", "z_meas",  # last mocap position used [m]
+    "vx_est", "vy_est", "vz_est",  # estimated velocity [m/s]
+    "x_ref", "y_ref", "z_ref", "vx_ref", "vy_ref", "vz_ref",  # reference in use
+    "ax_ff", "ay_ff", "az_ff",  # reference feed-forward acceleration [m/s^2]
+    "ax_cmd", "ay_cmd", "az_cmd",  # commanded acceleration after limits [m/s^2]
+    "thrust_cmd",  # commanded thrust [N]
+    "roll_cmd", "pitch_cmd",  # commanded attitude [rad]
+    "armed",  # vehicle-side armed flag
+    "mocap_age",  # time since the last valid own mocap sample [s]
+    "sigma_x", "sigma_y",  # sliding variables [m/s]
+    "ground",  # resting on the floor
+    "f1", "f2", "f3", "f4",  # motor thrusts [N]
+)
+LF = {name: k for k, name in enumerate(LOG_FIELDS)}
+LOG_SIZE = len(LOG_FIELDS)
+# integer offsets for the compiled writer (numba cannot read the dict)
+L_PHASE, L_X, L_VX, L_ROLL, L_P = LF["phase"], LF["x"], LF["vx"], LF["roll"], LF["p"]
+L_XMEAS, L_VXEST, L_XREF, L_VXREF = LF["x_meas"], LF["vx_est"], LF["x_ref"], LF["vx_ref"]
+L_AXFF, L_AXCMD, L_THRUST, L_ROLLCMD = LF["ax_ff"], LF["ax_cmd"], LF["thrust_cmd"], LF["roll_cmd"]
+L_ARMED, L_MAGE, L_SIGX, L_GROUND, L_F1 = LF["armed"], LF["mocap_age"], LF["sigma_x"], LF["ground"], LF["f1"]
+
+
+@dataclass
+class FlightLog:
+    """An in-memory log.
+
+    Attributes:
+        names: vehicle names (N,), leader first.
+        t: times (T,) [s].
+        data: records (T, N, LOG_SIZE).
+        events: list of (t [s], vehicle name, event, value).
+        meta: free-form metadata (scenario, seed, formation geometry for metrics).
+    """
+
+    names: list[str]
+    t: np.ndarray
+    data: np.ndarray
+    events: list[tuple[float, str, str, float]] = field(default_factory=list)
+    meta: dict = field(default_factory=dict)
+
+    def field(self, name: str, vehicle: int | str | None = None) -> np.ndarray:
+        """One field as (T, N), or (T,) for one vehicle (by index or name)."""
+        col = self.data[:, :, LF[name]]
+        if vehicle is None:
+            return col
+        idx = self.names.index(vehicle) if isinstance(vehicle, str) else vehicle
+        return col[:, idx]
+
+    def position(self, vehicle: int | str) -> np.ndarray:
+        """True position (T, 3) [m]."""
+        idx = self.names.index(vehicle) if isinstance(vehicle, str) else vehicle
+        return self.data[:, idx, LF["x"] : LF["z"] + 1]
+
+
+def write_log(log: FlightLog, out_dir: Path) -> list[Path]:
+    """Write ``log_<vehicle>.csv`` (one per vehicle), ``events.csv`` and ``log.npz`` into
+    ``out_dir``; return the paths."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    header = "t," + ",".join(LOG_FIELDS)
+    fmt = ["%.4f", "%d"] + ["%.7g"] * (LOG_SIZE - 1)
+    for k, name in enumerate(log.names):
+        p = out_dir / f"log_{name}.csv"
+        table = np.column_stack([log.t, log.data[:, k, :]])
+        np.savetxt(p, table, delimiter=",", header=header, comments="", fmt=fmt)
+        paths.append(p)
+    ev_path = out_dir / "events.csv"
+    with ev_path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t", "vehicle", "event", "value"])
+        for t, v, e, val in log.events:
+            w.writerow([f"{t:.4f}", v, e, val])
+    paths.append(ev_path)
+    npz_path = out_dir / "log.npz"
+    np.savez_compressed(npz_path, t=log.t, data=log.data, names=np.array(log.names),
+                        fields=np.array(LOG_FIELDS), meta=json.dumps(log.meta),
+                        events=json.dumps(log.events))
+    paths.append(npz_path)
+    return paths
+
+
+def read_log(path: Path) -> FlightLog:
+    """Read a log written by :func:`write_log` (the ``.npz`` or its directory)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "log.npz"
+    with np.load(path, allow_pickle=False) as z:
+        fields = [str(f) for f in z["fields"]]
+        if tuple(fields) != LOG_FIELDS:
+            raise ValueError(f"{path}: log fields do not match this formflight version")
+        events = [tuple(e) for e in json.loads(str(z["events"]))]
+        return FlightLog(names=[str(n) for n in z["names"]], t=z["t"], data=z["data"],
+                         events=events, meta=json.loads(str(z["meta"])))  # type: ignore[arg-type]

@@ -1,0 +1,185 @@
+"""Formation and chattering metrics (names as in CONTROL.md), and a circle fit.
+
+All metrics are computed from a :class:`~formflight.log.FlightLog` over the *settled window*
+``[t_form + settle_s, t_land - ramp_s]``: after the formation has settled and before the
+leader ramps down for landing. Formation errors use true states (the simulator's) or the
+mocap positions (a flight log, where truth is the mocap), never the controller's estimates.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import signal
+
+from .formation import FollowerSpec, formation_errors, reference_path
+from .log import LF, FlightLog
+from .mission import PH_LANDED
+
+BAND_HZ = (1.0, 20.0)
+PEAK_MIN_HZ = 0.5
+TILT_HP_HZ = 2.0
+
+
+def fit_circle(xy: np.ndarray) -> tuple[tuple[float, float], float]:
+    """Least-squares (Kasa) circle fit of points (T, 2) [m] -> ((cx, cy), radius) [m]."""
+    x, y = xy[:, 0], xy[:, 1]
+    a = np.column_stack([x, y, np.ones_like(x)])
+    b = x * x + y * y
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    cx, cy = 0.5 * sol[0], 0.5 * sol[1]
+    r = math.sqrt(max(sol[2] + cx * cx + cy * cy, 0.0))
+    return (float(cx), float(cy)), float(r)
+
+
+def settled_window(log: FlightLog) -> np.ndarray:
+    """Boolean mask (T,) of the settled formation window."""
+    m = log.meta
+    t0 = m["t_form"] + m["settle_s"]
+    t1 = m["t_land"] - m.get("ramp_s", 0.0)
+    return (log.t >= t0) & (log.t <= t1)
+
+
+def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, float]:
+    """Command activity of one vehicle over ``mask``.
+
+    - ``accel_tv_per_s``: total variation of the commanded horizontal acceleration per second
+      (sum of |a(k+1) - a(k)| over the window, divided by its length) [m/s^3];
+    - ``accel_band_rms``: RMS of the command in the 1-20 Hz band (Welch PSD) [m/s^2];
+    - ``spectral_peak_hz``: frequency of the largest PSD value above 0.5 Hz [Hz];
+    - ``tilt_hf_rms_deg``: RMS tilt content above 2 Hz (4th-order Butterworth, zero phase) [deg];
+    - ``rate_hf_rms_rad_s``: the same for body rates p, q [rad/s].
+    """
+    t = log.t[mask]
+    if len(t) < 16:
+        return {"accel_tv_per_s": math.nan, "accel_band_rms": math.nan, "spectral_peak_hz": math.nan,
+                "tilt_hf_rms_deg": math.nan, "rate_hf_rms_rad_s": math.nan}
+    fs = 1.0 / float(np.median(np.diff(t)))
+    a = log.data[mask, vehicle, LF["ax_cmd"] : LF["ay_cmd"] + 1]
+    span = float(t[-1] - t[0])
+    tv = float(np.sum(np.linalg.norm(np.diff(a, axis=0), axis=1)) / span)
+    nper = int(min(len(t), max(64, 2 ** int(math.log2(max(8.0, 4.0 * fs))))))
+    f, pxx = signal.welch(a[:, 0], fs=fs, nperseg=nper, detrend="linear")
+    _, pyy = signal.welch(a[:, 1], fs=fs, nperseg=nper, detrend="linear")
+    p = pxx + pyy
+    band = (f >= BAND_HZ[0]) & (f <= min(BAND_HZ[1], fs / 2))
+    band_rms = float(math.sqrt(np.trapezoid(p[band], f[band]))) if band.sum() > 1 else math.nan
+    above = f >= PEAK_MIN_HZ
+    peak = float(f[above][np.argmax(p[above])]) if above.any() else math.nan
+    if fs > 2.5 * TILT_HP_HZ:
+        sos = signal.butter(4, TILT_HP_HZ, btype="highpass", fs=fs, output="sos")
+        roll = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["roll"]])
+        pitch = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["pitch"]])
+        tilt = float(math.degrees(math.sqrt(np.mean(roll ** 2 + pitch ** 2))))
+        pr = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["p"]])
+        qr = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["q"]])
+        rate = float(math.sqrt(np.mean(pr ** 2 + qr ** 2)))
+    else:
+        tilt = rate = math.nan
+    return {"accel_tv_per_s": tv, "accel_band_rms": band_rms, "spectral_peak_hz": peak,
+            "tilt_hf_rms_deg": tilt, "rate_hf_rms_rad_s": rate}
+
+
+def command_spectrum(log: FlightLog, vehicle: int, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSD of the commanded horizontal acceleration (x + y) -> (f [Hz], PSD [(m/s^2)^2/Hz])."""
+    mask = settled_window(log) if mask is None else mask
+    t = log.t[mask]
+    fs = 1.0 / float(np.median(np.diff(t)))
+    a = log.data[mask, vehicle, LF["ax_cmd"] : LF["ay_cmd"] + 1]
+    nper = int(min(len(t), 512))
+    f, pxx = signal.welch(a[:, 0], fs=fs, nperseg=nper, detrend="linear")
+    _, pyy = signal.welch(a[:, 1], fs=fs, nperseg=nper, detrend="linear")
+    return f, pxx + pyy
+
+
+def _specs(meta: dict) -> list[FollowerSpec]:
+    return [FollowerSpec(f["name"], f["angle_deg"], f["distance_m"]) for f in meta["followers"]]
+
+
+def compute_metrics(log: FlightLog, wall_s: float | None = None, sim_s: float | None = None,
+                    position: str = "true") -> dict:
+    """The ``metrics.json`` dictionary for a log (schema in the README).
+
+    Args:
+        log: a simulation or flight log.
+        wall_s, sim_s: compiled-loop wall time and simulated time, for ``timing``.
+        position: ``"true"`` (simulator truth) or ``"meas"`` (mocap, for flight logs).
+    """
+    meta = log.meta
+    mask = settled_window(log)
+    cols = ("x", "y", "z") if position == "true" else ("x_meas", "y_meas", "z_meas")
+    pos = log.data[:, :, LF[cols[0]] : LF[cols[2]] + 1]
+    names = log.names
+    specs = _specs(meta)
+    d_lc = meta["d_lc"]
+    followers: dict[str, dict] = {}
+    pl = pos[mask, 0, :]
+    for k, spec in enumerate(specs, start=1):
+        pf = pos[mask, k, :]
+        ref = reference_path(pl[:, :2], spec, d_lc, "atan2", meta["rho_min"], meta["rho_max"])
+        err = np.linalg.norm(pf[:, :2] - ref, axis=1)
+        e_d, e_a = formation_errors(pl, pf, spec.alpha_rad, d_lc + spec.distance_m)
+        others = [j for j in range(len(names)) if j != k]
+        sep = min(float(np.min(np.linalg.norm(pos[:, k, :] - pos[:, j, :], axis=1))) for j in others)
+        followers[spec.name] = {
+            "rms_error_m": float(np.sqrt(np.mean(err ** 2))) if len(err) else math.nan,
+            "max_error_m": float(np.max(err)) if len(err) else math.nan,
+            "rms_distance_error_m": float(np.sqrt(np.mean(e_d ** 2))) if len(e_d) else math.nan,
+            "rms_angle_error_deg": float(np.degrees(np.sqrt(np.mean(e_a ** 2)))) if len(e_a) else math.nan,
+            "min_separation_m": sep,
+        }
+    n = len(names)
+    min_sep = math.inf
+    for a in range(n):
+        for b in range(a + 1, n):
+            min_sep = min(min_sep, float(np.min(np.linalg.norm(pos[:, a, :] - pos[:, b, :], axis=1))))
+    if followers:
+        worst = max(followers.values(), key=lambda d: d["rms_error_m"])
+        formation = {key: worst[key] for key in ("rms_error_m", "rms_distance_error_m", "rms_angle_error_deg")}
+        formation["max_error_m"] = max(d["max_error_m"] for d in followers.values())
+        formation["rms_angle_error_deg"] = max(d["rms_angle_error_deg"] for d in followers.values())
+        formation["rms_distance_error_m"] = max(d["rms_distance_error_m"] for d in followers.values())
+    else:
+        formation = {"rms_error_m": math.nan, "max_error_m": math.nan,
+                     "rms_distance_error_m": math.nan, "rms_angle_error_deg": math.nan}
+    formation["min_separation_m"] = min_sep if n > 1 else math.nan
+    formation["followers"] = followers
+
+    circles = {}
+    for k, name in enumerate(names):
+        (cx, cy), r = fit_circle(pos[mask, k, :2]) if mask.sum() >= 3 else ((math.nan, math.nan), math.nan)
+        circles[name] = {"center_m": [cx, cy], "radius_m": r}
+    chat = {name: chattering(log, k, mask) for k, name in enumerate(names)}
+
+    # leader tracking of its own plan, flight outcome
+    ref_l = log.data[mask, 0, LF["x_ref"] : LF["z_ref"] + 1]
+    lead_rms = float(np.sqrt(np.mean(np.sum((pos[mask, 0, :] - ref_l) ** 2, axis=1)))) if mask.any() else math.nan
+    final_phase = log.data[-1, :, LF["phase"]]
+    final_armed = log.data[-1, :, LF["armed"]]
+    ar = meta["arena"]
+    outside = ((pos[:, :, 0] < ar["x"][0]) | (pos[:, :, 0] > ar["x"][1]) | (pos[:, :, 1] < ar["y"][0])
+               | (pos[:, :, 1] > ar["y"][1]) | (pos[:, :, 2] > ar["z"][1]))
+    exits = {names[k]: float(log.t[np.argmax(outside[:, k])]) for k in range(n) if outside[:, k].any()}
+    flight = {
+        "all_landed_disarmed": bool(np.all(final_phase == PH_LANDED) and np.all(final_armed < 0.5)),
+        "vehicles": {name: {"landed": bool(final_phase[k] == PH_LANDED), "disarmed": bool(final_armed[k] < 0.5),
+                            "final_position_m": [float(v) for v in pos[-1, k]]}
+                     for k, name in enumerate(names)},
+        "left_arena": exits,
+        "leader_tracking_rms_m": lead_rms,
+        "window_s": [float(log.t[mask][0]), float(log.t[mask][-1])] if mask.any() else [math.nan, math.nan],
+    }
+    out = {
+        "scenario": meta.get("scenario", ""),
+        "seed": int(meta.get("seed", 0)),
+        "duration_s": float(meta.get("duration_s", math.nan)),
+        "formation": formation,
+        "circles": circles,
+        "chattering": chat,
+        "flight": flight,
+    }
+    if wall_s is not None:
+        out["timing"] = {"wall_s": float(wall_s), "sim_s": float(sim_s or 0.0),
+                         "real_time_factor": float(sim_s / wall_s) if wall_s and sim_s else math.nan}
+    return out

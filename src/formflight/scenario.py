@@ -1,0 +1,502 @@
+"""Scenario files (TOML): vehicles, formation, leader path, gains, rates, noise, validated.
+
+Every problem is reported as one line that names the key, the value and what is allowed
+(:class:`ScenarioError`); the CLI prints it and exits non-zero. Units are in the key names
+(``_m``, ``_s``, ``_hz``, ``_deg``); degrees appear only here, the code works in radians.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .estimation import DEFAULT_WEIGHTS, validate_weights
+from .formation import FollowerSpec, check_separation, reference_path
+from .trajectory import pack_circle, pack_figure8, pack_waypoints, plan
+
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+
+
+class ScenarioError(ValueError):
+    """A scenario problem: ``key``, the offending ``value`` and what is ``allowed``."""
+
+    def __init__(self, key: str, value: Any, allowed: str, source: str = "scenario") -> None:
+        self.key, self.value, self.allowed, self.source = key, value, allowed, source
+        super().__init__(f"{source}: {key} = {value!r}: {allowed}")
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Rates(_Section):
+    """Loop rates [Hz]; none has to divide another."""
+
+    physics_hz: float = Field(1000.0, gt=0, le=100000)
+    mocap_hz: float = Field(200.0, gt=0, le=10000)
+    control_hz: float = Field(200.0, gt=0, le=10000)
+    autopilot_hz: float = Field(500.0, gt=0, le=10000)
+    log_hz: float = Field(200.0, gt=0, le=10000)
+
+
+class VehicleModel(_Section):
+    """Vehicle parameters (Table I defaults, see ``vehicle.VehicleParams``)."""
+
+    model: Literal["full", "paper"] = "full"
+    mass_kg: float = Field(0.79, gt=0, le=50)
+    gravity_m_s2: float = Field(9.794, gt=0, le=30)
+    arm_m: float = Field(0.150, gt=0, le=2)
+    jxx: float = Field(0.0031, gt=0)
+    jyy: float = Field(0.0031, gt=0)
+    jzz: float = Field(0.00609, gt=0)
+    thrust_to_weight: float = Field(2.0, gt=1.05, le=10)
+    yaw_moment_m: float = Field(0.016, gt=0, le=0.2)
+    motor_tau_s: float = Field(0.02, ge=0, le=0.5)
+    drag_xy: float = Field(0.10, ge=0)
+    drag_z: float = Field(0.15, ge=0)
+
+
+class VehicleOverride(_Section):
+    """Per-vehicle overrides of [vehicle] (any subset of its keys except model)."""
+
+    mass_kg: float | None = Field(None, gt=0, le=50)
+    arm_m: float | None = Field(None, gt=0, le=2)
+    jxx: float | None = Field(None, gt=0)
+    jyy: float | None = Field(None, gt=0)
+    jzz: float | None = Field(None, gt=0)
+    thrust_to_weight: float | None = Field(None, gt=1.05, le=10)
+    motor_tau_s: float | None = Field(None, ge=0, le=0.5)
+    drag_xy: float | None = Field(None, ge=0)
+    drag_z: float | None = Field(None, ge=0)
+
+
+class Disturbance(_Section):
+    """Per-vehicle disturbances: constant offsets and 1-cosine gusts."""
+
+    force_n: Vec3 = (0.0, 0.0, 0.0)
+    torque_nm: Vec3 = (0.0, 0.0, 0.0)
+    gust_rate_per_s: float = Field(0.0, ge=0, le=10)
+    gust_peak_n: float = Field(0.0, ge=0, le=20)
+    gust_duration_s: float = Field(1.0, gt=0, le=60)
+
+
+class Path_(_Section):
+    """Leader path (formation phase)."""
+
+    kind: Literal["circle", "figure8", "waypoints"] = "circle"
+    center_m: Vec2 = (0.0, 0.0)
+    radius_m: float = Field(1.0, gt=0, le=10)
+    angular_speed_rad_s: float = Field(0.5, ge=-5, le=5)
+    start_angle_deg: float = 0.0
+    half_width_m: float = Field(1.2, gt=0, le=10)
+    half_height_m: float = Field(1.2, gt=0, le=10)
+    height_m: float = Field(1.0, gt=0, le=10)
+    ramp_s: float = Field(3.0, ge=0, le=60)
+    waypoints: list[tuple[float, float, float, float]] = Field(default_factory=list)
+
+
+class Leader(_Section):
+    name: str = Field("leader", min_length=1, pattern=r"^[A-Za-z0-9_\-]+$")
+    pad_m: Vec2 | None = None
+    path: Path_ = Path_()
+
+
+class Follower(_Section):
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_\-]+$")
+    angle_deg: float = Field(ge=-360, le=360)
+    distance_m: float = Field(gt=0, le=10)
+    height_m: float | None = Field(None, gt=0, le=10)
+    pad_m: Vec2 | None = None
+
+
+class Formation(_Section):
+    geometry: Literal["atan2", "paper"] = "atan2"
+    d_lc_m: float | None = Field(None, gt=0, le=10)
+    rho_min_m: float = Field(0.2, ge=0, le=10)
+    rho_max_m: float = Field(3.0, gt=0, le=20)
+    min_separation_m: float = Field(0.8, ge=0, le=10)
+
+
+class Control(_Section):
+    """Ground-station control law (CONTROL.md defaults)."""
+
+    kp: float = Field(6.25, ge=0, le=400)
+    ki: float = Field(0.5, ge=0, le=100)
+    kd: float = Field(5.0, ge=0, le=100)
+    kdp: float = Field(0.0, ge=0, le=100)
+    kdv: float = Field(0.0, ge=0, le=10)
+    i_limit_m_s2: float = Field(1.0, ge=0, le=20)
+    kp_z: float = Field(9.0, ge=0, le=400)
+    ki_z: float = Field(1.0, ge=0, le=100)
+    kd_z: float = Field(6.0, ge=0, le=100)
+    i_limit_z_m_s2: float = Field(2.0, ge=0, le=20)
+    smc: Literal["smooth", "sat", "sign", "off"] = "smooth"
+    c: float = Field(2.5, ge=0, le=100)
+    k_smc: float = Field(0.5, ge=0, le=20)
+    delta: float = Field(0.3, gt=0, le=20)
+    tilt_max_deg: float = Field(25.0, gt=0, le=60)
+    az_min_m_s2: float = Field(-5.0, ge=-9.0, le=0)
+    az_max_m_s2: float = Field(5.0, ge=0, le=30)
+    yaw_deg: float = 0.0
+    velocity_filter: Literal["recursive", "fir", "none"] = "recursive"
+    filter_target: Literal["both", "reference"] = "both"
+    weights: Vec3 | None = None
+    feedforward: Literal["plan", "none", "differenced"] = "plan"
+
+
+class Mocap(_Section):
+    rate_hz: float | None = Field(None, gt=0, le=10000)
+    noise_m: float = Field(0.001, ge=0, le=0.5)
+    noise_deg: float = Field(0.1, ge=0, le=30)
+    latency_s: float = Field(0.005, ge=0, le=1)
+    dropout_rate_per_s: float = Field(0.05, ge=0, le=100)
+    dropout_mean_s: float = Field(0.02, gt=0, le=10)
+
+
+class Link(_Section):
+    rate_hz: float = Field(50.0, gt=0, le=10000)
+    latency_s: float = Field(0.010, ge=0, le=2)
+    loss: float = Field(0.01, ge=0, lt=1)
+
+
+class Autopilot(_Section):
+    att_rp: float = Field(12.0, gt=0, le=100)
+    att_yaw: float = Field(4.0, gt=0, le=100)
+    rate_rp: float = Field(30.0, gt=0, le=500)
+    rate_yaw: float = Field(10.0, gt=0, le=500)
+    rate_i: float = Field(40.0, ge=0, le=2000)
+    rate_max_rad_s: float = Field(6.0, gt=0, le=50)
+    failsafe_s: float = Field(1.0, gt=0, le=60)
+    failsafe_thrust_frac: float = Field(0.9, gt=0, lt=1)
+
+
+class Mission(_Section):
+    arm_s: float = Field(0.5, ge=0, le=60)
+    spinup_s: float = Field(1.0, ge=0, le=60)
+    takeoff_s: float = Field(3.0, gt=0, le=60)
+    join_s: float = Field(5.0, gt=0, le=120)
+    land_speed_m_s: float = Field(0.4, gt=0, le=3)
+    idle_thrust_frac: float = Field(0.1, ge=0, le=0.5)
+
+
+class Arena(_Section):
+    x_m: Vec2 = (-2.5, 2.5)
+    y_m: Vec2 = (-2.5, 2.5)
+    z_m: Vec2 = (0.0, 2.7)
+    margin_m: float = Field(0.25, ge=0, le=2)
+
+
+class Variant(_Section):
+    """A named set of overrides (dotted keys, e.g. ``"control.kp" = 4.0``) for ``compare``."""
+
+    name: str = Field(min_length=1)
+    description: str = ""
+    overrides: dict[str, Any] = Field(default_factory=dict)
+
+
+class Scenario(_Section):
+    """A whole scenario. ``duration_s`` is the formation phase; take-off, join and landing
+    come before and after it."""
+
+    name: str = "scenario"
+    description: str = ""
+    duration_s: float = Field(60.0, gt=0, le=86400)
+    settle_s: float = Field(10.0, ge=0, le=86400)
+    seed: int = Field(0, ge=0)
+    rates: Rates = Rates()
+    vehicle: VehicleModel = VehicleModel()
+    vehicles: dict[str, VehicleOverride] = Field(default_factory=dict)
+    disturbance: Disturbance = Disturbance()
+    disturbances: dict[str, Disturbance] = Field(default_factory=dict)
+    leader: Leader = Leader()
+    followers: list[Follower] = Field(default_factory=list)
+    formation: Formation = Formation()
+    control: Control = Control()
+    mocap: Mocap = Mocap()
+    link: Link = Link()
+    autopilot: Autopilot = Autopilot()
+    mission: Mission = Mission()
+    arena: Arena = Arena()
+    variants: list[Variant] = Field(default_factory=list)
+
+    # ---- derived values used by the simulator and the station ----
+    @property
+    def names(self) -> list[str]:
+        """Vehicle (rigid-body) names, leader first."""
+        return [self.leader.name] + [f.name for f in self.followers]
+
+    @property
+    def follower_specs(self) -> list[FollowerSpec]:
+        return [FollowerSpec(f.name, f.angle_deg, f.distance_m, f.height_m) for f in self.followers]
+
+    @property
+    def weights(self) -> tuple[float, float, float]:
+        """eq-12 weights in force (explicit, or the default for the chosen filter)."""
+        if self.control.weights is not None:
+            return tuple(self.control.weights)  # type: ignore[return-value]
+        return DEFAULT_WEIGHTS[self.control.velocity_filter]
+
+    @property
+    def d_lc(self) -> float:
+        """D_LC [m]: the leader's nominal distance from the centre (eq 15)."""
+        if self.formation.d_lc_m is not None:
+            return self.formation.d_lc_m
+        p = self.leader.path
+        if p.kind == "circle" and p.center_m == (0.0, 0.0):
+            return p.radius_m
+        xy = self.sample_leader_path(400)[:, :2]
+        return float(np.mean(np.hypot(xy[:, 0], xy[:, 1])))
+
+    def pack_path(self) -> np.ndarray:
+        """The leader path in the packed layout of :mod:`formflight.trajectory`."""
+        p = self.leader.path
+        if p.kind == "circle":
+            return pack_circle(p.center_m, p.radius_m, p.angular_speed_rad_s, p.height_m,
+                               self.duration_s, p.ramp_s, math.radians(p.start_angle_deg))
+        if p.kind == "figure8":
+            return pack_figure8(p.center_m, p.half_width_m, p.half_height_m,
+                                p.angular_speed_rad_s, p.height_m, self.duration_s, p.ramp_s)
+        wp = np.asarray(p.waypoints, dtype=float)
+        return pack_waypoints(wp[:, 0], wp[:, 1:4], self.duration_s)
+
+    def sample_leader_path(self, n: int = 2000) -> np.ndarray:
+        """Planned leader positions over the formation phase, (n, 3) [m]."""
+        tp = self.pack_path()
+        return np.array([plan(tp, t)[:3] for t in np.linspace(0.0, self.duration_s, n)])
+
+    @property
+    def leader_height(self) -> float:
+        p = self.leader.path
+        if p.kind == "waypoints":
+            return float(p.waypoints[0][3])
+        return p.height_m
+
+    def follower_height(self, k: int) -> float:
+        h = self.followers[k].height_m
+        return self.leader_height if h is None else h
+
+    def pads(self) -> np.ndarray:
+        """Take-off pads (N, 2) [m]: given, or the ground projection of where each vehicle is
+        at the start of the formation phase."""
+        tp = self.pack_path()
+        lx, ly = plan(tp, 0.0)[:2]
+        pads = [self.leader.pad_m or (lx, ly)]
+        start = np.array([[lx, ly]])
+        for f, spec in zip(self.followers, self.follower_specs, strict=True):
+            if f.pad_m is not None:
+                pads.append(f.pad_m)
+            else:
+                ref = reference_path(start, spec, self.d_lc, self.formation.geometry,
+                                     self.formation.rho_min_m, self.formation.rho_max_m)[0]
+                pads.append((float(ref[0]), float(ref[1])))
+        return np.asarray(pads, dtype=float)
+
+
+SHIPPED_DIR = "scenarios"
+
+
+def shipped_scenarios() -> list[str]:
+    """Names of the scenarios shipped with formflight."""
+    root = resources.files("formflight").joinpath(SHIPPED_DIR)
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def _allowed_keys(loc: tuple, model: type[BaseModel] = Scenario) -> list[str]:
+    """Field names allowed at the parent of ``loc`` (for 'unknown key' messages)."""
+    cur: Any = model
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        if not (isinstance(cur, type) and issubclass(cur, BaseModel)) or part not in cur.model_fields:
+            return []
+        ann = cur.model_fields[part].annotation
+        args = getattr(ann, "__args__", ())
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            cur = ann
+        else:
+            sub = [a for a in args if isinstance(a, type) and issubclass(a, BaseModel)]
+            cur = sub[0] if sub else None
+    if isinstance(cur, type) and issubclass(cur, BaseModel):
+        return list(cur.model_fields)
+    return []
+
+
+def _format_loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def scenario_from_dict(data: dict, source: str = "scenario") -> Scenario:
+    """Validate a scenario dict (as read from TOML) into a :class:`Scenario`.
+
+    Raises:
+        ScenarioError: for the first problem found, naming key, value and what is allowed.
+    """
+    try:
+        sc = Scenario.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = tuple(err["loc"])
+        key = _format_loc(loc)
+        if err["type"] == "extra_forbidden":
+            allowed = _allowed_keys(loc)
+            hint = f"unknown key; allowed here: {', '.join(allowed)}" if allowed else "unknown key"
+            raise ScenarioError(key, err.get("input"), hint, source) from None
+        raise ScenarioError(key, err.get("input"), err["msg"], source) from None
+    check_scenario(sc, source)
+    return sc
+
+
+def check_scenario(sc: Scenario, source: str = "scenario") -> None:
+    """Cross-field checks that a schema cannot express (weights, settle time, unique names,
+    the formation inside the arena, separation of references and pads)."""
+    c = sc.control
+    try:
+        validate_weights(sc.weights, c.velocity_filter if c.velocity_filter != "none" else "fir")
+    except ValueError as exc:
+        raise ScenarioError("control.weights", list(sc.weights), str(exc), source) from None
+    ramp = sc.leader.path.ramp_s if sc.leader.path.kind != "waypoints" else 0.0
+    if sc.settle_s >= sc.duration_s - ramp:
+        raise ScenarioError("settle_s", sc.settle_s,
+                            f"must be less than duration_s - ramp_s = {sc.duration_s - ramp:g} s "
+                            "(metrics are measured after settling, before the ramp-down)", source)
+    names = sc.names
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise ScenarioError("followers[].name", sorted(dup)[0], "vehicle names must be unique", source)
+    for key in list(sc.vehicles) + list(sc.disturbances):
+        if key not in names:
+            raise ScenarioError(f"vehicles.{key}" if key in sc.vehicles else f"disturbances.{key}",
+                                key, f"no such vehicle; vehicles are {', '.join(names)}", source)
+    p = sc.leader.path
+    if p.kind == "circle" and p.angular_speed_rad_s == 0.0:
+        raise ScenarioError("leader.path.angular_speed_rad_s", 0.0, "must not be 0 for a circle", source)
+    if p.kind == "waypoints":
+        wp = p.waypoints
+        if len(wp) < 1:
+            raise ScenarioError("leader.path.waypoints", wp, "needs at least one [t, x, y, z]", source)
+        ts = [w[0] for w in wp]
+        if ts[0] != 0.0 or any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
+            raise ScenarioError("leader.path.waypoints", ts,
+                                "times must start at 0 and increase strictly", source)
+        if ts[-1] > sc.duration_s:
+            raise ScenarioError("leader.path.waypoints", ts[-1], f"last time must be <= duration_s "
+                                f"= {sc.duration_s}", source)
+    if sc.formation.rho_min_m >= sc.formation.rho_max_m:
+        raise ScenarioError("formation.rho_min_m", sc.formation.rho_min_m,
+                            f"must be less than rho_max_m = {sc.formation.rho_max_m}", source)
+    for key, (lo, hi) in (("arena.x_m", sc.arena.x_m), ("arena.y_m", sc.arena.y_m), ("arena.z_m", sc.arena.z_m)):
+        if not lo < hi:
+            raise ScenarioError(key, [lo, hi], "must be [low, high] with low < high", source)
+    # the formation inside the arena (with margin)
+    leader_xyz = sc.sample_leader_path(720)
+    ar = sc.arena
+    m = ar.margin_m
+
+    def inside(xy: np.ndarray, z: float) -> bool:
+        return bool(np.all(xy[:, 0] >= ar.x_m[0] + m) and np.all(xy[:, 0] <= ar.x_m[1] - m)
+                    and np.all(xy[:, 1] >= ar.y_m[0] + m) and np.all(xy[:, 1] <= ar.y_m[1] - m)
+                    and ar.z_m[0] < z <= ar.z_m[1] - m)
+
+    if not inside(leader_xyz[:, :2], sc.leader_height):
+        worst = leader_xyz[np.argmax(np.abs(leader_xyz[:, :2]).max(axis=1))]
+        raise ScenarioError("leader.path", f"reaches ({worst[0]:.2f}, {worst[1]:.2f}, {sc.leader_height:.2f}) m",
+                            f"must stay inside the arena x {ar.x_m}, y {ar.y_m}, z {ar.z_m} m "
+                            f"with a {m} m margin", source)
+    for k, (f, spec) in enumerate(zip(sc.followers, sc.follower_specs, strict=True)):
+        ref = reference_path(leader_xyz[:, :2], spec, sc.d_lc, sc.formation.geometry,
+                             sc.formation.rho_min_m, sc.formation.rho_max_m)
+        if not inside(ref, sc.follower_height(k)):
+            far = ref[np.argmax(np.abs(ref).max(axis=1))]
+            raise ScenarioError(f"followers[{k}].distance_m", f.distance_m,
+                                f"puts {f.name}'s reference at ({far[0]:.2f}, {far[1]:.2f}) m, outside "
+                                f"the arena x {ar.x_m}, y {ar.y_m} m with a {m} m margin", source)
+    if sc.followers:
+        try:
+            check_separation(leader_xyz[:, :2], sc.d_lc, sc.follower_specs,
+                             sc.formation.min_separation_m, sc.formation.rho_min_m)
+        except ValueError as exc:
+            raise ScenarioError("followers", [f.name for f in sc.followers], str(exc), source) from None
+    pads = sc.pads()
+    for a in range(len(pads)):
+        if not (ar.x_m[0] <= pads[a, 0] <= ar.x_m[1] and ar.y_m[0] <= pads[a, 1] <= ar.y_m[1]):
+            raise ScenarioError(f"{names[a]}.pad_m", pads[a].tolist(), "must be inside the arena", source)
+        for b in range(a + 1, len(pads)):
+            d = float(np.hypot(*(pads[a] - pads[b])))
+            if d < sc.formation.min_separation_m:
+                raise ScenarioError(f"{names[b]}.pad_m", pads[b].tolist(),
+                                    f"is {d:.2f} m from {names[a]}'s pad; pads must be at least "
+                                    f"formation.min_separation_m = {sc.formation.min_separation_m} m apart",
+                                    source)
+
+
+def load_scenario(name_or_path: str | Path = "paper") -> Scenario:
+    """Load a scenario from a TOML path or a shipped name (``paper``, ``three_followers``...).
+
+    Raises:
+        ScenarioError: unknown name, unreadable file, bad TOML or an invalid value.
+    """
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ScenarioError("SCENARIO", str(name_or_path),
+                                f"no such file; shipped scenarios: {', '.join(shipped_scenarios())}",
+                                "formflight")
+        text, source = p.read_text(), str(p)
+    else:
+        names = shipped_scenarios()
+        if str(name_or_path) not in names:
+            raise ScenarioError("SCENARIO", str(name_or_path),
+                                f"not a file or shipped scenario; shipped: {', '.join(names)}", "formflight")
+        text = resources.files("formflight").joinpath(SHIPPED_DIR, f"{name_or_path}.toml").read_text()
+        source = f"{name_or_path}.toml"
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError("(file)", source, f"is not valid TOML: {exc}", source) from None
+    return scenario_from_dict(data, source)
+
+
+def set_dotted(data: dict, key: str, value: Any) -> None:
+    """Set ``data["a"]["b"] = value`` for ``key = "a.b"``; ``followers[1].angle_deg`` indexes
+    lists. Missing tables are created."""
+    parts = key.split(".")
+    cur: Any = data
+    for i, part in enumerate(parts):
+        idx = None
+        if part.endswith("]") and "[" in part:
+            part, idx_s = part[:-1].split("[")
+            idx = int(idx_s)
+        last = i == len(parts) - 1
+        if idx is not None:
+            lst = cur.setdefault(part, [])
+            while len(lst) <= idx:
+                lst.append({})
+            if last:
+                lst[idx] = value
+            else:
+                cur = lst[idx]
+        elif last:
+            cur[part] = value
+        else:
+            cur = cur.setdefault(part, {})
+
+
+def with_overrides(sc: Scenario, overrides: dict[str, Any], source: str = "override") -> Scenario:
+    """A copy of ``sc`` with dotted-key overrides applied and the result re-validated."""
+    data = sc.model_dump(mode="python", exclude_none=True)
+    for key, value in overrides.items():
+        set_dotted(data, key, value)
+    return scenario_from_dict(data, source)
