@@ -1,3 +1,43 @@
 """formflight: leader-follower formation flight of quadrotors in motion-capture labs."""
 
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import sys
+from pathlib import Path
+
 __version__ = "0.1.0"
+
+
+def _configure_numba_cache() -> None:
+    """Point numba's on-disk cache at a folder keyed by a hash of formflight's sources.
+
+    numba invalidates a cached function only when *its own* file changes, not when a
+    function it calls (and inlines) changes in another module, so a stale kernel could
+    survive an edit or an upgrade. Keying the folder by the whole package's source makes
+    every version compile once and never mix. ``NUMBA_CACHE_DIR`` set by the user wins.
+    """
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    src = Path(__file__).resolve().parent
+    h = hashlib.sha1(__version__.encode())
+    for p in sorted(src.rglob("*.py")):
+        h.update(p.relative_to(src).as_posix().encode())
+        h.update(p.read_bytes())
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "formflight" / "numba"
+    target = base / h.hexdigest()[:16]
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+        for old in base.iterdir():  # keep only the current version's cache
+            if old != target and old.is_dir():
+                shutil.rmtree(old, ignore_errors=True)
+    except OSError:
+        return  # read-only home: numba falls back to its own default locations
+    os.environ["NUMBA_CACHE_DIR"] = str(target)
+    if "numba" in sys.modules:
+        sys.modules["numba"].config.CACHE_DIR = str(target)
+
+
+_configure_numba_cache()

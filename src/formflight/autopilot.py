@@ -129,11 +129,29 @@ def autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t: float, dt: float, ev, 
             for a in range(3):
                 sp[i, SP_RINT + a] = 0.0
         tx, ty, tz = attitude_control(
-            op, i, x[i, X_QW], x[i, X_QW + 1], x[i, X_QW + 2], x[i, X_QW + 3],
-            x[i, X_WX], x[i, X_WX + 1], x[i, X_WX + 2], qw, qx, qy, qz,
-            vp[i, VP_JXX], vp[i, VP_JYY], vp[i, VP_JZZ], sp, SP_RINT, dt)
-        f1, f2, f3, f4 = allocate(thrust, tx, ty, tz, vp[i, VP_L], vp[i, VP_KM],
-                                  vp[i, VP_FMIN], vp[i, VP_FMAX])
+            op,
+            i,
+            x[i, X_QW],
+            x[i, X_QW + 1],
+            x[i, X_QW + 2],
+            x[i, X_QW + 3],
+            x[i, X_WX],
+            x[i, X_WX + 1],
+            x[i, X_WX + 2],
+            qw,
+            qx,
+            qy,
+            qz,
+            vp[i, VP_JXX],
+            vp[i, VP_JYY],
+            vp[i, VP_JZZ],
+            sp,
+            SP_RINT,
+            dt,
+        )
+        f1, f2, f3, f4 = allocate(
+            thrust, tx, ty, tz, vp[i, VP_L], vp[i, VP_KM], vp[i, VP_FMIN], vp[i, VP_FMAX]
+        )
         fcmd[i, 0] = f1
         fcmd[i, 1] = f2
         fcmd[i, 2] = f3

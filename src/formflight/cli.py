@@ -15,8 +15,8 @@ from rich.table import Table
 
 from .scenario import ScenarioError
 
-console = Console()
-err_console = Console(stderr=True)
+console = Console(soft_wrap=True)
+err_console = Console(stderr=True, soft_wrap=True)
 
 
 class UserError(Exception):
@@ -35,24 +35,50 @@ def summary_tables(metrics: dict) -> list[Table]:
     for col in ("follower", "RMS [m]", "max [m]", "e_D RMS [m]", "e_α RMS [°]", "min sep [m]"):
         f.add_column(col, justify="left" if col == "follower" else "right")
     for name, d in metrics["formation"]["followers"].items():
-        f.add_row(name, _fmt(d["rms_error_m"]), _fmt(d["max_error_m"]), _fmt(d["rms_distance_error_m"]),
-                  _fmt(d["rms_angle_error_deg"]), _fmt(d["min_separation_m"]))
+        f.add_row(
+            name,
+            _fmt(d["rms_error_m"]),
+            _fmt(d["max_error_m"]),
+            _fmt(d["rms_distance_error_m"]),
+            _fmt(d["rms_angle_error_deg"]),
+            _fmt(d["min_separation_m"]),
+        )
     v = Table(title="paths and chattering")
-    for col in ("vehicle", "centre [m]", "radius [m]", "TV/s [m/s³]", "1-20Hz [m/s²]", "peak [Hz]",
-                "tilt>2Hz [°]"):
+    for col in (
+        "vehicle",
+        "centre [m]",
+        "radius [m]",
+        "TV/s [m/s³]",
+        "1-20Hz [m/s²]",
+        "peak [Hz]",
+        "tilt>2Hz [°]",
+    ):
         v.add_column(col, justify="left" if col == "vehicle" else "right")
     for name, circ in metrics["circles"].items():
         ch = metrics["chattering"][name]
         c = circ["center_m"]
-        v.add_row(name, f"({c[0]:+.3f}, {c[1]:+.3f})", f"{circ['radius_m']:.3f}", _fmt(ch["accel_tv_per_s"]),
-                  _fmt(ch["accel_band_rms"]), _fmt(ch["spectral_peak_hz"]), _fmt(ch["tilt_hf_rms_deg"]))
+        v.add_row(
+            name,
+            f"({c[0]:+.3f}, {c[1]:+.3f})",
+            f"{circ['radius_m']:.3f}",
+            _fmt(ch["accel_tv_per_s"]),
+            _fmt(ch["accel_band_rms"]),
+            _fmt(ch["spectral_peak_hz"]),
+            _fmt(ch["tilt_hf_rms_deg"]),
+        )
     return [f, v]
 
 
 def _progress(total_label: str) -> Progress:
-    return Progress(TextColumn(total_label), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                    TimeRemainingColumn(), console=console, transient=True,
-                    disable=not console.is_terminal)
+    return Progress(
+        TextColumn(total_label),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=True,
+        disable=not console.is_terminal,
+    )
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -74,8 +100,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     with _progress(f"simulating {sc.name}") as prog:
         task = prog.add_task("sim", total=1.0)
-        res = simulate(sc, log_hz=args.log_hz,
-                       progress=lambda done, total: prog.update(task, completed=done / total))
+        res = simulate(
+            sc, log_hz=args.log_hz, progress=lambda done, total: prog.update(task, completed=done / total)
+        )
     metrics = compute_metrics(res.log, res.wall_s, res.sim_s)
     metrics["timing"]["physics_steps"] = res.physics_steps
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
@@ -89,7 +116,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         f"simulated {res.sim_s:.1f} s ({sc.duration_s:g} s in formation) in {res.wall_s:.3f} s of compiled "
         f"loop: real-time factor {metrics['timing']['real_time_factor']:.0f}x; "
         f"all landed and disarmed: {'yes' if fl['all_landed_disarmed'] else 'NO'}"
-        + (f"; left the arena: {', '.join(fl['left_arena'])}" if fl["left_arena"] else ""))
+        + (f"; left the arena: {', '.join(fl['left_arena'])}" if fl["left_arena"] else "")
+    )
     console.print(f"wrote {out / 'metrics.json'} and {len(files)} more files to {out}/")
     return 0
 

@@ -81,10 +81,30 @@ def switching(mode: int, sigma: float, delta: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def position_control(mem, i: int, base: int, cp, dt: float,
-                     px: float, py: float, pz: float, vx: float, vy: float, vz: float,
-                     rx: float, ry: float, rz: float, rvx: float, rvy: float, rvz: float,
-                     rax: float, ray: float, raz: float, sliding: bool, integrate: bool):
+def position_control(
+    mem,
+    i: int,
+    base: int,
+    cp,
+    dt: float,
+    px: float,
+    py: float,
+    pz: float,
+    vx: float,
+    vy: float,
+    vz: float,
+    rx: float,
+    ry: float,
+    rz: float,
+    rvx: float,
+    rvy: float,
+    rvz: float,
+    rax: float,
+    ray: float,
+    raz: float,
+    sliding: bool,
+    integrate: bool,
+):
     """Eq 9-11 plus the eq 16-17 sliding term: acceleration command [m/s^2; world].
 
     Args:
@@ -100,9 +120,9 @@ def position_control(mem, i: int, base: int, cp, dt: float,
     Returns:
         (ax, ay, az, sigma_x, sigma_y).
     """
-    ep = (px - rx, py - ry, pz - rz)
-    ev = (vx - rvx, vy - rvy, vz - rvz)
-    ra = (rax, ray, raz)
+    ep = (float(px - rx), float(py - ry), float(pz - rz))
+    ev = (float(vx - rvx), float(vy - rvy), float(vz - rvz))
+    ra = (float(rax), float(ray), float(raz))
     ok = mem[i, base + PL_OK] > 0.5
     out0 = 0.0
     out1 = 0.0
@@ -123,8 +143,14 @@ def position_control(mem, i: int, base: int, cp, dt: float,
         if ok and dt > 0.0:
             dep = (ep[a] - mem[i, base + PL_EP + a]) / dt
             dev = (ev[a] - mem[i, base + PL_EV + a]) / dt
-        acc = (ra[a] - kp * ep[a] - ki * mem[i, base + PL_INT + a] - kd * ev[a]
-               - cp[i, CP_KDP] * dep - cp[i, CP_KDV] * dev)
+        acc = (
+            ra[a]
+            - kp * ep[a]
+            - ki * mem[i, base + PL_INT + a]
+            - kd * ev[a]
+            - cp[i, CP_KDP] * dep
+            - cp[i, CP_KDV] * dev
+        )
         if sliding and a < 2:
             sigma = ev[a] + cp[i, CP_C] * ep[a]
             acc -= cp[i, CP_K] * switching(int(cp[i, CP_SMC]), sigma, cp[i, CP_DELTA])
@@ -152,8 +178,17 @@ def reset_position_memory(mem, i: int, base: int) -> None:
 
 
 @njit(cache=True, nogil=True)
-def acceleration_to_attitude(ax: float, ay: float, az: float, yaw: float, mass: float,
-                             g: float, tilt_max: float, az_min: float, az_max: float):
+def acceleration_to_attitude(
+    ax: float,
+    ay: float,
+    az: float,
+    yaw: float,
+    mass: float,
+    g: float,
+    tilt_max: float,
+    az_min: float,
+    az_max: float,
+):
     """Acceleration command [m/s^2; world] -> attitude setpoint and thrust (eqs 7-8 corrected).
 
     The body z axis is aligned with ``a + g e_z`` (exact form; for small angles this is
@@ -175,16 +210,17 @@ def acceleration_to_attitude(ax: float, ay: float, az: float, yaw: float, mass: 
         ay *= s
     n = math.sqrt(ax * ax + ay * ay + fz * fz)
     zx, zy, zz = ax / n, ay / n, fz / n
-    # desired heading vector, projected: y_b = z_b x x_c
-    xc, yc = math.cos(yaw), math.sin(yaw)
-    ybx = zy * 0.0 - zz * yc
-    yby = zz * xc - zx * 0.0
-    ybz = zx * yc - zy * xc
-    ny = math.sqrt(ybx * ybx + yby * yby + ybz * ybz)
-    ybx, yby, ybz = ybx / ny, yby / ny, ybz / ny
-    xbx = yby * zz - ybz * zy
-    xby = ybz * zx - ybx * zz
-    xbz = ybx * zy - yby * zx
+    # heading: x_b = (y_c x z_b)/|.| with y_c = (-sin yaw, cos yaw, 0) keeps x_b in the
+    # vertical plane of the heading, so the ZYX yaw of the result is exactly ``yaw``
+    ycx, ycy = -math.sin(yaw), math.cos(yaw)
+    xbx = ycy * zz
+    xby = -ycx * zz
+    xbz = ycx * zy - ycy * zx
+    nx = math.sqrt(xbx * xbx + xby * xby + xbz * xbz)
+    xbx, xby, xbz = xbx / nx, xby / nx, xbz / nx
+    ybx = zy * xbz - zz * xby
+    yby = zz * xbx - zx * xbz
+    ybz = zx * xby - zy * xbx
     # rotation matrix [xb yb zb] -> quaternion (body -> world)
     r00, r01, r02 = xbx, ybx, zx
     r10, r11, r12 = xby, yby, zy
@@ -220,10 +256,27 @@ def acceleration_to_attitude(ax: float, ay: float, az: float, yaw: float, mass: 
 
 
 @njit(cache=True, nogil=True)
-def attitude_control(op, i: int, qw: float, qx: float, qy: float, qz: float,
-                     wx: float, wy: float, wz: float,
-                     sw: float, sx: float, sy: float, sz: float,
-                     jxx: float, jyy: float, jzz: float, st, off: int, dt: float):
+def attitude_control(
+    op,
+    i: int,
+    qw: float,
+    qx: float,
+    qy: float,
+    qz: float,
+    wx: float,
+    wy: float,
+    wz: float,
+    sw: float,
+    sx: float,
+    sy: float,
+    sz: float,
+    jxx: float,
+    jyy: float,
+    jzz: float,
+    st,
+    off: int,
+    dt: float,
+):
     """Onboard attitude loop (the Pixhawk's role): attitude setpoint -> body torques [N m].
 
     Quaternion error ``q_e = q^-1 q_sp`` (body frame) -> rate setpoint

@@ -117,8 +117,9 @@ def quat_mul(aw, ax, ay, az, bw, bx, by, bz):
 
 
 @njit(cache=True, nogil=True)
-def step_vehicle(x, i: int, vp, fcmd, h: float, model: int,
-                 fx_ext: float, fy_ext: float, fz_ext: float) -> None:
+def step_vehicle(
+    x, i: int, vp, fcmd, h: float, model: int, fx_ext: float, fy_ext: float, fz_ext: float
+) -> None:
     """Advance vehicle ``i`` by ``h`` seconds in place.
 
     Args:
@@ -135,8 +136,9 @@ def step_vehicle(x, i: int, vp, fcmd, h: float, model: int,
     a = motor_lag_factor(h, vp[i, VP_TAU])
     for k in range(4):
         x[i, X_F1 + k] += a * (fcmd[i, k] - x[i, X_F1 + k])
-    u1, u2, u3, u4 = mix(x[i, X_F1], x[i, X_F1 + 1], x[i, X_F1 + 2], x[i, X_F1 + 3],
-                         vp[i, VP_L], vp[i, VP_KM])
+    u1, u2, u3, u4 = mix(
+        x[i, X_F1], x[i, X_F1 + 1], x[i, X_F1 + 2], x[i, X_F1 + 3], vp[i, VP_L], vp[i, VP_KM]
+    )
     qw, qx, qy, qz = x[i, X_QW], x[i, X_QX], x[i, X_QY], x[i, X_QZ]
     bx, by, bz = quat_body_z(qw, qx, qy, qz)
     vx, vy, vz = x[i, X_VX], x[i, X_VY], x[i, X_VZ]

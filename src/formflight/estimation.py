@@ -68,8 +68,9 @@ def validate_weights(weights: Sequence[float], mode: str = "fir") -> tuple[float
 
 
 @njit(cache=True, nogil=True)
-def filter_step(mode: int, l1: float, l2: float, l3: float, raw: float,
-                raw1: float, raw2: float, out1: float, out2: float) -> float:
+def filter_step(
+    mode: int, l1: float, l2: float, l3: float, raw: float, raw1: float, raw2: float, out1: float, out2: float
+) -> float:
     """One eq-12 step on one axis: returns the new filtered value.
 
     ``raw`` is v_raw(k); ``raw1, raw2`` are v_raw(k-1), v_raw(k-2); ``out1, out2`` are the
@@ -90,8 +91,19 @@ def channel_reset(st, i: int, off: int) -> None:
 
 
 @njit(cache=True, nogil=True)
-def channel_push(st, i: int, off: int, t: float, px: float, py: float, pz: float,
-                 mode: int, l1: float, l2: float, l3: float) -> None:
+def channel_push(
+    st,
+    i: int,
+    off: int,
+    t: float,
+    px: float,
+    py: float,
+    pz: float,
+    mode: int,
+    l1: float,
+    l2: float,
+    l3: float,
+) -> None:
     """Feed one position sample [m] taken at time t [s] into the channel at ``off``.
 
     Differencing uses the true spacing of the samples (so dropouts and rates that do not
@@ -109,7 +121,7 @@ def channel_push(st, i: int, off: int, t: float, px: float, py: float, pz: float
     if dt <= 0.0:
         return
     inv = 1.0 / dt
-    p0 = (px, py, pz)
+    p0 = (float(px), float(py), float(pz))
     for a in range(3):
         raw = (p0[a] - st[i, off + CH_P + a]) * inv
         r1 = st[i, off + CH_RAW1 + a]

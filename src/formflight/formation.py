@@ -67,8 +67,16 @@ def wrap_angle(a: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def follower_reference(xl: float, yl: float, alpha: float, d_lf: float, geometry: int,
-                       rho_min: float, rho_max: float, last_bearing: float):
+def follower_reference(
+    xl: float,
+    yl: float,
+    alpha: float,
+    d_lf: float,
+    geometry: int,
+    rho_min: float,
+    rho_max: float,
+    last_bearing: float,
+):
     """Follower reference position from the leader's position (eq 14' or printed eq 14).
 
     Args:
@@ -115,9 +123,9 @@ def follower_reference(xl: float, yl: float, alpha: float, d_lf: float, geometry
 
 
 @njit(cache=True, nogil=True)
-def follower_reference_derivatives(px: float, py: float, vx: float, vy: float,
-                                   ax: float, ay: float, alpha: float, d_lf: float,
-                                   geometry: int):
+def follower_reference_derivatives(
+    px: float, py: float, vx: float, vy: float, ax: float, ay: float, alpha: float, d_lf: float, geometry: int
+):
     """Velocity and acceleration of the eq-14' reference for a leader moving with
     (p, v, a) [m, m/s, m/s^2; world xy], e.g. its plan.
 
@@ -154,8 +162,9 @@ def follower_reference_derivatives(px: float, py: float, vx: float, vy: float,
     return out_vx, out_vy, out_ax, out_ay
 
 
-def formation_errors(p_leader: np.ndarray, p_follower: np.ndarray, alpha: float,
-                     d_lf: float) -> tuple[np.ndarray, np.ndarray]:
+def formation_errors(
+    p_leader: np.ndarray, p_follower: np.ndarray, alpha: float, d_lf: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Formation-space errors for reporting (CONTROL.md), vectorised over time.
 
     Args:
@@ -175,8 +184,14 @@ def formation_errors(p_leader: np.ndarray, p_follower: np.ndarray, alpha: float,
     return e_d, e_a
 
 
-def reference_path(leader_xy: np.ndarray, spec: FollowerSpec, leader_radius: float,
-                   geometry: str = "atan2", rho_min: float = 0.2, rho_max: float = 10.0) -> np.ndarray:
+def reference_path(
+    leader_xy: np.ndarray,
+    spec: FollowerSpec,
+    leader_radius: float,
+    geometry: str = "atan2",
+    rho_min: float = 0.2,
+    rho_max: float = 10.0,
+) -> np.ndarray:
     """Eq-14' (or printed eq-14) reference for a whole leader path, shape (T, 2) [m]."""
     d_lf = leader_radius + spec.distance_m
     out = np.empty((len(leader_xy), 2))
@@ -188,9 +203,13 @@ def reference_path(leader_xy: np.ndarray, spec: FollowerSpec, leader_radius: flo
     return out
 
 
-def check_separation(leader_path_xy: np.ndarray, leader_radius: float,
-                     followers: Sequence[FollowerSpec], min_separation_m: float,
-                     rho_min: float = 0.2) -> tuple[float, str]:
+def check_separation(
+    leader_path_xy: np.ndarray,
+    leader_radius: float,
+    followers: Sequence[FollowerSpec],
+    min_separation_m: float,
+    rho_min: float = 0.2,
+) -> tuple[float, str]:
     """Closest approach of the formation's references along a leader path.
 
     Args:

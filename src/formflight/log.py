@@ -20,20 +20,48 @@ import numpy as np
 
 LOG_FIELDS: tuple[str, ...] = (
     "phase",
-    "x", "y", "z", "vx", "vy", "vz",  # true state [m, m/s; world]
-    "roll", "pitch", "yaw", "p", "q", "r",  # true attitude [rad] and body rates [rad/s]
-    "x_meas", "y_meas", "z_meas",  # last mocap position used [m]
-    "vx_est", "vy_est", "vz_est",  # estimated velocity [m/s]
-    "x_ref", "y_ref", "z_ref", "vx_ref", "vy_ref", "vz_ref",  # reference in use
-    "ax_ff", "ay_ff", "az_ff",  # reference feed-forward acceleration [m/s^2]
-    "ax_cmd", "ay_cmd", "az_cmd",  # commanded acceleration after limits [m/s^2]
+    "x",
+    "y",
+    "z",
+    "vx",
+    "vy",
+    "vz",  # true state [m, m/s; world]
+    "roll",
+    "pitch",
+    "yaw",
+    "p",
+    "q",
+    "r",  # true attitude [rad] and body rates [rad/s]
+    "x_meas",
+    "y_meas",
+    "z_meas",  # last mocap position used [m]
+    "vx_est",
+    "vy_est",
+    "vz_est",  # estimated velocity [m/s]
+    "x_ref",
+    "y_ref",
+    "z_ref",
+    "vx_ref",
+    "vy_ref",
+    "vz_ref",  # reference in use
+    "ax_ff",
+    "ay_ff",
+    "az_ff",  # reference feed-forward acceleration [m/s^2]
+    "ax_cmd",
+    "ay_cmd",
+    "az_cmd",  # commanded acceleration after limits [m/s^2]
     "thrust_cmd",  # commanded thrust [N]
-    "roll_cmd", "pitch_cmd",  # commanded attitude [rad]
+    "roll_cmd",
+    "pitch_cmd",  # commanded attitude [rad]
     "armed",  # vehicle-side armed flag
     "mocap_age",  # time since the last valid own mocap sample [s]
-    "sigma_x", "sigma_y",  # sliding variables [m/s]
+    "sigma_x",
+    "sigma_y",  # sliding variables [m/s]
     "ground",  # resting on the floor
-    "f1", "f2", "f3", "f4",  # motor thrusts [N]
+    "f1",
+    "f2",
+    "f3",
+    "f4",  # motor thrusts [N]
 )
 LF = {name: k for k, name in enumerate(LOG_FIELDS)}
 LOG_SIZE = len(LOG_FIELDS)
@@ -96,9 +124,15 @@ def write_log(log: FlightLog, out_dir: Path) -> list[Path]:
             w.writerow([f"{t:.4f}", v, e, val])
     paths.append(ev_path)
     npz_path = out_dir / "log.npz"
-    np.savez_compressed(npz_path, t=log.t, data=log.data, names=np.array(log.names),
-                        fields=np.array(LOG_FIELDS), meta=json.dumps(log.meta),
-                        events=json.dumps(log.events))
+    np.savez_compressed(
+        npz_path,
+        t=log.t,
+        data=log.data,
+        names=np.array(log.names),
+        fields=np.array(LOG_FIELDS),
+        meta=json.dumps(log.meta),
+        events=json.dumps(log.events),
+    )
     paths.append(npz_path)
     return paths
 
@@ -113,5 +147,10 @@ def read_log(path: Path) -> FlightLog:
         if tuple(fields) != LOG_FIELDS:
             raise ValueError(f"{path}: log fields do not match this formflight version")
         events = [tuple(e) for e in json.loads(str(z["events"]))]
-        return FlightLog(names=[str(n) for n in z["names"]], t=z["t"], data=z["data"],
-                         events=events, meta=json.loads(str(z["meta"])))  # type: ignore[arg-type]
+        return FlightLog(
+            names=[str(n) for n in z["names"]],
+            t=z["t"],
+            data=z["data"],
+            events=events,
+            meta=json.loads(str(z["meta"])),
+        )  # type: ignore[arg-type]

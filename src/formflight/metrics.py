@@ -53,8 +53,13 @@ def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, floa
     """
     t = log.t[mask]
     if len(t) < 16:
-        return {"accel_tv_per_s": math.nan, "accel_band_rms": math.nan, "spectral_peak_hz": math.nan,
-                "tilt_hf_rms_deg": math.nan, "rate_hf_rms_rad_s": math.nan}
+        return {
+            "accel_tv_per_s": math.nan,
+            "accel_band_rms": math.nan,
+            "spectral_peak_hz": math.nan,
+            "tilt_hf_rms_deg": math.nan,
+            "rate_hf_rms_rad_s": math.nan,
+        }
     fs = 1.0 / float(np.median(np.diff(t)))
     a = log.data[mask, vehicle, LF["ax_cmd"] : LF["ay_cmd"] + 1]
     span = float(t[-1] - t[0])
@@ -71,17 +76,24 @@ def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, floa
         sos = signal.butter(4, TILT_HP_HZ, btype="highpass", fs=fs, output="sos")
         roll = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["roll"]])
         pitch = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["pitch"]])
-        tilt = float(math.degrees(math.sqrt(np.mean(roll ** 2 + pitch ** 2))))
+        tilt = float(math.degrees(math.sqrt(np.mean(roll**2 + pitch**2))))
         pr = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["p"]])
         qr = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["q"]])
-        rate = float(math.sqrt(np.mean(pr ** 2 + qr ** 2)))
+        rate = float(math.sqrt(np.mean(pr**2 + qr**2)))
     else:
         tilt = rate = math.nan
-    return {"accel_tv_per_s": tv, "accel_band_rms": band_rms, "spectral_peak_hz": peak,
-            "tilt_hf_rms_deg": tilt, "rate_hf_rms_rad_s": rate}
+    return {
+        "accel_tv_per_s": tv,
+        "accel_band_rms": band_rms,
+        "spectral_peak_hz": peak,
+        "tilt_hf_rms_deg": tilt,
+        "rate_hf_rms_rad_s": rate,
+    }
 
 
-def command_spectrum(log: FlightLog, vehicle: int, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def command_spectrum(
+    log: FlightLog, vehicle: int, mask: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Welch PSD of the commanded horizontal acceleration (x + y) -> (f [Hz], PSD [(m/s^2)^2/Hz])."""
     mask = settled_window(log) if mask is None else mask
     t = log.t[mask]
@@ -97,8 +109,9 @@ def _specs(meta: dict) -> list[FollowerSpec]:
     return [FollowerSpec(f["name"], f["angle_deg"], f["distance_m"]) for f in meta["followers"]]
 
 
-def compute_metrics(log: FlightLog, wall_s: float | None = None, sim_s: float | None = None,
-                    position: str = "true") -> dict:
+def compute_metrics(
+    log: FlightLog, wall_s: float | None = None, sim_s: float | None = None, position: str = "true"
+) -> dict:
     """The ``metrics.json`` dictionary for a log (schema in the README).
 
     Args:
@@ -123,10 +136,10 @@ def compute_metrics(log: FlightLog, wall_s: float | None = None, sim_s: float | 
         others = [j for j in range(len(names)) if j != k]
         sep = min(float(np.min(np.linalg.norm(pos[:, k, :] - pos[:, j, :], axis=1))) for j in others)
         followers[spec.name] = {
-            "rms_error_m": float(np.sqrt(np.mean(err ** 2))) if len(err) else math.nan,
+            "rms_error_m": float(np.sqrt(np.mean(err**2))) if len(err) else math.nan,
             "max_error_m": float(np.max(err)) if len(err) else math.nan,
-            "rms_distance_error_m": float(np.sqrt(np.mean(e_d ** 2))) if len(e_d) else math.nan,
-            "rms_angle_error_deg": float(np.degrees(np.sqrt(np.mean(e_a ** 2)))) if len(e_a) else math.nan,
+            "rms_distance_error_m": float(np.sqrt(np.mean(e_d**2))) if len(e_d) else math.nan,
+            "rms_angle_error_deg": float(np.degrees(np.sqrt(np.mean(e_a**2)))) if len(e_a) else math.nan,
             "min_separation_m": sep,
         }
     n = len(names)
@@ -136,13 +149,19 @@ def compute_metrics(log: FlightLog, wall_s: float | None = None, sim_s: float | 
             min_sep = min(min_sep, float(np.min(np.linalg.norm(pos[:, a, :] - pos[:, b, :], axis=1))))
     if followers:
         worst = max(followers.values(), key=lambda d: d["rms_error_m"])
-        formation = {key: worst[key] for key in ("rms_error_m", "rms_distance_error_m", "rms_angle_error_deg")}
+        formation = {
+            key: worst[key] for key in ("rms_error_m", "rms_distance_error_m", "rms_angle_error_deg")
+        }
         formation["max_error_m"] = max(d["max_error_m"] for d in followers.values())
         formation["rms_angle_error_deg"] = max(d["rms_angle_error_deg"] for d in followers.values())
         formation["rms_distance_error_m"] = max(d["rms_distance_error_m"] for d in followers.values())
     else:
-        formation = {"rms_error_m": math.nan, "max_error_m": math.nan,
-                     "rms_distance_error_m": math.nan, "rms_angle_error_deg": math.nan}
+        formation = {
+            "rms_error_m": math.nan,
+            "max_error_m": math.nan,
+            "rms_distance_error_m": math.nan,
+            "rms_angle_error_deg": math.nan,
+        }
     formation["min_separation_m"] = min_sep if n > 1 else math.nan
     formation["followers"] = followers
 
@@ -154,18 +173,30 @@ def compute_metrics(log: FlightLog, wall_s: float | None = None, sim_s: float | 
 
     # leader tracking of its own plan, flight outcome
     ref_l = log.data[mask, 0, LF["x_ref"] : LF["z_ref"] + 1]
-    lead_rms = float(np.sqrt(np.mean(np.sum((pos[mask, 0, :] - ref_l) ** 2, axis=1)))) if mask.any() else math.nan
+    lead_rms = (
+        float(np.sqrt(np.mean(np.sum((pos[mask, 0, :] - ref_l) ** 2, axis=1)))) if mask.any() else math.nan
+    )
     final_phase = log.data[-1, :, LF["phase"]]
     final_armed = log.data[-1, :, LF["armed"]]
     ar = meta["arena"]
-    outside = ((pos[:, :, 0] < ar["x"][0]) | (pos[:, :, 0] > ar["x"][1]) | (pos[:, :, 1] < ar["y"][0])
-               | (pos[:, :, 1] > ar["y"][1]) | (pos[:, :, 2] > ar["z"][1]))
+    outside = (
+        (pos[:, :, 0] < ar["x"][0])
+        | (pos[:, :, 0] > ar["x"][1])
+        | (pos[:, :, 1] < ar["y"][0])
+        | (pos[:, :, 1] > ar["y"][1])
+        | (pos[:, :, 2] > ar["z"][1])
+    )
     exits = {names[k]: float(log.t[np.argmax(outside[:, k])]) for k in range(n) if outside[:, k].any()}
     flight = {
         "all_landed_disarmed": bool(np.all(final_phase == PH_LANDED) and np.all(final_armed < 0.5)),
-        "vehicles": {name: {"landed": bool(final_phase[k] == PH_LANDED), "disarmed": bool(final_armed[k] < 0.5),
-                            "final_position_m": [float(v) for v in pos[-1, k]]}
-                     for k, name in enumerate(names)},
+        "vehicles": {
+            name: {
+                "landed": bool(final_phase[k] == PH_LANDED),
+                "disarmed": bool(final_armed[k] < 0.5),
+                "final_position_m": [float(v) for v in pos[-1, k]],
+            }
+            for k, name in enumerate(names)
+        },
         "left_arena": exits,
         "leader_tracking_rms_m": lead_rms,
         "window_s": [float(log.t[mask][0]), float(log.t[mask][-1])] if mask.any() else [math.nan, math.nan],
@@ -180,6 +211,9 @@ def compute_metrics(log: FlightLog, wall_s: float | None = None, sim_s: float | 
         "flight": flight,
     }
     if wall_s is not None:
-        out["timing"] = {"wall_s": float(wall_s), "sim_s": float(sim_s or 0.0),
-                         "real_time_factor": float(sim_s / wall_s) if wall_s and sim_s else math.nan}
+        out["timing"] = {
+            "wall_s": float(wall_s),
+            "sim_s": float(sim_s or 0.0),
+            "real_time_factor": float(sim_s / wall_s) if wall_s and sim_s else math.nan,
+        }
     return out

@@ -80,8 +80,13 @@ PH_PREFLIGHT, PH_ARMED, PH_TAKEOFF, PH_JOIN, PH_FORMATION, PH_LAND, PH_LANDED = 
 PHASE_NAMES = ("preflight", "armed", "takeoff", "join", "formation", "land", "landed")
 
 EV_PHASE, EV_ARENA_EXIT, EV_FORMATION_FLAG, EV_FAILSAFE, EV_VEHICLE_DISARMED = 1, 2, 3, 4, 5
-EVENT_NAMES = {EV_PHASE: "phase", EV_ARENA_EXIT: "arena_exit", EV_FORMATION_FLAG: "formation_guard",
-               EV_FAILSAFE: "link_failsafe", EV_VEHICLE_DISARMED: "vehicle_disarmed"}
+EVENT_NAMES = {
+    EV_PHASE: "phase",
+    EV_ARENA_EXIT: "arena_exit",
+    EV_FORMATION_FLAG: "formation_guard",
+    EV_FAILSAFE: "link_failsafe",
+    EV_VEHICLE_DISARMED: "vehicle_disarmed",
+}
 
 LANDED_Z_M = 0.03
 
@@ -115,8 +120,21 @@ def init_controller(cs, cp, mp) -> None:
 
 
 @njit(cache=True, nogil=True)
-def consume_sample(cs, cp, i: int, t: float, px: float, py: float, pz: float,
-                   qw: float, qx: float, qy: float, qz: float, ev, evn) -> None:
+def consume_sample(
+    cs,
+    cp,
+    i: int,
+    t: float,
+    px: float,
+    py: float,
+    pz: float,
+    qw: float,
+    qx: float,
+    qy: float,
+    qz: float,
+    ev,
+    evn,
+) -> None:
     """Feed one valid mocap sample of vehicle ``i`` (taken at time t [s]) to the estimators.
 
     Own velocity: differenced and, when the filter target is "both", eq-12 filtered.
@@ -138,8 +156,15 @@ def consume_sample(cs, cp, i: int, t: float, px: float, py: float, pz: float,
         if int(cp[j, CP_ROLE]) == ROLE_LEADER:
             continue
         xf, yf, bearing, flags = follower_reference(
-            px, py, cp[j, CP_ALPHA], cp[j, CP_DLF], int(cp[j, CP_GEOM]),
-            cp[j, CP_RHOMIN], cp[j, CP_RHOMAX], cs[j, CS_BEARING])
+            px,
+            py,
+            cp[j, CP_ALPHA],
+            cp[j, CP_DLF],
+            int(cp[j, CP_GEOM]),
+            cp[j, CP_RHOMIN],
+            cp[j, CP_RHOMAX],
+            cs[j, CS_BEARING],
+        )
         if flags != 0 and (int(cs[j, CS_FFLAGS]) & flags) != flags:
             cs[j, CS_FFLAGS] = float(int(cs[j, CS_FFLAGS]) | flags)
             log_event(ev, evn, t, j, EV_FORMATION_FLAG, float(flags))
@@ -150,8 +175,19 @@ def consume_sample(cs, cp, i: int, t: float, px: float, py: float, pz: float,
         had = cs[j, CS_REF + 4] > 0.5
         v0 = cs[j, CS_REF + CH_OUT1]
         v1 = cs[j, CS_REF + CH_OUT1 + 1]
-        channel_push(cs, j, CS_REF, t, xf, yf, cp[j, CP_HEIGHT], int(cp[j, CP_VMODE]),
-                     cp[j, CP_L1], cp[j, CP_L2], cp[j, CP_L3])
+        channel_push(
+            cs,
+            j,
+            CS_REF,
+            t,
+            xf,
+            yf,
+            cp[j, CP_HEIGHT],
+            int(cp[j, CP_VMODE]),
+            cp[j, CP_L1],
+            cp[j, CP_L2],
+            cp[j, CP_L3],
+        )
         if had and t > t_prev:
             cs[j, CS_ADIFF] = (cs[j, CS_REF + CH_OUT1] - v0) / (t - t_prev)
             cs[j, CS_ADIFF + 1] = (cs[j, CS_REF + CH_OUT1 + 1] - v1) / (t - t_prev)
@@ -228,7 +264,8 @@ def control_tick(cs, cp, tp, mp, t: float, dt: float, ev, evn) -> None:
             if ff == FF_PLAN:
                 lx, ly, lz, lvx, lvy, lvz, lax, lay, laz = plan(tp, t - mp[MP_T_FORM])
                 _, _, tax, tay = follower_reference_derivatives(
-                    lx, ly, lvx, lvy, lax, lay, cp[i, CP_ALPHA], cp[i, CP_DLF], int(cp[i, CP_GEOM]))
+                    lx, ly, lvx, lvy, lax, lay, cp[i, CP_ALPHA], cp[i, CP_DLF], int(cp[i, CP_GEOM])
+                )
             elif ff == FF_DIFFERENCED:
                 tax, tay = cs[i, CS_ADIFF], cs[i, CS_ADIFF + 1]
             if cs[i, CS_REF + 4] < 0.5:  # no leader sample yet: hold the pad column
@@ -277,10 +314,32 @@ def control_tick(cs, cp, tp, mp, t: float, dt: float, ev, evn) -> None:
         cs[i, CS_RV], cs[i, CS_RV + 1], cs[i, CS_RV + 2] = rvx, rvy, rvz
         cs[i, CS_RA], cs[i, CS_RA + 1], cs[i, CS_RA + 2] = rax, ray, raz
         ax, ay, az, sgx, sgy = position_control(
-            cs, i, CS_PL, cp, dt, px, py, pz, vx, vy, vz, rx, ry, rz, rvx, rvy, rvz,
-            rax, ray, raz, sliding, integrate and pz > 0.02)
+            cs,
+            i,
+            CS_PL,
+            cp,
+            dt,
+            px,
+            py,
+            pz,
+            vx,
+            vy,
+            vz,
+            rx,
+            ry,
+            rz,
+            rvx,
+            rvy,
+            rvz,
+            rax,
+            ray,
+            raz,
+            sliding,
+            integrate and pz > 0.02,
+        )
         qw, qx, qy, qz, thrust, ax, ay, az = acceleration_to_attitude(
-            ax, ay, az, cp[i, CP_YAW], mass, g, cp[i, CP_TILT], cp[i, CP_AZMIN], cp[i, CP_AZMAX])
+            ax, ay, az, cp[i, CP_YAW], mass, g, cp[i, CP_TILT], cp[i, CP_AZMIN], cp[i, CP_AZMAX]
+        )
         cs[i, CS_ACC], cs[i, CS_ACC + 1], cs[i, CS_ACC + 2] = ax, ay, az
         cs[i, CS_SIGMA], cs[i, CS_SIGMA + 1] = sgx, sgy
         cs[i, CS_CMD] = qw

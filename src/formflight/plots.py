@@ -11,10 +11,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from .log import LF, FlightLog  # noqa: E402
+from .log import LF, FlightLog
 
 COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
@@ -34,14 +34,20 @@ def plot_trajectory(log: FlightLog, path: Path, position: str = "true") -> Path:
     mask = _flight_mask(log)
     fig, ax = plt.subplots(figsize=(6.4, 6.0))
     ar = log.meta["arena"]
-    ax.plot([ar["x"][0], ar["x"][1], ar["x"][1], ar["x"][0], ar["x"][0]],
-            [ar["y"][0], ar["y"][0], ar["y"][1], ar["y"][1], ar["y"][0]], color="0.6", lw=1.0,
-            label="arena")
+    ax.plot(
+        [ar["x"][0], ar["x"][1], ar["x"][1], ar["x"][0], ar["x"][0]],
+        [ar["y"][0], ar["y"][0], ar["y"][1], ar["y"][1], ar["y"][0]],
+        color="0.6",
+        lw=1.0,
+        label="arena",
+    )
     for k, name in enumerate(log.names):
         p = _pos(log, k, position)[mask]
         c = COLORS[k % len(COLORS)]
         if k == 0:
-            ax.plot(p[:, 0], p[:, 1], "-", color=c, lw=1.4, label=name if name == "leader" else f"{name} (leader)")
+            ax.plot(
+                p[:, 0], p[:, 1], "-", color=c, lw=1.4, label=name if name == "leader" else f"{name} (leader)"
+            )
         else:
             ref = log.data[mask, k, LF["x_ref"] : LF["y_ref"] + 1]
             ax.plot(p[:, 0], p[:, 1], "--", color=c, lw=1.4, label=f"{name}")
@@ -91,13 +97,16 @@ def plot_axis(log: FlightLog, axis: str, path: Path, position: str = "true") -> 
 def paper_figures(log: FlightLog, out_dir: Path, position: str = "true") -> list[Path]:
     """Write trajectory.png, x_position.png and y_position.png into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    return [plot_trajectory(log, out_dir / "trajectory.png", position),
-            plot_axis(log, "x", out_dir / "x_position.png", position),
-            plot_axis(log, "y", out_dir / "y_position.png", position)]
+    return [
+        plot_trajectory(log, out_dir / "trajectory.png", position),
+        plot_axis(log, "x", out_dir / "x_position.png", position),
+        plot_axis(log, "y", out_dir / "y_position.png", position),
+    ]
 
 
-def bar_chart(names: list[str], series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path,
-              title: str) -> Path:
+def bar_chart(
+    names: list[str], series: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str
+) -> Path:
     """Grouped horizontal bars: one panel per metric, mean with std error bars per name."""
     k = len(series)
     fig, axes = plt.subplots(1, k, figsize=(3.6 * k, 0.45 * len(names) + 1.6), sharey=True)
@@ -137,8 +146,14 @@ def spectra_plot(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, t
     return path
 
 
-def line_plot(x: np.ndarray, ys: dict[str, tuple[np.ndarray, np.ndarray]], xlabel: str, ylabel: str,
-              path: Path, title: str) -> Path:
+def line_plot(
+    x: np.ndarray,
+    ys: dict[str, tuple[np.ndarray, np.ndarray]],
+    xlabel: str,
+    ylabel: str,
+    path: Path,
+    title: str,
+) -> Path:
     """Metric against one swept axis: mean with std band per series."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for k, (name, (m, s)) in enumerate(ys.items()):
@@ -157,8 +172,9 @@ def line_plot(x: np.ndarray, ys: dict[str, tuple[np.ndarray, np.ndarray]], xlabe
     return path
 
 
-def heat_map(xv: np.ndarray, yv: np.ndarray, z: np.ndarray, xlabel: str, ylabel: str, zlabel: str,
-             path: Path) -> Path:
+def heat_map(
+    xv: np.ndarray, yv: np.ndarray, z: np.ndarray, xlabel: str, ylabel: str, zlabel: str, path: Path
+) -> Path:
     """Metric over two swept axes (z has shape (len(yv), len(xv)))."""
     fig, ax = plt.subplots(figsize=(6.4, 5.0))
     im = ax.imshow(z, origin="lower", aspect="auto", cmap="viridis")

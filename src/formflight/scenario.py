@@ -7,6 +7,7 @@ Every problem is reported as one line that names the key, the value and what is 
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from importlib import resources
@@ -122,6 +123,7 @@ class Formation(_Section):
     rho_min_m: float = Field(0.2, ge=0, le=10)
     rho_max_m: float = Field(3.0, gt=0, le=20)
     min_separation_m: float = Field(0.8, ge=0, le=10)
+    max_reference_speed_m_s: float = Field(2.0, gt=0, le=12)
 
 
 class Control(_Section):
@@ -258,11 +260,25 @@ class Scenario(_Section):
         """The leader path in the packed layout of :mod:`formflight.trajectory`."""
         p = self.leader.path
         if p.kind == "circle":
-            return pack_circle(p.center_m, p.radius_m, p.angular_speed_rad_s, p.height_m,
-                               self.duration_s, p.ramp_s, math.radians(p.start_angle_deg))
+            return pack_circle(
+                p.center_m,
+                p.radius_m,
+                p.angular_speed_rad_s,
+                p.height_m,
+                self.duration_s,
+                p.ramp_s,
+                math.radians(p.start_angle_deg),
+            )
         if p.kind == "figure8":
-            return pack_figure8(p.center_m, p.half_width_m, p.half_height_m,
-                                p.angular_speed_rad_s, p.height_m, self.duration_s, p.ramp_s)
+            return pack_figure8(
+                p.center_m,
+                p.half_width_m,
+                p.half_height_m,
+                p.angular_speed_rad_s,
+                p.height_m,
+                self.duration_s,
+                p.ramp_s,
+            )
         wp = np.asarray(p.waypoints, dtype=float)
         return pack_waypoints(wp[:, 0], wp[:, 1:4], self.duration_s)
 
@@ -293,8 +309,14 @@ class Scenario(_Section):
             if f.pad_m is not None:
                 pads.append(f.pad_m)
             else:
-                ref = reference_path(start, spec, self.d_lc, self.formation.geometry,
-                                     self.formation.rho_min_m, self.formation.rho_max_m)[0]
+                ref = reference_path(
+                    start,
+                    spec,
+                    self.d_lc,
+                    self.formation.geometry,
+                    self.formation.rho_min_m,
+                    self.formation.rho_max_m,
+                )[0]
                 pads.append((float(ref[0]), float(ref[1])))
         return np.asarray(pads, dtype=float)
 
@@ -369,17 +391,25 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
         raise ScenarioError("control.weights", list(sc.weights), str(exc), source) from None
     ramp = sc.leader.path.ramp_s if sc.leader.path.kind != "waypoints" else 0.0
     if sc.settle_s >= sc.duration_s - ramp:
-        raise ScenarioError("settle_s", sc.settle_s,
-                            f"must be less than duration_s - ramp_s = {sc.duration_s - ramp:g} s "
-                            "(metrics are measured after settling, before the ramp-down)", source)
+        raise ScenarioError(
+            "settle_s",
+            sc.settle_s,
+            f"must be less than duration_s - ramp_s = {sc.duration_s - ramp:g} s "
+            "(metrics are measured after settling, before the ramp-down)",
+            source,
+        )
     names = sc.names
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         raise ScenarioError("followers[].name", sorted(dup)[0], "vehicle names must be unique", source)
     for key in list(sc.vehicles) + list(sc.disturbances):
         if key not in names:
-            raise ScenarioError(f"vehicles.{key}" if key in sc.vehicles else f"disturbances.{key}",
-                                key, f"no such vehicle; vehicles are {', '.join(names)}", source)
+            raise ScenarioError(
+                f"vehicles.{key}" if key in sc.vehicles else f"disturbances.{key}",
+                key,
+                f"no such vehicle; vehicles are {', '.join(names)}",
+                source,
+            )
     p = sc.leader.path
     if p.kind == "circle" and p.angular_speed_rad_s == 0.0:
         raise ScenarioError("leader.path.angular_speed_rad_s", 0.0, "must not be 0 for a circle", source)
@@ -388,16 +418,26 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
         if len(wp) < 1:
             raise ScenarioError("leader.path.waypoints", wp, "needs at least one [t, x, y, z]", source)
         ts = [w[0] for w in wp]
-        if ts[0] != 0.0 or any(b <= a for a, b in zip(ts, ts[1:], strict=False)):
-            raise ScenarioError("leader.path.waypoints", ts,
-                                "times must start at 0 and increase strictly", source)
+        if ts[0] != 0.0 or any(b <= a for a, b in itertools.pairwise(ts)):
+            raise ScenarioError(
+                "leader.path.waypoints", ts, "times must start at 0 and increase strictly", source
+            )
         if ts[-1] > sc.duration_s:
-            raise ScenarioError("leader.path.waypoints", ts[-1], f"last time must be <= duration_s "
-                                f"= {sc.duration_s}", source)
+            raise ScenarioError(
+                "leader.path.waypoints", ts[-1], f"last time must be <= duration_s = {sc.duration_s}", source
+            )
     if sc.formation.rho_min_m >= sc.formation.rho_max_m:
-        raise ScenarioError("formation.rho_min_m", sc.formation.rho_min_m,
-                            f"must be less than rho_max_m = {sc.formation.rho_max_m}", source)
-    for key, (lo, hi) in (("arena.x_m", sc.arena.x_m), ("arena.y_m", sc.arena.y_m), ("arena.z_m", sc.arena.z_m)):
+        raise ScenarioError(
+            "formation.rho_min_m",
+            sc.formation.rho_min_m,
+            f"must be less than rho_max_m = {sc.formation.rho_max_m}",
+            source,
+        )
+    for key, (lo, hi) in (
+        ("arena.x_m", sc.arena.x_m),
+        ("arena.y_m", sc.arena.y_m),
+        ("arena.z_m", sc.arena.z_m),
+    ):
         if not lo < hi:
             raise ScenarioError(key, [lo, hi], "must be [low, high] with low < high", source)
     # the formation inside the arena (with margin)
@@ -406,27 +446,62 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
     m = ar.margin_m
 
     def inside(xy: np.ndarray, z: float) -> bool:
-        return bool(np.all(xy[:, 0] >= ar.x_m[0] + m) and np.all(xy[:, 0] <= ar.x_m[1] - m)
-                    and np.all(xy[:, 1] >= ar.y_m[0] + m) and np.all(xy[:, 1] <= ar.y_m[1] - m)
-                    and ar.z_m[0] < z <= ar.z_m[1] - m)
+        return bool(
+            np.all(xy[:, 0] >= ar.x_m[0] + m)
+            and np.all(xy[:, 0] <= ar.x_m[1] - m)
+            and np.all(xy[:, 1] >= ar.y_m[0] + m)
+            and np.all(xy[:, 1] <= ar.y_m[1] - m)
+            and ar.z_m[0] < z <= ar.z_m[1] - m
+        )
 
     if not inside(leader_xyz[:, :2], sc.leader_height):
         worst = leader_xyz[np.argmax(np.abs(leader_xyz[:, :2]).max(axis=1))]
-        raise ScenarioError("leader.path", f"reaches ({worst[0]:.2f}, {worst[1]:.2f}, {sc.leader_height:.2f}) m",
-                            f"must stay inside the arena x {ar.x_m}, y {ar.y_m}, z {ar.z_m} m "
-                            f"with a {m} m margin", source)
+        raise ScenarioError(
+            "leader.path",
+            f"reaches ({worst[0]:.2f}, {worst[1]:.2f}, {sc.leader_height:.2f}) m",
+            f"must stay inside the arena x {ar.x_m}, y {ar.y_m}, z {ar.z_m} m with a {m} m margin",
+            source,
+        )
     for k, (f, spec) in enumerate(zip(sc.followers, sc.follower_specs, strict=True)):
-        ref = reference_path(leader_xyz[:, :2], spec, sc.d_lc, sc.formation.geometry,
-                             sc.formation.rho_min_m, sc.formation.rho_max_m)
+        ref = reference_path(
+            leader_xyz[:, :2],
+            spec,
+            sc.d_lc,
+            sc.formation.geometry,
+            sc.formation.rho_min_m,
+            sc.formation.rho_max_m,
+        )
+        dt = sc.duration_s / (len(leader_xyz) - 1)
+        speed = np.linalg.norm(np.diff(ref, axis=0), axis=1) / dt
+        if speed.max() > sc.formation.max_reference_speed_m_s:
+            j = int(np.argmax(speed))
+            raise ScenarioError(
+                "leader.path",
+                f"passes ({leader_xyz[j, 0]:.2f}, {leader_xyz[j, 1]:.2f}) m",
+                f"makes {f.name}'s eq-14' reference move at {speed.max():.1f} m/s, more than "
+                f"formation.max_reference_speed_m_s = {sc.formation.max_reference_speed_m_s}: eq 14' is "
+                "polar about the centre, so a leader passing near (0, 0) swings the follower's bearing; "
+                "keep the path away from the centre",
+                source,
+            )
         if not inside(ref, sc.follower_height(k)):
             far = ref[np.argmax(np.abs(ref).max(axis=1))]
-            raise ScenarioError(f"followers[{k}].distance_m", f.distance_m,
-                                f"puts {f.name}'s reference at ({far[0]:.2f}, {far[1]:.2f}) m, outside "
-                                f"the arena x {ar.x_m}, y {ar.y_m} m with a {m} m margin", source)
+            raise ScenarioError(
+                f"followers[{k}].distance_m",
+                f.distance_m,
+                f"puts {f.name}'s reference at ({far[0]:.2f}, {far[1]:.2f}) m, outside "
+                f"the arena x {ar.x_m}, y {ar.y_m} m with a {m} m margin",
+                source,
+            )
     if sc.followers:
         try:
-            check_separation(leader_xyz[:, :2], sc.d_lc, sc.follower_specs,
-                             sc.formation.min_separation_m, sc.formation.rho_min_m)
+            check_separation(
+                leader_xyz[:, :2],
+                sc.d_lc,
+                sc.follower_specs,
+                sc.formation.min_separation_m,
+                sc.formation.rho_min_m,
+            )
         except ValueError as exc:
             raise ScenarioError("followers", [f.name for f in sc.followers], str(exc), source) from None
     pads = sc.pads()
@@ -436,10 +511,13 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
         for b in range(a + 1, len(pads)):
             d = float(np.hypot(*(pads[a] - pads[b])))
             if d < sc.formation.min_separation_m:
-                raise ScenarioError(f"{names[b]}.pad_m", pads[b].tolist(),
-                                    f"is {d:.2f} m from {names[a]}'s pad; pads must be at least "
-                                    f"formation.min_separation_m = {sc.formation.min_separation_m} m apart",
-                                    source)
+                raise ScenarioError(
+                    f"{names[b]}.pad_m",
+                    pads[b].tolist(),
+                    f"is {d:.2f} m from {names[a]}'s pad; pads must be at least "
+                    f"formation.min_separation_m = {sc.formation.min_separation_m} m apart",
+                    source,
+                )
 
 
 def load_scenario(name_or_path: str | Path = "paper") -> Scenario:
@@ -451,15 +529,22 @@ def load_scenario(name_or_path: str | Path = "paper") -> Scenario:
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
-            raise ScenarioError("SCENARIO", str(name_or_path),
-                                f"no such file; shipped scenarios: {', '.join(shipped_scenarios())}",
-                                "formflight")
+            raise ScenarioError(
+                "SCENARIO",
+                str(name_or_path),
+                f"no such file; shipped scenarios: {', '.join(shipped_scenarios())}",
+                "formflight",
+            )
         text, source = p.read_text(), str(p)
     else:
         names = shipped_scenarios()
         if str(name_or_path) not in names:
-            raise ScenarioError("SCENARIO", str(name_or_path),
-                                f"not a file or shipped scenario; shipped: {', '.join(names)}", "formflight")
+            raise ScenarioError(
+                "SCENARIO",
+                str(name_or_path),
+                f"not a file or shipped scenario; shipped: {', '.join(names)}",
+                "formflight",
+            )
         text = resources.files("formflight").joinpath(SHIPPED_DIR, f"{name_or_path}.toml").read_text()
         source = f"{name_or_path}.toml"
     try:

@@ -27,8 +27,15 @@ TP_NWP = 3  # waypoints: count, then (t, x, y, z) per waypoint from TP_WP
 TP_WP = 4
 
 
-def pack_circle(center: Sequence[float], radius: float, omega: float, height: float,
-                duration: float, ramp: float, phase0: float = 0.0) -> np.ndarray:
+def pack_circle(
+    center: Sequence[float],
+    radius: float,
+    omega: float,
+    height: float,
+    duration: float,
+    ramp: float,
+    phase0: float = 0.0,
+) -> np.ndarray:
     """Circle about ``center`` [m] of ``radius`` [m] at angular speed ``omega`` [rad/s]
     (positive = counter-clockwise seen from above) and ``height`` [m]; starts at angle
     ``phase0`` [rad]."""
@@ -40,8 +47,15 @@ def pack_circle(center: Sequence[float], radius: float, omega: float, height: fl
     return tp
 
 
-def pack_figure8(center: Sequence[float], half_width: float, half_height: float, omega: float,
-                 height: float, duration: float, ramp: float) -> np.ndarray:
+def pack_figure8(
+    center: Sequence[float],
+    half_width: float,
+    half_height: float,
+    omega: float,
+    height: float,
+    duration: float,
+    ramp: float,
+) -> np.ndarray:
     """Gerono lemniscate x = cx + a sin s, y = cy + b sin s cos s, s' = omega [rad/s]."""
     tp = np.zeros(10)
     tp[TP_KIND] = PATH_FIGURE8
@@ -76,9 +90,11 @@ def min_jerk(u: float):
         return 1.0, 0.0, 0.0
     u2 = u * u
     u3 = u2 * u
-    return (10.0 * u3 - 15.0 * u3 * u + 6.0 * u3 * u2,
-            30.0 * u2 - 60.0 * u3 + 30.0 * u3 * u,
-            60.0 * u - 180.0 * u2 + 120.0 * u3)
+    return (
+        10.0 * u3 - 15.0 * u3 * u + 6.0 * u3 * u2,
+        30.0 * u2 - 60.0 * u3 + 30.0 * u3 * u,
+        60.0 * u - 180.0 * u2 + 120.0 * u3,
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -98,14 +114,20 @@ def ramped_phase(tau: float, duration: float, ramp: float, omega: float):
     full = omega * tr * 0.5  # phase gained during one ramp
     if tau < tr:
         u = tau / tr
-        return (omega * tr * (u ** 3 - 0.5 * u ** 4), omega * (3 * u * u - 2 * u ** 3),
-                omega * (6 * u - 6 * u * u) / tr)
+        return (
+            omega * tr * (u**3 - 0.5 * u**4),
+            omega * (3 * u * u - 2 * u**3),
+            omega * (6 * u - 6 * u * u) / tr,
+        )
     if tau <= duration - tr:
         return full + omega * (tau - tr), omega, 0.0
     u = (duration - tau) / tr
     s_end = 2.0 * full + omega * (duration - 2.0 * tr)
-    return (s_end - omega * tr * (u ** 3 - 0.5 * u ** 4), omega * (3 * u * u - 2 * u ** 3),
-            -omega * (6 * u - 6 * u * u) / tr)
+    return (
+        s_end - omega * tr * (u**3 - 0.5 * u**4),
+        omega * (3 * u * u - 2 * u**3),
+        -omega * (6 * u - 6 * u * u) / tr,
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -126,9 +148,17 @@ def plan(tp, tau: float):
                 dx = tp[b1 + 1] - tp[b0 + 1]
                 dy = tp[b1 + 2] - tp[b0 + 2]
                 dz = tp[b1 + 3] - tp[b0 + 3]
-                return (tp[b0 + 1] + s * dx, tp[b0 + 2] + s * dy, tp[b0 + 3] + s * dz,
-                        ds * dx / T, ds * dy / T, ds * dz / T,
-                        dds * dx / (T * T), dds * dy / (T * T), dds * dz / (T * T))
+                return (
+                    tp[b0 + 1] + s * dx,
+                    tp[b0 + 2] + s * dy,
+                    tp[b0 + 3] + s * dz,
+                    ds * dx / T,
+                    ds * dy / T,
+                    ds * dz / T,
+                    dds * dx / (T * T),
+                    dds * dy / (T * T),
+                    dds * dz / (T * T),
+                )
         b = TP_WP + 4 * (n - 1)
         return tp[b + 1], tp[b + 2], tp[b + 3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     s, ds, dds = ramped_phase(tau, tp[TP_DURATION], tp[TP_RAMP], tp[TP_OMEGA])
@@ -136,13 +166,29 @@ def plan(tp, tau: float):
     if kind == PATH_CIRCLE:
         th = s + tp[TP_PHASE0]
         c, sn = math.cos(th), math.sin(th)
-        return (cx + a * c, cy + a * sn, z,
-                -a * sn * ds, a * c * ds, 0.0,
-                -a * c * ds * ds - a * sn * dds, -a * sn * ds * ds + a * c * dds, 0.0)
+        return (
+            cx + a * c,
+            cy + a * sn,
+            z,
+            -a * sn * ds,
+            a * c * ds,
+            0.0,
+            -a * c * ds * ds - a * sn * dds,
+            -a * sn * ds * ds + a * c * dds,
+            0.0,
+        )
     # figure-eight (Gerono): x = a sin s, y = b sin s cos s = (b/2) sin 2s
     b = tp[TP_B]
     sn, c = math.sin(s), math.cos(s)
     s2, c2 = math.sin(2 * s), math.cos(2 * s)
-    return (cx + a * sn, cy + 0.5 * b * s2, z,
-            a * c * ds, b * c2 * ds, 0.0,
-            -a * sn * ds * ds + a * c * dds, -2 * b * s2 * ds * ds + b * c2 * dds, 0.0)
+    return (
+        cx + a * sn,
+        cy + 0.5 * b * s2,
+        z,
+        a * c * ds,
+        b * c2 * ds,
+        0.0,
+        -a * sn * ds * ds + a * c * dds,
+        -2 * b * s2 * ds * ds + b * c2 * dds,
+        0.0,
+    )

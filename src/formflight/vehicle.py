@@ -154,8 +154,7 @@ def mix(f1: float, f2: float, f3: float, f4: float, arm: float, km: float):
 
 
 @njit(cache=True, nogil=True)
-def allocate(u1: float, u2: float, u3: float, u4: float, arm: float, km: float,
-             fmin: float, fmax: float):
+def allocate(u1: float, u2: float, u3: float, u4: float, arm: float, km: float, fmin: float, fmax: float):
     """Inverse of eq 5 with motor saturation: (U1, U2, U3, U4) -> (F1, F2, F3, F4) [N].
 
     Unsaturated, it is the exact inverse of :func:`mix`. When the request does not fit in
@@ -168,13 +167,19 @@ def allocate(u1: float, u2: float, u3: float, u4: float, arm: float, km: float,
     dr = u2 / (2.0 * arm)  # F3 = c34 + dr, F4 = c34 - dr
     dp = u3 / (2.0 * arm)  # F2 = c12 + dp, F1 = c12 - dp
     dy = u4 / (4.0 * km)  # F3,F4 += dy ; F1,F2 -= dy
+    c = 0.25 * u1
+    f1 = c - dp - dy
+    f2 = c + dp - dy
+    f3 = c + dr + dy
+    f4 = c - dr + dy
+    if min(f1, f2, f3, f4) >= fmin and max(f1, f2, f3, f4) <= fmax:
+        return f1, f2, f3, f4  # feasible: the exact inverse of eq 5
     half = 0.5 * span
     big = max(abs(dr), abs(dp))
     if big > half:
         s = half / big
         dr *= s
         dp *= s
-    c = 0.25 * u1
     # collective: fit the roll/pitch spread
     lo = c - max(abs(dr), abs(dp))
     hi = c + max(abs(dr), abs(dp))
@@ -197,8 +202,12 @@ def allocate(u1: float, u2: float, u3: float, u4: float, arm: float, km: float,
     f2 = c + dp - dy
     f3 = c + dr + dy
     f4 = c - dr + dy
-    return (min(max(f1, fmin), fmax), min(max(f2, fmin), fmax),
-            min(max(f3, fmin), fmax), min(max(f4, fmin), fmax))
+    return (
+        min(max(f1, fmin), fmax),
+        min(max(f2, fmin), fmax),
+        min(max(f3, fmin), fmax),
+        min(max(f4, fmin), fmax),
+    )
 
 
 @njit(cache=True, nogil=True)

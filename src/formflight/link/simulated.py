@@ -33,8 +33,7 @@ def ring_size(cfg: LinkConfig) -> int:
     return int(math.ceil(cfg.latency_s * cfg.rate_hz)) + 4
 
 
-def generate_loss(cfg: LinkConfig, n_packets: int, n_vehicles: int,
-                  rng: np.random.Generator) -> np.ndarray:
+def generate_loss(cfg: LinkConfig, n_packets: int, n_vehicles: int, rng: np.random.Generator) -> np.ndarray:
     """Loss mask (n_packets, n_vehicles) uint8: 1 where that packet is lost."""
     return (rng.random((n_packets, n_vehicles)) < cfg.loss).astype(np.uint8)
 

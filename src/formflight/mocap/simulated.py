@@ -55,8 +55,9 @@ def ring_size(cfg: MocapConfig, control_hz: float) -> int:
     return int(math.ceil(cfg.latency_s * cfg.rate_hz) + math.ceil(cfg.rate_hz / control_hz)) + 4
 
 
-def generate_noise(cfg: MocapConfig, n_frames: int, n_bodies: int,
-                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def generate_noise(
+    cfg: MocapConfig, n_frames: int, n_bodies: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Draw all mocap noise for a run.
 
     Returns:
@@ -97,8 +98,7 @@ def capture_frame(x, mring, k: int, t: float, noise, missing) -> None:
         for a in range(3):
             mring[i, slot, MR_P + a] = x[i, X_PX + a] + noise[kk, i, a]
         hx, hy, hz = 0.5 * noise[kk, i, 3], 0.5 * noise[kk, i, 4], 0.5 * noise[kk, i, 5]
-        qw, qx, qy, qz = quat_mul(x[i, X_QW], x[i, X_QW + 1], x[i, X_QW + 2], x[i, X_QW + 3],
-                                  1.0, hx, hy, hz)
+        qw, qx, qy, qz = quat_mul(x[i, X_QW], x[i, X_QW + 1], x[i, X_QW + 2], x[i, X_QW + 3], 1.0, hx, hy, hz)
         nq = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         mring[i, slot, MR_Q] = qw * nq
         mring[i, slot, MR_Q + 1] = qx * nq

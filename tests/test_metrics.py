@@ -1,0 +1,81 @@
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from formflight.log import LF, LOG_SIZE, FlightLog
+from formflight.metrics import chattering, compute_metrics, fit_circle
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-2, 2), st.floats(-2, 2), st.floats(0.2, 3), st.floats(0.5, 6.2))
+def test_circle_fit_recovers_centre_and_radius(cx, cy, r, span):
+    th = np.linspace(0, span, 200)
+    xy = np.column_stack([cx + r * np.cos(th), cy + r * np.sin(th)])
+    (fx, fy), fr = fit_circle(xy)
+    assert math.isclose(fx, cx, abs_tol=1e-6) and math.isclose(fy, cy, abs_tol=1e-6)
+    assert math.isclose(fr, r, rel_tol=1e-6)
+
+
+def synthetic_log(freq_hz, amp, fs=200.0, seconds=40.0):
+    t = np.arange(0, seconds, 1 / fs)
+    data = np.zeros((len(t), 1, LOG_SIZE))
+    data[:, 0, LF["ax_cmd"]] = amp * np.sin(2 * np.pi * freq_hz * t)
+    data[:, 0, LF["roll"]] = math.radians(1.0) * np.sin(2 * np.pi * freq_hz * t)
+    meta = {"t_form": 0.0, "settle_s": 0.0, "t_land": seconds, "ramp_s": 0.0}
+    return FlightLog(names=["a"], t=t, data=data, meta=meta)
+
+
+def test_chattering_of_a_known_sine():
+    log = synthetic_log(5.0, 0.5)
+    c = chattering(log, 0, np.ones(len(log.t), bool))
+    assert math.isclose(c["spectral_peak_hz"], 5.0, abs_tol=0.5)
+    assert math.isclose(c["accel_band_rms"], 0.5 / math.sqrt(2), rel_tol=0.05)
+    # TV of A sin(2 pi f t) per second = 4 A f
+    assert math.isclose(c["accel_tv_per_s"], 4 * 0.5 * 5.0, rel_tol=0.02)
+    assert math.isclose(c["tilt_hf_rms_deg"], 1.0 / math.sqrt(2), rel_tol=0.05)
+
+
+def test_low_frequency_content_is_outside_the_band():
+    c = chattering(synthetic_log(0.1, 1.0), 0, np.ones(8000, bool))
+    assert c["accel_band_rms"] < 0.05
+    assert c["tilt_hf_rms_deg"] < 0.05
+
+
+def test_paper_metrics_schema(paper_run):
+    _, m = paper_run
+    for key in ("scenario", "seed", "duration_s", "formation", "circles", "chattering", "timing"):
+        assert key in m
+    for key in (
+        "rms_error_m",
+        "max_error_m",
+        "rms_distance_error_m",
+        "rms_angle_error_deg",
+        "min_separation_m",
+        "followers",
+    ):
+        assert key in m["formation"]
+    assert set(m["formation"]["followers"]["follower1"]) >= {
+        "rms_error_m",
+        "max_error_m",
+        "rms_distance_error_m",
+        "rms_angle_error_deg",
+        "min_separation_m",
+    }
+    for name in ("leader", "follower1"):
+        assert set(m["chattering"][name]) >= {
+            "accel_tv_per_s",
+            "accel_band_rms",
+            "spectral_peak_hz",
+            "tilt_hf_rms_deg",
+        }
+        assert len(m["circles"][name]["center_m"]) == 2
+    assert m["timing"]["real_time_factor"] > 0 and m["timing"]["wall_s"] > 0
+
+
+def test_metrics_from_measured_positions(paper_run):
+    res, m = paper_run
+    mm = compute_metrics(res.log, position="meas")
+    # mocap noise is 1 mm: measured and true formation errors agree to a few mm
+    assert abs(mm["formation"]["rms_error_m"] - m["formation"]["rms_error_m"]) < 0.005

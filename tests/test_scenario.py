@@ -1,0 +1,146 @@
+import pytest
+
+from formflight.scenario import (
+    ScenarioError,
+    load_scenario,
+    scenario_from_dict,
+    set_dotted,
+    shipped_scenarios,
+    with_overrides,
+)
+
+
+def paper_dict():
+    return {
+        "name": "t",
+        "leader": {"path": {"kind": "circle", "radius_m": 1.0, "angular_speed_rad_s": 0.5, "height_m": 1.0}},
+        "followers": [{"name": "follower1", "angle_deg": 90.0, "distance_m": 1.0}],
+    }
+
+
+def err(d):
+    with pytest.raises(ScenarioError) as exc:
+        scenario_from_dict(d, "test.toml")
+    return exc.value
+
+
+def test_shipped_scenarios_load():
+    names = shipped_scenarios()
+    assert {"paper", "three_followers"} <= set(names)
+    for n in names:
+        sc = load_scenario(n)
+        assert sc.names[0] == "leader"
+    assert len(load_scenario("three_followers").followers) >= 3
+
+
+def test_unknown_key_names_key_and_allowed():
+    d = paper_dict()
+    d["control"] = {"kpp": 3.0}
+    e = err(d)
+    assert e.key == "control.kpp" and "unknown key" in str(e) and "kp" in e.allowed
+
+
+def test_wrong_type():
+    d = paper_dict()
+    d["control"] = {"kp": "fast"}
+    e = err(d)
+    assert e.key == "control.kp" and e.value == "fast"
+
+
+def test_negative_mass():
+    d = paper_dict()
+    d["vehicle"] = {"mass_kg": -1.0}
+    e = err(d)
+    assert e.key == "vehicle.mass_kg" and e.value == -1.0 and "greater than 0" in e.allowed
+
+
+def test_weights_must_sum_to_one():
+    d = paper_dict()
+    d["control"] = {"velocity_filter": "fir", "weights": [0.3, 0.3, 0.3]}
+    e = err(d)
+    assert e.key == "control.weights" and "sum to 1" in e.allowed
+
+
+def test_negative_weight():
+    d = paper_dict()
+    d["control"] = {"velocity_filter": "fir", "weights": [0.6, 0.6, -0.2]}
+    assert "must be >= 0" in err(d).allowed
+
+
+def test_formation_leaving_the_arena():
+    d = paper_dict()
+    d["followers"][0]["distance_m"] = 2.8
+    e = err(d)
+    assert e.key == "followers[0].distance_m" and "outside the arena" in e.allowed
+
+
+def test_leader_path_leaving_the_arena():
+    d = paper_dict()
+    d["leader"]["path"]["radius_m"] = 2.4
+    assert err(d).key == "leader.path"
+
+
+def test_followers_too_close():
+    d = paper_dict()
+    d["followers"].append({"name": "follower2", "angle_deg": 100.0, "distance_m": 1.0})
+    e = err(d)
+    assert e.key == "followers" and "closer than min_separation_m" in e.allowed
+
+
+def test_duplicate_names():
+    d = paper_dict()
+    d["followers"].append({"name": "follower1", "angle_deg": 270.0, "distance_m": 1.0})
+    assert "unique" in err(d).allowed
+
+
+def test_settle_longer_than_flight():
+    d = paper_dict()
+    d["duration_s"] = 10.0
+    assert err(d).key == "settle_s"
+
+
+def test_unknown_vehicle_override():
+    d = paper_dict()
+    d["vehicles"] = {"ghost": {"mass_kg": 1.0}}
+    assert "no such vehicle" in err(d).allowed
+
+
+def test_unknown_shipped_name():
+    with pytest.raises(ScenarioError, match="shipped"):
+        load_scenario("nope")
+
+
+def test_bad_toml(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("name = [unclosed")
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        load_scenario(p)
+
+
+def test_overrides_revalidate():
+    sc = load_scenario("paper")
+    sc2 = with_overrides(sc, {"control.kp": 4.0, "followers[0].angle_deg": 120.0})
+    assert sc2.control.kp == 4.0 and sc2.followers[0].angle_deg == 120.0 and sc.control.kp == 6.25
+    with pytest.raises(ScenarioError):
+        with_overrides(sc, {"control.kp": -1})
+
+
+def test_set_dotted_creates_tables():
+    d = {}
+    set_dotted(d, "a.b.c", 1)
+    set_dotted(d, "l[1].x", 2)
+    assert d == {"a": {"b": {"c": 1}}, "l": [{}, {"x": 2}]}
+
+
+def test_path_through_the_centre_is_refused():
+    d = paper_dict()
+    d["leader"]["path"] = {
+        "kind": "figure8",
+        "half_width_m": 1.2,
+        "half_height_m": 1.6,
+        "angular_speed_rad_s": 0.3,
+        "height_m": 1.2,
+    }
+    d["formation"] = {"d_lc_m": 0.8}
+    e = err(d)
+    assert e.key == "leader.path" and "max_reference_speed" in e.allowed
