@@ -18,7 +18,7 @@ from formflight.dynamics import (
     quat_to_euler,
     step_vehicle,
 )
-from formflight.vehicle import VehicleParams, pack_vehicles
+from formflight.vehicle import VehicleParams, motor_lag_factor, pack_vehicles
 
 P = VehicleParams(drag_xy=0.0, drag_z=0.0)
 VP = pack_vehicles([P])
@@ -34,7 +34,7 @@ def state(z=1.0, thrust_each=0.0):
 
 def run(x, fcmd, n, h=0.001, model=MODEL_FULL):
     for _ in range(n):
-        step_vehicle(x, 0, VP, fcmd, h, model, 0.0, 0.0, 0.0)
+        step_vehicle(x, 0, VP, fcmd, h, motor_lag_factor(h, P.motor_tau_s), model, 0.0, 0.0, 0.0)
     return x
 
 

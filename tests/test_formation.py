@@ -127,3 +127,21 @@ def test_separation_check_rejects_close_followers():
         check_separation(path, 1.0, specs, 0.8)
     d, pair = check_separation(path, 1.0, [FollowerSpec("a", 90, 1.0)], 0.8)
     assert math.isclose(d, math.sqrt(2), rel_tol=1e-3) and pair == "leader-a"
+
+
+def test_vectorised_reference_path_matches_the_compiled_function():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-2, 2, size=(500, 2))
+    xy[10] = (0.01, 0.0)  # near the centre: bearing held
+    xy[20] = (3.0, 0.0)  # outside D_LF: rho clipped
+    spec = FollowerSpec("f", 70.0, 1.0)
+    from formflight.formation import reference_path
+
+    for geom, g in (("atan2", GEOMETRY_ATAN2), ("paper", GEOMETRY_PAPER)):
+        vec = reference_path(xy, spec, 1.0, geom, 0.2, 3.0)
+        b = 0.0
+        for k, (x, y) in enumerate(xy):
+            xf, yf, b2, _ = follower_reference(x, y, spec.alpha_rad, 2.0, g, 0.2, 3.0, b)
+            if not math.isnan(xf):
+                b = b2
+            assert np.allclose(vec[k], (xf, yf), atol=1e-12, equal_nan=True)

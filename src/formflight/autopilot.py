@@ -13,8 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from ._jit import kernel
 from .control import (
     OP_FAILSAFE_S,
     OP_FAILSAFE_THRUST,
@@ -77,7 +77,7 @@ def pack_autopilot(params: list[AutopilotParams]) -> np.ndarray:
     return op
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def init_autopilot(sp) -> None:
     """Disarmed, level setpoint, no packet yet."""
     for i in range(sp.shape[0]):
@@ -86,7 +86,7 @@ def init_autopilot(sp) -> None:
         sp[i, SP_Q] = 1.0
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t: float, dt: float, ev, evn) -> None:
     """One onboard tick at time t [s] for every vehicle: receive, failsafe, attitude loop,
     allocation. Writes motor thrust commands (N, 4) [N] into ``fcmd``."""

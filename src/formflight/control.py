@@ -24,8 +24,7 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
-
+from ._jit import inline_kernel, kernel
 from .dynamics import quat_mul
 
 # ---- per-vehicle controller parameters: row of an (N, CP_SIZE) float64 array ----
@@ -62,7 +61,7 @@ OP_FAILSAFE_S, OP_FAILSAFE_THRUST = 6, 7
 OP_SIZE = 8
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def switching(mode: int, sigma: float, delta: float) -> float:
     """Switching function of the sliding term: eq 17's smooth sigma/(|sigma|+delta) (default),
     sat(sigma/delta) or sign(sigma). Output in [-1, 1]."""
@@ -80,7 +79,7 @@ def switching(mode: int, sigma: float, delta: float) -> float:
     return 0.0
 
 
-@njit(cache=True, nogil=True)
+@inline_kernel
 def position_control(
     mem,
     i: int,
@@ -170,14 +169,14 @@ def position_control(
     return out0, out1, out2, sig0, sig1
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def reset_position_memory(mem, i: int, base: int) -> None:
     """Clear integrals and previous errors (on the ground, before take-off)."""
     for k in range(PL_SIZE):
         mem[i, base + k] = 0.0
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def acceleration_to_attitude(
     ax: float,
     ay: float,
@@ -255,7 +254,7 @@ def acceleration_to_attitude(
     return qw, qx, qy, qz, mass * n, ax, ay, az
 
 
-@njit(cache=True, nogil=True)
+@inline_kernel
 def attitude_control(
     op,
     i: int,

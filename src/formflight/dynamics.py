@@ -27,8 +27,7 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
-
+from ._jit import inline_kernel, kernel
 from .vehicle import (
     VP_DRAG_XY,
     VP_DRAG_Z,
@@ -42,12 +41,10 @@ from .vehicle import (
     VP_KM,
     VP_L,
     VP_MASS,
-    VP_TAU,
     VP_TDX,
     VP_TDY,
     VP_TDZ,
     mix,
-    motor_lag_factor,
 )
 
 X_PX, X_PY, X_PZ = 0, 1, 2
@@ -62,7 +59,7 @@ MODEL_FULL = 0
 MODEL_PAPER = 1
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def quat_to_euler(qw: float, qx: float, qy: float, qz: float):
     """Quaternion (body -> world) -> ZYX Euler angles (roll phi, pitch theta, yaw psi) [rad].
 
@@ -81,7 +78,7 @@ def quat_to_euler(qw: float, qx: float, qy: float, qz: float):
     return phi, theta, psi
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def euler_to_quat(phi: float, theta: float, psi: float):
     """ZYX Euler angles [rad] -> quaternion (qw, qx, qy, qz; body -> world)."""
     cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
@@ -95,7 +92,7 @@ def euler_to_quat(phi: float, theta: float, psi: float):
     )
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def quat_body_z(qw: float, qx: float, qy: float, qz: float):
     """Third column of R(q): the body z axis in the world frame (unit vector)."""
     return (
@@ -105,7 +102,7 @@ def quat_body_z(qw: float, qx: float, qy: float, qz: float):
     )
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def quat_mul(aw, ax, ay, az, bw, bx, by, bz):
     """Hamilton product a * b of two quaternions given as scalars (w, x, y, z)."""
     return (
@@ -116,9 +113,9 @@ def quat_mul(aw, ax, ay, az, bw, bx, by, bz):
     )
 
 
-@njit(cache=True, nogil=True)
+@inline_kernel
 def step_vehicle(
-    x, i: int, vp, fcmd, h: float, model: int, fx_ext: float, fy_ext: float, fz_ext: float
+    x, i: int, vp, fcmd, h: float, alpha: float, model: int, fx_ext: float, fy_ext: float, fz_ext: float
 ) -> None:
     """Advance vehicle ``i`` by ``h`` seconds in place.
 
@@ -127,15 +124,15 @@ def step_vehicle(
         vp: packed vehicle parameters (N, VP_SIZE).
         fcmd: commanded motor thrusts (N, 4) [N] (motor-lag inputs).
         h: step [s], > 0.
+        alpha: motor-lag factor for this step, ``vehicle.motor_lag_factor(h, tau)``.
         model: MODEL_FULL or MODEL_PAPER.
         fx_ext, fy_ext, fz_ext: extra world-frame force this step [N] (gusts).
     """
     m = vp[i, VP_MASS]
     g = vp[i, VP_G]
     # motors: first-order lag, exact discretisation
-    a = motor_lag_factor(h, vp[i, VP_TAU])
     for k in range(4):
-        x[i, X_F1 + k] += a * (fcmd[i, k] - x[i, X_F1 + k])
+        x[i, X_F1 + k] += alpha * (fcmd[i, k] - x[i, X_F1 + k])
     u1, u2, u3, u4 = mix(
         x[i, X_F1], x[i, X_F1 + 1], x[i, X_F1 + 2], x[i, X_F1 + 3], vp[i, VP_L], vp[i, VP_KM]
     )

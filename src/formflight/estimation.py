@@ -24,7 +24,8 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from numba import njit
+
+from ._jit import inline_kernel, kernel
 
 FILTER_NONE = 0
 FILTER_FIR = 1
@@ -67,7 +68,7 @@ def validate_weights(weights: Sequence[float], mode: str = "fir") -> tuple[float
     return w  # type: ignore[return-value]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def filter_step(
     mode: int, l1: float, l2: float, l3: float, raw: float, raw1: float, raw2: float, out1: float, out2: float
 ) -> float:
@@ -83,14 +84,14 @@ def filter_step(
     return raw
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def channel_reset(st, i: int, off: int) -> None:
     """Clear a channel (no position seen, zero velocity history)."""
     for k in range(CH_SIZE):
         st[i, off + k] = 0.0
 
 
-@njit(cache=True, nogil=True)
+@inline_kernel
 def channel_push(
     st,
     i: int,

@@ -24,7 +24,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+
+from ._jit import kernel
 
 GEOMETRY_ATAN2 = 0
 GEOMETRY_PAPER = 1
@@ -60,13 +61,13 @@ class FollowerSpec:
         return math.radians(self.angle_deg)
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def wrap_angle(a: float) -> float:
     """Wrap an angle [rad] to (-pi, pi]."""
     return math.atan2(math.sin(a), math.cos(a))
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def follower_reference(
     xl: float,
     yl: float,
@@ -122,7 +123,7 @@ def follower_reference(
     return rho * math.cos(bearing), rho * math.sin(bearing), wrap_angle(bearing), flags
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def follower_reference_derivatives(
     px: float, py: float, vx: float, vy: float, ax: float, ay: float, alpha: float, d_lf: float, geometry: int
 ):
@@ -192,15 +193,34 @@ def reference_path(
     rho_min: float = 0.2,
     rho_max: float = 10.0,
 ) -> np.ndarray:
-    """Eq-14' (or printed eq-14) reference for a whole leader path, shape (T, 2) [m]."""
+    """Eq-14' (or printed eq-14) reference for a whole leader path, shape (T, 2) [m].
+
+    Vectorised form of :func:`follower_reference` (same guards: rho clipped, bearing held
+    while the leader is within ``R_HOLD_M`` of the centre; the printed form gives NaN where
+    it is undefined).
+    """
+    xy = np.asarray(leader_xy, dtype=float)[:, :2]
     d_lf = leader_radius + spec.distance_m
-    out = np.empty((len(leader_xy), 2))
-    bearing = 0.0
-    g = GEOMETRY_NAMES[geometry]
-    for k, (x, y) in enumerate(np.asarray(leader_xy, dtype=float)[:, :2]):
-        xf, yf, bearing, _ = follower_reference(x, y, spec.alpha_rad, d_lf, g, rho_min, rho_max, bearing)
-        out[k] = (xf, yf)
-    return out
+    r = np.hypot(xy[:, 0], xy[:, 1])
+    if geometry == "paper":
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ang = np.where(
+                xy[:, 0] == 0.0, np.copysign(0.5 * np.pi, xy[:, 1]), np.arctan(xy[:, 1] / xy[:, 0])
+            )
+            b = np.tan(-spec.alpha_rad + ang)
+            xf = (d_lf - r) / np.sqrt(1.0 + b * b)
+            out = np.column_stack([xf, xf * b])
+        out[r == 0.0] = np.nan
+        return out
+    bearing = np.arctan2(xy[:, 1], xy[:, 0]) - spec.alpha_rad
+    near = r < R_HOLD_M
+    if near.any():  # hold the last bearing seen outside the hold radius (0 before any)
+        idx = np.where(~near, np.arange(len(r)), -1)
+        idx = np.maximum.accumulate(idx)
+        held = np.where(idx >= 0, bearing[np.maximum(idx, 0)], 0.0)
+        bearing = np.where(near, held, bearing)
+    rho = np.clip(d_lf - r, rho_min, rho_max)
+    return np.column_stack([rho * np.cos(bearing), rho * np.sin(bearing)])
 
 
 def check_separation(

@@ -12,8 +12,7 @@ Controller state is one float64 row per vehicle (``CS_*`` offsets); parameters a
 
 from __future__ import annotations
 
-from numba import njit
-
+from ._jit import kernel
 from .control import (
     CP_ALPHA,
     CP_AZMAX,
@@ -91,7 +90,7 @@ EVENT_NAMES = {
 LANDED_Z_M = 0.03
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def log_event(ev, evn, t: float, vehicle: int, code: int, value: float) -> None:
     """Append (t, vehicle, code, value) to the event table; counts overflow but never fails."""
     k = evn[0]
@@ -103,7 +102,7 @@ def log_event(ev, evn, t: float, vehicle: int, code: int, value: float) -> None:
     evn[0] = k + 1
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def init_controller(cs, cp, mp) -> None:
     """Initial controller state: on the pads, preflight, bearings from the pads."""
     n = cs.shape[0]
@@ -119,7 +118,7 @@ def init_controller(cs, cp, mp) -> None:
         cs[i, CS_START + 1] = cp[i, CP_PADY]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def consume_sample(
     cs,
     cp,
@@ -193,7 +192,7 @@ def consume_sample(
             cs[j, CS_ADIFF + 1] = (cs[j, CS_REF + CH_OUT1 + 1] - v1) / (t - t_prev)
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def phase_at(mp, t: float) -> int:
     """Scheduled phase at time t [s] (LANDED is reached from LAND by touchdown, not time)."""
     if t < mp[MP_T_ARM]:
@@ -209,7 +208,7 @@ def phase_at(mp, t: float) -> int:
     return PH_LAND
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def control_tick(cs, cp, tp, mp, t: float, dt: float, ev, evn) -> None:
     """One ground-station control tick at time t [s] for every vehicle.
 

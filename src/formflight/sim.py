@@ -19,8 +19,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from ._jit import inline_kernel, kernel
 from .autopilot import (
     SP_GUST,
     SP_OUTSIDE,
@@ -145,7 +145,7 @@ from .mission import (
 )
 from .mocap.simulated import MR_P, MR_Q, MR_T, MR_VALID, MocapConfig, capture_frame, generate_noise
 from .mocap.simulated import ring_size as mocap_ring
-from .vehicle import VehicleParams, pack_vehicles
+from .vehicle import VP_TAU, VehicleParams, motor_lag_factor, pack_vehicles
 
 # ---- clock (int64) ----
 C_KM, C_KC, C_KL, C_KA, C_KLOG, C_NPHYS, C_NLOG = 0, 1, 2, 3, 4, 5, 6
@@ -263,7 +263,7 @@ def new_world(
         lloss=lloss,
         gusts=gusts,
         log_t=np.zeros(log_len),
-        log=np.zeros((log_len, n, LOG_SIZE)),
+        log=_touched((log_len, n, LOG_SIZE)),
         ev=np.zeros((events, 4)),
         evn=np.zeros(1, dtype=np.int64),
         clock=np.zeros(C_SIZE, dtype=np.int64),
@@ -274,7 +274,15 @@ def new_world(
     )
 
 
-@njit(cache=True, nogil=True)
+def _touched(shape: tuple[int, ...]) -> np.ndarray:
+    """A zeroed array whose pages are already mapped (``np.zeros`` maps them lazily, so the
+    first write of each page would otherwise fault inside the timed loop)."""
+    a = np.empty(shape)
+    a.fill(0.0)
+    return a
+
+
+@inline_kernel
 def _gust_force(gusts, sp, i: int, t: float):
     """World-frame gust force on vehicle i at time t [N]: 1-cosine pulses, one at a time."""
     g = int(sp[i, SP_GUST])
@@ -288,7 +296,7 @@ def _gust_force(gusts, sp, i: int, t: float):
     return s * gusts[i, g, 2], s * gusts[i, g, 3], s * gusts[i, g, 4]
 
 
-@njit(cache=True, nogil=True)
+@inline_kernel
 def _consume_mocap(cs, cp, mring, i: int, t: float, latency: float, k_written: int, ev, evn) -> None:
     """Deliver to the ground station every frame of body i that has arrived by t."""
     r = mring.shape[1]
@@ -318,7 +326,7 @@ def _consume_mocap(cs, cp, mring, i: int, t: float, latency: float, k_written: i
     cs[i, CS_MNEXT] = k
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def _write_log(x, cs, sp, log_t, log, k: int, t: float) -> None:
     log_t[k] = t
     n = x.shape[0]
@@ -352,7 +360,7 @@ def _write_log(x, cs, sp, log_t, log, k: int, t: float) -> None:
             row[L_F1 + a] = x[i, X_F1 + a]
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def advance(
     t_stop,
     x,
@@ -397,11 +405,15 @@ def advance(
         if t_ev > t + eps:
             nsub = int(math.ceil((t_ev - t) / dt - 1e-7))
             h = (t_ev - t) / nsub
-            for _ in range(nsub):
-                for i in range(n):
-                    gx, gy, gz = _gust_force(gusts, sp, i, t)
-                    step_vehicle(x, i, vp, fcmd, h, model, gx, gy, gz)
-                t += h
+            # vehicles do not interact between events: integrate each one through the
+            # whole interval (motor-lag factor computed once per vehicle and interval)
+            for i in range(n):
+                alpha = motor_lag_factor(h, vp[i, VP_TAU])
+                ts = t
+                for _ in range(nsub):
+                    gx, gy, gz = _gust_force(gusts, sp, i, ts)
+                    step_vehicle(x, i, vp, fcmd, h, alpha, model, gx, gy, gz)
+                    ts += h
             clock[C_NPHYS] += nsub
         t = t_ev
         if t >= t_m - eps:

@@ -13,7 +13,8 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from numba import njit
+
+from ._jit import kernel
 
 PATH_CIRCLE = 0
 PATH_FIGURE8 = 1
@@ -80,7 +81,7 @@ def pack_waypoints(times: Sequence[float], points: Sequence[Sequence[float]], du
     return tp
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def min_jerk(u: float):
     """Minimum-jerk blend s(u) = 10u^3 - 15u^4 + 6u^5 on [0, 1] and its first two
     derivatives with respect to u (clamped outside [0, 1])."""
@@ -97,7 +98,7 @@ def min_jerk(u: float):
     )
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def ramped_phase(tau: float, duration: float, ramp: float, omega: float):
     """Phase s(tau) [rad], rate s' and s'' of a path whose rate ramps smoothly from 0 to
     ``omega`` over ``ramp`` seconds, holds, and ramps back to 0 by ``duration``.
@@ -130,7 +131,7 @@ def ramped_phase(tau: float, duration: float, ramp: float, omega: float):
     )
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def plan(tp, tau: float):
     """Planned leader state at ``tau`` [s]: (px, py, pz, vx, vy, vz, ax, ay, az) [SI, world]."""
     kind = int(tp[TP_KIND])

@@ -15,7 +15,8 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from numba import njit
+
+from ._jit import kernel
 
 # ---- packed layout of one vehicle's parameters (row of an (N, VP_SIZE) float64 array) ----
 VP_MASS = 0
@@ -138,7 +139,7 @@ def pack_vehicles(params: tuple[VehicleParams, ...] | list[VehicleParams]) -> np
     return out
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def mix(f1: float, f2: float, f3: float, f4: float, arm: float, km: float):
     """Eq 5: motor thrusts [N] -> (U1 [N], U2, U3, U4 [N m]).
 
@@ -153,7 +154,7 @@ def mix(f1: float, f2: float, f3: float, f4: float, arm: float, km: float):
     )
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def allocate(u1: float, u2: float, u3: float, u4: float, arm: float, km: float, fmin: float, fmax: float):
     """Inverse of eq 5 with motor saturation: (U1, U2, U3, U4) -> (F1, F2, F3, F4) [N].
 
@@ -210,7 +211,7 @@ def allocate(u1: float, u2: float, u3: float, u4: float, arm: float, km: float, 
     )
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def motor_lag_factor(h: float, tau: float) -> float:
     """Exact discretisation of dF/dt = (F_cmd - F)/tau over a step h [s]: 1 - exp(-h/tau)."""
     if tau <= 0.0:

@@ -13,7 +13,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+
+from .._jit import inline_kernel, kernel
 
 LR_T, LR_Q, LR_THRUST, LR_ARMED = 0, 1, 5, 6  # arrival time, quaternion (4), thrust [N], armed
 LR_SIZE = 7
@@ -38,7 +39,7 @@ def generate_loss(cfg: LinkConfig, n_packets: int, n_vehicles: int, rng: np.rand
     return (rng.random((n_packets, n_vehicles)) < cfg.loss).astype(np.uint8)
 
 
-@njit(cache=True, nogil=True)
+@kernel
 def send(cmd_src, off: int, lring, lcount, k: int, t: float, latency: float, lost) -> None:
     """Send packet ``k`` at time t [s]: every vehicle's command ``cmd_src[i, off:off+6]``
     (qw, qx, qy, qz, thrust, armed) enters its ring unless lost."""
@@ -55,7 +56,7 @@ def send(cmd_src, off: int, lring, lcount, k: int, t: float, latency: float, los
         lcount[i, 0] += 1
 
 
-@njit(cache=True, nogil=True)
+@inline_kernel
 def receive(lring, lcount, i: int, t: float) -> int:
     """Index into ``lring[i]`` of the newest packet arrived by t [s], or -1 if none is new.
 
