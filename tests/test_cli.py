@@ -75,3 +75,30 @@ def test_plot_from_a_log(tmp_path):
     assert m1["formation"] == m2["formation"]
     r = run("plot", str(tmp_path / "missing"))
     assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_compare_command(tmp_path):
+    r = run("compare", "--seeds", "1", "--duration", "20", "--out", str(tmp_path / "c"))
+    assert r.returncode == 0, r.stderr
+    data = json.loads((tmp_path / "c" / "compare.json").read_text())
+    assert len(data["variants"]) == 11
+    assert (tmp_path / "c" / "compare.md").exists() and (tmp_path / "c" / "spectra.png").exists()
+    r = run("compare", "--seeds", "0")
+    assert r.returncode == 2 and "--seeds" in r.stderr
+
+
+def test_sweep_command_and_resume(tmp_path):
+    spec = tmp_path / "spec.toml"
+    spec.write_text(
+        'scenario = "paper"\nseeds = 1\n[overrides]\nduration_s = 12.0\nsettle_s = 2.0\n'
+        '[[grid]]\nkey = "control.kp"\nvalues = [4.0, 8.0]\n'
+    )
+    out = tmp_path / "s"
+    r = run("sweep", str(spec), "--out", str(out), "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    assert "2 new" in r.stdout and (out / "results.csv").exists() and (out / "summary.csv").exists()
+    r = run("sweep", str(spec), "--out", str(out))
+    assert r.returncode == 0 and "0 new, 2 already done" in r.stdout
+    spec.write_text('scenario = "paper"\n[[grid]]\nkey = "control.kpp"\nvalues = [1.0]\n')
+    r = run("sweep", str(spec))
+    assert r.returncode == 2 and "control.kpp" in r.stderr and "Traceback" not in r.stderr

@@ -9,18 +9,10 @@ import sys
 import time
 from pathlib import Path
 
-from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from .scenario import ScenarioError
-
-console = Console(soft_wrap=True)
-err_console = Console(stderr=True, soft_wrap=True)
-
-
-class UserError(Exception):
-    """A mistake in the user's input: printed as one line, exit status 2."""
+from .errors import UserError
+from .ui import console, err_console, progress
 
 
 def _fmt(v: float, unit: str = "", digits: int = 3) -> str:
@@ -69,18 +61,6 @@ def summary_tables(metrics: dict) -> list[Table]:
     return [f, v]
 
 
-def _progress(total_label: str) -> Progress:
-    return Progress(
-        TextColumn(total_label),
-        BarColumn(),
-        TextColumn("{task.percentage:>3.0f}%"),
-        TimeRemainingColumn(),
-        console=console,
-        transient=True,
-        disable=not console.is_terminal,
-    )
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .log import write_log
     from .metrics import compute_metrics
@@ -98,7 +78,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         sc = with_overrides(sc, overrides, source="command line")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with _progress(f"simulating {sc.name}") as prog:
+    with progress(f"simulating {sc.name}") as prog:
         task = prog.add_task("sim", total=1.0)
         res = simulate(
             sc, log_hz=args.log_hz, progress=lambda done, total: prog.update(task, completed=done / total)
@@ -180,9 +160,6 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     try:
         rc = args.func(args)
-    except ScenarioError as exc:
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
-        return 2
     except UserError as exc:
         err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
         return 2

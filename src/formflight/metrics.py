@@ -9,6 +9,7 @@ mocap positions (a flight log, where truth is the mocap), never the controller's
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 from scipy import signal
@@ -20,6 +21,7 @@ from .mission import PH_LANDED
 BAND_HZ = (1.0, 20.0)
 PEAK_MIN_HZ = 0.5
 TILT_HP_HZ = 2.0
+SPECTRUM_HP_HZ = 0.25
 
 
 def fit_circle(xy: np.ndarray) -> tuple[tuple[float, float], float]:
@@ -41,6 +43,19 @@ def settled_window(log: FlightLog) -> np.ndarray:
     return (log.t >= t0) & (log.t <= t1)
 
 
+@lru_cache(maxsize=16)
+def _highpass(fc_hz: float, fs_hz: float) -> np.ndarray:
+    return signal.butter(4, fc_hz, btype="highpass", fs=fs_hz, output="sos")
+
+
+def _welch_pair(a: np.ndarray, fs: float, nper: int) -> tuple[np.ndarray, np.ndarray]:
+    """PSD of x plus PSD of y of a (T, 2) command, after a zero-phase 0.25 Hz high-pass that
+    removes the path's own (sub-hertz) acceleration so it cannot leak into the band."""
+    a = signal.sosfiltfilt(_highpass(SPECTRUM_HP_HZ, fs), a, axis=0)
+    f, p = signal.welch(a.T, fs=fs, nperseg=nper, detrend=False, axis=-1)
+    return f, p.sum(axis=0)
+
+
 def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, float]:
     """Command activity of one vehicle over ``mask``.
 
@@ -52,7 +67,7 @@ def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, floa
     - ``rate_hf_rms_rad_s``: the same for body rates p, q [rad/s].
     """
     t = log.t[mask]
-    if len(t) < 16:
+    if len(t) < 64:
         return {
             "accel_tv_per_s": math.nan,
             "accel_band_rms": math.nan,
@@ -65,21 +80,16 @@ def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, floa
     span = float(t[-1] - t[0])
     tv = float(np.sum(np.linalg.norm(np.diff(a, axis=0), axis=1)) / span)
     nper = int(min(len(t), max(64, 2 ** int(math.log2(max(8.0, 4.0 * fs))))))
-    f, pxx = signal.welch(a[:, 0], fs=fs, nperseg=nper, detrend="linear")
-    _, pyy = signal.welch(a[:, 1], fs=fs, nperseg=nper, detrend="linear")
-    p = pxx + pyy
+    f, p = _welch_pair(a, fs, nper)
     band = (f >= BAND_HZ[0]) & (f <= min(BAND_HZ[1], fs / 2))
     band_rms = float(math.sqrt(np.trapezoid(p[band], f[band]))) if band.sum() > 1 else math.nan
     above = f >= PEAK_MIN_HZ
     peak = float(f[above][np.argmax(p[above])]) if above.any() else math.nan
     if fs > 2.5 * TILT_HP_HZ:
-        sos = signal.butter(4, TILT_HP_HZ, btype="highpass", fs=fs, output="sos")
-        roll = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["roll"]])
-        pitch = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["pitch"]])
-        tilt = float(math.degrees(math.sqrt(np.mean(roll**2 + pitch**2))))
-        pr = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["p"]])
-        qr = signal.sosfiltfilt(sos, log.data[mask, vehicle, LF["q"]])
-        rate = float(math.sqrt(np.mean(pr**2 + qr**2)))
+        cols = [LF["roll"], LF["pitch"], LF["p"], LF["q"]]
+        hf = signal.sosfiltfilt(_highpass(TILT_HP_HZ, fs), log.data[mask, vehicle][:, cols], axis=0)
+        tilt = float(math.degrees(math.sqrt(np.mean(hf[:, 0] ** 2 + hf[:, 1] ** 2))))
+        rate = float(math.sqrt(np.mean(hf[:, 2] ** 2 + hf[:, 3] ** 2)))
     else:
         tilt = rate = math.nan
     return {
@@ -94,15 +104,13 @@ def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, floa
 def command_spectrum(
     log: FlightLog, vehicle: int, mask: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Welch PSD of the commanded horizontal acceleration (x + y) -> (f [Hz], PSD [(m/s^2)^2/Hz])."""
+    """PSD of the commanded horizontal acceleration (x + y, high-passed as in
+    :func:`chattering`) -> (f [Hz], PSD [(m/s^2)^2/Hz])."""
     mask = settled_window(log) if mask is None else mask
     t = log.t[mask]
     fs = 1.0 / float(np.median(np.diff(t)))
     a = log.data[mask, vehicle, LF["ax_cmd"] : LF["ay_cmd"] + 1]
-    nper = int(min(len(t), 512))
-    f, pxx = signal.welch(a[:, 0], fs=fs, nperseg=nper, detrend="linear")
-    _, pyy = signal.welch(a[:, 1], fs=fs, nperseg=nper, detrend="linear")
-    return f, pxx + pyy
+    return _welch_pair(a, fs, int(min(len(t), 512)))
 
 
 def _specs(meta: dict) -> list[FollowerSpec]:

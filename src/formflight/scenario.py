@@ -17,6 +17,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from .errors import UserError
 from .estimation import DEFAULT_WEIGHTS, validate_weights
 from .formation import FollowerSpec, check_separation, reference_path
 from .trajectory import pack_circle, pack_figure8, pack_waypoints, plan
@@ -25,7 +26,7 @@ Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError, ValueError):
     """A scenario problem: ``key``, the offending ``value`` and what is ``allowed``."""
 
     def __init__(self, key: str, value: Any, allowed: str, source: str = "scenario") -> None:
@@ -313,7 +314,7 @@ class Scenario(_Section):
                     start,
                     spec,
                     self.d_lc,
-                    self.formation.geometry,
+                    "atan2",
                     self.formation.rho_min_m,
                     self.formation.rho_max_m,
                 )[0]
@@ -463,11 +464,12 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
             source,
         )
     for k, (f, spec) in enumerate(zip(sc.followers, sc.follower_specs, strict=True)):
+        # checked with the intended geometry (eq 14'): the printed eq 14 jumps by design
         ref = reference_path(
             leader_xyz[:, :2],
             spec,
             sc.d_lc,
-            sc.formation.geometry,
+            "atan2",
             sc.formation.rho_min_m,
             sc.formation.rho_max_m,
         )

@@ -393,17 +393,19 @@ def advance(
     fm, fc, fl, fa, flog = gp[GP_FM], gp[GP_FC], gp[GP_FL], gp[GP_FA], gp[GP_FLOG]
     mlat, llat = gp[GP_MLAT], gp[GP_LLAT]
     model = int(gp[GP_MODEL])
+    inv_dt = 1.0 / dt
     t = tnow[0]
     eps = 1e-9
+    # next instant of each event: k / f, recomputed only when that event fires
+    t_m = clock[C_KM] / fm
+    t_c = clock[C_KC] / fc
+    t_l = clock[C_KL] / fl
+    t_a = clock[C_KA] / fa
+    t_g = clock[C_KLOG] / flog
     while t < t_stop - eps:
-        t_m = clock[C_KM] / fm
-        t_c = clock[C_KC] / fc
-        t_l = clock[C_KL] / fl
-        t_a = clock[C_KA] / fa
-        t_g = clock[C_KLOG] / flog
         t_ev = min(t_m, t_c, t_l, t_a, t_g, t_stop)
         if t_ev > t + eps:
-            nsub = int(math.ceil((t_ev - t) / dt - 1e-7))
+            nsub = int(math.ceil((t_ev - t) * inv_dt - 1e-7))
             h = (t_ev - t) / nsub
             # vehicles do not interact between events: integrate each one through the
             # whole interval (motor-lag factor computed once per vehicle and interval)
@@ -419,6 +421,7 @@ def advance(
         if t >= t_m - eps:
             capture_frame(x, mring, clock[C_KM], t_m, mnoise, mmiss)
             clock[C_KM] += 1
+            t_m = clock[C_KM] / fm
         if t >= t_c - eps:
             for i in range(n):
                 _consume_mocap(cs, cp, mring, i, t, mlat, clock[C_KM], ev, evn)
@@ -435,18 +438,22 @@ def advance(
                     log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X_PX + 2])
                 sp[i, SP_OUTSIDE] = 1.0 if out else 0.0
             clock[C_KC] += 1
+            t_c = clock[C_KC] / fc
         if t >= t_l - eps:
             send(cs, CS_CMD, lring, lcount, clock[C_KL], t, llat, lloss)
             clock[C_KL] += 1
+            t_l = clock[C_KL] / fl
         if t >= t_a - eps:
             autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa, ev, evn)
             clock[C_KA] += 1
+            t_a = clock[C_KA] / fa
         if t >= t_g - eps:
             k = clock[C_NLOG]
             if k < log.shape[0]:
                 _write_log(x, cs, sp, log_t, log, k, t)
                 clock[C_NLOG] = k + 1
             clock[C_KLOG] += 1
+            t_g = clock[C_KLOG] / flog
     tnow[0] = t
 
 
@@ -717,8 +724,8 @@ def simulate(
     nlog = int(world.clock[C_NLOG])
     log = FlightLog(
         names=info.names,
-        t=world.log_t[:nlog].copy(),
-        data=world.log[:nlog].copy(),
+        t=world.log_t[:nlog],
+        data=world.log[:nlog],
         events=events_of(world, info.names),
         meta=run_meta(sc, info),
     )
