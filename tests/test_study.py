@@ -154,7 +154,7 @@ integer = true
 @pytest.mark.parametrize(
     "body,key",
     [
-        ("scenario = 'paper'\n", "grid"),
+        ("scenario = 'paper'\nseeds = 1\n", "grid"),
         ("scenario = 'paper'\nbogus = 1\n[[grid]]\nkey='control.kp'\nvalues=[1.0]\n", "bogus"),
         ("scenario = 'paper'\n[[grid]]\nkey='control.kp'\nvalues=[-1.0]\n", "control.kp"),
         ("scenario = 'paper'\nseeds = 0\n[[grid]]\nkey='control.kp'\nvalues=[1.0]\n", "seeds"),

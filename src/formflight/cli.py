@@ -38,7 +38,7 @@ def summary_tables(metrics: dict) -> list[Table]:
     v = Table(title="paths and chattering")
     for col in (
         "vehicle",
-        "centre [m]",
+        "centre [cm]",
         "radius [m]",
         "TV/s [m/s³]",
         "1-20Hz [m/s²]",
@@ -51,7 +51,7 @@ def summary_tables(metrics: dict) -> list[Table]:
         c = circ["center_m"]
         v.add_row(
             name,
-            f"({c[0]:+.3f}, {c[1]:+.3f})",
+            f"{100 * c[0]:+.1f},{100 * c[1]:+.1f}",
             f"{circ['radius_m']:.3f}",
             _fmt(ch["accel_tv_per_s"]),
             _fmt(ch["accel_band_rms"]),
@@ -85,6 +85,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         )
     metrics = compute_metrics(res.log, res.wall_s, res.sim_s)
     metrics["timing"]["physics_steps"] = res.physics_steps
+    metrics["timing"]["compile_or_load_s"] = res.prepare_s
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     files = write_log(res.log, out)
     if not args.no_plots:

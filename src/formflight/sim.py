@@ -669,10 +669,14 @@ def build_world(sc, seed: int | None = None, log_hz: float | None = None) -> tup
 
 @dataclass
 class SimResult:
-    """A finished run: its log, info, timing and the world's final arrays."""
+    """A finished run: its log, info, timing and the world's final arrays.
+
+    ``wall_s`` is the compiled loop alone; ``prepare_s`` the one-off compile (or cache load)
+    before it."""
 
     log: object  # FlightLog
     info: RunInfo
+    prepare_s: float  # compiling or loading the compiled loop (not in wall_s)
     wall_s: float
     sim_s: float
     physics_steps: int
@@ -714,6 +718,10 @@ def simulate(
         :class:`SimResult`; ``wall_s`` counts only the compiled loop.
     """
     world, info = build_world(sc, seed, log_hz)
+    # compile, or load the compiled code from the disk cache, outside the timed loop
+    t0 = time.perf_counter()
+    world.advance(0.0)
+    prepare = time.perf_counter() - t0
     wall = 0.0
     t = 0.0
     while t < info.t_end - 1e-9:
@@ -732,6 +740,7 @@ def simulate(
     return SimResult(
         log=log,
         info=info,
+        prepare_s=prepare,
         wall_s=wall,
         sim_s=info.t_end,
         physics_steps=int(world.clock[C_NPHYS]),

@@ -336,8 +336,10 @@ def load_sweep_spec(path: Path) -> SweepSpec:
     samples = int(rnd.get("samples", 0))
     if raxes and samples < 1:
         raise ScenarioError("random.samples", samples, "must be >= 1 when random axes are given", src)
-    if not grid and not raxes:
-        raise ScenarioError("grid", [], "a sweep needs at least one grid or random axis", src)
+    if not grid and not raxes and seeds < 2:
+        raise ScenarioError(
+            "grid", [], "a sweep needs a grid or random axis, or seeds >= 2 (Monte Carlo)", src
+        )
     spec = SweepSpec(
         scenario=scen,
         seeds=seeds,
@@ -491,7 +493,9 @@ def run_sweep(
 
         if progress:
             progress(skipped, len(jobs))
-        chunks = [todo[k : k + spec.seeds] for k in range(0, len(todo), spec.seeds)]
+        n_workers = max(1, workers or os.cpu_count() or 1)
+        size = max(1, min(16, math.ceil(len(todo) / (4 * n_workers))))  # steady progress, little overhead
+        chunks = [todo[k : k + size] for k in range(0, len(todo), size)]
         if scheduler:
             try:
                 from distributed import Client, as_completed

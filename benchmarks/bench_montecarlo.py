@@ -1,0 +1,68 @@
+"""A 1000-run Monte Carlo of the 60 s paper scenario (1000 seeds), timed locally.
+
+Usage: python benchmarks/bench_montecarlo.py [--runs 1000] [--workers N]
+Runs through ``formflight sweep``'s machinery (processes, resumable results) into a temporary
+folder and reports wall time, runs per second and the spread of the formation error over
+seeds. Writes benchmarks/results/montecarlo.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import write_json
+
+from formflight.study import SweepSpec, run_sweep
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--runs", type=int, default=1000)
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    args = ap.parse_args()
+    spec = SweepSpec(scenario="paper", seeds=args.runs, overrides={"duration_s": 60.0}, source="montecarlo")
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        res = run_sweep(spec, Path(out), workers=args.workers, plots=False)
+        el = time.perf_counter() - t0
+    ok = [r for r in res.rows if r["status"] == "ok"]
+    rms = np.array([r["metrics"]["formation.rms_error_m"] for r in ok])
+    sim_s = sum(r["metrics"]["timing.sim_s"] for r in ok)
+    print(
+        f"{len(res.rows)} runs of the 60 s paper scenario ({sim_s / 3600:.1f} h simulated) in {el:.1f} s "
+        f"with {args.workers} worker processes: {len(res.rows) / el:.1f} runs/s; {len(ok)} ok"
+    )
+    print(
+        f"formation RMS error over seeds: mean {rms.mean() * 100:.2f} cm, std {rms.std() * 100:.2f} cm, "
+        f"min {rms.min() * 100:.2f}, max {rms.max() * 100:.2f} cm"
+    )
+    p = write_json(
+        "montecarlo",
+        {
+            "runs": len(res.rows),
+            "ok": len(ok),
+            "workers": args.workers,
+            "elapsed_s": el,
+            "runs_per_s": len(res.rows) / el,
+            "simulated_h": sim_s / 3600,
+            "rms_error_m": {
+                "mean": float(rms.mean()),
+                "std": float(rms.std()),
+                "min": float(rms.min()),
+                "max": float(rms.max()),
+            },
+        },
+    )
+    print(f"wrote {p}")
+
+
+if __name__ == "__main__":
+    main()
