@@ -1,0 +1,47 @@
+"""The one place where the mocap frame (ENU: x, y, z up; body FLU) meets MAVLink's NED/FRD.
+
+- positions, velocities, accelerations: ``(x, y, z)_ENU -> (y, x, -z)_NED`` (an involution)
+- quaternions (body -> world): ``q_ned = (w + z, x + y, x - y, w - z) / sqrt(2)`` for
+  ``q_enu = (w, x, y, z)``; this includes the body change FLU -> FRD
+- yaw: ``yaw_ned = pi/2 - yaw_enu``
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+S2 = 1.0 / math.sqrt(2.0)
+
+
+def enu_to_ned(v: Sequence[float]) -> tuple[float, float, float]:
+    """Vector ENU -> NED (position [m], velocity [m/s], acceleration [m/s^2])."""
+    return (float(v[1]), float(v[0]), -float(v[2]))
+
+
+def ned_to_enu(v: Sequence[float]) -> tuple[float, float, float]:
+    """Vector NED -> ENU (the same swap; it is its own inverse)."""
+    return (float(v[1]), float(v[0]), -float(v[2]))
+
+
+def quat_enu_to_ned(q: Sequence[float]) -> tuple[float, float, float, float]:
+    """Attitude (w, x, y, z), body FLU -> world ENU, to body FRD -> world NED."""
+    w, x, y, z = (float(c) for c in q)
+    return ((w + z) * S2, (x + y) * S2, (x - y) * S2, (w - z) * S2)
+
+
+def quat_ned_to_enu(q: Sequence[float]) -> tuple[float, float, float, float]:
+    """Inverse of :func:`quat_enu_to_ned`."""
+    a, b, c, d = (float(v) for v in q)
+    # w + z = a s2^-1, w - z = d s2^-1, x + y = b s2^-1, x - y = c s2^-1
+    return ((a + d) * S2, (b + c) * S2, (b - c) * S2, (a - d) * S2)
+
+
+def yaw_enu_to_ned(yaw: float) -> float:
+    """Heading [rad] ENU (from x, counter-clockwise) -> NED (from north, clockwise)."""
+    return math.atan2(math.sin(math.pi / 2 - yaw), math.cos(math.pi / 2 - yaw))
+
+
+def yaw_ned_to_enu(yaw: float) -> float:
+    """Inverse of :func:`yaw_enu_to_ned` (the same map)."""
+    return yaw_enu_to_ned(yaw)

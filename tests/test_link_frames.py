@@ -1,0 +1,60 @@
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from formflight.dynamics import euler_to_quat, quat_to_euler
+from formflight.link.frames import (
+    enu_to_ned,
+    ned_to_enu,
+    quat_enu_to_ned,
+    quat_ned_to_enu,
+    yaw_enu_to_ned,
+)
+
+f = st.floats(-10, 10)
+
+
+@settings(max_examples=100, deadline=None)
+@given(f, f, f)
+def test_vector_round_trip_and_axes(x, y, z):
+    assert enu_to_ned((x, y, z)) == (y, x, -z)
+    assert np.allclose(ned_to_enu(enu_to_ned((x, y, z))), (x, y, z))
+
+
+def test_known_quaternions():
+    # level, nose along ENU x (east) -> NED yaw 90 deg (east)
+    q = quat_enu_to_ned((1, 0, 0, 0))
+    assert math.isclose(quat_to_euler(*q)[2], math.pi / 2, abs_tol=1e-12)
+    # nose north (ENU yaw 90 deg) -> NED yaw 0
+    q = quat_enu_to_ned(euler_to_quat(0, 0, math.pi / 2))
+    assert np.allclose(quat_to_euler(*q), (0, 0, 0), atol=1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-1.2, 1.2), st.floats(-1.2, 1.2), st.floats(-3.1, 3.1))
+def test_quaternion_maps_vectors_consistently(phi, theta, psi):
+    q = euler_to_quat(phi, theta, psi)
+    qn = quat_enu_to_ned(q)
+    assert np.allclose(quat_ned_to_enu(qn), q, atol=1e-12)
+
+    def rot(qq, v):
+        w, x, y, z = qq
+        r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        return r @ v
+
+    # body forward (FLU x == FRD x), left (FLU y) == -FRD y, up == -FRD z
+    for b_flu, b_frd in (((1, 0, 0), (1, 0, 0)), ((0, 1, 0), (0, -1, 0)), ((0, 0, 1), (0, 0, -1))):
+        w_enu = rot(q, np.array(b_flu, float))
+        w_ned = rot(qn, np.array(b_frd, float))
+        assert np.allclose(enu_to_ned(w_enu), w_ned, atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-3.1, 3.1))
+def test_yaw_map_matches_the_quaternion_map_when_level(psi):
+    yaw_ned = quat_to_euler(*quat_enu_to_ned(euler_to_quat(0.0, 0.0, psi)))[2]
+    assert math.isclose(math.cos(yaw_ned - yaw_enu_to_ned(psi)), 1.0, abs_tol=1e-12)

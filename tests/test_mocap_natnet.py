@@ -1,0 +1,68 @@
+"""The NatNet server drives the real motioncapture OptiTrack client on loopback."""
+
+import math
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from formflight.mocap.lab import MotionCaptureSource, parse_mocap_url, to_z_up
+
+motioncapture = pytest.importorskip("motioncapture")
+
+
+SERVER = r"""
+import math, sys, time
+from formflight.mocap.natnet import NatNetServer
+srv = NatNetServer(["leader", "follower1"], command_port=int(sys.argv[1]), data_port=int(sys.argv[1]) + 1)
+print("ready", flush=True)
+t0 = time.monotonic()
+k = 0
+while time.monotonic() - t0 < 20.0:
+    srv.send_frame([((1.0, 0.0, 0.5), (1.0, 0.0, 0.0, 0.0), True),
+                    ((0.0, -1.0, 0.5), (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)), k % 2 == 0)], k * 0.005)
+    k += 1
+    time.sleep(0.005)
+"""
+
+
+def test_real_client_reads_the_server():
+    # motioncapture's connect() holds the GIL while it waits for the server's reply, so the
+    # server runs in its own process (as formflight sitl does)
+    proc = subprocess.Popen([sys.executable, "-c", SERVER, "16510"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        src = MotionCaptureSource("optitrack://127.0.0.1:16510?interface=127.0.0.1", ["leader", "follower1"]).start()
+        t0 = time.monotonic()
+        got: list = []
+        while time.monotonic() - t0 < 5.0 and len({s.name for s in got}) < 2:
+            got += src.drain()
+            time.sleep(0.05)
+        time.sleep(0.5)
+        got += src.drain()
+        assert src.error == "" and src.connected
+        lead = [s for s in got if s.name == "leader"]
+        fol = [s for s in got if s.name == "follower1"]
+        assert np.allclose(lead[-1].position, (1.0, 0.0, 0.5), atol=1e-6)
+        assert np.allclose(fol[-1].quaternion, (math.sqrt(0.5), 0, 0, math.sqrt(0.5)), atol=1e-6)
+        # the follower is "occluded" every other frame: the client omits it then
+        assert 0.3 < len(fol) / len(lead) < 0.7
+        assert all(b.t >= a.t for a, b in zip(lead, lead[1:], strict=False))  # host stamps, in order
+        src.close()
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_url_parsing_and_axes():
+    assert parse_mocap_url("vicon://10.0.0.5") == ("vicon", {"hostname": "10.0.0.5"}, "z-up")
+    sysname, opts, axes = parse_mocap_url("optitrack://127.0.0.1:1510?interface=127.0.0.1&axes=y-up")
+    assert sysname == "optitrack" and opts["port_command"] == "1510" and axes == "y-up"
+    p, q = to_z_up((1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), "y-up")
+    assert np.allclose(p, (1.0, -3.0, 2.0)) and np.allclose(q, (1.0, 0, 0, 0))
+    from formflight.errors import UserError
+
+    with pytest.raises(UserError, match="expected vicon"):
+        parse_mocap_url("webcam://x")
