@@ -1,5 +1,6 @@
 """The NatNet server drives the real motioncapture OptiTrack client on loopback."""
 
+import itertools
 import math
 import subprocess
 import sys
@@ -34,7 +35,9 @@ def test_real_client_reads_the_server():
     proc = subprocess.Popen([sys.executable, "-c", SERVER, "16510"], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "ready"
-        src = MotionCaptureSource("optitrack://127.0.0.1:16510?interface=127.0.0.1", ["leader", "follower1"]).start()
+        src = MotionCaptureSource(
+            "optitrack://127.0.0.1:16510?interface=127.0.0.1", ["leader", "follower1"]
+        ).start()
         t0 = time.monotonic()
         got: list = []
         while time.monotonic() - t0 < 5.0 and len({s.name for s in got}) < 2:
@@ -49,7 +52,7 @@ def test_real_client_reads_the_server():
         assert np.allclose(fol[-1].quaternion, (math.sqrt(0.5), 0, 0, math.sqrt(0.5)), atol=1e-6)
         # the follower is "occluded" every other frame: the client omits it then
         assert 0.3 < len(fol) / len(lead) < 0.7
-        assert all(b.t >= a.t for a, b in zip(lead, lead[1:], strict=False))  # host stamps, in order
+        assert all(b.t >= a.t for a, b in itertools.pairwise(lead))  # host stamps, in order
         src.close()
     finally:
         proc.kill()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -127,6 +128,44 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    from .sitl import cmd_sitl
+
+    return cmd_sitl(args)
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from .scenario import load_scenario
+    from .station import GroundStation, SafetyConfig
+
+    sc = load_scenario(args.scenario)
+    links = {}
+    for item in args.vehicle:
+        if "=" not in item:
+            raise UserError(f"--vehicle = {item!r}: expected NAME=LINK, e.g. leader=udp:127.0.0.1:14540")
+        name, link = item.split("=", 1)
+        links[name] = link
+    if not 0.0 <= args.geofence_margin < 2.0:
+        raise UserError(f"--geofence-margin = {args.geofence_margin}: allowed 0 to 2 m")
+    safety = SafetyConfig(
+        min_separation_m=0.6 * sc.formation.min_separation_m,
+        others_on_loss=args.on_loss,
+        geofence_margin_m=args.geofence_margin,
+    )
+    gs = GroundStation(sc, args.mocap, links, Path(args.log), dialect=args.autopilot, safety=safety)
+    res = gs.fly(args.duration)
+    console.print(f"flight {'completed' if res.completed else 'ended'}: {res.reason}; log in {res.log_dir}/")
+    rc = 0 if res.completed else 1
+    if gs.mocap is not None:
+        # motioncapture's reader thread can stay blocked inside the library forever (no frame
+        # comes after the flight); a normal interpreter exit would then abort in C++. The log
+        # is closed and fsynced, so leave at once.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formflight", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -144,6 +183,55 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("log", help="log.npz or the folder that holds it")
     s.add_argument("--out", default="out", help="output folder (default: out/)")
     s.set_defaults(func=cmd_plot)
+
+    s = sub.add_parser("sitl", help="a simulated lab on loopback: MAVLink vehicles and a NatNet mocap server")
+    s.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
+    s.add_argument("--vehicles", type=int, help="number of vehicles (default: the scenario's)")
+    s.add_argument(
+        "--mavlink-base-port", type=int, default=14540, help="first vehicle's UDP port (default 14540)"
+    )
+    s.add_argument("--mocap-port", type=int, default=1510, help="NatNet command port (default 1510)")
+    s.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
+    s.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    s.add_argument("--allow-remote", action="store_true", help=argparse.SUPPRESS)
+    s.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument(
+        "--fault", action="append", help="inject a fault: mocap-stop:VEHICLE:SECONDS after the first arm"
+    )
+    s.set_defaults(func=_cmd_sitl)
+
+    s = sub.add_parser("fly", help="fly a scenario: mocap in, formation control, MAVLink out")
+    s.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
+    s.add_argument(
+        "--mocap",
+        required=True,
+        help="vicon://HOST, optitrack://HOST[:PORT], qualisys://HOST, "
+        "vrpn://HOST, or mavlink (each vehicle's telemetry)",
+    )
+    s.add_argument(
+        "--vehicle",
+        action="append",
+        default=[],
+        metavar="NAME=LINK",
+        help="one per vehicle: NAME=udp:HOST:PORT | tcp:HOST:PORT | serial:/dev/ttyUSB0:57600",
+    )
+    s.add_argument("--duration", type=float, help="formation-phase duration [s] (default: the scenario's)")
+    s.add_argument("--log", default="flight_log", help="flight-log folder (default: flight_log/)")
+    s.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
+    s.add_argument(
+        "--geofence-margin",
+        type=float,
+        default=0.15,
+        help="software geofence: the arena shrunk by this much [m] (default 0.15)",
+    )
+    s.add_argument(
+        "--on-loss",
+        choices=["land", "hold", "continue"],
+        default="land",
+        help="what the other vehicles do when one loses mocap or its link (default: land)",
+    )
+    s.set_defaults(func=_cmd_fly)
 
     try:
         from .study import add_study_commands

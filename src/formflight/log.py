@@ -137,9 +137,49 @@ def write_log(log: FlightLog, out_dir: Path) -> list[Path]:
     return paths
 
 
+def read_flight_log(folder: Path) -> FlightLog:
+    """Read a ground-station flight log (``flight.csv``, ``events.csv``, ``meta.json``).
+
+    The log is written incrementally, so after a crash its last line may be cut and its last
+    tick incomplete: such rows are dropped, everything before them is read.
+    """
+    folder = Path(folder)
+    meta = json.loads((folder / "meta.json").read_text())
+    names = list(meta["names"])
+    rows: dict[float, dict[str, list[float]]] = {}
+    with (folder / "flight.csv").open() as fh:
+        header = fh.readline().strip().split(",")
+        if header[2:] != list(LOG_FIELDS):
+            raise ValueError(f"{folder}: flight log fields do not match this formflight version")
+        for line in fh:
+            parts = line.rstrip("\n").split(",")
+            if len(parts) != LOG_SIZE + 2 or not line.endswith("\n"):
+                continue
+            try:
+                t = float(parts[0])
+                vals = [float(v) for v in parts[2:]]
+            except ValueError:
+                continue
+            rows.setdefault(t, {})[parts[1]] = vals
+    times = sorted(t for t, d in rows.items() if len(d) == len(names))
+    data = np.array([[rows[t][n] for n in names] for t in times]).reshape(len(times), len(names), LOG_SIZE)
+    events: list = []
+    ev_path = folder / "events.csv"
+    if ev_path.exists():
+        with ev_path.open() as fh:
+            for r in csv.DictReader(fh):
+                try:
+                    events.append((float(r["t"]), r["vehicle"], r["event"], r["value"]))
+                except (TypeError, ValueError):
+                    continue
+    return FlightLog(names=names, t=np.array(times), data=data, events=events, meta=meta)
+
+
 def read_log(path: Path) -> FlightLog:
-    """Read a log written by :func:`write_log` (the ``.npz`` or its directory)."""
+    """Read a log: a simulation's ``log.npz`` (or its folder) or a flight-log folder."""
     path = Path(path)
+    if path.is_dir() and (path / "flight.csv").exists():
+        return read_flight_log(path)
     if path.is_dir():
         path = path / "log.npz"
     with np.load(path, allow_pickle=False) as z:

@@ -68,15 +68,26 @@ CS_CMD = CS_ACC + 3  # qw, qx, qy, qz, thrust [N], armed
 CS_SIGMA = CS_CMD + 6  # sliding variable x, y
 CS_QMEAS = CS_SIGMA + 2  # last measured quaternion (4)
 CS_NSAMP = CS_QMEAS + 4  # valid own samples consumed
-CS_SIZE = CS_NSAMP + 1
+CS_FORCE = CS_NSAMP + 1  # phase forced by the safety supervisor (-1: follow the schedule)
+CS_PHASE_T0 = CS_FORCE + 1  # time the current phase began [s]
+CS_SIZE = CS_PHASE_T0 + 1
 
 # ---- schedule ----
 MP_T_ARM, MP_T_TAKEOFF, MP_TO_DUR, MP_T_JOIN, MP_JOIN_DUR = 0, 1, 2, 3, 4
 MP_T_FORM, MP_FORM_DUR, MP_T_LAND, MP_LAND_DUR, MP_LAND_DEPTH, MP_IDLE_FRAC = 5, 6, 7, 8, 9, 10
 MP_SIZE = 11
 
-PH_PREFLIGHT, PH_ARMED, PH_TAKEOFF, PH_JOIN, PH_FORMATION, PH_LAND, PH_LANDED = 0, 1, 2, 3, 4, 5, 6
-PHASE_NAMES = ("preflight", "armed", "takeoff", "join", "formation", "land", "landed")
+PH_PREFLIGHT, PH_ARMED, PH_TAKEOFF, PH_JOIN, PH_FORMATION, PH_LAND, PH_LANDED, PH_HOLD = (
+    0,
+    1,
+    2,
+    3,
+    4,
+    5,
+    6,
+    7,
+)
+PHASE_NAMES = ("preflight", "armed", "takeoff", "join", "formation", "land", "landed", "hold")
 
 EV_PHASE, EV_ARENA_EXIT, EV_FORMATION_FLAG, EV_FAILSAFE, EV_VEHICLE_DISARMED = 1, 2, 3, 4, 5
 EVENT_NAMES = {
@@ -110,6 +121,7 @@ def init_controller(cs, cp, mp) -> None:
         for k in range(CS_SIZE):
             cs[i, k] = 0.0
         cs[i, CS_PHASE] = PH_PREFLIGHT
+        cs[i, CS_FORCE] = -1.0
         cs[i, CS_CMD] = 1.0
         cs[i, CS_QMEAS] = 1.0
         cs[i, CS_R] = cp[i, CP_PADX]
@@ -222,10 +234,17 @@ def control_tick(cs, cp, tp, mp, t: float, dt: float, ev, evn) -> None:
     for i in range(n):
         ph = int(cs[i, CS_PHASE])
         new = ph
+        forced = int(cs[i, CS_FORCE])
         if ph != PH_LANDED:
             new = sched
+            if forced >= 0:
+                # the supervisor's land/hold; landing from the ground means staying there
+                new = forced if ph not in (PH_PREFLIGHT, PH_ARMED) else PH_LANDED
+            elif ph == PH_HOLD:
+                new = PH_HOLD
         if new != ph:
             cs[i, CS_PHASE] = new
+            cs[i, CS_PHASE_T0] = t
             log_event(ev, evn, t, i, EV_PHASE, float(new))
             # a blend starts from the reference in use when the phase begins
             cs[i, CS_START] = cs[i, CS_R]
@@ -295,9 +314,11 @@ def control_tick(cs, cp, tp, mp, t: float, dt: float, ev, evn) -> None:
         elif ph == PH_FORMATION:
             rx, ry, rz, rvx, rvy, rvz, rax, ray, raz = tx, ty, tz, tvx, tvy, tvz, tax, tay, taz
             sliding = not leader
+        elif ph == PH_HOLD:  # hover where the hold began
+            rx, ry, rz, rvx, rvy, rvz, rax, ray, raz = sx, sy, sz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
         else:  # PH_LAND: hold xy where the landing began, descend below the floor
-            T = mp[MP_LAND_DUR]
-            s, ds, dds = min_jerk((t - mp[MP_T_LAND]) / T)
+            T = max(mp[MP_LAND_DUR] * (sz + mp[MP_LAND_DEPTH]) / max(h + mp[MP_LAND_DEPTH], 1e-6), 0.5)
+            s, ds, dds = min_jerk((t - cs[i, CS_PHASE_T0]) / T)
             dz = -mp[MP_LAND_DEPTH] - sz
             rx, ry, rz = sx, sy, sz + s * dz
             rvx, rvy, rvz = 0.0, 0.0, ds * dz / T

@@ -522,20 +522,36 @@ def _gust_events(d, t_end: float, rng: np.random.Generator, max_events: int) -> 
     return out
 
 
-def build_world(sc, seed: int | None = None, log_hz: float | None = None) -> tuple[World, RunInfo]:
-    """Turn a validated scenario into a :class:`World` ready to :meth:`World.advance`.
+@dataclass
+class Setup:
+    """Everything a scenario fixes before any randomness: vehicles, controller, autopilot,
+    schedule, path and pads. Shared by the simulator, the SITL lab and the ground station.
 
-    Randomness: one ``SeedSequence(seed)`` spawns independent streams for mocap noise,
-    occlusions, link loss and gusts, so a change to one (say, the link) leaves the others'
-    draws identical, and every variant of a study sees the same noise for the same seed.
+    Shapes: ``vp`` (N, VP_SIZE), ``cp`` (N, CP_SIZE), ``op`` (N, OP_SIZE), ``mp`` (MP_SIZE,),
+    ``tp`` path array, ``pads`` (N, 2) [m].
     """
 
-    seed = sc.seed if seed is None else int(seed)
+    names: list[str]
+    params: list
+    model: int
+    vp: np.ndarray
+    cp: np.ndarray
+    op: np.ndarray
+    mp: np.ndarray
+    tp: np.ndarray
+    pads: np.ndarray
+
+    @property
+    def t_end(self) -> float:
+        """End of a whole session: landing plus 2 s [s]."""
+        return float(self.mp[MP_T_LAND] + self.mp[MP_LAND_DUR] + 2.0)
+
+
+def setup(sc) -> Setup:
+    """Build the deterministic arrays of a scenario (see :class:`Setup`)."""
     names = sc.names
     n = len(names)
     mp = schedule(sc)
-    t_end = mp[MP_T_LAND] + mp[MP_LAND_DUR] + 2.0
-
     # vehicles
     base = sc.vehicle.model_dump()
     model = MODEL_PAPER if base.pop("model") == "paper" else MODEL_FULL
@@ -595,6 +611,33 @@ def build_world(sc, seed: int | None = None, log_hz: float | None = None) -> tup
     ap = sc.autopilot.model_dump()
     op = pack_autopilot([AutopilotParams(**ap) for _ in range(n)])
 
+    return Setup(
+        names=names, params=params, model=model, vp=vp, cp=cp, op=op, mp=mp, tp=sc.pack_path(), pads=pads
+    )
+
+
+def build_world(sc, seed: int | None = None, log_hz: float | None = None) -> tuple[World, RunInfo]:
+    """Turn a validated scenario into a :class:`World` ready to :meth:`World.advance`.
+
+    Randomness: one ``SeedSequence(seed)`` spawns independent streams for mocap noise,
+    occlusions, link loss and gusts, so a change to one (say, the link) leaves the others'
+    draws identical, and every variant of a study sees the same noise for the same seed.
+    """
+
+    seed = sc.seed if seed is None else int(seed)
+    st = setup(sc)
+    names, n, mp, vp, cp, op, pads, model = (
+        st.names,
+        len(st.names),
+        st.mp,
+        st.vp,
+        st.cp,
+        st.op,
+        st.pads,
+        st.model,
+    )
+    t_end = st.t_end
+    c = sc.control
     mcfg = MocapConfig(
         rate_hz=sc.mocap.rate_hz or sc.rates.mocap_hz,
         noise_m=sc.mocap.noise_m,
@@ -768,3 +811,49 @@ def run_meta(sc, info: RunInfo) -> dict:
         ],
         "arena": {"x": list(sc.arena.x_m), "y": list(sc.arena.y_m), "z": list(sc.arena.z_m)},
     }
+
+
+@kernel
+def advance_vehicles(t_stop, x, vp, op, sp, fcmd, lring, lcount, gusts, ev, evn, clock, tnow, gp) -> None:
+    """Vehicles only (physics + autopilot), for the software-in-the-loop lab: setpoints come
+    from outside through ``lring`` (see :func:`push_setpoint`). Same clock rules as
+    :func:`advance`."""
+    n = x.shape[0]
+    dt = gp[GP_DT]
+    fa = gp[GP_FA]
+    model = int(gp[GP_MODEL])
+    t = tnow[0]
+    eps = 1e-9
+    t_a = clock[C_KA] / fa
+    while t < t_stop - eps:
+        t_ev = min(t_a, t_stop)
+        if t_ev > t + eps:
+            nsub = int(math.ceil((t_ev - t) / dt - 1e-7))
+            h = (t_ev - t) / nsub
+            for i in range(n):
+                alpha = motor_lag_factor(h, vp[i, VP_TAU])
+                ts = t
+                for _ in range(nsub):
+                    gx, gy, gz = _gust_force(gusts, sp, i, ts)
+                    step_vehicle(x, i, vp, fcmd, h, alpha, model, gx, gy, gz)
+                    ts += h
+            clock[C_NPHYS] += nsub
+        t = t_ev
+        if t >= t_a - eps:
+            autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa, ev, evn)
+            clock[C_KA] += 1
+            t_a = clock[C_KA] / fa
+    tnow[0] = t
+
+
+def push_setpoint(
+    lring: np.ndarray, lcount: np.ndarray, i: int, t_arrival: float, q, thrust_n: float, armed: bool
+) -> None:
+    """Hand vehicle ``i``'s autopilot a setpoint (quaternion body FLU -> ENU, thrust [N])."""
+    r = lring.shape[1]
+    slot = int(lcount[i, 0]) % r
+    lring[i, slot, 0] = t_arrival
+    lring[i, slot, 1:5] = q
+    lring[i, slot, 5] = thrust_n
+    lring[i, slot, 6] = 1.0 if armed else 0.0
+    lcount[i, 0] += 1

@@ -43,16 +43,21 @@ def parse_mocap_url(url: str) -> tuple[str, dict[str, str], str]:
     """
     u = urlparse(url)
     if u.scheme not in SYSTEMS or not (u.hostname or u.scheme == "mock"):
-        raise UserError(f"--mocap = {url!r}: expected vicon://HOST, optitrack://HOST[:PORT], qualisys://HOST, "
-                        "vrpn://HOST or mavlink")
+        raise UserError(
+            f"--mocap = {url!r}: expected vicon://HOST, optitrack://HOST[:PORT], qualisys://HOST, "
+            "vrpn://HOST or mavlink"
+        )
     q = {k: v[-1] for k, v in parse_qs(u.query).items()}
     axes = q.pop("axes", "z-up")
     if axes not in ("z-up", "y-up"):
         raise UserError(f"--mocap axes = {axes!r}: allowed z-up (default) or y-up (Motive's default)")
     opts: dict[str, str] = {}
     if u.scheme == "optitrack":
-        opts = {"hostname": u.hostname or "", "interface_ip": q.get("interface", u.hostname or ""),
-                "port_command": str(u.port or 1510)}
+        opts = {
+            "hostname": u.hostname or "",
+            "interface_ip": q.get("interface", u.hostname or ""),
+            "port_command": str(u.port or 1510),
+        }
     elif u.scheme == "qualisys":
         opts = {"hostname": u.hostname or "", "port": str(u.port or 22222)}
     elif u.scheme == "mock":
@@ -65,8 +70,12 @@ def parse_mocap_url(url: str) -> tuple[str, dict[str, str], str]:
 def _qmul(a, b):
     aw, ax, ay, az = a
     bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
 
 
 def to_z_up(p, q, axes: str) -> tuple[np.ndarray, np.ndarray]:
@@ -104,7 +113,9 @@ class MotionCaptureSource:
         try:
             import motioncapture  # noqa: F401
         except ImportError:
-            raise UserError("reading a mocap system needs the lab extra: pip install 'formflight[lab]'") from None
+            raise UserError(
+                "reading a mocap system needs the lab extra: pip install 'formflight[lab]'"
+            ) from None
         self._thread.start()
         return self
 

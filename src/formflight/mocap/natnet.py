@@ -12,6 +12,7 @@ Positions in metres, z up (the lab's axes; Motive's y-up option is the client's 
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import struct
 import threading
@@ -24,8 +25,12 @@ MULTICAST = (239, 255, 42, 99)
 
 def server_info(data_port: int, clock_hz: int = 1_000_000) -> bytes:
     """NAT_SERVERINFO payload: app name, versions, clock, data port, multicast group."""
-    body = (b"formflight-sitl".ljust(256, b"\0") + bytes([0, 1, 0, 0]) + bytes(VERSION)
-            + struct.pack("<QH?4B", clock_hz, data_port, True, *MULTICAST))
+    body = (
+        b"formflight-sitl".ljust(256, b"\0")
+        + bytes([0, 1, 0, 0])
+        + bytes(VERSION)
+        + struct.pack("<QH?4B", clock_hz, data_port, True, *MULTICAST)
+    )
     return struct.pack("<HH", NAT_SERVERINFO, len(body)) + body + b"\0"
 
 
@@ -33,12 +38,15 @@ def model_def(names: Sequence[str]) -> bytes:
     """NAT_MODELDEF with one rigid body per name (IDs 1..N, no offsets, no markers)."""
     body = struct.pack("<i", len(names))
     for k, name in enumerate(names):
-        body += struct.pack("<i", 1) + name.encode() + b"\0" + struct.pack("<iifffi", k + 1, -1, 0.0, 0.0, 0.0, 0)
+        body += (
+            struct.pack("<i", 1) + name.encode() + b"\0" + struct.pack("<iifffi", k + 1, -1, 0.0, 0.0, 0.0, 0)
+        )
     return struct.pack("<HH", NAT_MODELDEF, len(body)) + body
 
 
-def frame_of_data(frame: int, poses: Sequence[tuple[Sequence[float], Sequence[float], bool]],
-                  timestamp_s: float) -> bytes:
+def frame_of_data(
+    frame: int, poses: Sequence[tuple[Sequence[float], Sequence[float], bool]], timestamp_s: float
+) -> bytes:
     """NAT_FRAMEOFDATA: ``poses`` = (position [m] (3,), quaternion (w, x, y, z), valid)."""
     b = struct.pack("<iii", frame, 0, 0) + struct.pack("<i", len(poses))
     for k, (p, q, valid) in enumerate(poses):
@@ -53,8 +61,9 @@ class NatNetServer:
     """Answers NatNet commands on ``host:command_port`` and sends frames to
     ``host:data_port``. Call :meth:`send_frame` at the mocap rate; :meth:`close` to stop."""
 
-    def __init__(self, names: Sequence[str], host: str = "127.0.0.1", command_port: int = 1510,
-                 data_port: int = 1511) -> None:
+    def __init__(
+        self, names: Sequence[str], host: str = "127.0.0.1", command_port: int = 1510, data_port: int = 1511
+    ) -> None:
         self.names = list(names)
         self.host, self.command_port, self.data_port = host, command_port, data_port
         self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -84,13 +93,13 @@ class NatNetServer:
             except OSError:
                 continue
 
-    def send_frame(self, poses: Sequence[tuple[Sequence[float], Sequence[float], bool]], timestamp_s: float) -> None:
+    def send_frame(
+        self, poses: Sequence[tuple[Sequence[float], Sequence[float], bool]], timestamp_s: float
+    ) -> None:
         """Send one frame (one pose per name, in order)."""
         self._frame += 1
-        try:
+        with contextlib.suppress(OSError):  # nobody listening yet
             self._data.sendto(frame_of_data(self._frame, poses, timestamp_s), (self.host, self.data_port))
-        except OSError:
-            pass  # nobody listening yet
 
     def close(self) -> None:
         self._stop.set()

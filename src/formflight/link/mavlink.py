@@ -1,0 +1,228 @@
+"""MAVLink to PX4 (OFFBOARD) or ArduPilot (GUIDED) vehicles, ground-station side.
+
+Links: ``udp:HOST:PORT`` (the vehicle listens there), ``tcp:HOST:PORT``,
+``serial:/dev/ttyUSB0:57600``. Frames are converted only here (``link.frames``): the caller
+speaks ENU/FLU, SI units, and the thrust of an attitude target as a fraction 0..1 of the
+vehicle's maximum total thrust.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+from ..errors import UserError
+from .frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu, yaw_enu_to_ned
+
+os.environ.setdefault("MAVLINK20", "1")
+
+MAV_CMD_ARM, MAV_CMD_SET_MODE, MAV_CMD_LAND, MAV_CMD_TERMINATE = 400, 176, 21, 185
+FORCE_DISARM = 21196
+PX4_OFFBOARD = 6  # PX4 custom main mode
+APM_GUIDED, APM_GUIDED_NOGPS, APM_LAND = 4, 20, 9
+MASK_POSITION_YAW = 2552
+MSG_BYTES = {
+    "SET_ATTITUDE_TARGET": 51,
+    "SET_POSITION_TARGET_LOCAL_NED": 65,
+    "VISION_POSITION_ESTIMATE": 48,
+    "HEARTBEAT": 21,
+}
+
+
+def mavutil():
+    """pymavlink's mavutil, imported lazily (optional extra ``formflight[lab]``)."""
+    try:
+        from pymavlink import mavutil as mu
+    except ImportError:
+        raise UserError("MAVLink links need the lab extra: pip install 'formflight[lab]'") from None
+    return mu
+
+
+def parse_link(url: str) -> tuple[str, int | None, str]:
+    """``udp:127.0.0.1:14541`` -> (pymavlink device, baud or None, kind).
+
+    Raises:
+        UserError: naming the accepted forms.
+    """
+    parts = url.split(":")
+    kind = parts[0]
+    try:
+        if kind == "udp" and len(parts) == 3:
+            return f"udpout:{parts[1]}:{int(parts[2])}", None, "udp"
+        if kind == "tcp" and len(parts) == 3:
+            return f"tcp:{parts[1]}:{int(parts[2])}", None, "tcp"
+        if kind == "serial" and len(parts) == 3:
+            return parts[1], int(parts[2]), "serial"
+    except ValueError:
+        pass
+    raise UserError(f"link {url!r}: expected udp:HOST:PORT, tcp:HOST:PORT or serial:/dev/ttyUSB0:BAUD")
+
+
+def link_budget(
+    rate_setpoint_hz: float, rate_vision_hz: float, baud: int | None, setpoint: str = "SET_ATTITUDE_TARGET"
+) -> tuple[float, float]:
+    """(bytes per second the plan needs, bytes per second the link carries; inf for UDP/TCP)."""
+    need = (
+        rate_setpoint_hz * MSG_BYTES[setpoint]
+        + rate_vision_hz * MSG_BYTES["VISION_POSITION_ESTIMATE"]
+        + MSG_BYTES["HEARTBEAT"]
+    )
+    return need, (baud / 10.0 if baud else math.inf)
+
+
+@dataclass
+class Telemetry:
+    """The newest telemetry of a vehicle, in the mocap frame (ENU), host-stamped [s]."""
+
+    t_heartbeat: float = -math.inf
+    t_position: float = -math.inf
+    position: tuple[float, float, float] | None = None
+    velocity: tuple[float, float, float] | None = None
+    quaternion: tuple[float, float, float, float] | None = None
+    armed: bool = False
+    custom_mode: int = 0
+    battery_v: float = math.nan
+    rx_messages: int = 0
+    bad_data: int = 0
+    acks: list[tuple[int, int]] = field(default_factory=list)
+
+
+class MavlinkVehicle:
+    """One vehicle on one link (one radio per vehicle: mocap messages carry no target)."""
+
+    def __init__(self, name: str, url: str, dialect: str = "px4", signing_key: bytes | None = None) -> None:
+        if dialect not in ("px4", "ardupilot"):
+            raise UserError(f"autopilot = {dialect!r}: allowed px4, ardupilot")
+        mu = mavutil()
+        self.name, self.url, self.dialect = name, url, dialect
+        device, baud, self.kind = parse_link(url)
+        self.baud = baud
+        try:
+            self.conn = mu.mavlink_connection(
+                device, baud=baud or 57600, source_system=255, source_component=190
+            )
+        except OSError as exc:
+            raise UserError(f"link {url!r} for {name}: {exc}") from None
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
+        self.mav = self.conn.mav
+        self.target = 1
+        self.tm = Telemetry()
+        self.sent = 0
+        self._boot = time.monotonic()
+
+    def _ms(self) -> int:
+        return int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
+
+    def poll(self) -> int:
+        """Read every pending message (non-blocking); returns how many were read."""
+        n = 0
+        while True:
+            try:
+                m = self.conn.recv_match(blocking=False)
+            except (OSError, ValueError, IndexError, TypeError):
+                self.tm.bad_data += 1
+                continue
+            if m is None:
+                return n
+            n += 1
+            t = time.monotonic()
+            typ = m.get_type()
+            if typ == "BAD_DATA":
+                self.tm.bad_data += 1
+                continue
+            self.tm.rx_messages += 1
+            if typ == "HEARTBEAT" and m.get_srcSystem() != 255:
+                self.target = m.get_srcSystem()
+                self.tm.t_heartbeat = t
+                self.tm.armed = bool(m.base_mode & 128)
+                self.tm.custom_mode = int(m.custom_mode)
+            elif typ == "LOCAL_POSITION_NED":
+                self.tm.t_position = t
+                self.tm.position = ned_to_enu((m.x, m.y, m.z))
+                self.tm.velocity = ned_to_enu((m.vx, m.vy, m.vz))
+            elif typ == "ATTITUDE_QUATERNION":
+                self.tm.quaternion = quat_ned_to_enu((m.q1, m.q2, m.q3, m.q4))
+            elif typ == "SYS_STATUS":
+                self.tm.battery_v = m.voltage_battery / 1000.0 if m.voltage_battery != 65535 else math.nan
+            elif typ == "COMMAND_ACK":
+                self.tm.acks.append((int(m.command), int(m.result)))
+
+    def _command(self, cmd: int, *params: float) -> None:
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        self.mav.command_long_send(self.target, 1, cmd, 0, *p)
+        self.sent += 1
+
+    def heartbeat(self) -> None:
+        mu = mavutil()
+        self.mav.heartbeat_send(mu.mavlink.MAV_TYPE_GCS, mu.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        self.sent += 1
+
+    def arm(self, on: bool = True) -> None:
+        self._command(MAV_CMD_ARM, 1.0 if on else 0.0)
+
+    def set_offboard(self) -> None:
+        """PX4: OFFBOARD; ArduPilot: GUIDED_NOGPS (attitude targets)."""
+        self._command(
+            MAV_CMD_SET_MODE, 1.0, float(PX4_OFFBOARD if self.dialect == "px4" else APM_GUIDED_NOGPS)
+        )
+
+    def land(self) -> None:
+        """The autopilot's own landing (no position control from the station needed)."""
+        self._command(MAV_CMD_LAND)
+
+    def kill(self) -> None:
+        """Motors off now: force-disarm (works in flight on PX4 and ArduPilot)."""
+        self._command(MAV_CMD_ARM, 0.0, float(FORCE_DISARM))
+
+    def send_attitude(self, q_enu, thrust_frac: float) -> None:
+        """SET_ATTITUDE_TARGET: attitude (w, x, y, z; body FLU -> ENU) and thrust 0..1."""
+        q = quat_enu_to_ned(q_enu)
+        self.mav.set_attitude_target_send(
+            self._ms(), self.target, 1, 7, list(q), 0.0, 0.0, 0.0, float(min(1.0, max(0.0, thrust_frac)))
+        )
+        self.sent += 1
+
+    def send_position(self, p_enu, yaw_enu: float = 0.0) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED (position + yaw)."""
+        x, y, z = enu_to_ned(p_enu)
+        self.mav.set_position_target_local_ned_send(
+            self._ms(),
+            self.target,
+            1,
+            1,
+            MASK_POSITION_YAW,
+            x,
+            y,
+            z,
+            0,
+            0,
+            0,
+            0,
+            0,
+            0,
+            yaw_enu_to_ned(yaw_enu),
+            0,
+        )
+        self.sent += 1
+
+    def send_vision(self, p_enu, q_enu, t_host: float) -> None:
+        """VISION_POSITION_ESTIMATE (mocap into the autopilot's estimator; covariance unknown)."""
+        from .frames import quat_enu_to_ned as qn
+
+        x, y, z = enu_to_ned(p_enu)
+        w, qx, qy, qz = qn(q_enu)
+        roll = math.atan2(2 * (w * qx + qy * qz), 1 - 2 * (qx * qx + qy * qy))
+        pitch = math.asin(max(-1.0, min(1.0, 2 * (w * qy - qz * qx))))
+        yaw = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+        self.mav.vision_position_estimate_send(
+            int(t_host * 1e6), x, y, z, roll, pitch, yaw, [math.nan] + [0.0] * 20
+        )
+        self.sent += 1
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.conn.close()

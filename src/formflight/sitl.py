@@ -1,0 +1,455 @@
+"""The software-in-the-loop lab: simulated vehicles in real time that speak MAVLink 2 on
+loopback like an autopilot in offboard control, and a NatNet mocap server that serves their
+poses with the simulated Vicon's noise, latency and occlusions.
+
+Each vehicle is one UDP endpoint (``udp:127.0.0.1:PORT`` for ``formflight fly``):
+HEARTBEAT (1 Hz), COMMAND_LONG arm/disarm (400, force-disarm with 21196), set mode (176:
+PX4 OFFBOARD = 6, ArduPilot GUIDED = 4 / GUIDED_NOGPS = 20), land (21), terminate (185),
+with COMMAND_ACK; SET_ATTITUDE_TARGET (quaternion + thrust 0..1) and
+SET_POSITION_TARGET_LOCAL_NED (position; velocity/acceleration fields fed forward);
+telemetry LOCAL_POSITION_NED and ATTITUDE_QUATERNION (50 Hz) and SYS_STATUS (1 Hz).
+OFFBOARD is refused unless setpoints have streamed at > 2 Hz for the last second (as PX4).
+If setpoints stop for ``failsafe_s`` in OFFBOARD the vehicle lands itself (PX4's
+COM_OBL_RC_ACT = Land) and disarms on the floor.
+
+Physics and the onboard attitude loop are formflight's (``sim.advance_vehicles``), locked to
+the wall clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import signal
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .autopilot import SP_SIZE, init_autopilot
+from .control import PL_SIZE, acceleration_to_attitude, position_control
+from .dynamics import X_GROUND, X_PX, X_QW, X_SIZE, X_VX, X_WX
+from .errors import UserError
+from .link.frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu
+from .link.mavlink import (
+    APM_GUIDED,
+    APM_GUIDED_NOGPS,
+    APM_LAND,
+    FORCE_DISARM,
+    MAV_CMD_ARM,
+    MAV_CMD_LAND,
+    MAV_CMD_SET_MODE,
+    MAV_CMD_TERMINATE,
+    PX4_OFFBOARD,
+    mavutil,
+)
+from .mocap.natnet import NatNetServer
+from .sim import C_SIZE, GP_DT, GP_FA, GP_MODEL, GP_SIZE, advance_vehicles, push_setpoint, setup
+from .ui import console
+
+MODE_MANUAL, MODE_OFFBOARD, MODE_LAND = "manual", "offboard", "land"
+
+
+@dataclass
+class Fault:
+    """A fault to inject, ``seconds`` after the first arm command: ``mocap-stop:NAME``."""
+
+    kind: str
+    vehicle: str
+    seconds: float
+
+
+def parse_fault(text: str) -> Fault:
+    parts = text.split(":")
+    if len(parts) != 3 or parts[0] not in ("mocap-stop",):
+        raise UserError(f"--fault = {text!r}: expected mocap-stop:VEHICLE:SECONDS")
+    try:
+        return Fault(parts[0], parts[1], float(parts[2]))
+    except ValueError:
+        raise UserError(f"--fault = {text!r}: SECONDS must be a number") from None
+
+
+@dataclass
+class SitlVehicle:
+    name: str
+    index: int
+    port: int
+    conn: object
+    mode: str = MODE_MANUAL
+    armed: bool = False
+    setpoint_times: deque = field(default_factory=lambda: deque(maxlen=64))
+    last_setpoint: float = -math.inf
+    att: tuple = (1.0, 0.0, 0.0, 0.0)
+    thrust_frac: float = 0.0
+    target: np.ndarray | None = None  # position target [m; ENU] (position mode or land)
+    bad_data: int = 0
+    vision: int = 0
+    events: list = field(default_factory=list)
+
+
+class SitlLab:
+    """N simulated vehicles on UDP ports ``base_port + i`` and a NatNet server.
+
+    Args:
+        sc: scenario (vehicles, pads, noise, autopilot gains).
+        base_port: first vehicle's UDP port (127.0.0.1).
+        mocap_port: NatNet command port (data port = mocap_port + 1).
+        dialect: "px4" or "ardupilot" (mode numbers, heartbeat autopilot id).
+    """
+
+    def __init__(
+        self,
+        sc,
+        base_port: int = 14540,
+        mocap_port: int = 1510,
+        dialect: str = "px4",
+        host: str = "127.0.0.1",
+        faults: list[Fault] | None = None,
+        seed: int = 0,
+    ) -> None:
+        mu = mavutil()
+        self.mu = mu
+        self.sc = sc
+        self.st = setup(sc)
+        self.dialect = dialect
+        self.host = host
+        n = len(self.st.names)
+        self.x = np.zeros((n, X_SIZE))
+        for i in range(n):
+            self.x[i, X_PX], self.x[i, X_PX + 1] = self.st.pads[i]
+            self.x[i, X_QW] = 1.0
+            self.x[i, X_GROUND] = 1.0
+        self.sp = np.zeros((n, SP_SIZE))
+        init_autopilot(self.sp)
+        self.fcmd = np.zeros((n, 4))
+        self.lring = np.zeros((n, 64, 7))
+        self.lcount = np.zeros((n, 2), dtype=np.int64)
+        self.gusts = np.zeros((n, 1, 5))
+        self.gusts[:, :, 0] = np.inf
+        self.ev = np.zeros((1024, 4))
+        self.evn = np.zeros(1, dtype=np.int64)
+        self.clock = np.zeros(C_SIZE, dtype=np.int64)
+        self.tnow = np.zeros(1)
+        self.gp = np.zeros(GP_SIZE)
+        self.gp[GP_DT] = 1.0 / sc.rates.physics_hz
+        self.gp[GP_FA] = sc.rates.autopilot_hz
+        self.gp[GP_MODEL] = self.st.model
+        self.mem = np.zeros((n, PL_SIZE))  # onboard position-controller memory
+        self.fmax_total = 4.0 * self.st.vp[:, 9]
+        self.vehicles: list[SitlVehicle] = []
+        for i, name in enumerate(self.st.names):
+            port = base_port + i
+            try:
+                conn = mu.mavlink_connection(f"udpin:{host}:{port}", source_system=i + 1, source_component=1)
+            except OSError as exc:
+                raise UserError(f"--mavlink-base-port: cannot listen on {host}:{port} ({exc})") from None
+            self.vehicles.append(SitlVehicle(name, i, port, conn))
+        try:
+            self.natnet = NatNetServer(
+                self.st.names, host=host, command_port=mocap_port, data_port=mocap_port + 1
+            )
+        except OSError as exc:
+            raise UserError(f"--mocap-port: cannot listen on {host}:{mocap_port} ({exc})") from None
+        self.rng = np.random.default_rng(seed)
+        self.mocap_queue: deque = deque()
+        self.occluded = np.zeros(n, dtype=int)
+        self.faults = faults or []
+        self.t_first_arm: float | None = None
+        self._stop = False
+
+    # ---- MAVLink handling -----------------------------------------------------------
+    def _ack(self, v: SitlVehicle, cmd: int, ok: bool) -> None:
+        res = self.mu.mavlink.MAV_RESULT_ACCEPTED if ok else self.mu.mavlink.MAV_RESULT_DENIED
+        v.conn.mav.command_ack_send(cmd, res)
+
+    def _handle(self, v: SitlVehicle, m, t: float) -> None:
+        typ = m.get_type()
+        if typ == "BAD_DATA":
+            v.bad_data += 1
+            return
+        if typ == "COMMAND_LONG":
+            cmd = int(m.command)
+            if cmd == MAV_CMD_ARM:
+                if m.param1 > 0.5:
+                    ok = bool(self.x[v.index, X_GROUND] > 0.5 or v.armed)
+                    v.armed = v.armed or ok
+                    if ok and self.t_first_arm is None:
+                        self.t_first_arm = t
+                else:
+                    ok = bool(self.x[v.index, X_GROUND] > 0.5 or int(m.param2) == FORCE_DISARM)
+                    if ok:
+                        v.armed, v.mode = False, MODE_MANUAL
+                self._ack(v, cmd, ok)
+            elif cmd == MAV_CMD_SET_MODE:
+                want = int(m.param2)
+                offboard = (
+                    (want == PX4_OFFBOARD)
+                    if self.dialect == "px4"
+                    else want in (APM_GUIDED, APM_GUIDED_NOGPS)
+                )
+                if offboard:
+                    recent = [s for s in v.setpoint_times if t - s <= 1.0]
+                    ok = self.dialect != "px4" or (len(recent) >= 3 and t - recent[0] >= 0.8)
+                    if ok:
+                        v.mode = MODE_OFFBOARD
+                elif self.dialect == "ardupilot" and want == APM_LAND:
+                    ok = True
+                    self._start_land(v)
+                else:
+                    ok = False
+                self._ack(v, cmd, ok)
+            elif cmd == MAV_CMD_LAND:
+                self._start_land(v)
+                self._ack(v, cmd, True)
+            elif cmd == MAV_CMD_TERMINATE:
+                v.armed, v.mode = False, MODE_MANUAL
+                self._ack(v, cmd, True)
+            else:
+                self._ack(v, cmd, False)
+        elif typ == "SET_ATTITUDE_TARGET":
+            v.setpoint_times.append(t)
+            v.last_setpoint = t
+            v.att = quat_ned_to_enu(m.q)
+            v.thrust_frac = float(m.thrust)
+            v.target = None if v.mode != MODE_LAND else v.target
+        elif typ == "SET_POSITION_TARGET_LOCAL_NED":
+            v.setpoint_times.append(t)
+            v.last_setpoint = t
+            if v.mode != MODE_LAND:
+                v.target = np.array(ned_to_enu((m.x, m.y, m.z)))
+        elif typ == "VISION_POSITION_ESTIMATE":
+            v.vision += 1
+
+    def _say(self, v: SitlVehicle, what: str) -> None:
+        console.print(f"{v.name}: {what}")
+
+    def _start_land(self, v: SitlVehicle, why: str = "land command") -> None:
+        if v.mode != MODE_LAND:
+            self._say(v, why)
+            v.mode = MODE_LAND
+            v.target = np.array([self.x[v.index, X_PX], self.x[v.index, X_PX + 1], self.x[v.index, X_PX + 2]])
+            v.events.append(("land", time.monotonic()))
+
+    # ---- onboard behaviour ------------------------------------------------------------
+    def _onboard(self, v: SitlVehicle, t: float, dt: float) -> None:
+        i = v.index
+        cp = self.st.cp
+        mass, g = cp[i, 17], cp[i, 18]
+        if v.mode == MODE_OFFBOARD and t - v.last_setpoint > self.sc.autopilot.failsafe_s:
+            self._start_land(v, "failsafe land (setpoints lost)")  # PX4 COM_OBL_RC_ACT = 4
+        if not v.armed:
+            push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
+            return
+        if v.mode == MODE_LAND or (v.mode == MODE_OFFBOARD and v.target is not None):
+            tgt = v.target.copy()
+            if v.mode == MODE_LAND:
+                v.target[2] = max(-0.3, v.target[2] - 0.5 * dt)  # descend at 0.5 m/s
+                tgt = v.target
+                if self.x[i, X_GROUND] > 0.5 and v.target[2] < 0.0:
+                    v.armed, v.mode = False, MODE_MANUAL  # landed: disarm
+                    self._say(v, "landed, disarmed")
+                    push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
+                    return
+            p = self.x[i, X_PX : X_PX + 3]
+            vel = self.x[i, X_VX : X_VX + 3]
+            ax, ay, az, _, _ = position_control(
+                self.mem,
+                i,
+                0,
+                cp,
+                dt,
+                p[0],
+                p[1],
+                p[2],
+                vel[0],
+                vel[1],
+                vel[2],
+                tgt[0],
+                tgt[1],
+                tgt[2],
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                False,
+                self.x[i, X_GROUND] < 0.5,
+            )
+            qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(
+                ax, ay, az, 0.0, mass, g, cp[i, 14], -5.0, 5.0
+            )
+            push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
+        elif v.mode == MODE_OFFBOARD:
+            push_setpoint(self.lring, self.lcount, i, t, v.att, v.thrust_frac * self.fmax_total[i], True)
+        else:  # armed, not in offboard: idle on the floor
+            push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.1 * mass * g, True)
+
+    def _telemetry(self, v: SitlVehicle, t: float, full: bool) -> None:
+        i = v.index
+        ms = int(t * 1000) & 0xFFFFFFFF
+        x, y, z = enu_to_ned(self.x[i, X_PX : X_PX + 3])
+        vx, vy, vz = enu_to_ned(self.x[i, X_VX : X_VX + 3])
+        mav = v.conn.mav
+        try:
+            mav.local_position_ned_send(ms, x, y, z, vx, vy, vz)
+            q = quat_enu_to_ned(self.x[i, X_QW : X_QW + 4])
+            w = self.x[i, X_WX : X_WX + 3]
+            mav.attitude_quaternion_send(ms, *q, w[0], -w[1], -w[2])
+            if full:
+                mu = self.mu.mavlink
+                base = (
+                    mu.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0
+                ) | mu.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                if self.dialect == "px4":
+                    custom = (PX4_OFFBOARD << 16) if v.mode == MODE_OFFBOARD else 0
+                    ap = mu.MAV_AUTOPILOT_PX4
+                else:
+                    custom = {MODE_OFFBOARD: APM_GUIDED_NOGPS, MODE_LAND: APM_LAND}.get(v.mode, 0)
+                    ap = mu.MAV_AUTOPILOT_ARDUPILOTMEGA
+                mav.heartbeat_send(
+                    mu.MAV_TYPE_QUADROTOR,
+                    ap,
+                    base,
+                    custom,
+                    mu.MAV_STATE_ACTIVE if v.armed else mu.MAV_STATE_STANDBY,
+                )
+                mav.sys_status_send(0, 0, 0, 500, 16000, -1, 90, 0, 0, 0, 0, 0, 0)
+        except OSError:
+            pass  # no ground station yet
+
+    def _mocap(self, t: float) -> None:
+        m = self.sc.mocap
+        n = len(self.vehicles)
+        noise = self.rng.standard_normal((n, 6))
+        poses = []
+        t_rel = (t - self.t_first_arm) if self.t_first_arm is not None else -math.inf
+        for i, v in enumerate(self.vehicles):
+            if self.occluded[i] > 0:
+                self.occluded[i] -= 1
+            elif self.rng.random() < m.dropout_rate_per_s / self.sc.rates.mocap_hz:
+                self.occluded[i] = max(1, int(math.ceil(self.rng.exponential(m.dropout_mean_s) * 200)))
+            stopped = any(
+                f.kind == "mocap-stop" and f.vehicle == v.name and t_rel >= f.seconds for f in self.faults
+            )
+            p = self.x[i, X_PX : X_PX + 3] + noise[i, :3] * m.noise_m
+            q = self.x[i, X_QW : X_QW + 4]
+            poses.append((tuple(p), tuple(q), self.occluded[i] == 0 and not stopped))
+        self.mocap_queue.append((t + m.latency_s, poses))
+        while self.mocap_queue and self.mocap_queue[0][0] <= t:
+            ts, ps = self.mocap_queue.popleft()
+            self.natnet.send_frame(ps, ts)
+
+    # ---- loop -------------------------------------------------------------------------
+    def endpoints(self) -> list[str]:
+        return [f"{v.name}=udp:{self.host}:{v.port}" for v in self.vehicles]
+
+    def stop(self, *_args) -> None:
+        self._stop = True
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Run in real time until stopped (SIGINT/SIGTERM) or ``duration_s`` elapses."""
+        t0 = time.monotonic()
+        next_ctrl = next_tel = next_hb = next_mocap = 0.0
+        f_mocap = self.sc.mocap.rate_hz or self.sc.rates.mocap_hz
+        while not self._stop:
+            t = time.monotonic() - t0
+            if duration_s is not None and t > duration_s:
+                break
+            advance_vehicles(
+                t,
+                self.x,
+                self.st.vp,
+                self.st.op,
+                self.sp,
+                self.fcmd,
+                self.lring,
+                self.lcount,
+                self.gusts,
+                self.ev,
+                self.evn,
+                self.clock,
+                self.tnow,
+                self.gp,
+            )
+            for v in self.vehicles:
+                while True:
+                    try:
+                        msg = v.conn.recv_match(blocking=False)
+                    except (OSError, ValueError, IndexError, TypeError):
+                        v.bad_data += 1
+                        continue
+                    if msg is None:
+                        break
+                    self._handle(v, msg, time.monotonic() - t0)
+            if t >= next_ctrl:
+                for v in self.vehicles:
+                    self._onboard(v, t, 0.01)
+                next_ctrl += 0.01
+            if t >= next_mocap:
+                self._mocap(t)
+                next_mocap += 1.0 / f_mocap
+                if next_mocap < t:  # fell behind: skip frames rather than send a burst
+                    next_mocap = t + 1.0 / f_mocap
+            if t >= next_tel:
+                full = t >= next_hb
+                for v in self.vehicles:
+                    self._telemetry(v, t, full)
+                if full:
+                    next_hb += 1.0
+                next_tel += 0.02
+            nxt = min(next_ctrl, next_mocap, next_tel) + t0
+            time.sleep(max(0.0, min(0.002, nxt - time.monotonic())))
+
+    def close(self) -> None:
+        self.natnet.close()
+        for v in self.vehicles:
+            with contextlib.suppress(OSError):
+                v.conn.close()
+
+
+def cmd_sitl(args) -> int:
+    """``formflight sitl``: serve a simulated lab until Ctrl-C."""
+    from .scenario import load_scenario, with_overrides
+
+    sc = load_scenario(args.scenario)
+    if args.vehicles is not None:
+        if args.vehicles < 1:
+            raise UserError(f"--vehicles = {args.vehicles}: must be >= 1")
+        d = sc.followers[0].distance_m if sc.followers else sc.d_lc
+        fol = [
+            {"name": f"follower{k}", "angle_deg": 360.0 * k / args.vehicles, "distance_m": d}
+            for k in range(1, args.vehicles)
+        ]
+        sc = with_overrides(sc, {"followers": fol}, source="command line")
+    if args.host not in ("127.0.0.1", "localhost", "::1") and not args.allow_remote:
+        raise UserError(
+            f"--host = {args.host!r}: the lab binds to loopback; pass --allow-remote to bind elsewhere"
+        )
+    lab = SitlLab(
+        sc,
+        base_port=args.mavlink_base_port,
+        mocap_port=args.mocap_port,
+        dialect=args.autopilot,
+        host="127.0.0.1" if args.host == "localhost" else args.host,
+        faults=[parse_fault(f) for f in args.fault or []],
+        seed=args.seed,
+    )
+    signal.signal(signal.SIGINT, lab.stop)
+    signal.signal(signal.SIGTERM, lab.stop)
+    console.print(f"formflight sitl: {len(lab.vehicles)} vehicles ({args.autopilot}), scenario {sc.name}")
+    for e in lab.endpoints():
+        console.print(f"  --vehicle {e}")
+    console.print(f"  --mocap optitrack://{lab.host}:{args.mocap_port}?interface={lab.host}")
+    console.print("ready (Ctrl-C to stop)", flush=True) if hasattr(console, "flush") else console.print(
+        "ready"
+    )
+    os.sys.stdout.flush()
+    try:
+        lab.run(args.duration)
+    finally:
+        lab.close()
+    console.print("sitl stopped")
+    return 0

@@ -1,0 +1,559 @@
+"""The real-time ground station (``formflight fly``): mocap in, the shared compiled
+controller, MAVLink out, a safety supervisor, a live status view and a flight log that is
+flushed every second.
+
+Per tick (the scenario's control rate, 200 Hz by default, on the wall clock):
+drain mocap samples (host-stamped, plausibility-checked) -> ``mission.consume_sample`` ->
+supervisor -> ``mission.control_tick`` -> every link tick, SET_ATTITUDE_TARGET per vehicle
+(the paper's split: position control here, attitude on the autopilot) -> mocap forwarded as
+VISION_POSITION_ESTIMATE -> log row.
+
+Safety (defaults; see docs/lab-guide.md): geofence = arena shrunk by ``geofence_margin_m``
+(outside: that vehicle lands; outside the arena itself: it is killed), minimum separation
+(all land), per-body mocap loss > ``mocap_timeout_s`` (that vehicle lands on its autopilot's
+own LAND, the others land), link loss > ``link_timeout_s`` (the vehicle's own failsafe
+acts; the others land), implausible mocap jumps (sample rejected), operator e-stop (SIGINT:
+first = all land, second = all kill).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .dynamics import quat_to_euler
+from .errors import UserError
+from .estimation import CH_OUT1
+from .link.mavlink import MavlinkVehicle, link_budget
+from .log import LOG_FIELDS
+from .mission import (
+    CS_ACC,
+    CS_CMD,
+    CS_FORCE,
+    CS_MTIME,
+    CS_NSAMP,
+    CS_OWN,
+    CS_PHASE,
+    CS_QMEAS,
+    CS_R,
+    CS_RA,
+    CS_RV,
+    CS_SIGMA,
+    CS_SIZE,
+    EVENT_NAMES,
+    PH_LAND,
+    PH_LANDED,
+    PHASE_NAMES,
+    consume_sample,
+    control_tick,
+    init_controller,
+)
+from .sim import run_meta, setup
+from .ui import console
+
+
+@dataclass
+class SafetyConfig:
+    geofence_margin_m: float = 0.15
+    min_separation_m: float = 0.5
+    mocap_timeout_s: float = 0.1
+    link_timeout_s: float = 1.5
+    max_speed_m_s: float = 12.0  # Table I: faster mocap jumps are implausible
+    others_on_loss: str = "land"  # "land" | "hold" | "continue"
+
+
+@dataclass
+class FlightResult:
+    completed: bool
+    reason: str
+    events: list = field(default_factory=list)
+    log_dir: Path | None = None
+
+
+class FlightLogWriter:
+    """``flight.csv`` (one row per vehicle per tick), ``events.csv`` and ``meta.json``,
+    flushed and fsynced at least once a second: a crash loses at most the last second."""
+
+    def __init__(self, out: Path, meta: dict) -> None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "meta.json").write_text(json.dumps(meta, indent=2))
+        self.f = (out / "flight.csv").open("w")
+        self.f.write("t,vehicle," + ",".join(LOG_FIELDS) + "\n")
+        self.e = (out / "events.csv").open("w")
+        self.e.write("t,vehicle,event,value\n")
+        self.last_flush = time.monotonic()
+
+    def row(self, t: float, vehicle: str, values: list[float]) -> None:
+        self.f.write(f"{t:.4f},{vehicle}," + ",".join(f"{v:.7g}" for v in values) + "\n")
+
+    def event(self, t: float, vehicle: str, event: str, value) -> None:
+        self.e.write(f"{t:.4f},{vehicle},{event},{value}\n")
+
+    def maybe_flush(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now - self.last_flush >= 1.0:
+            for fh in (self.f, self.e):
+                fh.flush()
+                os.fsync(fh.fileno())
+            self.last_flush = now
+
+    def close(self) -> None:
+        self.maybe_flush(force=True)
+        self.f.close()
+        self.e.close()
+
+
+class GroundStation:
+    """Flies a scenario with the real-time loop (see the module docstring)."""
+
+    def __init__(
+        self,
+        sc,
+        mocap: str,
+        links: dict[str, str],
+        log_dir: Path,
+        dialect: str = "px4",
+        safety: SafetyConfig | None = None,
+        live: bool = True,
+    ) -> None:
+        self.sc = sc
+        self.st = setup(sc)
+        self.names = self.st.names
+        missing = [n for n in self.names if n not in links]
+        extra = [n for n in links if n not in self.names]
+        if missing or extra:
+            raise UserError(
+                f"--vehicle: scenario vehicles are {', '.join(self.names)}; "
+                f"missing {missing or '-'}, unknown {extra or '-'}"
+            )
+        self.safety = safety or SafetyConfig(min_separation_m=0.6 * sc.formation.min_separation_m)
+        self.vehicles = {n: MavlinkVehicle(n, links[n], dialect) for n in self.names}
+        self.mocap_url = mocap
+        self.mocap = None
+        if mocap != "mavlink":
+            from .mocap.lab import MotionCaptureSource
+
+            self.mocap = MotionCaptureSource(mocap, self.names)
+        self.log_dir = Path(log_dir)
+        n = len(self.names)
+        self.cs = np.zeros((n, CS_SIZE))
+        init_controller(self.cs, self.st.cp, self.st.mp)
+        self.ev = np.zeros((4096, 4))
+        self.evn = np.zeros(1, dtype=np.int64)
+        self.fmax_total = 4.0 * self.st.vp[:, 9]
+        self.frame_dt = 1.0 / (sc.mocap.rate_hz or sc.rates.mocap_hz) if mocap != "mavlink" else 0.02
+        self.frame_clock: dict[str, float] = {}
+        self.live = live and console.is_terminal
+        self.estops = 0
+        self.events: list[tuple[float, str, str, object]] = []
+        self.lost: set[str] = set()
+        self.killed: set[str] = set()
+        self.last_pos = {n: None for n in self.names}
+        self.t0 = 0.0
+        self.missed_ticks = 0
+        self.writer = None
+
+    # ---- events ---------------------------------------------------------------------
+    def _event(self, t: float, vehicle: str, what: str, value="") -> None:
+        self.events.append((t, vehicle, what, value))
+        if self.writer:
+            self.writer.event(t, vehicle, what, value)
+        console.print(f"[{t:7.2f} s] {vehicle}: {what} {value}")
+
+    def _land(self, i: int, t: float, cause: str) -> None:
+        if int(self.cs[i, CS_FORCE]) != PH_LAND and int(self.cs[i, CS_PHASE]) != PH_LANDED:
+            self.cs[i, CS_FORCE] = PH_LAND
+            self._event(t, self.names[i], "land", cause)
+
+    def _kill(self, i: int, t: float, cause: str) -> None:
+        name = self.names[i]
+        if name not in self.killed:
+            self.killed.add(name)
+            self.vehicles[name].kill()
+            self._event(t, name, "kill", cause)
+
+    def _frame_time(self, name: str, t_host: float) -> float:
+        """Mocap frame time [s] from host stamps.
+
+        Host stamps carry the reader thread's wake-up jitter (milliseconds: it needs the GIL
+        after the library returns), which differencing at 200 Hz turns into metres per second
+        of velocity noise. Frames come on a fixed grid, so each sample is put on it: the step
+        from the previous sample is rounded to whole frame periods (a dropped frame is two),
+        and the grid is pulled slowly (5 % per frame) toward the host clock so it cannot drift;
+        a gap of more than two periods off the grid resynchronises to the host stamp.
+        """
+        T = self.frame_dt
+        prev = self.frame_clock.get(name)
+        if prev is None:
+            t = t_host
+        else:
+            n = max(1, round((t_host - prev) / T))
+            pred = prev + n * T
+            t = t_host if abs(t_host - pred) > 2.0 * T else pred + 0.05 * (t_host - pred)
+        self.frame_clock[name] = t
+        return t
+
+    def _offboard(self, v) -> bool:
+        if v.dialect == "px4":
+            return (v.tm.custom_mode >> 16) & 0xFF == 6
+        return v.tm.custom_mode in (4, 20)
+
+    def warm_up(self) -> None:
+        """Call the compiled controller once on scratch arrays so that compiling (or loading
+        it from the cache) never stalls the real-time loop."""
+        cs = self.cs.copy()
+        ev = np.zeros_like(self.ev)
+        evn = np.zeros_like(self.evn)
+        consume_sample(cs, self.st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
+        control_tick(cs, self.st.cp, self.st.tp, self.st.mp, 0.0, 0.005, ev, evn)
+
+    def on_sigint(self, *_a) -> None:
+        self.estops += 1
+
+    # ---- checks before take-off -------------------------------------------------------
+    def preflight(self, timeout_s: float = 10.0) -> None:
+        sc = self.sc
+        ar, m = sc.arena, self.safety.geofence_margin_m
+        fence = (ar.x_m[0] + m, ar.x_m[1] - m, ar.y_m[0] + m, ar.y_m[1] - m, ar.z_m[1] - m)
+        path = sc.sample_leader_path(720)
+        from .formation import reference_path
+
+        pts = [path[:, :2]] + [
+            reference_path(path[:, :2], f, sc.d_lc, "atan2", sc.formation.rho_min_m, sc.formation.rho_max_m)
+            for f in sc.follower_specs
+        ]
+        for name, xy in zip(self.names, pts, strict=True):
+            bad = (
+                (xy[:, 0] < fence[0]) | (xy[:, 0] > fence[1]) | (xy[:, 1] < fence[2]) | (xy[:, 1] > fence[3])
+            )
+            if bad.any():
+                k = int(np.argmax(bad))
+                raise UserError(
+                    f"refused before take-off: {name}'s planned path reaches ({xy[k, 0]:.2f}, "
+                    f"{xy[k, 1]:.2f}) m, outside the geofence x [{fence[0]:.2f}, {fence[1]:.2f}], "
+                    f"y [{fence[2]:.2f}, {fence[3]:.2f}] m"
+                )
+        if max(sc.leader_height, *[sc.follower_height(k) for k in range(len(sc.followers))]) > fence[4]:
+            raise UserError(
+                f"refused before take-off: flight height above the geofence ceiling {fence[4]:.2f} m"
+            )
+        for name, v in self.vehicles.items():
+            need, cap = link_budget(sc.link.rate_hz, 30.0, v.baud)
+            if need > 0.9 * cap:
+                raise UserError(
+                    f"refused before take-off: {name}'s link {v.url} carries {cap:.0f} B/s; the plan "
+                    f"({sc.link.rate_hz:g} Hz setpoints + 30 Hz mocap) needs {need:.0f} B/s "
+                    f"({100 * need / cap:.0f} % of it, limit 90 %)"
+                )
+        if self.mocap is not None:
+            self.mocap.start()
+        t0 = time.monotonic()
+        seen: dict[str, list[float]] = {n: [] for n in self.names}
+        while time.monotonic() - t0 < timeout_s:
+            for v in self.vehicles.values():
+                v.poll()
+                v.heartbeat()
+                v.send_attitude((1.0, 0.0, 0.0, 0.0), 0.0)  # stream before OFFBOARD (PX4 needs it)
+            for s in self._samples():
+                seen[s[0]].append(s[1])
+            now = time.monotonic()
+            links_ok = all(now - v.tm.t_heartbeat < 2.0 for v in self.vehicles.values())
+            rates = {n: sum(1 for t in ts if now - t <= 1.0) for n, ts in seen.items()}
+            expected = (sc.mocap.rate_hz or sc.rates.mocap_hz) if self.mocap else 40.0
+            mocap_ok = all(r >= 0.5 * expected for r in rates.values())
+            if links_ok and mocap_ok and now - t0 >= 1.5:
+                return
+            time.sleep(0.02)
+        dead = [n for n, v in self.vehicles.items() if time.monotonic() - v.tm.t_heartbeat >= 2.0]
+        slow = [
+            f"{n} ({sum(1 for t in ts if time.monotonic() - t <= 1.0)} Hz)"
+            for n, ts in seen.items()
+            if sum(1 for t in ts if time.monotonic() - t <= 1.0)
+            < 0.5 * ((sc.mocap.rate_hz or 200) if self.mocap else 40)
+        ]
+        err = self.mocap.error if self.mocap else ""
+        raise UserError(
+            "refused before take-off: "
+            + "; ".join(
+                [f"no heartbeat from {', '.join(dead)}"] * bool(dead)
+                + [f"mocap too slow or missing: {', '.join(slow)}"] * bool(slow)
+                + [err] * bool(err)
+            )
+        )
+
+    def _samples(self) -> list[tuple[str, float, np.ndarray, np.ndarray]]:
+        """(name, host time, position, quaternion) of every new pose."""
+        if self.mocap is not None:
+            return [(s.name, s.t, s.position, s.quaternion) for s in self.mocap.drain()]
+        out = []
+        for name, v in self.vehicles.items():
+            tm = v.tm
+            if tm.position is not None and tm.t_position != getattr(v, "_used", None):
+                v._used = tm.t_position
+                out.append(
+                    (name, tm.t_position, np.array(tm.position), np.array(tm.quaternion or (1, 0, 0, 0)))
+                )
+        return out
+
+    # ---- the flight -----------------------------------------------------------------------
+    def fly(self, duration_s: float | None = None) -> FlightResult:
+        sc = self.sc
+        if duration_s is not None:
+            from .scenario import with_overrides
+
+            self.sc = sc = with_overrides(sc, {"duration_s": duration_s}, source="--duration")
+            self.st = setup(sc)
+        meta = run_meta(
+            sc,
+            type(
+                "I",
+                (),
+                {
+                    "seed": sc.seed,
+                    "t_form": float(self.st.mp[5]),
+                    "t_land": float(self.st.mp[7]),
+                    "settle_s": sc.settle_s,
+                    "ramp_s": sc.leader.path.ramp_s if sc.leader.path.kind != "waypoints" else 0.0,
+                },
+            )(),
+        )
+        meta.update(
+            {
+                "position": "meas",
+                "names": self.names,
+                "mocap": self.mocap_url,
+                "links": {n: v.url for n, v in self.vehicles.items()},
+            }
+        )
+        self.writer = None
+        self.warm_up()
+        self.preflight()
+        self.writer = FlightLogWriter(self.log_dir, meta)
+        old = signal.signal(signal.SIGINT, self.on_sigint)
+        cp, mp, tp = self.st.cp, self.st.mp, self.st.tp
+        dt = 1.0 / sc.rates.control_hz
+        link_every = max(1, round(sc.rates.control_hz / sc.link.rate_hz))
+        vision_every = max(1, round(sc.rates.control_hz / 30.0))
+        self.t0 = time.monotonic()
+        k = 0
+        phases = [int(p) for p in self.cs[:, CS_PHASE]]
+        last_cmd = [-1.0] * len(self.names)
+        reason = ""
+        t_end = self.st.t_end + 10.0
+        last_hb = -1.0
+        next_status = 0.0
+        try:
+            while True:
+                t_tick = self.t0 + k * dt
+                delay = t_tick - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                elif delay < -0.05:  # fell behind (a stall): skip the missed ticks, do not burst
+                    self.missed_ticks += int(-delay / dt)
+                    k = int((time.monotonic() - self.t0) / dt)
+                t = time.monotonic() - self.t0
+                for v in self.vehicles.values():
+                    v.poll()
+                # mocap samples -> estimators (plausibility first)
+                for name, th, p, q in self._samples():
+                    i = self.names.index(name)
+                    ts = self._frame_time(name, th - self.t0)
+                    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and np.all(np.abs(p) < 100.0)):
+                        self._event(t, name, "mocap_rejected", "non-finite or absurd pose")
+                        continue
+                    lp = self.last_pos[name]
+                    if (
+                        lp is not None
+                        and np.linalg.norm(p - lp[1]) / max(ts - lp[0], self.frame_dt)
+                        > self.safety.max_speed_m_s
+                    ):
+                        self._event(t, name, "mocap_rejected", f"jump of {np.linalg.norm(p - lp[1]):.2f} m")
+                        continue
+                    self.last_pos[name] = (ts, p, q)
+                    consume_sample(
+                        self.cs, cp, i, ts, p[0], p[1], p[2], q[0], q[1], q[2], q[3], self.ev, self.evn
+                    )
+                self._supervise(t)
+                control_tick(self.cs, cp, tp, mp, t, dt, self.ev, self.evn)
+                for i, name in enumerate(self.names):
+                    ph = int(self.cs[i, CS_PHASE])
+                    if ph != phases[i]:
+                        self._event(t, name, "phase", PHASE_NAMES[ph])
+                        phases[i] = ph
+                    # arm/offboard and disarm by state, repeated until telemetry agrees
+                    v = self.vehicles[name]
+                    if name in self.lost or name in self.killed or t - last_cmd[i] < 0.5:
+                        continue
+                    if ph == PH_LANDED and v.tm.armed:
+                        v.arm(False)
+                        last_cmd[i] = t
+                    elif ph not in (0, PH_LANDED) and (not v.tm.armed or not self._offboard(v)):
+                        v.arm(True)
+                        v.set_offboard()
+                        last_cmd[i] = t
+                if k % link_every == 0:
+                    for i, name in enumerate(self.names):
+                        if name in self.lost or name in self.killed:
+                            continue
+                        c = self.cs[i, CS_CMD : CS_CMD + 6]
+                        self.vehicles[name].send_attitude(c[:4], c[4] / self.fmax_total[i])
+                if k % vision_every == 0:
+                    for name in self.names:
+                        if self.last_pos[name] is not None:
+                            _, pv, qv = self.last_pos[name]
+                            self.vehicles[name].send_vision(pv, qv, self.t0 + t)
+                if t - last_hb >= 1.0:
+                    for v in self.vehicles.values():
+                        v.heartbeat()
+                    last_hb = t
+                if np.all(self.cs[:, CS_NSAMP] > 0):  # log once every body has a pose
+                    self._log(t)
+                self.writer.maybe_flush()
+                if self.live and t >= next_status:
+                    self._status(t)
+                    next_status = t + 0.5
+                done = all(
+                    int(self.cs[i, CS_PHASE]) == PH_LANDED
+                    or n in self.killed
+                    or (n in self.lost and not self.vehicles[n].tm.armed)
+                    for i, n in enumerate(self.names)
+                )
+                if done and t > mp[1]:
+                    reason = "all vehicles landed"
+                    break
+                if t > t_end:
+                    reason = "time limit"
+                    break
+                k += 1
+        finally:
+            signal.signal(signal.SIGINT, old)
+            self.writer.close()
+            if self.mocap is not None:
+                self.mocap.close()
+        completed = reason == "all vehicles landed" and not self.killed and not self.lost
+        return FlightResult(completed, reason, self.events, self.log_dir)
+
+    def _supervise(self, t: float) -> None:
+        sc, s = self.sc, self.safety
+        now_host = self.t0 + t
+        airborne = int(self.cs[0, CS_PHASE]) not in (0, 1, PH_LANDED)
+        if self.estops >= 1:
+            for i in range(len(self.names)):
+                self._land(i, t, "operator e-stop")
+        if self.estops >= 2:
+            for i in range(len(self.names)):
+                self._kill(i, t, "operator e-stop (second)")
+        if not airborne:
+            return
+        ar, m = sc.arena, s.geofence_margin_m
+        for i, name in enumerate(self.names):
+            if name in self.killed or int(self.cs[i, CS_PHASE]) == PH_LANDED:
+                continue
+            # mocap loss: this vehicle cannot be position-controlled; its autopilot lands it
+            seen = self.mocap.last_seen(name) if self.mocap else self.vehicles[name].tm.t_position
+            if name not in self.lost and now_host - seen > s.mocap_timeout_s and t > sc.mission.arm_s:
+                self.lost.add(name)
+                self.vehicles[name].land()
+                self._event(t, name, "mocap_lost", f"{now_host - seen:.2f} s without a pose")
+                self._others(i, t, f"{name} lost mocap")
+            link_age = now_host - self.vehicles[name].tm.t_heartbeat
+            if name not in self.lost and link_age > s.link_timeout_s:
+                self.lost.add(name)
+                self._event(t, name, "link_lost", f"{link_age:.2f} s without a heartbeat")
+                self._others(i, t, f"{name} lost its link")
+            p = self.cs[i, CS_OWN : CS_OWN + 3]
+            inside_arena = (
+                ar.x_m[0] <= p[0] <= ar.x_m[1] and ar.y_m[0] <= p[1] <= ar.y_m[1] and p[2] <= ar.z_m[1]
+            )
+            inside_fence = (
+                ar.x_m[0] + m <= p[0] <= ar.x_m[1] - m
+                and ar.y_m[0] + m <= p[1] <= ar.y_m[1] - m
+                and p[2] <= ar.z_m[1] - m
+            )
+            if not inside_arena:
+                self._kill(i, t, f"outside the arena at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
+            elif not inside_fence:
+                self._land(i, t, f"geofence at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
+        n = len(self.names)
+        for a in range(n):
+            for b in range(a + 1, n):
+                pa, pb = self.cs[a, CS_OWN : CS_OWN + 3], self.cs[b, CS_OWN : CS_OWN + 3]
+                d = float(np.linalg.norm(pa - pb))
+                if d < s.min_separation_m and min(pa[2], pb[2]) > 0.2:
+                    for i in range(n):
+                        self._land(
+                            i,
+                            t,
+                            f"separation {self.names[a]}-{self.names[b]} {d:.2f} m "
+                            f"< {s.min_separation_m:.2f} m",
+                        )
+
+    def _others(self, i: int, t: float, cause: str) -> None:
+        act = self.safety.others_on_loss
+        for j in range(len(self.names)):
+            if j == i or self.names[j] in self.lost:
+                continue
+            if act == "land":
+                self._land(j, t, cause)
+            elif act == "hold" and int(self.cs[j, CS_FORCE]) < 0:
+                self.cs[j, CS_FORCE] = 7  # PH_HOLD
+                self._event(t, self.names[j], "hold", cause)
+
+    def _log(self, t: float) -> None:
+        cs = self.cs
+        for i, name in enumerate(self.names):
+            tm = self.vehicles[name].tm
+            p = cs[i, CS_OWN : CS_OWN + 3]
+            vel = cs[i, CS_OWN + CH_OUT1 : CS_OWN + CH_OUT1 + 3]
+            att = quat_to_euler(*cs[i, CS_QMEAS : CS_QMEAS + 4])
+            row = [
+                cs[i, CS_PHASE],
+                *p,
+                *vel,
+                *att,
+                0.0,
+                0.0,
+                0.0,
+                *p,
+                *vel,
+                *cs[i, CS_R : CS_R + 3],
+                *cs[i, CS_RV : CS_RV + 3],
+                *cs[i, CS_RA : CS_RA + 3],
+                *cs[i, CS_ACC : CS_ACC + 3],
+                cs[i, CS_CMD + 4],
+                0.0,
+                0.0,
+                1.0 if tm.armed else 0.0,
+                t - cs[i, CS_MTIME],
+                cs[i, CS_SIGMA],
+                cs[i, CS_SIGMA + 1],
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ]
+            self.writer.row(t, name, row)
+
+    def _status(self, t: float) -> None:
+        parts = []
+        for i, name in enumerate(self.names):
+            p = self.cs[i, CS_OWN : CS_OWN + 3]
+            r = self.cs[i, CS_R : CS_R + 3]
+            tm = self.vehicles[name].tm
+            parts.append(
+                f"{name}: {PHASE_NAMES[int(self.cs[i, CS_PHASE])]} ({p[0]:+.2f},{p[1]:+.2f},{p[2]:.2f}) "
+                f"err {np.linalg.norm(p - r):.3f} m {'armed' if tm.armed else 'disarmed'}"
+                + (f" {tm.battery_v:.1f} V" if math.isfinite(tm.battery_v) else "")
+            )
+        console.print(f"[{t:6.1f} s] " + " | ".join(parts))
+
+
+_ = EVENT_NAMES  # event codes of the compiled controller are reported through phases

@@ -1,0 +1,212 @@
+"""End to end on loopback: `formflight sitl` and `formflight fly` as a user runs them, through
+real MAVLink 2 (UDP) and the real motioncapture OptiTrack client."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("motioncapture")
+pytest.importorskip("pymavlink")
+
+from formflight.log import read_log
+from formflight.metrics import compute_metrics
+from formflight.scenario import load_scenario, with_overrides
+from formflight.sim import simulate
+
+SCEN = str(Path(__file__).parent / "data" / "lab_short.toml")
+_port = [21000]
+
+
+def ports():
+    _port[0] += 20
+    return _port[0], _port[0] + 10
+
+
+def start_sitl(*extra, vehicles=None):
+    mav, moc = ports()
+    cmd = [
+        sys.executable,
+        "-m",
+        "formflight.cli",
+        "sitl",
+        SCEN,
+        "--mavlink-base-port",
+        str(mav),
+        "--mocap-port",
+        str(moc),
+        "--duration",
+        "80",
+        *extra,
+    ]
+    if vehicles:
+        cmd += ["--vehicles", str(vehicles)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    while True:
+        line = p.stdout.readline()
+        assert line, "sitl exited: " + "".join(lines)
+        lines.append(line)
+        if line.startswith("ready"):
+            break
+    vehicles_args = []
+    mocap = None
+    for ln in lines:
+        ln = ln.strip()
+        if ln.startswith("--vehicle "):
+            vehicles_args += ["--vehicle", ln.split(" ", 1)[1]]
+        if ln.startswith("--mocap "):
+            mocap = ln.split(" ", 1)[1]
+    return p, vehicles_args, mocap
+
+
+def fly(tmp_path, vehicles_args, mocap, *extra, scen=SCEN, wait=True):
+    cmd = [
+        sys.executable,
+        "-m",
+        "formflight.cli",
+        "fly",
+        scen,
+        "--mocap",
+        mocap,
+        *vehicles_args,
+        "--log",
+        str(tmp_path / "log"),
+        *extra,
+    ]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if not wait:
+        return p
+    out, err = p.communicate(timeout=120)
+    return p.returncode, out, err
+
+
+def stop(p):
+    p.send_signal(signal.SIGINT)
+    try:
+        out, _ = p.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, _ = p.communicate()
+    return out
+
+
+def events(tmp_path):
+    return read_log(tmp_path / "log").events
+
+
+def test_nominal_flight_matches_the_simulator(tmp_path):
+    sitl, vargs, mocap = start_sitl()
+    try:
+        rc, out, err = fly(tmp_path, vargs, mocap)
+    finally:
+        stop(sitl)
+    assert rc == 0, out + err
+    ev = events(tmp_path)
+    for name in ("leader", "follower1"):
+        phases = [e[3] for e in ev if e[1] == name and e[2] == "phase"]
+        assert phases[:4] == ["armed", "takeoff", "join", "formation"] and phases[-1] == "landed"
+    log = read_log(tmp_path / "log")
+    m = compute_metrics(log, position="meas")
+    sim = compute_metrics(simulate(load_scenario(SCEN)).log)
+    assert m["formation"]["rms_error_m"] < sim["formation"]["rms_error_m"] + 0.03
+    assert m["formation"]["min_separation_m"] > 0.8
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "formflight.cli",
+            "plot",
+            str(tmp_path / "log"),
+            "--out",
+            str(tmp_path / "plots"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0 and (tmp_path / "plots" / "trajectory.png").exists()
+    meta = json.loads((tmp_path / "log" / "meta.json").read_text())
+    assert meta["position"] == "meas"
+
+
+def test_three_followers(tmp_path):
+    sitl, vargs, mocap = start_sitl(vehicles=4)
+    sc = with_overrides(
+        load_scenario(SCEN),
+        {
+            "followers": [
+                {"name": f"follower{k}", "angle_deg": 90.0 * k, "distance_m": 1.0} for k in (1, 2, 3)
+            ]
+        },
+    )
+    scen = tmp_path / "four.toml"
+    import tomli_w
+
+    scen.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
+    try:
+        rc, out, err = fly(tmp_path, vargs, mocap, scen=str(scen))
+    finally:
+        stop(sitl)
+    assert rc == 0, out + err
+    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
+    assert len(m["formation"]["followers"]) == 3 and m["formation"]["rms_error_m"] < 0.06
+
+
+def test_one_body_loses_mocap(tmp_path):
+    sitl, vargs, mocap = start_sitl("--fault", "mocap-stop:follower1:9")
+    try:
+        rc, out, err = fly(tmp_path, vargs, mocap)
+    finally:
+        sitl_out = stop(sitl)
+    assert rc == 1
+    ev = events(tmp_path)
+    lost = [e for e in ev if e[2] == "mocap_lost"]
+    assert lost and lost[0][1] == "follower1"
+    assert any(e[1] == "leader" and e[2] == "land" for e in ev)  # the other vehicle lands
+    assert "follower1: landed" in sitl_out  # its autopilot brought it down
+
+
+def test_station_killed_vehicles_failsafe(tmp_path):
+    sitl, vargs, mocap = start_sitl()
+    try:
+        p = fly(tmp_path, vargs, mocap, wait=False)
+        time.sleep(14.0)
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        time.sleep(6.0)  # failsafe after 1 s, then a descent from 1 m at 0.5 m/s
+    finally:
+        sitl_out = stop(sitl)
+    assert "leader: failsafe land" in sitl_out and "leader: landed" in sitl_out
+    assert "follower1: landed" in sitl_out
+    log = read_log(tmp_path / "log")  # readable up to the last flush
+    assert log.t[-1] > 10.0 and np.all(np.isfinite(log.data))
+
+
+def test_estop_lands_all(tmp_path):
+    sitl, vargs, mocap = start_sitl()
+    try:
+        p = fly(tmp_path, vargs, mocap, wait=False)
+        time.sleep(10.0)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    finally:
+        stop(sitl)
+    ev = events(tmp_path)
+    lands = {e[1] for e in ev if e[2] == "land" and "e-stop" in str(e[3])}
+    assert lands == {"leader", "follower1"}
+    assert [e[3] for e in ev if e[1] == "leader" and e[2] == "phase"][-1] == "landed"
+
+
+def test_geofence_refused_before_takeoff(tmp_path):
+    sitl, vargs, mocap = start_sitl()
+    try:
+        rc, out, err = fly(tmp_path, vargs, mocap, "--geofence-margin", "1.6")
+    finally:
+        stop(sitl)
+    assert rc == 2 and "refused before take-off" in err and "geofence" in err and "Traceback" not in err
