@@ -62,3 +62,26 @@ def test_quaternion_maps_vectors_consistently(phi, theta, psi):
 def test_yaw_map_matches_the_quaternion_map_when_level(psi):
     yaw_ned = quat_to_euler(*quat_enu_to_ned(euler_to_quat(0.0, 0.0, psi)))[2]
     assert math.isclose(math.cos(yaw_ned - yaw_enu_to_ned(psi)), 1.0, abs_tol=1e-12)
+
+
+def test_link_budget_numbers():
+    from formflight.link.mavlink import link_budget
+
+    need, cap = link_budget(50.0, 30.0, 57600)
+    assert cap == 5760.0 and need == 50 * 51 + 30 * 48 + 21
+    need100, _ = link_budget(100.0, 0.0, 57600)
+    assert need100 > 0.88 * cap  # 100 Hz setpoints alone nearly fill a 57600 radio
+    assert link_budget(200.0, 50.0, None)[1] == float("inf")
+
+
+def test_implausible_mocap_rejected():
+    from formflight.station import implausible
+
+    q = np.array([1.0, 0, 0, 0])
+    p = np.array([0.5, 0.2, 1.0])
+    assert implausible(None, 1.0, p, q, 12.0, 0.005) == ""
+    assert "non-finite" in implausible(None, 1.0, np.array([np.nan, 0, 0]), q, 12.0, 0.005)
+    assert "absurd" in implausible(None, 1.0, np.array([1e4, 0, 0]), q, 12.0, 0.005)
+    assert "quaternion" in implausible(None, 1.0, p, np.array([2.0, 0, 0, 0]), 12.0, 0.005)
+    assert "jump" in implausible((0.995, p - [0.3, 0, 0], q), 1.0, p, q, 12.0, 0.005)
+    assert implausible((0.995, p - [0.03, 0, 0], q), 1.0, p, q, 12.0, 0.005) == ""

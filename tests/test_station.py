@@ -210,3 +210,59 @@ def test_geofence_refused_before_takeoff(tmp_path):
     finally:
         stop(sitl)
     assert rc == 2 and "refused before take-off" in err and "geofence" in err and "Traceback" not in err
+
+
+def test_link_that_never_answers_and_unknown_body(tmp_path):
+    sitl, vargs, mocap = start_sitl()
+    try:
+        dead = ["--vehicle", vargs[1], "--vehicle", "follower1=udp:127.0.0.1:9"]  # nobody there
+        rc, out, err = fly(tmp_path, dead, mocap, "--preflight-timeout", "3")
+        assert rc == 2 and "no heartbeat from follower1" in err and "Traceback" not in err
+        sc = with_overrides(load_scenario(SCEN), {"followers[0].name": "ghost"})
+        import tomli_w
+
+        scen = tmp_path / "ghost.toml"
+        scen.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
+        links = ["--vehicle", vargs[1], "--vehicle", "ghost=" + vargs[3].split("=", 1)[1]]
+        rc, out, err = fly(tmp_path, links, mocap, "--preflight-timeout", "3", scen=str(scen))
+        assert rc == 2 and "mocap too slow or missing: ghost" in err
+        rc, out, err = fly(tmp_path, vargs[:2], mocap, "--preflight-timeout", "3")
+        assert rc == 2 and "missing ['follower1']" in err
+    finally:
+        stop(sitl)
+
+
+def test_second_estop_kills(tmp_path):
+    sitl, vargs, mocap = start_sitl()
+    try:
+        p = fly(tmp_path, vargs, mocap, wait=False)
+        time.sleep(9.0)
+        p.send_signal(signal.SIGINT)
+        time.sleep(0.5)
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=60)
+    finally:
+        stop(sitl)
+    ev = events(tmp_path)
+    assert {e[1] for e in ev if e[2] == "kill"} == {"leader", "follower1"}
+
+
+def test_garbage_to_the_vehicle_ports_is_ignored(tmp_path):
+    import socket
+
+    sitl, vargs, mocap = start_sitl()
+    try:
+        p = fly(tmp_path, vargs, mocap, wait=False)
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rng = np.random.default_rng(0)
+        port = int(vargs[1].rsplit(":", 1)[1])
+        for _ in range(200):  # random bytes and truncated MAVLink 2 frames
+            s.sendto(
+                rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes(), ("127.0.0.1", port)
+            )
+            s.sendto(bytes([0xFD, 9, 0, 0, 0, 1, 1, 0, 0]), ("127.0.0.1", port))
+            time.sleep(0.01)
+        out, err = p.communicate(timeout=120)
+    finally:
+        stop(sitl)
+    assert p.returncode == 0, out + err

@@ -152,14 +152,29 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         others_on_loss=args.on_loss,
         geofence_margin_m=args.geofence_margin,
     )
-    gs = GroundStation(sc, args.mocap, links, Path(args.log), dialect=args.autopilot, safety=safety)
-    res = gs.fly(args.duration)
+    gs = GroundStation(
+        sc,
+        args.mocap,
+        links,
+        Path(args.log),
+        dialect=args.autopilot,
+        safety=safety,
+        preflight_timeout_s=args.preflight_timeout,
+    )
+    try:
+        res = gs.fly(args.duration)
+    except UserError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        return _leave(gs, 2)
     console.print(f"flight {'completed' if res.completed else 'ended'}: {res.reason}; log in {res.log_dir}/")
-    rc = 0 if res.completed else 1
-    if gs.mocap is not None:
-        # motioncapture's reader thread can stay blocked inside the library forever (no frame
-        # comes after the flight); a normal interpreter exit would then abort in C++. The log
-        # is closed and fsynced, so leave at once.
+    return _leave(gs, 0 if res.completed else 1)
+
+
+def _leave(gs, rc: int) -> int:
+    """Exit code of ``fly``. motioncapture's reader thread can stay blocked inside the library
+    forever (no frame comes after the flight), and a normal interpreter exit would then abort
+    in C++; the log is closed and fsynced by now, so leave at once."""
+    if gs.mocap is not None and gs.mocap.started:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(rc)
@@ -224,6 +239,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.15,
         help="software geofence: the arena shrunk by this much [m] (default 0.15)",
+    )
+    s.add_argument(
+        "--preflight-timeout",
+        type=float,
+        default=10.0,
+        help="give up the pre-flight checks after this many seconds (default 10)",
     )
     s.add_argument(
         "--on-loss",

@@ -48,6 +48,7 @@ from .mission import (
     CS_SIGMA,
     CS_SIZE,
     EVENT_NAMES,
+    PH_HOLD,
     PH_LAND,
     PH_LANDED,
     PHASE_NAMES,
@@ -75,6 +76,25 @@ class FlightResult:
     reason: str
     events: list = field(default_factory=list)
     log_dir: Path | None = None
+
+
+def implausible(
+    prev: tuple | None, t: float, p: np.ndarray, q: np.ndarray, max_speed: float, frame_dt: float
+) -> str:
+    """Why a mocap pose must be rejected ("" if it is plausible): non-finite values, a
+    position farther than 100 m from the origin, a non-unit quaternion, or a jump from the
+    previous accepted pose ``prev = (t, p, q)`` faster than ``max_speed`` [m/s]."""
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+        return "non-finite pose"
+    if np.any(np.abs(p) > 100.0):
+        return f"absurd position ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) m"
+    if abs(float(np.dot(q, q)) - 1.0) > 0.05:
+        return f"non-unit quaternion (|q|^2 = {float(np.dot(q, q)):.3f})"
+    if prev is not None:
+        d = float(np.linalg.norm(p - prev[1]))
+        if d / max(t - prev[0], frame_dt) > max_speed:
+            return f"jump of {d:.2f} m"
+    return ""
 
 
 class FlightLogWriter:
@@ -122,7 +142,9 @@ class GroundStation:
         dialect: str = "px4",
         safety: SafetyConfig | None = None,
         live: bool = True,
+        preflight_timeout_s: float = 10.0,
     ) -> None:
+        self.preflight_timeout_s = preflight_timeout_s
         self.sc = sc
         self.st = setup(sc)
         self.names = self.st.names
@@ -218,7 +240,8 @@ class GroundStation:
         self.estops += 1
 
     # ---- checks before take-off -------------------------------------------------------
-    def preflight(self, timeout_s: float = 10.0) -> None:
+    def preflight(self, timeout_s: float | None = None) -> None:
+        timeout_s = self.preflight_timeout_s if timeout_s is None else timeout_s
         sc = self.sc
         ar, m = sc.arena, self.safety.geofence_margin_m
         fence = (ar.x_m[0] + m, ar.x_m[1] - m, ar.y_m[0] + m, ar.y_m[1] - m, ar.z_m[1] - m)
@@ -365,16 +388,9 @@ class GroundStation:
                 for name, th, p, q in self._samples():
                     i = self.names.index(name)
                     ts = self._frame_time(name, th - self.t0)
-                    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q)) and np.all(np.abs(p) < 100.0)):
-                        self._event(t, name, "mocap_rejected", "non-finite or absurd pose")
-                        continue
-                    lp = self.last_pos[name]
-                    if (
-                        lp is not None
-                        and np.linalg.norm(p - lp[1]) / max(ts - lp[0], self.frame_dt)
-                        > self.safety.max_speed_m_s
-                    ):
-                        self._event(t, name, "mocap_rejected", f"jump of {np.linalg.norm(p - lp[1]):.2f} m")
+                    why = implausible(self.last_pos[name], ts, p, q, self.safety.max_speed_m_s, self.frame_dt)
+                    if why:
+                        self._event(t, name, "mocap_rejected", why)
                         continue
                     self.last_pos[name] = (ts, p, q)
                     consume_sample(
@@ -503,7 +519,7 @@ class GroundStation:
             if act == "land":
                 self._land(j, t, cause)
             elif act == "hold" and int(self.cs[j, CS_FORCE]) < 0:
-                self.cs[j, CS_FORCE] = 7  # PH_HOLD
+                self.cs[j, CS_FORCE] = PH_HOLD
                 self._event(t, self.names[j], "hold", cause)
 
     def _log(self, t: float) -> None:

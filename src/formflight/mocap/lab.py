@@ -102,6 +102,7 @@ class MotionCaptureSource:
         self.names = list(names)
         self.error = ""
         self.connected = False
+        self.started = False
         self.frames = 0
         self._lock = threading.Lock()
         self._queue: deque[MocapSample] = deque(maxlen=20000)
@@ -117,6 +118,7 @@ class MotionCaptureSource:
                 "reading a mocap system needs the lab extra: pip install 'formflight[lab]'"
             ) from None
         self._thread.start()
+        self.started = True
         return self
 
     def _run(self) -> None:
