@@ -21,7 +21,7 @@ from formflight.scenario import load_scenario, with_overrides
 from formflight.sim import simulate
 
 SCEN = str(Path(__file__).parent / "data" / "lab_short.toml")
-_port = [21000]
+_port = [30000 + (os.getpid() % 400) * 25]  # distinct per test process
 
 
 def ports():
@@ -266,3 +266,16 @@ def test_garbage_to_the_vehicle_ports_is_ignored(tmp_path):
     finally:
         stop(sitl)
     assert p.returncode == 0, out + err
+
+
+def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
+    key = tmp_path / "key"
+    key.write_text("lab secret\n")
+    sitl, vargs, _ = start_sitl("--signing-key", str(key))
+    try:
+        rc, out, err = fly(tmp_path, vargs, "mavlink", "--signing-key", str(key), "--command", "position")
+    finally:
+        stop(sitl)
+    assert rc == 0, out + err
+    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
+    assert m["formation"]["rms_error_m"] < 0.06

@@ -160,6 +160,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         dialect=args.autopilot,
         safety=safety,
         preflight_timeout_s=args.preflight_timeout,
+        signing_key=args.signing_key,
+        command=args.command,
     )
     try:
         res = gs.fly(args.duration)
@@ -214,6 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--fault", action="append", help="inject a fault: mocap-stop:VEHICLE:SECONDS after the first arm"
     )
+    s.add_argument(
+        "--signing-key", help="require MAVLink 2 signing with this key file (unsigned commands ignored)"
+    )
     s.set_defaults(func=_cmd_sitl)
 
     s = sub.add_parser("fly", help="fly a scenario: mocap in, formation control, MAVLink out")
@@ -239,6 +244,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.15,
         help="software geofence: the arena shrunk by this much [m] (default 0.15)",
+    )
+    s.add_argument("--signing-key", help="sign every MAVLink 2 message with this key file")
+    s.add_argument(
+        "--command",
+        choices=["attitude", "acceleration", "position"],
+        default="attitude",
+        help="attitude (the paper's split, default), acceleration, or position (the autopilot's position "
+        "loop tracks the formation reference with velocity and acceleration feed-forward)",
     )
     s.add_argument(
         "--preflight-timeout",

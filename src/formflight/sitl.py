@@ -43,6 +43,7 @@ from .link.mavlink import (
     MAV_CMD_SET_MODE,
     MAV_CMD_TERMINATE,
     PX4_OFFBOARD,
+    load_signing_key,
     mavutil,
 )
 from .mocap.natnet import NatNetServer
@@ -84,6 +85,9 @@ class SitlVehicle:
     att: tuple = (1.0, 0.0, 0.0, 0.0)
     thrust_frac: float = 0.0
     target: np.ndarray | None = None  # position target [m; ENU] (position mode or land)
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))  # velocity feed-forward [m/s]
+    accel: np.ndarray = field(default_factory=lambda: np.zeros(3))  # acceleration target/ff [m/s^2]
+    accel_only: bool = False
     bad_data: int = 0
     vision: int = 0
     events: list = field(default_factory=list)
@@ -108,6 +112,7 @@ class SitlLab:
         host: str = "127.0.0.1",
         faults: list[Fault] | None = None,
         seed: int = 0,
+        signing_key: bytes | None = None,
     ) -> None:
         mu = mavutil()
         self.mu = mu
@@ -145,6 +150,8 @@ class SitlLab:
                 conn = mu.mavlink_connection(f"udpin:{host}:{port}", source_system=i + 1, source_component=1)
             except OSError as exc:
                 raise UserError(f"--mavlink-base-port: cannot listen on {host}:{port} ({exc})") from None
+            if signing_key is not None:  # require signed commands: unsigned ones are rejected
+                conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=lambda *_: False)
             self.vehicles.append(SitlVehicle(name, i, port, conn))
         try:
             self.natnet = NatNetServer(
@@ -218,7 +225,11 @@ class SitlLab:
             v.setpoint_times.append(t)
             v.last_setpoint = t
             if v.mode != MODE_LAND:
-                v.target = np.array(ned_to_enu((m.x, m.y, m.z)))
+                mask = int(m.type_mask)
+                v.accel = np.array(ned_to_enu((m.afx, m.afy, m.afz))) if not mask & 64 else np.zeros(3)
+                v.vel = np.array(ned_to_enu((m.vx, m.vy, m.vz))) if not mask & 8 else np.zeros(3)
+                v.target = np.array(ned_to_enu((m.x, m.y, m.z))) if not mask & 1 else None
+                v.accel_only = bool(mask & 1)
         elif typ == "VISION_POSITION_ESTIMATE":
             v.vision += 1
 
@@ -237,10 +248,17 @@ class SitlLab:
         i = v.index
         cp = self.st.cp
         mass, g = cp[i, 17], cp[i, 18]
-        if v.mode == MODE_OFFBOARD and t - v.last_setpoint > self.sc.autopilot.failsafe_s:
+        if v.armed and v.mode == MODE_OFFBOARD and t - v.last_setpoint > self.sc.autopilot.failsafe_s:
             self._start_land(v, "failsafe land (setpoints lost)")  # PX4 COM_OBL_RC_ACT = 4
         if not v.armed:
             push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
+            return
+        if v.mode == MODE_OFFBOARD and v.accel_only:  # acceleration target: onboard mapping only
+            a = v.accel
+            qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(
+                a[0], a[1], a[2], 0.0, mass, g, cp[i, 14], -5.0, 5.0
+            )
+            push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
             return
         if v.mode == MODE_LAND or (v.mode == MODE_OFFBOARD and v.target is not None):
             tgt = v.target.copy()
@@ -254,6 +272,8 @@ class SitlLab:
                     return
             p = self.x[i, X_PX : X_PX + 3]
             vel = self.x[i, X_VX : X_VX + 3]
+            fv = v.vel if v.mode != MODE_LAND else np.zeros(3)
+            fa = v.accel if v.mode != MODE_LAND else np.zeros(3)
             ax, ay, az, _, _ = position_control(
                 self.mem,
                 i,
@@ -269,12 +289,12 @@ class SitlLab:
                 tgt[0],
                 tgt[1],
                 tgt[2],
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-                0.0,
+                fv[0],
+                fv[1],
+                fv[2],
+                fa[0],
+                fa[1],
+                fa[2],
                 False,
                 self.x[i, X_GROUND] < 0.5,
             )
@@ -378,7 +398,7 @@ class SitlLab:
                 while True:
                     try:
                         msg = v.conn.recv_match(blocking=False)
-                    except (OSError, ValueError, IndexError, TypeError):
+                    except Exception:  # malformed or unsigned (when signing is required): ignored
                         v.bad_data += 1
                         continue
                     if msg is None:
@@ -436,6 +456,7 @@ def cmd_sitl(args) -> int:
         host="127.0.0.1" if args.host == "localhost" else args.host,
         faults=[parse_fault(f) for f in args.fault or []],
         seed=args.seed,
+        signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
     )
     signal.signal(signal.SIGINT, lab.stop)
     signal.signal(signal.SIGTERM, lab.stop)
@@ -443,9 +464,7 @@ def cmd_sitl(args) -> int:
     for e in lab.endpoints():
         console.print(f"  --vehicle {e}")
     console.print(f"  --mocap optitrack://{lab.host}:{args.mocap_port}?interface={lab.host}")
-    console.print("ready (Ctrl-C to stop)", flush=True) if hasattr(console, "flush") else console.print(
-        "ready"
-    )
+    console.print("ready (Ctrl-C to stop)")
     os.sys.stdout.flush()
     try:
         lab.run(args.duration)

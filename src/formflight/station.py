@@ -143,8 +143,15 @@ class GroundStation:
         safety: SafetyConfig | None = None,
         live: bool = True,
         preflight_timeout_s: float = 10.0,
+        signing_key: str | None = None,
+        command: str = "attitude",
     ) -> None:
         self.preflight_timeout_s = preflight_timeout_s
+        if command not in ("attitude", "acceleration", "position"):
+            raise UserError(f"--command = {command!r}: allowed attitude, acceleration, position")
+        self.command = command
+        self.tick_lateness: list[float] = []  # start of each tick minus its scheduled time [s]
+        self.cmd_latency: list[float] = []  # newest mocap sample (host time) -> command sent [s]
         self.sc = sc
         self.st = setup(sc)
         self.names = self.st.names
@@ -156,7 +163,12 @@ class GroundStation:
                 f"missing {missing or '-'}, unknown {extra or '-'}"
             )
         self.safety = safety or SafetyConfig(min_separation_m=0.6 * sc.formation.min_separation_m)
-        self.vehicles = {n: MavlinkVehicle(n, links[n], dialect) for n in self.names}
+        key = None
+        if signing_key is not None:
+            from .link.mavlink import load_signing_key
+
+            key = load_signing_key(signing_key)
+        self.vehicles = {n: MavlinkVehicle(n, links[n], dialect, signing_key=key) for n in self.names}
         self.mocap_url = mocap
         self.mocap = None
         if mocap != "mavlink":
@@ -382,6 +394,7 @@ class GroundStation:
                     self.missed_ticks += int(-delay / dt)
                     k = int((time.monotonic() - self.t0) / dt)
                 t = time.monotonic() - self.t0
+                self.tick_lateness.append(t - k * dt)
                 for v in self.vehicles.values():
                     v.poll()
                 # mocap samples -> estimators (plausibility first)
@@ -418,8 +431,10 @@ class GroundStation:
                     for i, name in enumerate(self.names):
                         if name in self.lost or name in self.killed:
                             continue
-                        c = self.cs[i, CS_CMD : CS_CMD + 6]
-                        self.vehicles[name].send_attitude(c[:4], c[4] / self.fmax_total[i])
+                        self._send_command(i, name)
+                    newest = max((lp[0] for lp in self.last_pos.values() if lp is not None), default=None)
+                    if newest is not None:
+                        self.cmd_latency.append(time.monotonic() - (self.t0 + newest))
                 if k % vision_every == 0:
                     for name in self.names:
                         if self.last_pos[name] is not None:
@@ -455,6 +470,23 @@ class GroundStation:
                 self.mocap.close()
         completed = reason == "all vehicles landed" and not self.killed and not self.lost
         return FlightResult(completed, reason, self.events, self.log_dir)
+
+    def _send_command(self, i: int, name: str) -> None:
+        """The command of the selected mode: attitude + thrust (the paper's split), the
+        commanded acceleration, or the reference with velocity/acceleration feed-forward. On
+        the ground and while landed the attitude form carries idle or zero thrust."""
+        v = self.vehicles[name]
+        cs = self.cs
+        ph = int(cs[i, CS_PHASE])
+        if self.command == "attitude" or ph in (0, 1, PH_LANDED):
+            c = cs[i, CS_CMD : CS_CMD + 6]
+            v.send_attitude(c[:4], c[4] / self.fmax_total[i])
+        elif self.command == "acceleration":
+            v.send_acceleration(cs[i, CS_ACC : CS_ACC + 3])
+        else:
+            v.send_velocity_acceleration(
+                cs[i, CS_R : CS_R + 3], cs[i, CS_RV : CS_RV + 3], cs[i, CS_RA : CS_RA + 3]
+            )
 
     def _supervise(self, t: float) -> None:
         sc, s = self.sc, self.safety

@@ -41,6 +41,25 @@ def mavutil():
     return mu
 
 
+def load_signing_key(path: str | os.PathLike) -> bytes:
+    """MAVLink 2 signing secret from a key file: SHA-256 of its stripped contents (32 bytes),
+    so any passphrase file works and both ends derive the same key.
+
+    Raises:
+        UserError: the file cannot be read or is empty.
+    """
+    import hashlib
+
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read().strip()
+    except OSError as exc:
+        raise UserError(f"--signing-key = {str(path)!r}: {exc.strerror}") from None
+    if not data:
+        raise UserError(f"--signing-key = {str(path)!r}: the key file is empty")
+    return hashlib.sha256(data).digest()
+
+
 def parse_link(url: str) -> tuple[str, int | None, str]:
     """``udp:127.0.0.1:14541`` -> (pymavlink device, baud or None, kind).
 
@@ -123,7 +142,7 @@ class MavlinkVehicle:
         while True:
             try:
                 m = self.conn.recv_match(blocking=False)
-            except (OSError, ValueError, IndexError, TypeError):
+            except Exception:  # pymavlink raises plain errors on malformed or badly signed frames
                 self.tm.bad_data += 1
                 continue
             if m is None:
@@ -206,6 +225,24 @@ class MavlinkVehicle:
             0,
             yaw_enu_to_ned(yaw_enu),
             0,
+        )
+        self.sent += 1
+
+    def send_velocity_acceleration(self, p_enu, v_enu, a_enu, yaw_enu: float = 0.0) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED with position, velocity and acceleration (mask 2048)."""
+        x, y, z = enu_to_ned(p_enu)
+        vx, vy, vz = enu_to_ned(v_enu)
+        ax, ay, az = enu_to_ned(a_enu)
+        self.mav.set_position_target_local_ned_send(
+            self._ms(), self.target, 1, 1, 2048, x, y, z, vx, vy, vz, ax, ay, az, yaw_enu_to_ned(yaw_enu), 0
+        )
+        self.sent += 1
+
+    def send_acceleration(self, a_enu, yaw_enu: float = 0.0) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED with acceleration + yaw only (mask 2111)."""
+        ax, ay, az = enu_to_ned(a_enu)
+        self.mav.set_position_target_local_ned_send(
+            self._ms(), self.target, 1, 1, 2111, 0, 0, 0, 0, 0, 0, ax, ay, az, yaw_enu_to_ned(yaw_enu), 0
         )
         self.sent += 1
 
