@@ -9,9 +9,9 @@ import pytest
 
 pytest.importorskip("pymavlink")
 
-from formflight.link.mavlink import MavlinkVehicle, load_signing_key  # noqa: E402
-from formflight.scenario import load_scenario  # noqa: E402
-from formflight.sitl import SitlLab  # noqa: E402
+from formflight.link.mavlink import MavlinkVehicle, load_signing_key
+from formflight.scenario import load_scenario
+from formflight.sitl import SitlLab
 
 _port = [41000 + (os.getpid() % 400) * 20]  # distinct per test process
 
