@@ -19,7 +19,7 @@ import numpy as np
 from .log import FlightLog
 from .metrics import compute_metrics
 from .scenario import Scenario
-from .sim import C_NLOG, C_NPHYS, build_world, events_of, run_meta
+from .sim import C_NPHYS, build_world, log_of
 
 
 @dataclass
@@ -59,14 +59,7 @@ def run_one(
         t1 = time.perf_counter()
         world.advance(info.t_end)
         wall = time.perf_counter() - t1
-        n = int(world.clock[C_NLOG])
-        log = FlightLog(
-            names=info.names,
-            t=world.log_t[:n],
-            data=world.log[:n],
-            events=events_of(world, info.names),
-            meta=run_meta(sc, info),
-        )
+        log = log_of(world, info, sc)
         if not np.all(np.isfinite(world.x)):
             return RunResult(
                 index,

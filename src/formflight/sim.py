@@ -297,6 +297,23 @@ def _gust_force(gusts, sp, i: int, t: float):
 
 
 @inline_kernel
+def _integrate(x, vp, fcmd, sp, gusts, t: float, t_ev: float, inv_dt: float, model: int) -> int:
+    """Physics from t to t_ev [s] in equal steps of at most the physics period; returns the
+    number of steps. Vehicles do not interact between events, so each one is integrated
+    through the whole interval (motor-lag factor computed once per vehicle and interval)."""
+    nsub = int(math.ceil((t_ev - t) * inv_dt - 1e-7))
+    h = (t_ev - t) / nsub
+    for i in range(x.shape[0]):
+        alpha = motor_lag_factor(h, vp[i, VP_TAU])
+        ts = t
+        for _ in range(nsub):
+            gx, gy, gz = _gust_force(gusts, sp, i, ts)
+            step_vehicle(x, i, vp, fcmd, h, alpha, model, gx, gy, gz)
+            ts += h
+    return nsub
+
+
+@inline_kernel
 def _consume_mocap(cs, cp, mring, i: int, t: float, latency: float, k_written: int, ev, evn) -> None:
     """Deliver to the ground station every frame of body i that has arrived by t."""
     r = mring.shape[1]
@@ -405,18 +422,7 @@ def advance(
     while t < t_stop - eps:
         t_ev = min(t_m, t_c, t_l, t_a, t_g, t_stop)
         if t_ev > t + eps:
-            nsub = int(math.ceil((t_ev - t) * inv_dt - 1e-7))
-            h = (t_ev - t) / nsub
-            # vehicles do not interact between events: integrate each one through the
-            # whole interval (motor-lag factor computed once per vehicle and interval)
-            for i in range(n):
-                alpha = motor_lag_factor(h, vp[i, VP_TAU])
-                ts = t
-                for _ in range(nsub):
-                    gx, gy, gz = _gust_force(gusts, sp, i, ts)
-                    step_vehicle(x, i, vp, fcmd, h, alpha, model, gx, gy, gz)
-                    ts += h
-            clock[C_NPHYS] += nsub
+            clock[C_NPHYS] += _integrate(x, vp, fcmd, sp, gusts, t, t_ev, inv_dt, model)
         t = t_ev
         if t >= t_m - eps:
             capture_frame(x, mring, clock[C_KM], t_m, mnoise, mmiss)
@@ -772,14 +778,7 @@ def simulate(
         wall += timed_advance(world, t)
         if progress is not None:
             progress(t, info.t_end)
-    nlog = int(world.clock[C_NLOG])
-    log = FlightLog(
-        names=info.names,
-        t=world.log_t[:nlog],
-        data=world.log[:nlog],
-        events=events_of(world, info.names),
-        meta=run_meta(sc, info),
-    )
+    log = log_of(world, info, sc)
     return SimResult(
         log=log,
         info=info,
@@ -788,6 +787,18 @@ def simulate(
         sim_s=info.t_end,
         physics_steps=int(world.clock[C_NPHYS]),
         world=world,
+    )
+
+
+def log_of(world: World, info: RunInfo, sc) -> FlightLog:
+    """The run's log as a :class:`~formflight.log.FlightLog` (views of the world's arrays)."""
+    n = int(world.clock[C_NLOG])
+    return FlightLog(
+        names=info.names,
+        t=world.log_t[:n],
+        data=world.log[:n],
+        events=events_of(world, info.names),
+        meta=run_meta(sc, info),
     )
 
 
@@ -818,7 +829,6 @@ def advance_vehicles(t_stop, x, vp, op, sp, fcmd, lring, lcount, gusts, ev, evn,
     """Vehicles only (physics + autopilot), for the software-in-the-loop lab: setpoints come
     from outside through ``lring`` (see :func:`push_setpoint`). Same clock rules as
     :func:`advance`."""
-    n = x.shape[0]
     dt = gp[GP_DT]
     fa = gp[GP_FA]
     model = int(gp[GP_MODEL])
@@ -828,16 +838,7 @@ def advance_vehicles(t_stop, x, vp, op, sp, fcmd, lring, lcount, gusts, ev, evn,
     while t < t_stop - eps:
         t_ev = min(t_a, t_stop)
         if t_ev > t + eps:
-            nsub = int(math.ceil((t_ev - t) / dt - 1e-7))
-            h = (t_ev - t) / nsub
-            for i in range(n):
-                alpha = motor_lag_factor(h, vp[i, VP_TAU])
-                ts = t
-                for _ in range(nsub):
-                    gx, gy, gz = _gust_force(gusts, sp, i, ts)
-                    step_vehicle(x, i, vp, fcmd, h, alpha, model, gx, gy, gz)
-                    ts += h
-            clock[C_NPHYS] += nsub
+            clock[C_NPHYS] += _integrate(x, vp, fcmd, sp, gusts, t, t_ev, 1.0 / dt, model)
         t = t_ev
         if t >= t_a - eps:
             autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa, ev, evn)

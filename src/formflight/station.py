@@ -150,8 +150,12 @@ class GroundStation:
         if command not in ("attitude", "acceleration", "position"):
             raise UserError(f"--command = {command!r}: allowed attitude, acceleration, position")
         self.command = command
-        self.tick_lateness: list[float] = []  # start of each tick minus its scheduled time [s]
-        self.cmd_latency: list[float] = []  # newest mocap sample (host time) -> command sent [s]
+        # timing, for the benchmark: wake-up delay after a frame (mocap-driven) or after the
+        # scheduled instant (telemetry-driven), and frame arrival -> command ready [s]
+        self.tick_lateness: list[float] = []
+        self.cmd_latency: list[float] = []
+        self.newest_host: float | None = None
+        self.tick_wake = 0.0
         self.sc = sc
         self.st = setup(sc)
         self.names = self.st.names
@@ -380,25 +384,40 @@ class GroundStation:
         k = 0
         phases = [int(p) for p in self.cs[:, CS_PHASE]]
         last_cmd = [-1.0] * len(self.names)
+        t_last = 0.0
         reason = ""
         t_end = self.st.t_end + 10.0
         last_hb = -1.0
         next_status = 0.0
         try:
             while True:
-                t_tick = self.t0 + k * dt
-                delay = t_tick - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                elif delay < -0.05:  # fell behind (a stall): skip the missed ticks, do not burst
-                    self.missed_ticks += int(-delay / dt)
-                    k = int((time.monotonic() - self.t0) / dt)
+                if self.mocap is not None:
+                    # mocap-synchronous, as in the paper's Vicon-driven loop: a tick runs as
+                    # soon as a frame arrives; without frames it runs 1.5 periods after the last
+                    wait = t_last + 1.5 * dt - (time.monotonic() - self.t0)
+                    if wait > 0:
+                        self.mocap.frame_event.wait(wait)
+                    self.mocap.frame_event.clear()
+                else:
+                    t_tick = self.t0 + k * dt
+                    delay = t_tick - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    elif delay < -0.05:  # fell behind (a stall): skip the missed ticks, do not burst
+                        self.missed_ticks += int(-delay / dt)
+                        k = int((time.monotonic() - self.t0) / dt)
                 t = time.monotonic() - self.t0
-                self.tick_lateness.append(t - k * dt)
+                if self.mocap is None:
+                    self.tick_lateness.append(t - k * dt)
+                elif t - t_last > 2.0 * dt and t > 1.0:
+                    self.missed_ticks += 1  # no frame for two periods
+                t_last = t
                 for v in self.vehicles.values():
                     v.poll()
                 # mocap samples -> estimators (plausibility first)
+                self.tick_wake = time.monotonic()
                 for name, th, p, q in self._samples():
+                    self.newest_host = th if self.newest_host is None else max(self.newest_host, th)
                     i = self.names.index(name)
                     ts = self._frame_time(name, th - self.t0)
                     why = implausible(self.last_pos[name], ts, p, q, self.safety.max_speed_m_s, self.frame_dt)
@@ -411,6 +430,12 @@ class GroundStation:
                     )
                 self._supervise(t)
                 control_tick(self.cs, cp, tp, mp, t, dt, self.ev, self.evn)
+                if self.newest_host is not None:  # frame arrival -> command ready
+                    now = time.monotonic()
+                    self.cmd_latency.append(now - self.newest_host)
+                    if self.mocap is not None:
+                        self.tick_lateness.append(self.tick_wake - self.newest_host)
+                    self.newest_host = None
                 for i, name in enumerate(self.names):
                     ph = int(self.cs[i, CS_PHASE])
                     if ph != phases[i]:
@@ -432,9 +457,6 @@ class GroundStation:
                         if name in self.lost or name in self.killed:
                             continue
                         self._send_command(i, name)
-                    newest = max((lp[0] for lp in self.last_pos.values() if lp is not None), default=None)
-                    if newest is not None:
-                        self.cmd_latency.append(time.monotonic() - (self.t0 + newest))
                 if k % vision_every == 0:
                     for name in self.names:
                         if self.last_pos[name] is not None:

@@ -108,6 +108,7 @@ class MotionCaptureSource:
         self._queue: deque[MocapSample] = deque(maxlen=20000)
         self._last_seen: dict[str, float] = {}
         self._stop = threading.Event()
+        self.frame_event = threading.Event()  # set whenever a frame with wanted bodies arrives
         self._thread = threading.Thread(target=self._run, name="mocap", daemon=True)
 
     def start(self) -> MotionCaptureSource:
@@ -151,6 +152,8 @@ class MotionCaptureSource:
                 for s in samples:
                     self._queue.append(s)
                     self._last_seen[s.name] = t
+            if samples:
+                self.frame_event.set()
 
     def drain(self) -> list[MocapSample]:
         """All samples that arrived since the last call, oldest first."""

@@ -1,0 +1,91 @@
+"""Ground-station timing on loopback: control-loop jitter and mocap-frame-to-command latency
+with 2 and 10 vehicles over a whole flight (60 s of formation by default).
+
+Usage: python benchmarks/bench_station.py [--duration 60] [--vehicles 2 10]
+Starts ``formflight sitl`` with the scenario in a subprocess, flies it with the ground
+station in this process (real motioncapture OptiTrack client, MAVLink 2 over UDP), and
+reports p50/p99 of the wake-up delay (the loop is mocap-driven: a tick starts when a frame
+arrives) and of the latency from a frame's arrival at the host to the command computed from
+it, plus missed ticks (no frame for two periods after the first second).
+Writes benchmarks/results/station.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ring_scenario, table, write_json
+
+from formflight.station import GroundStation
+
+
+def run(n: int, duration: float, port: int) -> dict:
+    sc = ring_scenario(n, duration)
+    with tempfile.TemporaryDirectory() as tmp:
+        scen = Path(tmp) / "ring.toml"
+        scen.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
+        sitl = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "formflight.cli",
+                "sitl",
+                str(scen),
+                "--mavlink-base-port",
+                str(port),
+                "--mocap-port",
+                str(port + 50),
+                "--duration",
+                str(duration + 60),
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        while not sitl.stdout.readline().startswith("ready"):
+            pass
+        links = {name: f"udp:127.0.0.1:{port + k}" for k, name in enumerate(sc.names)}
+        gs = GroundStation(
+            sc, f"optitrack://127.0.0.1:{port + 50}?interface=127.0.0.1", links, Path(tmp) / "log", live=False
+        )
+        res = gs.fly()
+        sitl.terminate()
+        sitl.wait()
+    late = np.array(gs.tick_lateness) * 1e3
+    lat = np.array(gs.cmd_latency) * 1e3
+    return {
+        "vehicles": n,
+        "completed": res.completed,
+        "ticks": len(late),
+        "missed_ticks": gs.missed_ticks,
+        "wake_p50_ms": round(float(np.percentile(late, 50)), 3),
+        "wake_p99_ms": round(float(np.percentile(late, 99)), 3),
+        "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
+        "latency_p99_ms": round(float(np.percentile(lat, 99)), 3),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--vehicles", type=int, nargs="+", default=[2, 10])
+    args = ap.parse_args()
+    rows = [run(n, args.duration, 26000 + 100 * k) for k, n in enumerate(args.vehicles)]
+    print(table(rows, list(rows[0])))
+    print("wake: frame arrival -> tick start; latency: frame arrival -> command ready (both on the host clock)")
+    p = write_json("station", {"duration_s": args.duration, "rows": rows})
+    print(f"wrote {p}")
+    import os
+
+    os._exit(0)  # the mocap reader thread may be blocked inside motioncapture
+
+
+if __name__ == "__main__":
+    main()
