@@ -79,7 +79,7 @@ def main() -> None:
     args = ap.parse_args()
     rows = [run(n, args.duration, 26000 + 100 * k) for k, n in enumerate(args.vehicles)]
     print(table(rows, list(rows[0])))
-    print("wake: frame arrival -> tick start; latency: frame arrival -> command ready (both on the host clock)")
+    print("wake: frame arrival -> tick start; latency: frame arrival -> command ready (host clock)")
     p = write_json("station", {"duration_s": args.duration, "rows": rows})
     print(f"wrote {p}")
     import os

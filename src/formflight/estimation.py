@@ -84,13 +84,6 @@ def filter_step(
     return raw
 
 
-@kernel
-def channel_reset(st, i: int, off: int) -> None:
-    """Clear a channel (no position seen, zero velocity history)."""
-    for k in range(CH_SIZE):
-        st[i, off + k] = 0.0
-
-
 @inline_kernel
 def channel_push(
     st,

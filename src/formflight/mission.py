@@ -45,7 +45,7 @@ from .control import (
     position_control,
     reset_position_memory,
 )
-from .estimation import CH_OUT1, CH_P, CH_SIZE, CH_T, FILTER_NONE, channel_push, channel_reset
+from .estimation import CH_OUT1, CH_P, CH_SIZE, CH_T, FILTER_NONE, channel_push
 from .formation import follower_reference, follower_reference_derivatives
 from .trajectory import min_jerk, plan
 
@@ -368,10 +368,3 @@ def control_tick(cs, cp, tp, mp, t: float, dt: float, ev, evn) -> None:
         cs[i, CS_CMD + 3] = qz
         cs[i, CS_CMD + 4] = thrust
         cs[i, CS_CMD + 5] = 1.0
-
-
-def reset_channels(cs) -> None:
-    """Clear every vehicle's estimator channels (e.g. after a long mocap outage)."""
-    for i in range(cs.shape[0]):
-        channel_reset(cs, i, CS_OWN)
-        channel_reset(cs, i, CS_REF)

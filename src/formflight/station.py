@@ -47,7 +47,6 @@ from .mission import (
     CS_RV,
     CS_SIGMA,
     CS_SIZE,
-    EVENT_NAMES,
     PH_HOLD,
     PH_LAND,
     PH_LANDED,
@@ -625,5 +624,3 @@ class GroundStation:
             )
         console.print(f"[{t:6.1f} s] " + " | ".join(parts))
 
-
-_ = EVENT_NAMES  # event codes of the compiled controller are reported through phases
