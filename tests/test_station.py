@@ -279,3 +279,18 @@ def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
     assert rc == 0, out + err
     m = compute_metrics(read_log(tmp_path / "log"), position="meas")
     assert m["formation"]["rms_error_m"] < 0.06
+
+
+def test_over_budget_radio_is_refused(tmp_path):
+    sitl, vargs, mocap = start_sitl("--radio", "57600,10,0.0")
+    import tomli_w
+
+    sc = with_overrides(load_scenario(SCEN), {"link.rate_hz": 100.0})
+    scen = tmp_path / "fast_link.toml"
+    scen.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
+    try:
+        assert "?baud=57600" in vargs[1]
+        rc, out, err = fly(tmp_path, vargs, mocap, scen=str(scen))
+    finally:
+        stop(sitl)
+    assert rc == 2 and "refused before take-off" in err and "5760 B/s" in err and "needs 6561 B/s" in err

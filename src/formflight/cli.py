@@ -219,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--signing-key", help="require MAVLink 2 signing with this key file (unsigned commands ignored)"
     )
+    s.add_argument("--radio", help="a radio per link: BAUD[,LATENCY_MS[,LOSS]], e.g. 57600,10,0.01")
     s.set_defaults(func=_cmd_sitl)
 
     s = sub.add_parser("fly", help="fly a scenario: mocap in, formation control, MAVLink out")

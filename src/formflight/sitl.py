@@ -363,7 +363,23 @@ class SitlLab:
             self.natnet.send_frame(ps, ts)
 
     # ---- loop -------------------------------------------------------------------------
+    def add_radios(self, spec, base_port: int) -> None:
+        """Put a radio relay (byte rate, latency, loss) in front of every vehicle; the printed
+        endpoints become the relays' ports, which carry ``?baud=`` so that ``fly`` checks its
+        byte budget against them."""
+        from .link.radio import RadioRelay
+
+        self.radio = spec
+        self.relays = [
+            RadioRelay(spec, base_port + k, v.port, self.host, seed=k) for k, v in enumerate(self.vehicles)
+        ]
+
     def endpoints(self) -> list[str]:
+        if getattr(self, "relays", None):
+            return [
+                f"{v.name}=udp:{self.host}:{r.outer.getsockname()[1]}?baud={self.radio.baud}"
+                for v, r in zip(self.vehicles, self.relays, strict=True)
+            ]
         return [f"{v.name}=udp:{self.host}:{v.port}" for v in self.vehicles]
 
     def stop(self, *_args) -> None:
@@ -425,6 +441,8 @@ class SitlLab:
 
     def close(self) -> None:
         self.natnet.close()
+        for r in getattr(self, "relays", []):
+            r.close()
         for v in self.vehicles:
             with contextlib.suppress(OSError):
                 v.conn.close()
@@ -458,6 +476,10 @@ def cmd_sitl(args) -> int:
         seed=args.seed,
         signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
     )
+    if args.radio:
+        from .link.radio import parse_radio
+
+        lab.add_radios(parse_radio(args.radio), args.mavlink_base_port + 1000)
     signal.signal(signal.SIGINT, lab.stop)
     signal.signal(signal.SIGTERM, lab.stop)
     console.print(f"formflight sitl: {len(lab.vehicles)} vehicles ({args.autopilot}), scenario {sc.name}")

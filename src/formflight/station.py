@@ -623,4 +623,3 @@ class GroundStation:
                 + (f" {tm.battery_v:.1f} V" if math.isfinite(tm.battery_v) else "")
             )
         console.print(f"[{t:6.1f} s] " + " | ".join(parts))
-

@@ -61,18 +61,30 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
 
 
 def parse_link(url: str) -> tuple[str, int | None, str]:
-    """``udp:127.0.0.1:14541`` -> (pymavlink device, baud or None, kind).
+    """``udp:127.0.0.1:14541[?baud=57600]`` -> (pymavlink device, baud or None, kind).
+
+    ``?baud=`` declares the radio behind a network link (a radio bridge, or ``sitl --radio``)
+    so that the pre-flight byte-budget check applies to it.
 
     Raises:
         UserError: naming the accepted forms.
     """
-    parts = url.split(":")
+    base, _, query = url.partition("?")
+    parts = base.split(":")
     kind = parts[0]
+    declared = None
+    if query:
+        if not query.startswith("baud="):
+            raise UserError(f"link {url!r}: the only option is ?baud=N (the radio behind a network link)")
+        try:
+            declared = int(query[5:])
+        except ValueError:
+            raise UserError(f"link {url!r}: baud must be a whole number") from None
     try:
         if kind == "udp" and len(parts) == 3:
-            return f"udpout:{parts[1]}:{int(parts[2])}", None, "udp"
+            return f"udpout:{parts[1]}:{int(parts[2])}", declared, "udp"
         if kind == "tcp" and len(parts) == 3:
-            return f"tcp:{parts[1]}:{int(parts[2])}", None, "tcp"
+            return f"tcp:{parts[1]}:{int(parts[2])}", declared, "tcp"
         if kind == "serial" and len(parts) == 3:
             return parts[1], int(parts[2]), "serial"
     except ValueError:
