@@ -294,3 +294,20 @@ def test_over_budget_radio_is_refused(tmp_path):
     finally:
         stop(sitl)
     assert rc == 2 and "refused before take-off" in err and "5760 B/s" in err and "needs 6561 B/s" in err
+
+
+def test_drift_out_of_the_geofence_in_flight_lands(tmp_path):
+    sitl, vargs, mocap = start_sitl("--fault", "push:leader:8")
+    try:
+        rc, out, err = fly(tmp_path, vargs, mocap)
+    finally:
+        sitl_out = stop(sitl)
+    assert "leader: pushed" in sitl_out
+    ev = events(tmp_path)
+    fence = [
+        e
+        for e in ev
+        if e[1] == "leader" and e[2] in ("land", "kill") and ("geofence" in str(e[3]) or "arena" in str(e[3]))
+    ]
+    assert fence, ev
+    assert rc == 1

@@ -55,7 +55,9 @@ MODE_MANUAL, MODE_OFFBOARD, MODE_LAND = "manual", "offboard", "land"
 
 @dataclass
 class Fault:
-    """A fault to inject, ``seconds`` after the first arm command: ``mocap-stop:NAME``."""
+    """A fault to inject, ``seconds`` after the first arm command: ``mocap-stop:NAME:T`` (that
+    body disappears from the mocap stream) or ``push:NAME:T`` (a 6 N push along +x, more than
+    the 25 deg tilt limit can hold, so the vehicle drifts out of the geofence)."""
 
     kind: str
     vehicle: str
@@ -64,8 +66,8 @@ class Fault:
 
 def parse_fault(text: str) -> Fault:
     parts = text.split(":")
-    if len(parts) != 3 or parts[0] not in ("mocap-stop",):
-        raise UserError(f"--fault = {text!r}: expected mocap-stop:VEHICLE:SECONDS")
+    if len(parts) != 3 or parts[0] not in ("mocap-stop", "push"):
+        raise UserError(f"--fault = {text!r}: expected mocap-stop:VEHICLE:SECONDS or push:VEHICLE:SECONDS")
     try:
         return Fault(parts[0], parts[1], float(parts[2]))
     except ValueError:
@@ -340,6 +342,16 @@ class SitlLab:
         except OSError:
             pass  # no ground station yet
 
+    def _apply_faults(self, t: float) -> None:
+        if self.t_first_arm is None:
+            return
+        for f in self.faults:
+            if f.kind == "push" and t - self.t_first_arm >= f.seconds:
+                i = self.st.names.index(f.vehicle) if f.vehicle in self.st.names else -1
+                if i >= 0 and self.st.vp[i, 12] == 0.0:
+                    self.st.vp[i, 12] = 6.0  # VP_FDX [N]
+                    console.print(f"{f.vehicle}: pushed (fault)")
+
     def _mocap(self, t: float) -> None:
         m = self.sc.mocap
         n = len(self.vehicles)
@@ -425,6 +437,7 @@ class SitlLab:
                     self._onboard(v, t, 0.01)
                 next_ctrl += 0.01
             if t >= next_mocap:
+                self._apply_faults(t)
                 self._mocap(t)
                 next_mocap += 1.0 / f_mocap
                 if next_mocap < t:  # fell behind: skip frames rather than send a burst
