@@ -310,4 +310,5 @@ def test_drift_out_of_the_geofence_in_flight_lands(tmp_path):
         if e[1] == "leader" and e[2] in ("land", "kill") and ("geofence" in str(e[3]) or "arena" in str(e[3]))
     ]
     assert fence, ev
+    assert any(e[1] == "follower1" and e[2] == "land" and "leader" in str(e[3]) for e in ev)
     assert rc == 1

@@ -208,6 +208,9 @@ class GroundStation:
         if int(self.cs[i, CS_FORCE]) != PH_LAND and int(self.cs[i, CS_PHASE]) != PH_LANDED:
             self.cs[i, CS_FORCE] = PH_LAND
             self._event(t, self.names[i], "land", cause)
+            if i == 0:  # the followers' references come from the leader: they land too
+                for j in range(1, len(self.names)):
+                    self._land(j, t, f"leader landing ({cause})")
 
     def _kill(self, i: int, t: float, cause: str) -> None:
         name = self.names[i]
@@ -215,6 +218,9 @@ class GroundStation:
             self.killed.add(name)
             self.vehicles[name].kill()
             self._event(t, name, "kill", cause)
+            if i == 0:
+                for j in range(1, len(self.names)):
+                    self._land(j, t, f"leader killed ({cause})")
 
     def _frame_time(self, name: str, t_host: float) -> float:
         """Mocap frame time [s] from host stamps.
