@@ -85,3 +85,29 @@ def test_implausible_mocap_rejected():
     assert "quaternion" in implausible(None, 1.0, p, np.array([2.0, 0, 0, 0]), 12.0, 0.005)
     assert "jump" in implausible((0.995, p - [0.3, 0, 0], q), 1.0, p, q, 12.0, 0.005)
     assert implausible((0.995, p - [0.03, 0, 0], q), 1.0, p, q, 12.0, 0.005) == ""
+
+
+def test_live_status_table_shows_the_vehicle_state():
+    from rich.console import Console
+
+    from formflight.station import VehicleStatus, status_table
+
+    rows = [
+        VehicleStatus("leader", "formation", (1.0, 0.0, 1.0), 0.012, 199.0, 52.0, True, 15.8, "ok"),
+        VehicleStatus("follower1", "land", (0.0, -1.0, 0.5), 0.2, 0.0, 51.0, True, float("nan"), "lost"),
+    ]
+    con = Console(record=True, width=140)
+    con.print(status_table(12.5, rows))
+    text = con.export_text()
+    for piece in (
+        "leader",
+        "formation",
+        "+1.00 +0.00 1.00",
+        "0.012",
+        "199",
+        "15.8",
+        "follower1",
+        "lost",
+        "12.5",
+    ):
+        assert piece in text

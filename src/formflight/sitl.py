@@ -450,7 +450,7 @@ class SitlLab:
                     next_hb += 1.0
                 next_tel += 0.02
             nxt = min(next_ctrl, next_mocap, next_tel) + t0
-            time.sleep(max(0.0, min(0.002, nxt - time.monotonic())))
+            time.sleep(max(0.0, min(0.0005, nxt - time.monotonic())))
 
     def close(self) -> None:
         self.natnet.close()

@@ -23,6 +23,7 @@ import math
 import os
 import signal
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -96,6 +97,55 @@ def implausible(
     return ""
 
 
+@dataclass
+class VehicleStatus:
+    """One row of the live view."""
+
+    name: str
+    phase: str
+    position: tuple
+    error_m: float
+    mocap_hz: float
+    link_hz: float
+    armed: bool
+    battery_v: float
+    safety: str
+
+
+def status_table(t: float, rows: list[VehicleStatus]):
+    """The live view: per vehicle, phase, position, formation error, mocap and link rates,
+    battery (if reported) and safety state."""
+    from rich.table import Table
+
+    tab = Table(title=f"formflight fly  t = {t:6.1f} s   (Ctrl-C: all land, twice: all kill)")
+    for col in (
+        "vehicle",
+        "phase",
+        "position [m]",
+        "error [m]",
+        "mocap [Hz]",
+        "link rx [Hz]",
+        "armed",
+        "battery [V]",
+        "safety",
+    ):
+        tab.add_column(col, justify="left" if col in ("vehicle", "phase", "safety") else "right")
+    for r in rows:
+        p = r.position
+        tab.add_row(
+            r.name,
+            r.phase,
+            f"{p[0]:+.2f} {p[1]:+.2f} {p[2]:.2f}",
+            f"{r.error_m:.3f}",
+            f"{r.mocap_hz:.0f}",
+            f"{r.link_hz:.0f}",
+            "yes" if r.armed else "no",
+            f"{r.battery_v:.1f}" if math.isfinite(r.battery_v) else "-",
+            r.safety if r.safety == "ok" else f"[bold red]{r.safety}[/]",
+        )
+    return tab
+
+
 class FlightLogWriter:
     """``flight.csv`` (one row per vehicle per tick), ``events.csv`` and ``meta.json``,
     flushed and fsynced at least once a second: a crash loses at most the last second."""
@@ -155,6 +205,10 @@ class GroundStation:
         self.cmd_latency: list[float] = []
         self.newest_host: float | None = None
         self.tick_wake = 0.0
+        self.seen_times: dict[str, deque] = {}
+        self.rx_prev: dict[str, int] = {}
+        self.status_prev = time.monotonic()
+        self.live_view = None
         self.sc = sc
         self.st = setup(sc)
         self.names = self.st.names
@@ -381,6 +435,12 @@ class GroundStation:
         self.preflight()
         self.writer = FlightLogWriter(self.log_dir, meta)
         old = signal.signal(signal.SIGINT, self.on_sigint)
+        self.seen_times = {n: deque(maxlen=2000) for n in self.names}
+        if self.live:
+            from rich.live import Live
+
+            self.live_view = Live(console=console, refresh_per_second=4, transient=False)
+            self.live_view.start()
         cp, mp, tp = self.st.cp, self.st.mp, self.st.tp
         dt = 1.0 / sc.rates.control_hz
         link_every = max(1, round(sc.rates.control_hz / sc.link.rate_hz))
@@ -423,6 +483,7 @@ class GroundStation:
                 self.tick_wake = time.monotonic()
                 for name, th, p, q in self._samples():
                     self.newest_host = th if self.newest_host is None else max(self.newest_host, th)
+                    self.seen_times[name].append(th)
                     i = self.names.index(name)
                     ts = self._frame_time(name, th - self.t0)
                     why = implausible(self.last_pos[name], ts, p, q, self.safety.max_speed_m_s, self.frame_dt)
@@ -491,6 +552,8 @@ class GroundStation:
                     break
                 k += 1
         finally:
+            if self.live_view is not None:
+                self.live_view.stop()
             signal.signal(signal.SIGINT, old)
             self.writer.close()
             if self.mocap is not None:
@@ -618,14 +681,41 @@ class GroundStation:
             self.writer.row(t, name, row)
 
     def _status(self, t: float) -> None:
-        parts = []
+        """Refresh the live view: one row per vehicle."""
+        rows = []
+        now = time.monotonic()
         for i, name in enumerate(self.names):
-            p = self.cs[i, CS_OWN : CS_OWN + 3]
-            r = self.cs[i, CS_R : CS_R + 3]
-            tm = self.vehicles[name].tm
-            parts.append(
-                f"{name}: {PHASE_NAMES[int(self.cs[i, CS_PHASE])]} ({p[0]:+.2f},{p[1]:+.2f},{p[2]:.2f}) "
-                f"err {np.linalg.norm(p - r):.3f} m {'armed' if tm.armed else 'disarmed'}"
-                + (f" {tm.battery_v:.1f} V" if math.isfinite(tm.battery_v) else "")
+            v = self.vehicles[name]
+            seen = self.seen_times[name]
+            while seen and now - seen[0] > 1.0:
+                seen.popleft()
+            rx = v.tm.rx_messages
+            link_hz = (rx - self.rx_prev.get(name, rx)) / max(now - self.status_prev, 1e-3)
+            self.rx_prev[name] = rx
+            safety = (
+                "killed"
+                if name in self.killed
+                else "lost"
+                if name in self.lost
+                else "land (forced)"
+                if int(self.cs[i, CS_FORCE]) == PH_LAND
+                else "hold"
+                if int(self.cs[i, CS_FORCE]) == PH_HOLD
+                else "ok"
             )
-        console.print(f"[{t:6.1f} s] " + " | ".join(parts))
+            rows.append(
+                VehicleStatus(
+                    name,
+                    PHASE_NAMES[int(self.cs[i, CS_PHASE])],
+                    tuple(self.cs[i, CS_OWN : CS_OWN + 3]),
+                    float(np.linalg.norm(self.cs[i, CS_OWN : CS_OWN + 3] - self.cs[i, CS_R : CS_R + 3])),
+                    float(len(seen)),
+                    link_hz,
+                    v.tm.armed,
+                    v.tm.battery_v,
+                    safety,
+                )
+            )
+        self.status_prev = now
+        if self.live_view is not None:
+            self.live_view.update(status_table(t, rows))
