@@ -97,6 +97,16 @@ def stop(p):
     return out
 
 
+def write_scenario(tmp_path, overrides, name):
+    """The short lab scenario with overrides, as a TOML file for the CLI."""
+    import tomli_w
+
+    sc = with_overrides(load_scenario(SCEN), overrides)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
+    return str(path)
+
+
 def events(tmp_path):
     return read_log(tmp_path / "log").events
 
@@ -137,20 +147,10 @@ def test_nominal_flight_matches_the_simulator(tmp_path):
 
 def test_three_followers(tmp_path):
     sitl, vargs, mocap = start_sitl(vehicles=4)
-    sc = with_overrides(
-        load_scenario(SCEN),
-        {
-            "followers": [
-                {"name": f"follower{k}", "angle_deg": 90.0 * k, "distance_m": 1.0} for k in (1, 2, 3)
-            ]
-        },
-    )
-    scen = tmp_path / "four.toml"
-    import tomli_w
-
-    scen.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
+    followers = [{"name": f"follower{k}", "angle_deg": 90.0 * k, "distance_m": 1.0} for k in (1, 2, 3)]
+    scen = write_scenario(tmp_path, {"followers": followers}, "four")
     try:
-        rc, out, err = fly(tmp_path, vargs, mocap, scen=str(scen))
+        rc, out, err = fly(tmp_path, vargs, mocap, scen=scen)
     finally:
         stop(sitl)
     assert rc == 0, out + err
@@ -218,13 +218,9 @@ def test_link_that_never_answers_and_unknown_body(tmp_path):
         dead = ["--vehicle", vargs[1], "--vehicle", "follower1=udp:127.0.0.1:9"]  # nobody there
         rc, out, err = fly(tmp_path, dead, mocap, "--preflight-timeout", "3")
         assert rc == 2 and "no heartbeat from follower1" in err and "Traceback" not in err
-        sc = with_overrides(load_scenario(SCEN), {"followers[0].name": "ghost"})
-        import tomli_w
-
-        scen = tmp_path / "ghost.toml"
-        scen.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
+        scen = write_scenario(tmp_path, {"followers[0].name": "ghost"}, "ghost")
         links = ["--vehicle", vargs[1], "--vehicle", "ghost=" + vargs[3].split("=", 1)[1]]
-        rc, out, err = fly(tmp_path, links, mocap, "--preflight-timeout", "3", scen=str(scen))
+        rc, out, err = fly(tmp_path, links, mocap, "--preflight-timeout", "3", scen=scen)
         assert rc == 2 and "mocap too slow or missing: ghost" in err
         rc, out, err = fly(tmp_path, vargs[:2], mocap, "--preflight-timeout", "3")
         assert rc == 2 and "missing ['follower1']" in err
@@ -283,14 +279,10 @@ def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
 
 def test_over_budget_radio_is_refused(tmp_path):
     sitl, vargs, mocap = start_sitl("--radio", "57600,10,0.0")
-    import tomli_w
-
-    sc = with_overrides(load_scenario(SCEN), {"link.rate_hz": 100.0})
-    scen = tmp_path / "fast_link.toml"
-    scen.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
+    scen = write_scenario(tmp_path, {"link.rate_hz": 100.0}, "fast_link")
     try:
         assert "?baud=57600" in vargs[1]
-        rc, out, err = fly(tmp_path, vargs, mocap, scen=str(scen))
+        rc, out, err = fly(tmp_path, vargs, mocap, scen=scen)
     finally:
         stop(sitl)
     assert rc == 2 and "refused before take-off" in err and "5760 B/s" in err and "needs 6561 B/s" in err

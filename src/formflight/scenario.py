@@ -289,6 +289,11 @@ class Scenario(_Section):
         return np.array([plan(tp, t)[:3] for t in np.linspace(0.0, self.duration_s, n)])
 
     @property
+    def ramp_s(self) -> float:
+        """The leader path's ramp-up/down time [s] (waypoint legs start and end at rest: 0)."""
+        return self.leader.path.ramp_s if self.leader.path.kind != "waypoints" else 0.0
+
+    @property
     def leader_height(self) -> float:
         p = self.leader.path
         if p.kind == "waypoints":
@@ -390,7 +395,7 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
         validate_weights(sc.weights, c.velocity_filter if c.velocity_filter != "none" else "fir")
     except ValueError as exc:
         raise ScenarioError("control.weights", list(sc.weights), str(exc), source) from None
-    ramp = sc.leader.path.ramp_s if sc.leader.path.kind != "waypoints" else 0.0
+    ramp = sc.ramp_s
     if sc.settle_s >= sc.duration_s - ramp:
         raise ScenarioError(
             "settle_s",

@@ -22,6 +22,7 @@ import numpy as np
 
 from ._jit import inline_kernel, kernel
 from .autopilot import (
+    SP_ARMED,
     SP_GUST,
     SP_OUTSIDE,
     SP_SIZE,
@@ -368,7 +369,7 @@ def _write_log(x, cs, sp, log_t, log, k: int, t: float) -> None:
         row[L_ROLLCMD] = cphi
         row[L_ROLLCMD + 1] = cth
         row[L_THRUST] = cs[i, CS_CMD + 4]
-        row[L_ARMED] = sp[i, 5]
+        row[L_ARMED] = sp[i, SP_ARMED]
         row[L_MAGE] = t - cs[i, CS_MTIME]
         row[L_SIGX] = cs[i, CS_SIGMA]
         row[L_SIGX + 1] = cs[i, CS_SIGMA + 1]
@@ -553,6 +554,20 @@ class Setup:
         return float(self.mp[MP_T_LAND] + self.mp[MP_LAND_DUR] + 2.0)
 
 
+def run_info(sc, st: Setup, seed: int) -> RunInfo:
+    """Names, schedule and metric settings of a run of ``sc`` (simulated or flown)."""
+    return RunInfo(
+        names=st.names,
+        t_end=st.t_end,
+        t_form=float(st.mp[MP_T_FORM]),
+        t_land=float(st.mp[MP_T_LAND]),
+        settle_s=sc.settle_s,
+        ramp_s=sc.ramp_s,
+        seed=seed,
+        scenario=sc.name,
+    )
+
+
 def setup(sc) -> Setup:
     """Build the deterministic arrays of a scenario (see :class:`Setup`)."""
     names = sc.names
@@ -702,17 +717,7 @@ def build_world(sc, seed: int | None = None, log_hz: float | None = None) -> tup
         link_ring=link_ring(lcfg),
         log_len=log_len,
     )
-    ramp = sc.leader.path.ramp_s if sc.leader.path.kind != "waypoints" else 0.0
-    info = RunInfo(
-        names=names,
-        t_end=t_end,
-        t_form=float(mp[MP_T_FORM]),
-        t_land=float(mp[MP_T_LAND]),
-        settle_s=sc.settle_s,
-        ramp_s=ramp,
-        seed=seed,
-        scenario=sc.name,
-    )
+    info = run_info(sc, st, seed)
     return world, info
 
 

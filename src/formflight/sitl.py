@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .autopilot import SP_SIZE, init_autopilot
-from .control import PL_SIZE, acceleration_to_attitude, position_control
+from .control import CP_G, CP_MASS, CP_TILT, PL_SIZE, acceleration_to_attitude, position_control
 from .dynamics import X_GROUND, X_PX, X_QW, X_SIZE, X_VX, X_WX
 from .errors import UserError
 from .link.frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu
@@ -49,6 +49,7 @@ from .link.mavlink import (
 from .mocap.natnet import NatNetServer
 from .sim import C_SIZE, GP_DT, GP_FA, GP_MODEL, GP_SIZE, advance_vehicles, push_setpoint, setup
 from .ui import console
+from .vehicle import VP_FDX, VP_FMAX
 
 MODE_MANUAL, MODE_OFFBOARD, MODE_LAND = "manual", "offboard", "land"
 
@@ -144,7 +145,7 @@ class SitlLab:
         self.gp[GP_FA] = sc.rates.autopilot_hz
         self.gp[GP_MODEL] = self.st.model
         self.mem = np.zeros((n, PL_SIZE))  # onboard position-controller memory
-        self.fmax_total = 4.0 * self.st.vp[:, 9]
+        self.fmax_total = 4.0 * self.st.vp[:, VP_FMAX]
         self.vehicles: list[SitlVehicle] = []
         for i, name in enumerate(self.st.names):
             port = base_port + i
@@ -249,7 +250,7 @@ class SitlLab:
     def _onboard(self, v: SitlVehicle, t: float, dt: float) -> None:
         i = v.index
         cp = self.st.cp
-        mass, g = cp[i, 17], cp[i, 18]
+        mass, g, tilt = cp[i, CP_MASS], cp[i, CP_G], cp[i, CP_TILT]
         if v.armed and v.mode == MODE_OFFBOARD and t - v.last_setpoint > self.sc.autopilot.failsafe_s:
             self._start_land(v, "failsafe land (setpoints lost)")  # PX4 COM_OBL_RC_ACT = 4
         if not v.armed:
@@ -258,7 +259,7 @@ class SitlLab:
         if v.mode == MODE_OFFBOARD and v.accel_only:  # acceleration target: onboard mapping only
             a = v.accel
             qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(
-                a[0], a[1], a[2], 0.0, mass, g, cp[i, 14], -5.0, 5.0
+                a[0], a[1], a[2], 0.0, mass, g, tilt, -5.0, 5.0
             )
             push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
             return
@@ -300,9 +301,7 @@ class SitlLab:
                 False,
                 self.x[i, X_GROUND] < 0.5,
             )
-            qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(
-                ax, ay, az, 0.0, mass, g, cp[i, 14], -5.0, 5.0
-            )
+            qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(ax, ay, az, 0.0, mass, g, tilt, -5.0, 5.0)
             push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
         elif v.mode == MODE_OFFBOARD:
             push_setpoint(self.lring, self.lcount, i, t, v.att, v.thrust_frac * self.fmax_total[i], True)
@@ -348,8 +347,8 @@ class SitlLab:
         for f in self.faults:
             if f.kind == "push" and t - self.t_first_arm >= f.seconds:
                 i = self.st.names.index(f.vehicle) if f.vehicle in self.st.names else -1
-                if i >= 0 and self.st.vp[i, 12] == 0.0:
-                    self.st.vp[i, 12] = 6.0  # VP_FDX [N]
+                if i >= 0 and self.st.vp[i, VP_FDX] == 0.0:
+                    self.st.vp[i, VP_FDX] = 6.0  # [N], world +x
                     console.print(f"{f.vehicle}: pushed (fault)")
 
     def _mocap(self, t: float) -> None:

@@ -48,6 +48,7 @@ from .mission import (
     CS_RV,
     CS_SIGMA,
     CS_SIZE,
+    MP_T_TAKEOFF,
     PH_HOLD,
     PH_LAND,
     PH_LANDED,
@@ -56,8 +57,9 @@ from .mission import (
     control_tick,
     init_controller,
 )
-from .sim import run_meta, setup
+from .sim import run_info, run_meta, setup
 from .ui import console
+from .vehicle import VP_FMAX
 
 
 @dataclass
@@ -209,6 +211,7 @@ class GroundStation:
         self.rx_prev: dict[str, int] = {}
         self.status_prev = time.monotonic()
         self.live_view = None
+        self.telemetry_used: dict[str, float] = {}  # telemetry-as-mocap: last position consumed
         self.sc = sc
         self.st = setup(sc)
         self.names = self.st.names
@@ -238,7 +241,7 @@ class GroundStation:
         init_controller(self.cs, self.st.cp, self.st.mp)
         self.ev = np.zeros((4096, 4))
         self.evn = np.zeros(1, dtype=np.int64)
-        self.fmax_total = 4.0 * self.st.vp[:, 9]
+        self.fmax_total = 4.0 * self.st.vp[:, VP_FMAX]
         self.frame_dt = 1.0 / (sc.mocap.rate_hz or sc.rates.mocap_hz) if mocap != "mavlink" else 0.02
         self.frame_clock: dict[str, float] = {}
         self.live = live and console.is_terminal
@@ -354,6 +357,12 @@ class GroundStation:
             self.mocap.start()
         t0 = time.monotonic()
         seen: dict[str, list[float]] = {n: [] for n in self.names}
+        expected = (sc.mocap.rate_hz or sc.rates.mocap_hz) if self.mocap else 40.0
+
+        def slow_bodies(now: float) -> list[str]:
+            rates = {n: sum(1 for t in ts if now - t <= 1.0) for n, ts in seen.items()}
+            return [f"{n} ({r} Hz)" for n, r in rates.items() if r < 0.5 * expected]
+
         while time.monotonic() - t0 < timeout_s:
             for v in self.vehicles.values():
                 v.poll()
@@ -363,28 +372,19 @@ class GroundStation:
                 seen[s[0]].append(s[1])
             now = time.monotonic()
             links_ok = all(now - v.tm.t_heartbeat < 2.0 for v in self.vehicles.values())
-            rates = {n: sum(1 for t in ts if now - t <= 1.0) for n, ts in seen.items()}
-            expected = (sc.mocap.rate_hz or sc.rates.mocap_hz) if self.mocap else 40.0
-            mocap_ok = all(r >= 0.5 * expected for r in rates.values())
-            if links_ok and mocap_ok and now - t0 >= 1.5:
+            if links_ok and not slow_bodies(now) and now - t0 >= 1.5:
                 return
             time.sleep(0.02)
-        dead = [n for n, v in self.vehicles.items() if time.monotonic() - v.tm.t_heartbeat >= 2.0]
-        slow = [
-            f"{n} ({sum(1 for t in ts if time.monotonic() - t <= 1.0)} Hz)"
-            for n, ts in seen.items()
-            if sum(1 for t in ts if time.monotonic() - t <= 1.0)
-            < 0.5 * ((sc.mocap.rate_hz or 200) if self.mocap else 40)
-        ]
-        err = self.mocap.error if self.mocap else ""
-        raise UserError(
-            "refused before take-off: "
-            + "; ".join(
-                [f"no heartbeat from {', '.join(dead)}"] * bool(dead)
-                + [f"mocap too slow or missing: {', '.join(slow)}"] * bool(slow)
-                + [err] * bool(err)
-            )
-        )
+        now = time.monotonic()
+        problems = []
+        dead = [n for n, v in self.vehicles.items() if now - v.tm.t_heartbeat >= 2.0]
+        if dead:
+            problems.append(f"no heartbeat from {', '.join(dead)}")
+        if slow_bodies(now):
+            problems.append(f"mocap too slow or missing: {', '.join(slow_bodies(now))}")
+        if self.mocap is not None and self.mocap.error:
+            problems.append(self.mocap.error)
+        raise UserError("refused before take-off: " + "; ".join(problems))
 
     def _samples(self) -> list[tuple[str, float, np.ndarray, np.ndarray]]:
         """(name, host time, position, quaternion) of every new pose."""
@@ -393,8 +393,8 @@ class GroundStation:
         out = []
         for name, v in self.vehicles.items():
             tm = v.tm
-            if tm.position is not None and tm.t_position != getattr(v, "_used", None):
-                v._used = tm.t_position
+            if tm.position is not None and tm.t_position != self.telemetry_used.get(name):
+                self.telemetry_used[name] = tm.t_position
                 out.append(
                     (name, tm.t_position, np.array(tm.position), np.array(tm.quaternion or (1, 0, 0, 0)))
                 )
@@ -408,20 +408,7 @@ class GroundStation:
 
             self.sc = sc = with_overrides(sc, {"duration_s": duration_s}, source="--duration")
             self.st = setup(sc)
-        meta = run_meta(
-            sc,
-            type(
-                "I",
-                (),
-                {
-                    "seed": sc.seed,
-                    "t_form": float(self.st.mp[5]),
-                    "t_land": float(self.st.mp[7]),
-                    "settle_s": sc.settle_s,
-                    "ramp_s": sc.leader.path.ramp_s if sc.leader.path.kind != "waypoints" else 0.0,
-                },
-            )(),
-        )
+        meta = run_meta(sc, run_info(sc, self.st, sc.seed))
         meta.update(
             {
                 "position": "meas",
@@ -544,7 +531,7 @@ class GroundStation:
                     or (n in self.lost and not self.vehicles[n].tm.armed)
                     for i, n in enumerate(self.names)
                 )
-                if done and t > mp[1]:
+                if done and t > mp[MP_T_TAKEOFF]:
                     reason = "all vehicles landed"
                     break
                 if t > t_end:
