@@ -89,7 +89,8 @@ PH_PREFLIGHT, PH_ARMED, PH_TAKEOFF, PH_JOIN, PH_FORMATION, PH_LAND, PH_LANDED, P
 )
 PHASE_NAMES = ("preflight", "armed", "takeoff", "join", "formation", "land", "landed", "hold")
 
-EV_PHASE, EV_ARENA_EXIT, EV_FORMATION_FLAG, EV_FAILSAFE, EV_VEHICLE_DISARMED = 1, 2, 3, 4, 5
+#: event codes are floats so that :func:`log_event` compiles once, not once per literal code
+EV_PHASE, EV_ARENA_EXIT, EV_FORMATION_FLAG, EV_FAILSAFE, EV_VEHICLE_DISARMED = 1.0, 2.0, 3.0, 4.0, 5.0
 EVENT_NAMES = {
     EV_PHASE: "phase",
     EV_ARENA_EXIT: "arena_exit",
@@ -102,7 +103,7 @@ LANDED_Z_M = 0.03
 
 
 @kernel
-def log_event(ev, evn, t: float, vehicle: int, code: int, value: float) -> None:
+def log_event(ev, evn, t: float, vehicle: int, code: float, value: float) -> None:
     """Append (t, vehicle, code, value) to the event table; counts overflow but never fails."""
     k = evn[0]
     if k < ev.shape[0]:

@@ -146,6 +146,7 @@ from .mission import (
 )
 from .mocap.simulated import MR_P, MR_Q, MR_T, MR_VALID, MocapConfig, capture_frame, generate_noise
 from .mocap.simulated import ring_size as mocap_ring
+from .precompile import begin, ensure_compiled
 from .vehicle import VP_TAU, VehicleParams, motor_lag_factor, pack_vehicles
 
 # ---- clock (int64) ----
@@ -196,6 +197,7 @@ class World:
 
     def advance(self, t_stop: float) -> None:
         """Run the compiled loop until simulated time ``t_stop`` [s]."""
+        ensure_compiled(self)
         advance(
             t_stop,
             self.x,
@@ -297,7 +299,7 @@ def _gust_force(gusts, sp, i: int, t: float):
     return s * gusts[i, g, 2], s * gusts[i, g, 3], s * gusts[i, g, 4]
 
 
-@inline_kernel
+@kernel
 def _integrate(x, vp, fcmd, sp, gusts, t: float, t_ev: float, inv_dt: float, model: int) -> int:
     """Physics from t to t_ev [s] in equal steps of at most the physics period; returns the
     number of steps. Vehicles do not interact between events, so each one is integrated
@@ -314,7 +316,7 @@ def _integrate(x, vp, fcmd, sp, gusts, t: float, t_ev: float, inv_dt: float, mod
     return nsub
 
 
-@inline_kernel
+@kernel
 def _consume_mocap(cs, cp, mring, i: int, t: float, latency: float, k_written: int, ev, evn) -> None:
     """Deliver to the ground station every frame of body i that has arrived by t."""
     r = mring.shape[1]
@@ -645,6 +647,7 @@ def build_world(sc, seed: int | None = None, log_hz: float | None = None) -> tup
     draws identical, and every variant of a study sees the same noise for the same seed.
     """
 
+    begin()  # on a cold cache, a helper process starts compiling the loop's kernels
     seed = sc.seed if seed is None else int(seed)
     st = setup(sc)
     names, n, mp, vp, cp, op, pads, model = (

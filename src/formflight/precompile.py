@@ -1,0 +1,234 @@
+"""First-run compilation of the simulator on two cores (issue 3: start-up time).
+
+numba compiles one function at a time under a global lock, and on a cold cache the
+simulator's chain of kernels takes several seconds, almost all of it numba's own type
+inference and lowering (``docs/performance.md``). The chain splits into independent
+kernels (physics, estimation, control, autopilot, sensors, log) that :func:`advance` only
+calls, so on a cold cache a helper process compiles one half into the shared on-disk
+cache while this process compiles the other half; :func:`advance` itself is compiled
+last and loads both halves from the cache. The compiled code is the same either way:
+the helper is only a way to get there sooner, and if it fails for any reason this
+process compiles whatever is missing itself.
+
+A stamp file in the cache folder (which is keyed by a hash of formflight's source, see
+``formflight._configure_numba_cache``) records that the cache is complete; a file lock
+makes concurrent first runs (the processes of a sweep) wait for one compile instead of
+each doing all of it. Set ``FORMFLIGHT_PRECOMPILE=0`` to compile serially in-process.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numba import config, typeof, types
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no cross-process lock, so no helper (serial compile)
+    fcntl = None  # type: ignore[assignment]
+
+if TYPE_CHECKING:
+    from .sim import World
+
+STAMP = "formflight-compiled"
+HELPER_TIMEOUT_S = 300.0
+
+#: which kernels each process compiles; the split balances the measured compile times
+#: (this process also compiles the initialisation kernels while it builds the world)
+HELPER_PART = ("control_tick", "_integrate", "capture_frame", "send")
+MAIN_PART = ("_consume_mocap", "autopilot_tick", "_write_log")
+
+#: dtype and number of dimensions of every :class:`formflight.sim.World` array: all the
+#: helper needs to know to compile for any scenario (tests check it against built worlds)
+WORLD_TYPES = {
+    **dict.fromkeys(("x", "vp", "cp", "cs", "op", "sp", "fcmd", "ev"), ("f8", 2)),
+    **dict.fromkeys(("mring", "lring", "mnoise", "gusts", "log"), ("f8", 3)),
+    **dict.fromkeys(("log_t", "tnow", "gp", "mp", "tp"), ("f8", 1)),
+    **dict.fromkeys(("evn", "clock"), ("i8", 1)),
+    "lcount": ("i8", 2),
+    "mmiss": ("u1", 2),
+    "lloss": ("u1", 2),
+}
+
+_begun = False
+_done = False
+_thread: threading.Thread | None = None
+
+
+def signatures(w: World) -> dict[str, tuple]:
+    """Each kernel that :func:`formflight.sim.advance` calls, with the argument types it
+    calls it with (the arrays of world ``w``; floats; int64 indices and counters)."""
+    from .autopilot import autopilot_tick
+    from .link.simulated import send
+    from .mission import CS_CMD, control_tick
+    from .mocap.simulated import capture_frame
+    from .sim import _consume_mocap, _integrate, _write_log
+
+    t = typeof
+    f8, i8 = types.float64, types.int64
+    return {
+        "control_tick": (control_tick, (t(w.cs), t(w.cp), t(w.tp), t(w.mp), f8, f8, t(w.ev), t(w.evn))),
+        "_integrate": (_integrate, (t(w.x), t(w.vp), t(w.fcmd), t(w.sp), t(w.gusts), f8, f8, f8, i8)),
+        "_consume_mocap": (
+            _consume_mocap,
+            (t(w.cs), t(w.cp), t(w.mring), i8, f8, f8, i8, t(w.ev), t(w.evn)),
+        ),
+        "autopilot_tick": (
+            autopilot_tick,
+            (
+                t(w.x),
+                t(w.vp),
+                t(w.op),
+                t(w.sp),
+                t(w.fcmd),
+                t(w.lring),
+                t(w.lcount),
+                f8,
+                f8,
+                t(w.ev),
+                t(w.evn),
+            ),
+        ),
+        "capture_frame": (capture_frame, (t(w.x), t(w.mring), i8, f8, t(w.mnoise), t(w.mmiss))),
+        "send": (send, (t(w.cs), types.literal(CS_CMD), t(w.lring), t(w.lcount), i8, f8, f8, t(w.lloss))),
+        "_write_log": (_write_log, (t(w.x), t(w.cs), t(w.sp), t(w.log_t), t(w.log), i8, f8)),
+    }
+
+
+def advance_signature(w: World) -> tuple:
+    """Argument types of :func:`formflight.sim.advance` for world ``w``."""
+    from .sim import World
+
+    return (types.float64, *(typeof(getattr(w, f)) for f in World.__dataclass_fields__))
+
+
+def compile_part(w: World, names: tuple[str, ...]) -> None:
+    """Compile the named kernels for world ``w``'s argument types (into the disk cache)."""
+    sigs = signatures(w)
+    for name in names:
+        fn, sig = sigs[name]
+        fn.compile(sig)
+
+
+def _cache_dir() -> Path | None:
+    d = os.environ.get("NUMBA_CACHE_DIR") or config.CACHE_DIR
+    return Path(d) if d else None
+
+
+def _wanted() -> bool:
+    return (
+        fcntl is not None
+        and not config.DISABLE_JIT
+        and _cache_dir() is not None
+        and os.environ.get("FORMFLIGHT_PRECOMPILE", "1") != "0"
+        and (os.cpu_count() or 1) >= 2
+    )
+
+
+def _helper_env() -> dict[str, str]:
+    env = dict(os.environ, FORMFLIGHT_PRECOMPILE="0")  # the helper does not start helpers
+    src = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = src + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+def begin() -> None:
+    """On a cold cache, start the helper process (called when a world is first built, so
+    that it compiles while this process compiles the world's initialisation kernels).
+
+    The lock file is held only while the helper runs, by a thread that waits for it, so
+    no process ever waits on another that could be waiting on it."""
+    global _begun, _thread
+    if _begun or not _wanted():
+        return
+    _begun = True
+    cache = _cache_dir()
+    assert cache is not None
+    if (cache / STAMP).exists():
+        return
+    cache.mkdir(parents=True, exist_ok=True)
+    fh = open(cache / (STAMP + ".lock"), "a+")  # noqa: SIM115 (closed by the waiting thread)
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:  # another process's helper is compiling: ensure_compiled waits for it
+        fh.close()
+        return
+    try:
+        helper = subprocess.Popen(
+            [sys.executable, "-m", "formflight.precompile"],
+            env=_helper_env(),
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    except OSError:
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        fh.close()
+        return
+
+    def wait() -> None:
+        try:
+            helper.wait(timeout=HELPER_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            helper.kill()
+            helper.wait()
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            fh.close()
+
+    _thread = threading.Thread(target=wait, name="formflight-precompile", daemon=True)
+    _thread.start()
+
+
+def ensure_compiled(w: World) -> float | None:
+    """Make sure :func:`formflight.sim.advance` is compiled for ``w``'s types; on a cold
+    cache, compile this process's half while the helper compiles the other, then
+    ``advance`` (which loads the helper's half from the cache, or compiles whatever the
+    helper did not deliver). Returns the seconds spent, or None when nothing was done
+    (cache warm, JIT disabled, one core, or ``FORMFLIGHT_PRECOMPILE=0``)."""
+    global _done
+    if _done:
+        return None
+    _done = True
+    cache = _cache_dir()
+    if not _wanted() or cache is None or (cache / STAMP).exists():
+        return None
+    from .sim import advance
+
+    t0 = time.perf_counter()
+    compile_part(w, MAIN_PART)
+    if _thread is not None:
+        _thread.join()
+    else:  # a helper of another process may be compiling: wait until it is done
+        with open(cache / (STAMP + ".lock"), "a+") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            fcntl.flock(fh, fcntl.LOCK_UN)
+    advance.compile(advance_signature(w))
+    dt = time.perf_counter() - t0
+    (cache / STAMP).write_text(f"advance and its kernels compiled; last step {dt:.2f} s\n")
+    return dt
+
+
+def type_world() -> SimpleNamespace:
+    """Stand-ins with the types of a :class:`formflight.sim.World`'s arrays (shape 1 in
+    every dimension): compiling needs only the types, and every scenario has the same."""
+    return SimpleNamespace(**{k: np.zeros((1,) * nd, dtype=dt) for k, (dt, nd) in WORLD_TYPES.items()})
+
+
+def _helper_main() -> int:
+    """The helper process: compile :data:`HELPER_PART` (without building a world, so it
+    starts compiling them at once)."""
+    compile_part(type_world(), HELPER_PART)  # type: ignore[arg-type]
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_helper_main())

@@ -1,0 +1,74 @@
+"""First-run compile on two processes: the helper's kernels are the ones the loop uses,
+nothing is compiled twice, and the results are those of the ordinary compile."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numba
+import numpy as np
+import pytest
+
+from formflight import precompile
+from formflight.scenario import load_scenario, with_overrides
+from formflight.sim import simulate
+
+OVERRIDES = {"duration_s": 6.0, "settle_s": 1.0, "mission.takeoff_s": 2.0, "mission.join_s": 2.0}
+
+SCRIPT = r"""
+import json, sys
+import numpy as np
+from formflight import precompile
+from formflight.scenario import load_scenario, with_overrides
+from formflight.sim import simulate
+sc = with_overrides(load_scenario("paper"), json.loads(sys.argv[1]))
+res = simulate(sc, seed=5)
+np.save(sys.argv[2], res.log.data)
+out = {}
+for name, (fn, _) in precompile.signatures(res.world).items():
+    out[name] = {"n_signatures": len(fn.signatures), "hits": sum(fn.stats.cache_hits.values()),
+                 "misses": sum(fn.stats.cache_misses.values())}
+from formflight.sim import advance
+out["advance"] = {"n_signatures": len(advance.signatures)}
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.skipif(not precompile._wanted(), reason="needs POSIX, two cores and the JIT")
+def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"), FORMFLIGHT_PRECOMPILE="1")
+    r = subprocess.run(
+        [sys.executable, "-c", SCRIPT, json.dumps(OVERRIDES), str(tmp_path / "log.npy")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert (tmp_path / "cache" / precompile.STAMP).exists()
+    for name in precompile.HELPER_PART:
+        # compiled by the helper process, loaded here from the disk cache, never recompiled
+        assert out[name] == {"n_signatures": 1, "hits": 1, "misses": 0}, name
+    for name in precompile.MAIN_PART:
+        assert out[name]["n_signatures"] == 1, name  # advance used the signature compiled here
+    assert out["advance"]["n_signatures"] == 1
+    # the same numbers as this process's ordinary compile
+    here = simulate(with_overrides(load_scenario("paper"), OVERRIDES), seed=5)
+    assert np.array_equal(np.load(tmp_path / "log.npy"), here.log.data)
+
+
+def test_signatures_cover_every_kernel_split_between_the_processes():
+    w = simulate(with_overrides(load_scenario("paper"), OVERRIDES), seed=1).world
+    names = set(precompile.signatures(w))
+    assert names == set(precompile.HELPER_PART) | set(precompile.MAIN_PART)
+    assert not set(precompile.HELPER_PART) & set(precompile.MAIN_PART)
+    assert len(precompile.advance_signature(w)) == 1 + len(type(w).__dataclass_fields__)
+    # the helper's stand-in world has exactly the types of real worlds (any scenario)
+    stand_in = precompile.type_world()
+    for sc in (load_scenario("paper"), load_scenario("three_followers")):
+        real = simulate(with_overrides(sc, OVERRIDES), seed=1).world
+        assert set(vars(stand_in)) == set(type(real).__dataclass_fields__)
+        for name in vars(stand_in):
+            assert numba.typeof(getattr(stand_in, name)) == numba.typeof(getattr(real, name)), name
