@@ -106,3 +106,37 @@ def test_unsigned_commands_are_ignored_by_a_signing_vehicle(tmp_path):
         lb.stop()
         th.join(5)
         lb.close()
+
+
+def test_fault_specs_are_checked():
+    from formflight.errors import UserError
+    from formflight.sitl import parse_fault
+
+    f = parse_fault("collide:follower1:8.5", ["leader", "follower1"])
+    assert (f.kind, f.vehicle, f.seconds) == ("collide", "follower1", 8.5)
+    for bad, msg in (
+        ("wobble:leader:3", "KIND one of"),
+        ("push:ghost:3", "no vehicle 'ghost'"),
+        ("push:leader:soon", "SECONDS must be a number"),
+        ("push:leader", "KIND:VEHICLE:SECONDS"),
+    ):
+        with pytest.raises(UserError, match=msg):
+            parse_fault(bad, ["leader", "follower1"])
+
+
+def test_serial_endpoint_answers_like_the_udp_one():
+    from formflight.link.mavlink import MavlinkVehicle
+
+    lab_, th = lab(serial=True)
+    try:
+        dev = lab_.vehicles[0].conn.device
+        assert lab_.endpoints()[0] == f"leader=serial:{dev}:57600"
+        v = MavlinkVehicle("leader", f"serial:{dev}:57600")
+        v.heartbeat()
+        assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
+        v.arm(True)
+        assert wait(lambda: (v.poll(), (400, 0) in v.tm.acks)[1])  # arm accepted on the pads
+    finally:
+        lab_.stop()
+        th.join()
+        lab_.close()

@@ -116,8 +116,11 @@ def test_nominal_flight_matches_the_simulator(tmp_path):
     try:
         rc, out, err = fly(tmp_path, vargs, mocap)
     finally:
-        stop(sitl)
+        sitl_out = stop(sitl)
     assert rc == 0, out + err
+    # disarmed by the station once landed, not by the vehicles' own failsafe
+    assert "leader: disarmed" in sitl_out and "follower1: disarmed" in sitl_out
+    assert "failsafe" not in sitl_out
     ev = events(tmp_path)
     for name in ("leader", "follower1"):
         phases = [e[3] for e in ev if e[1] == name and e[2] == "phase"]
@@ -304,3 +307,68 @@ def test_drift_out_of_the_geofence_in_flight_lands(tmp_path):
     assert fence, ev
     assert any(e[1] == "follower1" and e[2] == "land" and "leader" in str(e[3]) for e in ev)
     assert rc == 1
+
+
+def test_ardupilot_vehicles_on_serial_ports(tmp_path):
+    sitl, vargs, mocap = start_sitl("--serial", "--autopilot", "ardupilot")
+    try:
+        assert vargs[1].startswith("leader=serial:/dev/") and vargs[1].endswith(":57600")
+        rc, out, err = fly(tmp_path, vargs, mocap, "--autopilot", "ardupilot")
+    finally:
+        sitl_out = stop(sitl)
+    assert rc == 0, out + err  # GUIDED_NOGPS confirmed by the ArduPilot heartbeat's custom mode
+    assert "leader: disarmed" in sitl_out and "follower1: disarmed" in sitl_out
+    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
+    sim = compute_metrics(simulate(load_scenario(SCEN)).log)
+    assert m["formation"]["rms_error_m"] < sim["formation"]["rms_error_m"] + 0.03
+
+
+def test_separation_violated_lands_all(tmp_path):
+    sitl, vargs, mocap = start_sitl("--fault", "collide:follower1:8")
+    try:
+        rc, out, err = fly(tmp_path, vargs, mocap)
+    finally:
+        sitl_out = stop(sitl)
+    assert "follower1: pushed toward leader" in sitl_out
+    assert rc == 1 and "separation" in out
+    ev = events(tmp_path)
+    lands = {e[1] for e in ev if e[2] == "land" and "separation leader-follower1" in str(e[3])}
+    assert lands == {"leader", "follower1"}
+    assert not [e for e in ev if e[2] == "kill"]
+    for name in ("leader", "follower1"):
+        assert [e[3] for e in ev if e[1] == name and e[2] == "phase"][-1] == "landed"
+        assert f"{name}: disarmed" in sitl_out
+
+
+def test_nan_and_jumping_mocap_poses(tmp_path):
+    # follower1 is streamed as NaN; half a second later the leader's pose jumps 2 m
+    sitl, vargs, mocap = start_sitl("--fault", "mocap-nan:follower1:8", "--fault", "mocap-jump:leader:8.5")
+    try:
+        rc, out, err = fly(tmp_path, vargs, mocap)
+    finally:
+        sitl_out = stop(sitl)
+    assert rc == 1 and "Traceback" not in err
+    ev = events(tmp_path)
+    lost = {e[1]: str(e[3]) for e in ev if e[2] == "mocap_lost"}
+    assert "non-finite pose" in lost["follower1"]
+    assert "jump of" in lost["leader"]
+    assert not [e for e in ev if e[2] == "kill"]  # no action taken on a pose that was rejected
+    # each lost vehicle was landed by its own autopilot (LAND), and disarmed on the floor
+    assert "follower1: landed, disarmed" in sitl_out and "leader: landed, disarmed" in sitl_out
+    log = read_log(tmp_path / "log")
+    assert np.all(np.isfinite(log.data))  # nothing non-finite reached the estimator or the log
+
+
+def test_malformed_mavlink_to_the_station_is_ignored(tmp_path):
+    sitl, vargs, mocap = start_sitl("--fault", "garbage:leader:7")
+    try:
+        rc, out, err = fly(tmp_path, vargs, mocap)
+    finally:
+        sitl_out = stop(sitl)
+    assert "leader: sending malformed MAVLink" in sitl_out
+    assert rc == 0, out + err
+    stats = json.loads((tmp_path / "log" / "meta.json").read_text())["link_stats"]["leader"]
+    assert stats["malformed"] > 100 and stats["foreign"] > 20  # 3 s of it, all of it counted
+    assert "malformed frames" in out
+    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
+    assert m["formation"]["rms_error_m"] < 0.06

@@ -168,6 +168,12 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     except UserError as exc:
         err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
         return _leave(gs, 2)
+    for name, st in gs.link_stats().items():
+        if st["malformed"] or st["foreign"]:
+            console.print(
+                f"{name}'s link: {st['messages']} messages, {st['malformed']} malformed frames and "
+                f"{st['foreign']} messages from other systems ignored"
+            )
     console.print(f"flight {'completed' if res.completed else 'ended'}: {res.reason}; log in {res.log_dir}/")
     return _leave(gs, 0 if res.completed else 1)
 
@@ -214,7 +220,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, help="stop after this many seconds (default: run until Ctrl-C)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument(
-        "--fault", action="append", help="inject a fault: mocap-stop:VEHICLE:SECONDS after the first arm"
+        "--fault",
+        action="append",
+        help="inject a fault KIND:VEHICLE:SECONDS after the first arm; KIND: mocap-stop, mocap-nan, "
+        "mocap-jump, push, collide, garbage (docs/lab-guide.md)",
+    )
+    s.add_argument(
+        "--serial",
+        action="store_true",
+        help="each vehicle on a serial pseudo-terminal (serial:/dev/pts/N:57600) instead of UDP",
     )
     s.add_argument(
         "--signing-key", help="require MAVLink 2 signing with this key file (unsigned commands ignored)"

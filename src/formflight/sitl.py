@@ -2,7 +2,8 @@
 loopback like an autopilot in offboard control, and a NatNet mocap server that serves their
 poses with the simulated Vicon's noise, latency and occlusions.
 
-Each vehicle is one UDP endpoint (``udp:127.0.0.1:PORT`` for ``formflight fly``):
+Each vehicle is one UDP endpoint (``udp:127.0.0.1:PORT`` for ``formflight fly``), or with
+``--serial`` one serial pseudo-terminal (``serial:/dev/pts/N:57600``):
 HEARTBEAT (1 Hz), COMMAND_LONG arm/disarm (400, force-disarm with 21196), set mode (176:
 PX4 OFFBOARD = 6, ArduPilot GUIDED = 4 / GUIDED_NOGPS = 20), land (21), terminate (185),
 with COMMAND_ACK; SET_ATTITUDE_TARGET (quaternion + thrust 0..1) and
@@ -54,25 +55,78 @@ from .vehicle import VP_FDX, VP_FMAX
 MODE_MANUAL, MODE_OFFBOARD, MODE_LAND = "manual", "offboard", "land"
 
 
+FAULTS = {
+    "mocap-stop": "that body disappears from the mocap stream",
+    "mocap-nan": "that body's pose is streamed as NaN (tracked, but garbage)",
+    "mocap-jump": "that body's streamed position jumps 2 m along +x and stays there",
+    "push": "a 6 N push along +x, more than the 25 deg tilt limit can hold: it drifts out",
+    "collide": "a push toward the nearest other vehicle until the two are 0.35 m apart",
+    "garbage": "the vehicle's endpoint sends 3 s of malformed MAVLink to the ground station",
+}
+
+
 @dataclass
 class Fault:
-    """A fault to inject, ``seconds`` after the first arm command: ``mocap-stop:NAME:T`` (that
-    body disappears from the mocap stream) or ``push:NAME:T`` (a 6 N push along +x, more than
-    the 25 deg tilt limit can hold, so the vehicle drifts out of the geofence)."""
+    """A fault to inject, ``seconds`` after the first arm command (kinds: :data:`FAULTS`)."""
 
     kind: str
     vehicle: str
     seconds: float
 
 
-def parse_fault(text: str) -> Fault:
+def parse_fault(text: str, names: list[str] | None = None) -> Fault:
+    """``KIND:VEHICLE:SECONDS`` -> :class:`Fault` (``names``: the lab's vehicles, checked)."""
     parts = text.split(":")
-    if len(parts) != 3 or parts[0] not in ("mocap-stop", "push"):
-        raise UserError(f"--fault = {text!r}: expected mocap-stop:VEHICLE:SECONDS or push:VEHICLE:SECONDS")
+    if len(parts) != 3 or parts[0] not in FAULTS:
+        raise UserError(
+            f"--fault = {text!r}: expected KIND:VEHICLE:SECONDS with KIND one of {', '.join(FAULTS)}"
+        )
+    if names is not None and parts[1] not in names:
+        raise UserError(f"--fault = {text!r}: no vehicle {parts[1]!r} (vehicles: {', '.join(names)})")
     try:
         return Fault(parts[0], parts[1], float(parts[2]))
     except ValueError:
         raise UserError(f"--fault = {text!r}: SECONDS must be a number") from None
+
+
+def _pty_link_class():
+    """A pymavlink ``mavfile`` on the master side of a pseudo-terminal: the vehicle's serial
+    port, which ``fly`` opens as ``serial:/dev/pts/N:BAUD`` through pyserial like a radio's
+    USB serial port. The slave side is kept open here, so the port survives the ground
+    station closing and reopening it. No byte rate is imposed (use ``--radio`` for that)."""
+    mu = mavutil()
+
+    class _PtyLink(mu.mavfile):
+        def __init__(self, source_system: int) -> None:
+            import tty
+
+            self.master, self._slave = os.openpty()
+            tty.setraw(self._slave)
+            tty.setraw(self.master)
+            os.set_blocking(self.master, False)
+            self.device = os.ttyname(self._slave)
+            mu.mavfile.__init__(
+                self, self.master, self.device, source_system=source_system, source_component=1
+            )
+
+        def recv(self, n=None):
+            try:
+                return os.read(self.master, n or 4096)
+            except (BlockingIOError, OSError):
+                return b""
+
+        def write(self, buf):
+            try:
+                return os.write(self.master, buf)
+            except (BlockingIOError, OSError):  # nobody reading and the buffer is full: dropped
+                return 0
+
+        def close(self):
+            for fd in (self.master, self._slave):
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+
+    return _PtyLink
 
 
 @dataclass
@@ -116,6 +170,7 @@ class SitlLab:
         faults: list[Fault] | None = None,
         seed: int = 0,
         signing_key: bytes | None = None,
+        serial: bool = False,
     ) -> None:
         mu = mavutil()
         self.mu = mu
@@ -150,9 +205,15 @@ class SitlLab:
         for i, name in enumerate(self.st.names):
             port = base_port + i
             try:
-                conn = mu.mavlink_connection(f"udpin:{host}:{port}", source_system=i + 1, source_component=1)
+                if serial:
+                    conn = _pty_link_class()(i + 1)
+                else:
+                    conn = mu.mavlink_connection(
+                        f"udpin:{host}:{port}", source_system=i + 1, source_component=1
+                    )
             except OSError as exc:
-                raise UserError(f"--mavlink-base-port: cannot listen on {host}:{port} ({exc})") from None
+                where = "a pseudo-terminal" if serial else f"{host}:{port}"
+                raise UserError(f"--mavlink-base-port: cannot open {where} ({exc})") from None
             if signing_key is not None:  # require signed commands: unsigned ones are rejected
                 conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=lambda *_: False)
             self.vehicles.append(SitlVehicle(name, i, port, conn))
@@ -167,7 +228,41 @@ class SitlLab:
         self.occluded = np.zeros(n, dtype=int)
         self.faults = faults or []
         self.t_first_arm: float | None = None
+        self.serial = serial
+        self._fired: set[int] = set()  # faults already started (by index)
+        self._ended: set[int] = set()  # faults that are over (by index)
+        self._warm_up()
+        self._garbage_n = 0
         self._stop = False
+
+    def _warm_up(self) -> None:
+        """Run every compiled function the loop uses once, on scratch data, before the lab
+        is ready: a first call compiles (or loads from the cache), and a stall of a few
+        tenths of a second in the middle of a flight would stop the mocap stream."""
+        cp = self.st.cp
+        position_control(np.zeros_like(self.mem), 0, 0, cp, 0.01, *([0.0] * 15), False, np.bool_(True))
+        acceleration_to_attitude(0.0, 0.0, 0.0, 0.0, cp[0, CP_MASS], cp[0, CP_G], cp[0, CP_TILT], -5.0, 5.0)
+        lring, lcount = self.lring.copy(), self.lcount.copy()
+        push_setpoint(lring, lcount, 0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, False)
+        self._advance(0.0)
+
+    def _advance(self, t: float) -> None:
+        advance_vehicles(
+            t,
+            self.x,
+            self.st.vp,
+            self.st.op,
+            self.sp,
+            self.fcmd,
+            self.lring,
+            self.lcount,
+            self.gusts,
+            self.ev,
+            self.evn,
+            self.clock,
+            self.tnow,
+            self.gp,
+        )
 
     # ---- MAVLink handling -----------------------------------------------------------
     def _ack(self, v: SitlVehicle, cmd: int, ok: bool) -> None:
@@ -184,11 +279,15 @@ class SitlLab:
             if cmd == MAV_CMD_ARM:
                 if m.param1 > 0.5:
                     ok = bool(self.x[v.index, X_GROUND] > 0.5 or v.armed)
+                    if ok and not v.armed:
+                        self._say(v, "armed")
                     v.armed = v.armed or ok
                     if ok and self.t_first_arm is None:
                         self.t_first_arm = t
                 else:
                     ok = bool(self.x[v.index, X_GROUND] > 0.5 or int(m.param2) == FORCE_DISARM)
+                    if ok and v.armed:
+                        self._say(v, "disarmed" if int(m.param2) != FORCE_DISARM else "force-disarmed")
                     if ok:
                         v.armed, v.mode = False, MODE_MANUAL
                 self._ack(v, cmd, ok)
@@ -344,12 +443,61 @@ class SitlLab:
     def _apply_faults(self, t: float) -> None:
         if self.t_first_arm is None:
             return
-        for f in self.faults:
-            if f.kind == "push" and t - self.t_first_arm >= f.seconds:
-                i = self.st.names.index(f.vehicle) if f.vehicle in self.st.names else -1
-                if i >= 0 and self.st.vp[i, VP_FDX] == 0.0:
-                    self.st.vp[i, VP_FDX] = 6.0  # [N], world +x
-                    console.print(f"{f.vehicle}: pushed (fault)")
+        for k, f in enumerate(self.faults):
+            since = t - self.t_first_arm - f.seconds
+            if since < 0.0 or f.vehicle not in self.st.names:
+                continue
+            i = self.st.names.index(f.vehicle)
+            first = k not in self._fired
+            self._fired.add(k)
+            if f.kind == "push" and first:
+                self.st.vp[i, VP_FDX] = 6.0  # [N], world +x
+                console.print(f"{f.vehicle}: pushed (fault)")
+            elif f.kind == "collide" and k not in self._ended and len(self.vehicles) > 1:
+                # pushed toward the nearest vehicle (harder than the tilt limit can resist)
+                # until the two are 0.35 m apart: a near miss, which the station must catch
+                d = self.x[:, X_PX : X_PX + 2] - self.x[i, X_PX : X_PX + 2]
+                dist = np.hypot(d[:, 0], d[:, 1])
+                dist[i] = np.inf
+                j = int(np.argmin(dist))
+                if first:
+                    console.print(f"{f.vehicle}: pushed toward {self.st.names[j]} (fault)")
+                if dist[j] > 0.35 and since < 5.0:
+                    self.st.vp[i, VP_FDX : VP_FDX + 2] = 7.0 * self.st.cp[i, CP_MASS] * d[j] / dist[j]
+                else:
+                    self.st.vp[i, VP_FDX : VP_FDX + 2] = 0.0
+                    self._ended.add(k)
+            elif f.kind == "garbage" and since < 3.0:
+                if first:
+                    console.print(f"{f.vehicle}: sending malformed MAVLink (fault)")
+                self._send_garbage(self.vehicles[i])
+
+    def _send_garbage(self, v: SitlVehicle) -> None:
+        """One malformed datagram to the ground station, cycling through: random bytes, a
+        HEARTBEAT with a wrong checksum, a truncated frame, an unknown message id, a MAVLink 1
+        frame whose length lies, and a valid HEARTBEAT from a foreign system id."""
+        self._garbage_n += 1
+        kind = self._garbage_n % 6
+        mu = self.mu.mavlink
+        hb = v.conn.mav.heartbeat_encode(mu.MAV_TYPE_QUADROTOR, mu.MAV_AUTOPILOT_PX4, 0, 0, 0)
+        frame = bytearray(hb.pack(v.conn.mav))
+        if kind == 0:
+            data = self.rng.integers(0, 256, int(self.rng.integers(1, 280)), dtype=np.uint8).tobytes()
+        elif kind == 1:
+            frame[-1] ^= 0xFF
+            data = bytes(frame)
+        elif kind == 2:
+            data = bytes(frame[:5])
+        elif kind == 3:
+            payload = self.rng.integers(0, 256, 20, dtype=np.uint8).tobytes()
+            data = bytes([0xFD, 20, 0, 0, 7, v.index + 1, 1, 0xFE, 0xFF, 0xFF]) + payload + b"\x12\x34"
+        elif kind == 4:
+            data = bytes([0xFE, 200, 3, v.index + 1, 1, 0]) + b"\x00" * 9
+        else:
+            foreign = mu.MAVLink(None, srcSystem=200, srcComponent=1)
+            data = hb.pack(foreign)
+        with contextlib.suppress(OSError):
+            v.conn.write(data)
 
     def _mocap(self, t: float) -> None:
         m = self.sc.mocap
@@ -367,6 +515,12 @@ class SitlLab:
             )
             p = self.x[i, X_PX : X_PX + 3] + noise[i, :3] * m.noise_m
             q = self.x[i, X_QW : X_QW + 4]
+            for f in self.faults:
+                if f.vehicle == v.name and t_rel >= f.seconds:
+                    if f.kind == "mocap-nan":
+                        p, q = np.full(3, math.nan), np.full(4, math.nan)
+                    elif f.kind == "mocap-jump":
+                        p = p + np.array([2.0, 0.0, 0.0])
             poses.append((tuple(p), tuple(q), self.occluded[i] == 0 and not stopped))
         self.mocap_queue.append((t + m.latency_s, poses))
         while self.mocap_queue and self.mocap_queue[0][0] <= t:
@@ -386,6 +540,9 @@ class SitlLab:
         ]
 
     def endpoints(self) -> list[str]:
+        """Each vehicle as ``NAME=LINK`` for ``fly --vehicle``."""
+        if self.serial:
+            return [f"{v.name}=serial:{v.conn.device}:57600" for v in self.vehicles]
         if getattr(self, "relays", None):
             return [
                 f"{v.name}=udp:{self.host}:{r.outer.getsockname()[1]}?baud={self.radio.baud}"
@@ -405,22 +562,7 @@ class SitlLab:
             t = time.monotonic() - t0
             if duration_s is not None and t > duration_s:
                 break
-            advance_vehicles(
-                t,
-                self.x,
-                self.st.vp,
-                self.st.op,
-                self.sp,
-                self.fcmd,
-                self.lring,
-                self.lcount,
-                self.gusts,
-                self.ev,
-                self.evn,
-                self.clock,
-                self.tnow,
-                self.gp,
-            )
+            self._advance(t)
             for v in self.vehicles:
                 while True:
                     try:
@@ -484,10 +626,13 @@ def cmd_sitl(args) -> int:
         mocap_port=args.mocap_port,
         dialect=args.autopilot,
         host="127.0.0.1" if args.host == "localhost" else args.host,
-        faults=[parse_fault(f) for f in args.fault or []],
+        faults=[parse_fault(f, sc.names) for f in args.fault or []],
         seed=args.seed,
         signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
+        serial=args.serial,
     )
+    if args.radio and args.serial:
+        raise UserError("--radio and --serial: the radio relay is a UDP relay; choose one")
     if args.radio:
         from .link.radio import parse_radio
 

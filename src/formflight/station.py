@@ -10,10 +10,12 @@ VISION_POSITION_ESTIMATE -> log row.
 
 Safety (defaults; see docs/lab-guide.md): geofence = arena shrunk by ``geofence_margin_m``
 (outside: that vehicle lands; outside the arena itself: it is killed), minimum separation
-(all land), per-body mocap loss > ``mocap_timeout_s`` (that vehicle lands on its autopilot's
-own LAND, the others land), link loss > ``link_timeout_s`` (the vehicle's own failsafe
-acts; the others land), implausible mocap jumps (sample rejected), operator e-stop (SIGINT:
-first = all land, second = all kill).
+(all land), per-body mocap loss > ``mocap_timeout_s`` without a plausible pose (that
+vehicle lands on its autopilot's own LAND, the others land), link loss > ``link_timeout_s``
+without any valid message (the vehicle's own failsafe acts; the others land), implausible
+mocap (NaN, absurd, jumps: the sample is rejected), operator e-stop (SIGINT: first = all
+land, second = all kill). The flight ends when every vehicle's heartbeat confirms it is
+disarmed (or after ``DISARM_TIMEOUT_S``, as not completed).
 """
 
 from __future__ import annotations
@@ -60,6 +62,8 @@ from .mission import (
 from .sim import run_info, run_meta, setup
 from .ui import console
 from .vehicle import VP_FMAX
+
+DISARM_TIMEOUT_S = 5.0  # after landing, how long the vehicles have to confirm disarming
 
 
 @dataclass
@@ -154,6 +158,7 @@ class FlightLogWriter:
 
     def __init__(self, out: Path, meta: dict) -> None:
         out.mkdir(parents=True, exist_ok=True)
+        self.out = out
         (out / "meta.json").write_text(json.dumps(meta, indent=2))
         self.f = (out / "flight.csv").open("w")
         self.f.write("t,vehicle," + ",".join(LOG_FIELDS) + "\n")
@@ -175,10 +180,18 @@ class FlightLogWriter:
                 os.fsync(fh.fileno())
             self.last_flush = now
 
-    def close(self) -> None:
+    def close(self, extra_meta: dict | None = None) -> None:
+        """Flush and close; ``extra_meta`` (end-of-flight figures) is merged into meta.json."""
         self.maybe_flush(force=True)
         self.f.close()
         self.e.close()
+        if extra_meta:
+            path = self.out / "meta.json"
+            meta = json.loads(path.read_text())
+            meta.update(extra_meta)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(meta, indent=2))
+            os.replace(tmp, path)
 
 
 class GroundStation:
@@ -250,6 +263,9 @@ class GroundStation:
         self.lost: set[str] = set()
         self.killed: set[str] = set()
         self.last_pos = {n: None for n in self.names}
+        self.accepted = dict.fromkeys(self.names, -math.inf)  # host time of the last plausible pose
+        self.last_rejection: dict[str, str] = {}
+        self.interventions: list[tuple[float, str, str]] = []  # supervisor landings (t, vehicle, cause)
         self.t0 = 0.0
         self.missed_ticks = 0
         self.writer = None
@@ -265,6 +281,7 @@ class GroundStation:
         if int(self.cs[i, CS_FORCE]) != PH_LAND and int(self.cs[i, CS_PHASE]) != PH_LANDED:
             self.cs[i, CS_FORCE] = PH_LAND
             self._event(t, self.names[i], "land", cause)
+            self.interventions.append((t, self.names[i], cause))
             if i == 0:  # the followers' references come from the leader: they land too
                 for j in range(1, len(self.names)):
                     self._land(j, t, f"leader landing ({cause})")
@@ -356,7 +373,8 @@ class GroundStation:
         if self.mocap is not None:
             self.mocap.start()
         t0 = time.monotonic()
-        seen: dict[str, list[float]] = {n: [] for n in self.names}
+        seen: dict[str, list[float]] = {n: [] for n in self.names}  # plausible poses only
+        rejected: dict[str, str] = {}
         expected = (sc.mocap.rate_hz or sc.rates.mocap_hz) if self.mocap else 40.0
 
         def slow_bodies(now: float) -> list[str]:
@@ -368,8 +386,12 @@ class GroundStation:
                 v.poll()
                 v.heartbeat()
                 v.send_attitude((1.0, 0.0, 0.0, 0.0), 0.0)  # stream before OFFBOARD (PX4 needs it)
-            for s in self._samples():
-                seen[s[0]].append(s[1])
+            for name, th, p, q in self._samples():
+                why = implausible(None, 0.0, p, q, self.safety.max_speed_m_s, self.frame_dt)
+                if why:
+                    rejected[name] = why
+                else:
+                    seen[name].append(th)
             now = time.monotonic()
             links_ok = all(now - v.tm.t_heartbeat < 2.0 for v in self.vehicles.values())
             if links_ok and not slow_bodies(now) and now - t0 >= 1.5:
@@ -382,6 +404,8 @@ class GroundStation:
             problems.append(f"no heartbeat from {', '.join(dead)}")
         if slow_bodies(now):
             problems.append(f"mocap too slow or missing: {', '.join(slow_bodies(now))}")
+        for name, why in rejected.items():
+            problems.append(f"implausible poses of {name} ({why})")
         if self.mocap is not None and self.mocap.error:
             problems.append(self.mocap.error)
         raise UserError("refused before take-off: " + "; ".join(problems))
@@ -441,6 +465,7 @@ class GroundStation:
         t_end = self.st.t_end + 10.0
         last_hb = -1.0
         next_status = 0.0
+        t_all_landed: float | None = None
         try:
             while True:
                 if self.mocap is not None:
@@ -475,9 +500,13 @@ class GroundStation:
                     ts = self._frame_time(name, th - self.t0)
                     why = implausible(self.last_pos[name], ts, p, q, self.safety.max_speed_m_s, self.frame_dt)
                     if why:
-                        self._event(t, name, "mocap_rejected", why)
+                        if why != self.last_rejection.get(name):  # log each new reason once
+                            self._event(t, name, "mocap_rejected", why)
+                        self.last_rejection[name] = why
                         continue
+                    self.last_rejection.pop(name, None)
                     self.last_pos[name] = (ts, p, q)
+                    self.accepted[name] = th
                     consume_sample(
                         self.cs, cp, i, ts, p[0], p[1], p[2], q[0], q[1], q[2], q[3], self.ev, self.evn
                     )
@@ -525,15 +554,23 @@ class GroundStation:
                 if self.live and t >= next_status:
                     self._status(t)
                     next_status = t + 0.5
-                done = all(
-                    int(self.cs[i, CS_PHASE]) == PH_LANDED
-                    or n in self.killed
-                    or (n in self.lost and not self.vehicles[n].tm.armed)
+                landed = [
+                    int(self.cs[i, CS_PHASE]) == PH_LANDED or n in self.killed or n in self.lost
                     for i, n in enumerate(self.names)
-                )
-                if done and t > mp[MP_T_TAKEOFF]:
-                    reason = "all vehicles landed"
-                    break
+                ]
+                armed = [n for n in self.names if n not in self.killed and self.vehicles[n].tm.armed]
+                if all(landed) and t > mp[MP_T_TAKEOFF]:
+                    # done once every vehicle's own heartbeat says disarmed (commands repeat above)
+                    t_all_landed = t if t_all_landed is None else t_all_landed
+                    if not armed:
+                        reason = "all vehicles landed"
+                        break
+                    if t - t_all_landed > DISARM_TIMEOUT_S:
+                        reason = f"landed, but {', '.join(armed)} did not confirm disarming"
+                        self._event(t, armed[0], "disarm_unconfirmed", reason)
+                        break
+                else:
+                    t_all_landed = None
                 if t > t_end:
                     reason = "time limit"
                     break
@@ -542,11 +579,24 @@ class GroundStation:
             if self.live_view is not None:
                 self.live_view.stop()
             signal.signal(signal.SIGINT, old)
-            self.writer.close()
+            self.writer.close({"link_stats": self.link_stats()})
             if self.mocap is not None:
                 self.mocap.close()
-        completed = reason == "all vehicles landed" and not self.killed and not self.lost
+        completed = (
+            reason == "all vehicles landed" and not self.killed and not self.lost and not self.interventions
+        )
+        if self.interventions:
+            _, who, cause = self.interventions[0]
+            reason += f" (first safety action: {who} land, {cause})"
         return FlightResult(completed, reason, self.events, self.log_dir)
+
+    def link_stats(self) -> dict[str, dict[str, int]]:
+        """Per vehicle: valid messages from its autopilot, malformed frames, and messages
+        from other systems (ignored) received over the flight."""
+        return {
+            n: {"messages": v.tm.rx_messages, "malformed": v.tm.bad_data, "foreign": v.tm.foreign}
+            for n, v in self.vehicles.items()
+        }
 
     def _send_command(self, i: int, name: str) -> None:
         """The command of the selected mode: attitude + thrust (the paper's split), the
@@ -581,18 +631,24 @@ class GroundStation:
         for i, name in enumerate(self.names):
             if name in self.killed or int(self.cs[i, CS_PHASE]) == PH_LANDED:
                 continue
-            # mocap loss: this vehicle cannot be position-controlled; its autopilot lands it
-            seen = self.mocap.last_seen(name) if self.mocap else self.vehicles[name].tm.t_position
+            # mocap loss: this vehicle cannot be position-controlled; its autopilot lands it.
+            # Only plausible poses count: a body streamed as NaN or jumping is as good as lost.
+            seen = self.accepted[name]
             if name not in self.lost and now_host - seen > s.mocap_timeout_s and t > sc.mission.arm_s:
                 self.lost.add(name)
                 self.vehicles[name].land()
-                self._event(t, name, "mocap_lost", f"{now_host - seen:.2f} s without a pose")
+                why = f"{now_host - seen:.2f} s without a plausible pose"
+                if name in self.last_rejection:
+                    why += f" (poses rejected: {self.last_rejection[name]})"
+                self._event(t, name, "mocap_lost", why)
                 self._others(i, t, f"{name} lost mocap")
-            link_age = now_host - self.vehicles[name].tm.t_heartbeat
+            link_age = now_host - self.vehicles[name].tm.t_rx
             if name not in self.lost and link_age > s.link_timeout_s:
                 self.lost.add(name)
-                self._event(t, name, "link_lost", f"{link_age:.2f} s without a heartbeat")
+                self._event(t, name, "link_lost", f"{link_age:.2f} s without a message")
                 self._others(i, t, f"{name} lost its link")
+            if name in self.lost:
+                continue  # its autopilot is landing it; its mocap pose is no longer trusted
             p = self.cs[i, CS_OWN : CS_OWN + 3]
             inside_arena = (
                 ar.x_m[0] <= p[0] <= ar.x_m[1] and ar.y_m[0] <= p[1] <= ar.y_m[1] and p[2] <= ar.z_m[1]
@@ -609,6 +665,8 @@ class GroundStation:
         n = len(self.names)
         for a in range(n):
             for b in range(a + 1, n):
+                if self.names[a] in self.lost or self.names[b] in self.lost:
+                    continue  # a stale pose says nothing about separation
                 pa, pb = self.cs[a, CS_OWN : CS_OWN + 3], self.cs[b, CS_OWN : CS_OWN + 3]
                 d = float(np.linalg.norm(pa - pb))
                 if d < s.min_separation_m and min(pa[2], pb[2]) > 0.2:

@@ -109,6 +109,7 @@ class Telemetry:
     """The newest telemetry of a vehicle, in the mocap frame (ENU), host-stamped [s]."""
 
     t_heartbeat: float = -math.inf
+    t_rx: float = -math.inf  # any valid message from the vehicle: the link watchdog's clock
     t_position: float = -math.inf
     position: tuple[float, float, float] | None = None
     velocity: tuple[float, float, float] | None = None
@@ -118,6 +119,7 @@ class Telemetry:
     battery_v: float = math.nan
     rx_messages: int = 0
     bad_data: int = 0
+    foreign: int = 0  # messages from other systems on the same link (ignored)
     acks: list[tuple[int, int]] = field(default_factory=list)
 
 
@@ -141,6 +143,7 @@ class MavlinkVehicle:
             self.conn.setup_signing(signing_key, sign_outgoing=True)
         self.mav = self.conn.mav
         self.target = 1
+        self.autopilot: tuple[int, int] | None = None  # (system, component) of the vehicle
         self.tm = Telemetry()
         self.sent = 0
         self._boot = time.monotonic()
@@ -148,26 +151,59 @@ class MavlinkVehicle:
     def _ms(self) -> int:
         return int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
 
-    def poll(self) -> int:
-        """Read every pending message (non-blocking); returns how many were read."""
-        n = 0
+    def _datagrams(self) -> list:
+        """UDP: every pending datagram parsed on its own. A frame never spans datagrams, so
+        the parser's partial state is dropped after each one; a stream parser would let a
+        truncated or lying frame swallow the start of the next, good, datagram."""
+        out: list = []
+        mav = self.mav
+        while True:
+            try:
+                data = self.conn.recv()
+            except OSError:
+                break
+            if not data:
+                break
+            try:
+                out.extend(mav.parse_buffer(data) or [])
+            except Exception:  # pymavlink raises plain errors on malformed or badly signed frames
+                self.tm.bad_data += 1
+            mav.buf, mav.buf_index = bytearray(), 0
+            mav.expected_length = mavutil().mavlink.HEADER_LEN_V1 + 2
+        return out
+
+    def _stream(self) -> list:
+        """Serial and TCP: pymavlink's stream parser (it resynchronises on the next magic byte)."""
+        out: list = []
         while True:
             try:
                 m = self.conn.recv_match(blocking=False)
-            except Exception:  # pymavlink raises plain errors on malformed or badly signed frames
+            except Exception:  # malformed or badly signed frames
                 self.tm.bad_data += 1
                 continue
             if m is None:
-                return n
-            n += 1
+                return out
+            out.append(m)
+
+    def poll(self) -> int:
+        """Read every pending message (non-blocking); returns how many were read."""
+        msgs = self._datagrams() if self.kind == "udp" else self._stream()
+        for m in msgs:
             t = time.monotonic()
             typ = m.get_type()
             if typ == "BAD_DATA":
                 self.tm.bad_data += 1
                 continue
+            src = (m.get_srcSystem(), m.get_srcComponent())
+            if self.autopilot is None and typ == "HEARTBEAT" and self._is_autopilot(m):
+                self.autopilot = src  # the first autopilot heard is this link's vehicle
+                self.target = src[0]
+            if self.autopilot is None or src[0] != self.autopilot[0]:
+                self.tm.foreign += 1  # another system (a second GCS, a stray vehicle, forged)
+                continue
             self.tm.rx_messages += 1
-            if typ == "HEARTBEAT" and m.get_srcSystem() != 255:
-                self.target = m.get_srcSystem()
+            self.tm.t_rx = t
+            if typ == "HEARTBEAT" and src == self.autopilot:
                 self.tm.t_heartbeat = t
                 self.tm.armed = bool(m.base_mode & 128)
                 self.tm.custom_mode = int(m.custom_mode)
@@ -181,6 +217,15 @@ class MavlinkVehicle:
                 self.tm.battery_v = m.voltage_battery / 1000.0 if m.voltage_battery != 65535 else math.nan
             elif typ == "COMMAND_ACK":
                 self.tm.acks.append((int(m.command), int(m.result)))
+        return len(msgs)
+
+    @staticmethod
+    def _is_autopilot(m) -> bool:
+        mu = mavutil().mavlink
+        return int(m.autopilot) != mu.MAV_AUTOPILOT_INVALID and int(m.type) not in (
+            mu.MAV_TYPE_GCS,
+            mu.MAV_TYPE_ONBOARD_CONTROLLER,
+        )
 
     def _command(self, cmd: int, *params: float) -> None:
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]

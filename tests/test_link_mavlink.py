@@ -1,0 +1,99 @@
+"""The ground station's MAVLink link: URLs, byte budget, robust parsing, which system it follows."""
+
+import os
+import socket
+import time
+
+import pytest
+
+pytest.importorskip("pymavlink")
+
+from formflight.errors import UserError
+from formflight.link.mavlink import MSG_BYTES, MavlinkVehicle, link_budget, mavutil, parse_link
+
+_port = [47000 + (os.getpid() % 400) * 10]
+
+
+def test_parse_link_forms_and_errors():
+    assert parse_link("udp:127.0.0.1:14541") == ("udpout:127.0.0.1:14541", None, "udp")
+    assert parse_link("udp:10.0.0.2:14550?baud=57600") == ("udpout:10.0.0.2:14550", 57600, "udp")
+    assert parse_link("tcp:localhost:5760") == ("tcp:localhost:5760", None, "tcp")
+    assert parse_link("serial:/dev/ttyUSB0:57600") == ("/dev/ttyUSB0", 57600, "serial")
+    for bad in ("udp:host", "serial:/dev/ttyUSB0", "udp:h:port", "xbee:/dev/x:1", "udp:h:1?rate=5"):
+        with pytest.raises(UserError, match="link"):
+            parse_link(bad)
+
+
+def test_link_budget_counts_bytes_per_second():
+    need, cap = link_budget(50.0, 30.0, 57600)
+    assert cap == 5760.0
+    assert need == 50 * MSG_BYTES["SET_ATTITUDE_TARGET"] + 30 * MSG_BYTES["VISION_POSITION_ESTIMATE"] + 21
+    assert link_budget(50.0, 30.0, None)[1] == float("inf")
+
+
+class FakeAutopilot:
+    """A UDP socket that answers the station like a vehicle's endpoint."""
+
+    def __init__(self) -> None:
+        _port[0] += 1
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", _port[0]))
+        self.sock.settimeout(2.0)
+        self.url = f"udp:127.0.0.1:{_port[0]}"
+        self.peer = None
+
+    def learn_peer(self) -> None:
+        _, self.peer = self.sock.recvfrom(4096)
+
+    def frame(self, msg, sysid: int = 1) -> bytes:
+        mav = mavutil().mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        return bytes(msg.pack(mav))
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendto(data, self.peer)
+
+
+def heartbeat(armed: bool = False):
+    mu = mavutil().mavlink
+    return mu.MAVLink_heartbeat_message(
+        mu.MAV_TYPE_QUADROTOR, mu.MAV_AUTOPILOT_PX4, 128 if armed else 0, 0, mu.MAV_STATE_STANDBY, 3
+    )
+
+
+def poll_until(v: MavlinkVehicle, cond, timeout: float = 2.0) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        v.poll()
+        if cond():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_a_truncated_datagram_does_not_swallow_the_next_one():
+    ap = FakeAutopilot()
+    v = MavlinkVehicle("leader", ap.url)
+    v.heartbeat()
+    ap.learn_peer()
+    good = ap.frame(heartbeat())
+    ap.send(good[:5])  # a frame header promising bytes that never come in this datagram
+    ap.send(bytes([0xFE, 200, 0, 1, 1, 0]) + b"\0" * 9)  # a MAVLink 1 frame whose length lies
+    ap.send(good)
+    assert poll_until(v, lambda: v.tm.t_heartbeat > 0)
+    assert v.autopilot == (1, 1)
+
+
+def test_the_link_follows_the_first_autopilot_and_ignores_other_systems():
+    ap = FakeAutopilot()
+    v = MavlinkVehicle("leader", ap.url)
+    v.heartbeat()
+    ap.learn_peer()
+    mu = mavutil().mavlink
+    gcs = mu.MAVLink_heartbeat_message(mu.MAV_TYPE_GCS, mu.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+    ap.send(ap.frame(gcs, sysid=250))  # another ground station: never taken for the vehicle
+    ap.send(ap.frame(heartbeat(armed=False), sysid=1))
+    assert poll_until(v, lambda: v.autopilot is not None)
+    assert v.autopilot == (1, 1) and v.target == 1
+    ap.send(ap.frame(heartbeat(armed=True), sysid=7))  # a stray vehicle claims to be armed
+    assert poll_until(v, lambda: v.tm.foreign >= 2)
+    assert v.target == 1 and not v.tm.armed
