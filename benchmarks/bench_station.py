@@ -5,8 +5,9 @@ Usage: python benchmarks/bench_station.py [--duration 60] [--vehicles 2 10]
 Starts ``formflight sitl`` with the scenario in a subprocess, flies it with the ground
 station in this process (real motioncapture OptiTrack client, MAVLink 2 over UDP), and
 reports p50/p99 of the wake-up delay (the loop is mocap-driven: a tick starts when a frame
-arrives) and of the latency from a frame's arrival at the host to the command computed from
-it, plus missed ticks (no frame for two periods after the first second).
+arrives), of the latency from a frame's arrival at the host to the command computed from
+it and to the last vehicle's command sent (on link ticks), the tick rate, and missed ticks
+(no frame for two periods after the first second).
 Writes benchmarks/results/station.json.
 """
 
@@ -60,6 +61,8 @@ def run(n: int, duration: float, port: int) -> dict:
         sitl.wait()
     late = np.array(gs.tick_lateness) * 1e3
     lat = np.array(gs.cmd_latency) * 1e3
+    sent = np.array(gs.send_latency) * 1e3
+    span = gs.tick_times[-1] - gs.tick_times[0] if len(gs.tick_times) > 1 else 0.0
     return {
         "vehicles": n,
         "completed": res.completed,
@@ -69,6 +72,9 @@ def run(n: int, duration: float, port: int) -> dict:
         "wake_p99_ms": round(float(np.percentile(late, 99)), 3),
         "latency_p50_ms": round(float(np.percentile(lat, 50)), 3),
         "latency_p99_ms": round(float(np.percentile(lat, 99)), 3),
+        "sent_p50_ms": round(float(np.percentile(sent, 50)), 3),
+        "sent_p99_ms": round(float(np.percentile(sent, 99)), 3),
+        "tick_hz": round((len(gs.tick_times) - 1) / span, 1) if span else 0.0,
     }
 
 
@@ -79,7 +85,10 @@ def main() -> None:
     args = ap.parse_args()
     rows = [run(n, args.duration, 26000 + 100 * k) for k, n in enumerate(args.vehicles)]
     print(table(rows, list(rows[0])))
-    print("wake: frame arrival -> tick start; latency: frame arrival -> command ready (host clock)")
+    print(
+        "wake: frame arrival -> tick start; latency: frame arrival -> command computed; sent: "
+        "frame arrival -> every vehicle's command handed to its socket (link ticks); host clock"
+    )
     p = write_json("station", {"duration_s": args.duration, "rows": rows})
     print(f"wrote {p}")
     import os

@@ -227,6 +227,14 @@ def test_link_that_never_answers_and_unknown_body(tmp_path):
         assert rc == 2 and "mocap too slow or missing: ghost" in err
         rc, out, err = fly(tmp_path, vargs[:2], mocap, "--preflight-timeout", "3")
         assert rc == 2 and "missing ['follower1']" in err
+        # a mocap server that never answers: motioncapture blocks forever in connect(), in
+        # its own process, so the station still times out, says so and exits
+        t0 = time.monotonic()
+        rc, out, err = fly(
+            tmp_path, vargs, "optitrack://127.0.0.1:9?interface=127.0.0.1", "--preflight-timeout", "3"
+        )
+        assert rc == 2 and "no answer from the mocap server" in err and "Traceback" not in err
+        assert time.monotonic() - t0 < 30.0
     finally:
         stop(sitl)
 

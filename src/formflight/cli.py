@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -179,13 +178,10 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
 
 def _leave(gs, rc: int) -> int:
-    """Exit code of ``fly``. motioncapture's reader thread can stay blocked inside the library
-    forever (no frame comes after the flight), and a normal interpreter exit would then abort
-    in C++; the log is closed and fsynced by now, so leave at once."""
-    if gs.mocap is not None and gs.mocap.started:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(rc)
+    """Exit code of ``fly``, after stopping the mocap reader process (a no-op if it already
+    stopped at the end of the flight; needed when the flight was refused before take-off)."""
+    if gs.mocap is not None:
+        gs.mocap.close()
     return rc
 
 

@@ -523,6 +523,11 @@ class SitlLab:
                         p = p + np.array([2.0, 0.0, 0.0])
             poses.append((tuple(p), tuple(q), self.occluded[i] == 0 and not stopped))
         self.mocap_queue.append((t + m.latency_s, poses))
+        self._release_frames(t)
+
+    def _release_frames(self, t: float) -> None:
+        """Send every captured frame whose latency has passed (checked every loop pass, so
+        frames leave one period apart, as a real system's do, not in bursts)."""
         while self.mocap_queue and self.mocap_queue[0][0] <= t:
             ts, ps = self.mocap_queue.popleft()
             self.natnet.send_frame(ps, ts)
@@ -583,6 +588,7 @@ class SitlLab:
                 next_mocap += 1.0 / f_mocap
                 if next_mocap < t:  # fell behind: skip frames rather than send a burst
                     next_mocap = t + 1.0 / f_mocap
+            self._release_frames(t)
             if t >= next_tel:
                 full = t >= next_hb
                 for v in self.vehicles:
@@ -590,7 +596,8 @@ class SitlLab:
                 if full:
                     next_hb += 1.0
                 next_tel += 0.02
-            nxt = min(next_ctrl, next_mocap, next_tel) + t0
+            release = self.mocap_queue[0][0] if self.mocap_queue else math.inf
+            nxt = min(next_ctrl, next_mocap, next_tel, release) + t0
             time.sleep(max(0.0, min(0.0005, nxt - time.monotonic())))
 
     def close(self) -> None:

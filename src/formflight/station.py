@@ -35,7 +35,24 @@ from .dynamics import quat_to_euler
 from .errors import UserError
 from .estimation import CH_OUT1
 from .link.mavlink import MavlinkVehicle, link_budget
-from .log import LOG_FIELDS
+from .log import (
+    L_ARMED,
+    L_AXCMD,
+    L_AXFF,
+    L_MAGE,
+    L_PHASE,
+    L_ROLL,
+    L_ROLLCMD,
+    L_SIGX,
+    L_THRUST,
+    L_VX,
+    L_VXEST,
+    L_VXREF,
+    L_X,
+    L_XMEAS,
+    L_XREF,
+    LOG_FIELDS,
+)
 from .mission import (
     CS_ACC,
     CS_CMD,
@@ -89,15 +106,20 @@ def implausible(
 ) -> str:
     """Why a mocap pose must be rejected ("" if it is plausible): non-finite values, a
     position farther than 100 m from the origin, a non-unit quaternion, or a jump from the
-    previous accepted pose ``prev = (t, p, q)`` faster than ``max_speed`` [m/s]."""
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+    previous accepted pose ``prev = (t, p, q)`` faster than ``max_speed`` [m/s].
+    (Plain float arithmetic: it runs for every body in every frame.)"""
+    x, y, z = float(p[0]), float(p[1]), float(p[2])
+    qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    if not all(map(math.isfinite, (x, y, z, qw, qx, qy, qz))):
         return "non-finite pose"
-    if np.any(np.abs(p) > 100.0):
-        return f"absurd position ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) m"
-    if abs(float(np.dot(q, q)) - 1.0) > 0.05:
-        return f"non-unit quaternion (|q|^2 = {float(np.dot(q, q)):.3f})"
+    if abs(x) > 100.0 or abs(y) > 100.0 or abs(z) > 100.0:
+        return f"absurd position ({x:.1f}, {y:.1f}, {z:.1f}) m"
+    n2 = qw * qw + qx * qx + qy * qy + qz * qz
+    if abs(n2 - 1.0) > 0.05:
+        return f"non-unit quaternion (|q|^2 = {n2:.3f})"
     if prev is not None:
-        d = float(np.linalg.norm(p - prev[1]))
+        pp = prev[1]
+        d = math.sqrt((x - pp[0]) ** 2 + (y - pp[1]) ** 2 + (z - pp[2]) ** 2)
         if d / max(t - prev[0], frame_dt) > max_speed:
             return f"jump of {d:.2f} m"
     return ""
@@ -162,12 +184,15 @@ class FlightLogWriter:
         (out / "meta.json").write_text(json.dumps(meta, indent=2))
         self.f = (out / "flight.csv").open("w")
         self.f.write("t,vehicle," + ",".join(LOG_FIELDS) + "\n")
+        self._fmt = "%.4f,%s," + ",".join(["%.7g"] * len(LOG_FIELDS)) + "\n"
         self.e = (out / "events.csv").open("w")
         self.e.write("t,vehicle,event,value\n")
         self.last_flush = time.monotonic()
 
-    def row(self, t: float, vehicle: str, values: list[float]) -> None:
-        self.f.write(f"{t:.4f},{vehicle}," + ",".join(f"{v:.7g}" for v in values) + "\n")
+    def rows(self, t: float, vehicles: list[str], block: np.ndarray) -> None:
+        """One CSV line per vehicle: ``block`` (n_vehicles, len(LOG_FIELDS))."""
+        fmt = self._fmt
+        self.f.write("".join(fmt % (t, v, *r) for v, r in zip(vehicles, block.tolist(), strict=True)))
 
     def event(self, t: float, vehicle: str, event: str, value) -> None:
         self.e.write(f"{t:.4f},{vehicle},{event},{value}\n")
@@ -218,6 +243,8 @@ class GroundStation:
         # scheduled instant (telemetry-driven), and frame arrival -> command ready [s]
         self.tick_lateness: list[float] = []
         self.cmd_latency: list[float] = []
+        self.send_latency: list[float] = []  # frame arrival -> all commands sent (link ticks)
+        self.tick_times: list[float] = []  # flight time of every tick [s]
         self.newest_host: float | None = None
         self.tick_wake = 0.0
         self.seen_times: dict[str, deque] = {}
@@ -265,6 +292,7 @@ class GroundStation:
         self.last_pos = {n: None for n in self.names}
         self.accepted = dict.fromkeys(self.names, -math.inf)  # host time of the last plausible pose
         self.last_rejection: dict[str, str] = {}
+        self.log_rows = np.zeros((len(self.names), len(LOG_FIELDS)))
         self.interventions: list[tuple[float, str, str]] = []  # supervisor landings (t, vehicle, cause)
         self.t0 = 0.0
         self.missed_ticks = 0
@@ -408,6 +436,8 @@ class GroundStation:
             problems.append(f"implausible poses of {name} ({why})")
         if self.mocap is not None and self.mocap.error:
             problems.append(self.mocap.error)
+        elif self.mocap is not None and not self.mocap.connected:
+            problems.append(f"no answer from the mocap server ({self.mocap_url})")
         raise UserError("refused before take-off: " + "; ".join(problems))
 
     def _samples(self) -> list[tuple[str, float, np.ndarray, np.ndarray]]:
@@ -489,8 +519,7 @@ class GroundStation:
                 elif t - t_last > 2.0 * dt and t > 1.0:
                     self.missed_ticks += 1  # no frame for two periods
                 t_last = t
-                for v in self.vehicles.values():
-                    v.poll()
+                self.tick_times.append(t)
                 # mocap samples -> estimators (plausibility first)
                 self.tick_wake = time.monotonic()
                 for name, th, p, q in self._samples():
@@ -512,12 +541,20 @@ class GroundStation:
                     )
                 self._supervise(t)
                 control_tick(self.cs, cp, tp, mp, t, dt, self.ev, self.evn)
+                frame_host = self.newest_host
                 if self.newest_host is not None:  # frame arrival -> command ready
                     now = time.monotonic()
                     self.cmd_latency.append(now - self.newest_host)
                     if self.mocap is not None:
                         self.tick_lateness.append(self.tick_wake - self.newest_host)
                     self.newest_host = None
+                if k % link_every == 0:
+                    for i, name in enumerate(self.names):
+                        if name in self.lost or name in self.killed:
+                            continue
+                        self._send_command(i, name)
+                    if frame_host is not None:  # frame arrival -> every vehicle's command sent
+                        self.send_latency.append(time.monotonic() - frame_host)
                 for i, name in enumerate(self.names):
                     ph = int(self.cs[i, CS_PHASE])
                     if ph != phases[i]:
@@ -534,11 +571,10 @@ class GroundStation:
                         v.arm(True)
                         v.set_offboard()
                         last_cmd[i] = t
-                if k % link_every == 0:
-                    for i, name in enumerate(self.names):
-                        if name in self.lost or name in self.killed:
-                            continue
-                        self._send_command(i, name)
+                # telemetry after the commands: it is not needed to compute them (the
+                # watchdogs and arming logic use what arrived up to the previous tick)
+                for v in self.vehicles.values():
+                    v.poll()
                 if k % vision_every == 0:
                     for name in self.names:
                         if self.last_pos[name] is not None:
@@ -662,21 +698,17 @@ class GroundStation:
                 self._kill(i, t, f"outside the arena at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
             elif not inside_fence:
                 self._land(i, t, f"geofence at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
-        n = len(self.names)
-        for a in range(n):
-            for b in range(a + 1, n):
-                if self.names[a] in self.lost or self.names[b] in self.lost:
-                    continue  # a stale pose says nothing about separation
-                pa, pb = self.cs[a, CS_OWN : CS_OWN + 3], self.cs[b, CS_OWN : CS_OWN + 3]
-                d = float(np.linalg.norm(pa - pb))
-                if d < s.min_separation_m and min(pa[2], pb[2]) > 0.2:
-                    for i in range(n):
-                        self._land(
-                            i,
-                            t,
-                            f"separation {self.names[a]}-{self.names[b]} {d:.2f} m "
-                            f"< {s.min_separation_m:.2f} m",
-                        )
+        # separation, all pairs at once (vehicles with a stale pose left out)
+        p = self.cs[:, CS_OWN : CS_OWN + 3]
+        ok = np.array([n not in self.lost for n in self.names]) & (p[:, 2] > 0.2)
+        d = np.sqrt(((p[:, None, :] - p[None, :, :]) ** 2).sum(axis=2))
+        close = (d < s.min_separation_m) & ok[:, None] & ok[None, :]
+        np.fill_diagonal(close, False)
+        if close.any():
+            a, b = (int(k) for k in np.argwhere(close)[0])
+            why = f"separation {self.names[a]}-{self.names[b]} {d[a, b]:.2f} m < {s.min_separation_m:.2f} m"
+            for i in range(len(self.names)):
+                self._land(i, t, why)
 
     def _others(self, i: int, t: float, cause: str) -> None:
         act = self.safety.others_on_loss
@@ -690,40 +722,24 @@ class GroundStation:
                 self._event(t, self.names[j], "hold", cause)
 
     def _log(self, t: float) -> None:
-        cs = self.cs
+        """One flight-log row per vehicle (the columns of ``log.LOG_FIELDS``; the true state
+        is unknown here, so x/v are the measured position and the estimated velocity)."""
+        cs, L = self.cs, self.log_rows
+        L[:, L_PHASE] = cs[:, CS_PHASE]
+        L[:, L_X : L_X + 3] = L[:, L_XMEAS : L_XMEAS + 3] = cs[:, CS_OWN : CS_OWN + 3]
+        L[:, L_VX : L_VX + 3] = L[:, L_VXEST : L_VXEST + 3] = cs[:, CS_OWN + CH_OUT1 : CS_OWN + CH_OUT1 + 3]
+        L[:, L_XREF : L_XREF + 3] = cs[:, CS_R : CS_R + 3]
+        L[:, L_VXREF : L_VXREF + 3] = cs[:, CS_RV : CS_RV + 3]
+        L[:, L_AXFF : L_AXFF + 3] = cs[:, CS_RA : CS_RA + 3]
+        L[:, L_AXCMD : L_AXCMD + 3] = cs[:, CS_ACC : CS_ACC + 3]
+        L[:, L_THRUST] = cs[:, CS_CMD + 4]
+        L[:, L_MAGE] = t - cs[:, CS_MTIME]
+        L[:, L_SIGX : L_SIGX + 2] = cs[:, CS_SIGMA : CS_SIGMA + 2]
         for i, name in enumerate(self.names):
-            tm = self.vehicles[name].tm
-            p = cs[i, CS_OWN : CS_OWN + 3]
-            vel = cs[i, CS_OWN + CH_OUT1 : CS_OWN + CH_OUT1 + 3]
-            att = quat_to_euler(*cs[i, CS_QMEAS : CS_QMEAS + 4])
-            row = [
-                cs[i, CS_PHASE],
-                *p,
-                *vel,
-                *att,
-                0.0,
-                0.0,
-                0.0,
-                *p,
-                *vel,
-                *cs[i, CS_R : CS_R + 3],
-                *cs[i, CS_RV : CS_RV + 3],
-                *cs[i, CS_RA : CS_RA + 3],
-                *cs[i, CS_ACC : CS_ACC + 3],
-                cs[i, CS_CMD + 4],
-                0.0,
-                0.0,
-                1.0 if tm.armed else 0.0,
-                t - cs[i, CS_MTIME],
-                cs[i, CS_SIGMA],
-                cs[i, CS_SIGMA + 1],
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-            ]
-            self.writer.row(t, name, row)
+            L[i, L_ROLL : L_ROLL + 3] = quat_to_euler(*cs[i, CS_QMEAS : CS_QMEAS + 4])
+            L[i, L_ROLLCMD : L_ROLLCMD + 2] = quat_to_euler(*cs[i, CS_CMD : CS_CMD + 4])[:2]
+            L[i, L_ARMED] = 1.0 if self.vehicles[name].tm.armed else 0.0
+        self.writer.rows(t, self.names, L)
 
     def _status(self, t: float) -> None:
         """Refresh the live view: one row per vehicle."""

@@ -1,15 +1,29 @@
 """Real motion-capture systems through ``motioncapture`` (Vicon, OptiTrack, Qualisys, VRPN),
-read on a worker thread and stamped with the host's monotonic clock.
+read in a child process and stamped with the host's monotonic clock.
 
 ``motioncapture`` exposes no timestamps, and its ``connect()`` and ``waitForNextFrame()``
-block forever when no server answers or the stream stops, so they never run on the control
-thread: the worker keeps the newest pose of each body and a queue of samples, and the
-control side's watchdog decides from the per-body "last seen" time that a body is lost.
+block forever, *holding the GIL*, when no server answers or the stream stops (measured: a
+ticking thread stops ticking). In-process, a wrong mocap address would freeze the ground
+station, Ctrl-C included. So the library runs in a child process (``python -m
+formflight.mocap.lab``) that writes every frame, host-stamped with ``time.monotonic()``
+(system-wide on Linux and macOS), to a pipe; a thread here reads the pipe (blocking reads
+release the GIL), keeps a queue of samples and each body's "last seen" time, and the
+control side's watchdog decides from those that a body is lost. Closing kills the child
+wherever it is blocked; the child also dies with its parent (Linux: PR_SET_PDEATHSIG).
+
+Pipe records: ``C`` connected; ``E`` + u16 length + UTF-8 text: an error (the child then
+exits); ``F`` + f64 host time + u16 count + count x (u16 body index, 7 x f64 position [m],
+quaternion w, x, y, z), already in the lab's z-up frame.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
+import struct
+import subprocess
+import sys
 import threading
 import time
 from collections import deque
@@ -90,14 +104,17 @@ def to_z_up(p, q, axes: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 class MotionCaptureSource:
-    """A mocap system read on a worker thread.
+    """A mocap system read in a child process (see the module docstring).
 
     Attributes:
         names: the rigid bodies the station wants (others are ignored).
-        error: the worker's last error text ("" when fine).
+        error: the reader's last error text ("" when fine).
+        connected: the library connected to the server.
+        frames: frames received (with or without wanted bodies).
     """
 
     def __init__(self, url: str, names: list[str]) -> None:
+        self.url = url
         self.system, self.options, self.axes = parse_mocap_url(url)
         self.names = list(names)
         self.error = ""
@@ -107,8 +124,8 @@ class MotionCaptureSource:
         self._lock = threading.Lock()
         self._queue: deque[MocapSample] = deque(maxlen=20000)
         self._last_seen: dict[str, float] = {}
-        self._stop = threading.Event()
         self.frame_event = threading.Event()  # set whenever a frame with wanted bodies arrives
+        self._proc: subprocess.Popen | None = None
         self._thread = threading.Thread(target=self._run, name="mocap", daemon=True)
 
     def start(self) -> MotionCaptureSource:
@@ -118,42 +135,58 @@ class MotionCaptureSource:
             raise UserError(
                 "reading a mocap system needs the lab extra: pip install 'formflight[lab]'"
             ) from None
+        spec = {"system": self.system, "options": self.options, "axes": self.axes, "names": self.names}
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "formflight.mocap.lab", json.dumps(spec)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            bufsize=0,
+        )
         self._thread.start()
         self.started = True
         return self
 
-    def _run(self) -> None:
-        import motioncapture
+    def _read(self, n: int) -> bytes:
+        assert self._proc is not None and self._proc.stdout is not None
+        buf = b""
+        while len(buf) < n:
+            chunk = self._proc.stdout.read(n - len(buf))
+            if not chunk:
+                raise EOFError
+            buf += chunk
+        return buf
 
+    def _run(self) -> None:
         try:
-            mc = motioncapture.connect(self.system, self.options)
-        except Exception as exc:  # the library raises plain RuntimeErrors
-            self.error = f"cannot connect to {self.system}: {exc}"
-            return
-        self.connected = True
-        wanted = set(self.names)
-        while not self._stop.is_set():
-            try:
-                mc.waitForNextFrame()
-                t = time.monotonic()
-                bodies = mc.rigidBodies
-            except Exception as exc:
-                self.error = f"{self.system} stream error: {exc}"
-                return
-            samples = []
-            for name, rb in bodies.items():
-                if name not in wanted:
-                    continue
-                r = rb.rotation
-                p, q = to_z_up(rb.position, (r.w, r.x, r.y, r.z), self.axes)
-                samples.append(MocapSample(t, name, p, q))
-            with self._lock:
-                self.frames += 1
-                for s in samples:
-                    self._queue.append(s)
-                    self._last_seen[s.name] = t
-            if samples:
-                self.frame_event.set()
+            while True:
+                kind = self._read(1)
+                if kind == b"C":
+                    self.connected = True
+                elif kind == b"E":
+                    (n,) = struct.unpack("<H", self._read(2))
+                    self.error = self._read(n).decode(errors="replace")
+                    return
+                elif kind == b"F":
+                    t, count = struct.unpack("<dH", self._read(10))
+                    data = self._read(count * _BODY.size)
+                    samples = []
+                    for k in range(count):
+                        idx, *v = _BODY.unpack_from(data, k * _BODY.size)
+                        samples.append(MocapSample(t, self.names[idx], np.array(v[:3]), np.array(v[3:])))
+                    with self._lock:
+                        self.frames += 1
+                        for smp in samples:
+                            self._queue.append(smp)
+                            self._last_seen[smp.name] = t
+                    if samples:
+                        self.frame_event.set()
+                else:
+                    self.error = f"{self.system} reader: corrupt record {kind!r}"
+                    return
+        except (EOFError, OSError, ValueError, IndexError, struct.error):
+            if not self.error and self._proc is not None and self._proc.poll() not in (None, 0, -15, -9):
+                self.error = f"{self.system} reader exited with code {self._proc.returncode}"
 
     def drain(self) -> list[MocapSample]:
         """All samples that arrived since the last call, oldest first."""
@@ -168,5 +201,75 @@ class MotionCaptureSource:
             return self._last_seen.get(name, -math.inf)
 
     def close(self) -> None:
-        """Ask the worker to stop (it may stay blocked in the library until the next frame)."""
-        self._stop.set()
+        """Stop the reader process (wherever it is blocked) and its pipe thread."""
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.terminate()
+            try:
+                self._proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+
+
+_BODY = struct.Struct("<H7d")
+
+
+def _die_with_parent() -> None:
+    """Linux: ask the kernel to SIGTERM this process when its parent dies."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+
+
+def reader_main(spec: dict) -> int:
+    """The child: connect, then write every frame's wanted bodies to stdout (see module doc)."""
+    _die_with_parent()
+    out = sys.stdout.buffer
+    names = list(spec["names"])
+    index = {n: k for k, n in enumerate(names)}
+
+    def fail(text: str) -> int:
+        b = text.encode()[:65000]
+        out.write(b"E" + struct.pack("<H", len(b)) + b)
+        out.flush()
+        return 1
+
+    try:
+        import motioncapture
+
+        mc = motioncapture.connect(spec["system"], spec["options"])
+    except Exception as exc:  # the library raises plain RuntimeErrors
+        return fail(f"cannot connect to {spec['system']}: {exc}")
+    out.write(b"C")
+    out.flush()
+    axes = spec["axes"]
+    while True:
+        try:
+            mc.waitForNextFrame()
+            t = time.monotonic()
+            bodies = mc.rigidBodies
+        except Exception as exc:
+            return fail(f"{spec['system']} stream error: {exc}")
+        rec = []
+        for name, rb in bodies.items():
+            k = index.get(name)
+            if k is None:
+                continue
+            r = rb.rotation
+            p, q = to_z_up(rb.position, (r.w, r.x, r.y, r.z), axes)
+            rec.append(_BODY.pack(k, *p, *q))
+        try:
+            out.write(b"F" + struct.pack("<dH", t, len(rec)) + b"".join(rec))
+            out.flush()
+        except (BrokenPipeError, OSError):
+            return 0  # the station is gone
+
+
+if __name__ == "__main__":
+    sys.exit(reader_main(json.loads(sys.argv[1])))
