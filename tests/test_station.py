@@ -3,6 +3,7 @@ real MAVLink 2 (UDP) and the real motioncapture OptiTrack client."""
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -121,6 +122,9 @@ def test_nominal_flight_matches_the_simulator(tmp_path):
     # disarmed by the station once landed, not by the vehicles' own failsafe
     assert "leader: disarmed" in sitl_out and "follower1: disarmed" in sitl_out
     assert "failsafe" not in sitl_out
+    # mocap forwarded to each autopilot at 30 Hz over the ~20 s flight; setpoints at 50 Hz
+    got = re.search(r"leader: received (\d+) setpoints, (\d+) vision estimates", sitl_out)
+    assert got and 800 < int(got[1]) < 1300 and 450 < int(got[2]) < 750
     ev = events(tmp_path)
     for name in ("leader", "follower1"):
         phases = [e[3] for e in ev if e[1] == name and e[2] == "phase"]
@@ -297,6 +301,13 @@ def test_over_budget_radio_is_refused(tmp_path):
     finally:
         stop(sitl)
     assert rc == 2 and "refused before take-off" in err and "5760 B/s" in err and "needs 6561 B/s" in err
+    # the mocap forwarding rate counts: 100 x 51 B + 10 x 48 B + 21 B
+    sitl, vargs, mocap = start_sitl("--radio", "57600,10,0.0")
+    try:
+        rc, out, err = fly(tmp_path, vargs, mocap, "--vision-rate", "10", scen=scen)
+    finally:
+        stop(sitl)
+    assert rc == 2 and "needs 5601 B/s" in err and "10 Hz VISION_POSITION_ESTIMATE" in err
 
 
 def test_drift_out_of_the_geofence_in_flight_lands(tmp_path):

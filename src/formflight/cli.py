@@ -161,6 +161,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         preflight_timeout_s=args.preflight_timeout,
         signing_key=args.signing_key,
         command=args.command,
+        vision_hz=args.vision_rate,
     )
     try:
         res = gs.fly(args.duration)
@@ -269,6 +270,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=10.0,
         help="give up the pre-flight checks after this many seconds (default 10)",
+    )
+    s.add_argument(
+        "--vision-rate",
+        type=float,
+        default=30.0,
+        help="forward mocap to each autopilot's estimator as VISION_POSITION_ESTIMATE at this rate "
+        "[Hz] (default 30; 0: off)",
     )
     s.add_argument(
         "--on-loss",

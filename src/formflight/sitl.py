@@ -147,6 +147,7 @@ class SitlVehicle:
     accel_only: bool = False
     bad_data: int = 0
     vision: int = 0
+    setpoints: int = 0
     events: list = field(default_factory=list)
 
 
@@ -318,12 +319,14 @@ class SitlLab:
             else:
                 self._ack(v, cmd, False)
         elif typ == "SET_ATTITUDE_TARGET":
+            v.setpoints += 1
             v.setpoint_times.append(t)
             v.last_setpoint = t
             v.att = quat_ned_to_enu(m.q)
             v.thrust_frac = float(m.thrust)
             v.target = None if v.mode != MODE_LAND else v.target
         elif typ == "SET_POSITION_TARGET_LOCAL_NED":
+            v.setpoints += 1
             v.setpoint_times.append(t)
             v.last_setpoint = t
             if v.mode != MODE_LAND:
@@ -656,5 +659,9 @@ def cmd_sitl(args) -> int:
         lab.run(args.duration)
     finally:
         lab.close()
+    for v in lab.vehicles:
+        console.print(
+            f"{v.name}: received {v.setpoints} setpoints, {v.vision} vision estimates, {v.bad_data} malformed"
+        )
     console.print("sitl stopped")
     return 0

@@ -234,8 +234,12 @@ class GroundStation:
         preflight_timeout_s: float = 10.0,
         signing_key: str | None = None,
         command: str = "attitude",
+        vision_hz: float = 30.0,
     ) -> None:
         self.preflight_timeout_s = preflight_timeout_s
+        if not 0.0 <= vision_hz <= 200.0:
+            raise UserError(f"--vision-rate = {vision_hz}: allowed 0 (off) to 200 Hz")
+        self.vision_hz = vision_hz
         if command not in ("attitude", "acceleration", "position"):
             raise UserError(f"--command = {command!r}: allowed attitude, acceleration, position")
         self.command = command
@@ -391,11 +395,15 @@ class GroundStation:
                 f"refused before take-off: flight height above the geofence ceiling {fence[4]:.2f} m"
             )
         for name, v in self.vehicles.items():
-            need, cap = link_budget(sc.link.rate_hz, 30.0, v.baud)
+            setpoint = (
+                "SET_ATTITUDE_TARGET" if self.command == "attitude" else "SET_POSITION_TARGET_LOCAL_NED"
+            )
+            need, cap = link_budget(sc.link.rate_hz, self.vision_hz, v.baud, setpoint)
             if need > 0.9 * cap:
                 raise UserError(
                     f"refused before take-off: {name}'s link {v.url} carries {cap:.0f} B/s; the plan "
-                    f"({sc.link.rate_hz:g} Hz setpoints + 30 Hz mocap) needs {need:.0f} B/s "
+                    f"({sc.link.rate_hz:g} Hz {setpoint} + {self.vision_hz:g} Hz "
+                    f"VISION_POSITION_ESTIMATE) needs {need:.0f} B/s "
                     f"({100 * need / cap:.0f} % of it, limit 90 %)"
                 )
         if self.mocap is not None:
@@ -485,7 +493,7 @@ class GroundStation:
         cp, mp, tp = self.st.cp, self.st.mp, self.st.tp
         dt = 1.0 / sc.rates.control_hz
         link_every = max(1, round(sc.rates.control_hz / sc.link.rate_hz))
-        vision_every = max(1, round(sc.rates.control_hz / 30.0))
+        vision_every = max(1, round(sc.rates.control_hz / self.vision_hz)) if self.vision_hz > 0 else 0
         self.t0 = time.monotonic()
         k = 0
         phases = [int(p) for p in self.cs[:, CS_PHASE]]
@@ -575,7 +583,7 @@ class GroundStation:
                 # watchdogs and arming logic use what arrived up to the previous tick)
                 for v in self.vehicles.values():
                     v.poll()
-                if k % vision_every == 0:
+                if vision_every and k % vision_every == 0:
                     for name in self.names:
                         if self.last_pos[name] is not None:
                             _, pv, qv = self.last_pos[name]
