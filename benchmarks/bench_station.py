@@ -14,6 +14,7 @@ Writes benchmarks/results/station.json.
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -28,7 +29,7 @@ from _common import ring_scenario, table, write_json
 from formflight.station import GroundStation
 
 
-def run(n: int, duration: float, port: int) -> dict:
+def run(n: int, duration: float, port: int, nice: int = 0) -> dict:
     sc = ring_scenario(n, duration)
     with tempfile.TemporaryDirectory() as tmp:
         scen = Path(tmp) / "ring.toml"
@@ -49,6 +50,7 @@ def run(n: int, duration: float, port: int) -> dict:
             ],
             stdout=subprocess.PIPE,
             text=True,
+            preexec_fn=(lambda: os.nice(nice)) if nice else None,
         )
         while not sitl.stdout.readline().startswith("ready"):
             pass
@@ -82,17 +84,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--vehicles", type=int, nargs="+", default=[2, 10])
+    ap.add_argument(
+        "--sitl-nice",
+        type=int,
+        default=0,
+        help="run the simulated lab at this nice level (on a 2-core machine it competes with the "
+        "station for the CPU; in a real lab it is not on the station's PC)",
+    )
     args = ap.parse_args()
-    rows = [run(n, args.duration, 26000 + 100 * k) for k, n in enumerate(args.vehicles)]
+    rows = [run(n, args.duration, 26000 + 100 * k, args.sitl_nice) for k, n in enumerate(args.vehicles)]
+    for r in rows:
+        r["sitl_nice"] = args.sitl_nice
     print(table(rows, list(rows[0])))
     print(
         "wake: frame arrival -> tick start; latency: frame arrival -> command computed; sent: "
         "frame arrival -> every vehicle's command handed to its socket (link ticks); host clock"
     )
-    p = write_json("station", {"duration_s": args.duration, "rows": rows})
+    name = "station" if not args.sitl_nice else f"station_sitl_nice{args.sitl_nice}"
+    p = write_json(name, {"duration_s": args.duration, "rows": rows})
     print(f"wrote {p}")
-    import os
-
     os._exit(0)  # the mocap reader thread may be blocked inside motioncapture
 
 

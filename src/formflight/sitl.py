@@ -20,6 +20,7 @@ the wall clock.
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import os
 import signal
@@ -563,6 +564,8 @@ class SitlLab:
 
     def run(self, duration_s: float | None = None) -> None:
         """Run in real time until stopped (SIGINT/SIGTERM) or ``duration_s`` elapses."""
+        gc.collect()
+        gc.freeze()  # start-up objects (numba, pymavlink) out of the collector's way: no long pauses
         t0 = time.monotonic()
         next_ctrl = next_tel = next_hb = next_mocap = 0.0
         f_mocap = self.sc.mocap.rate_hz or self.sc.rates.mocap_hz

@@ -20,6 +20,7 @@ disarmed (or after ``DISARM_TIMEOUT_S``, as not completed).
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -492,6 +493,8 @@ class GroundStation:
             self.live_view.start()
         cp, mp, tp = self.st.cp, self.st.mp, self.st.tp
         dt = 1.0 / sc.rates.control_hz
+        gc.collect()
+        gc.freeze()  # start-up objects out of the cyclic collector's scans: no long pauses in flight
         link_every = max(1, round(sc.rates.control_hz / sc.link.rate_hz))
         vision_every = max(1, round(sc.rates.control_hz / self.vision_hz)) if self.vision_hz > 0 else 0
         self.t0 = time.monotonic()
@@ -511,8 +514,7 @@ class GroundStation:
                     # soon as a frame arrives; without frames it runs 1.5 periods after the last
                     wait = t_last + 1.5 * dt - (time.monotonic() - self.t0)
                     if wait > 0:
-                        self.mocap.frame_event.wait(wait)
-                    self.mocap.frame_event.clear()
+                        self.mocap.wait(wait)
                 else:
                     t_tick = self.t0 + k * dt
                     delay = t_tick - time.monotonic()

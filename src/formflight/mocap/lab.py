@@ -6,9 +6,9 @@ block forever, *holding the GIL*, when no server answers or the stream stops (me
 ticking thread stops ticking). In-process, a wrong mocap address would freeze the ground
 station, Ctrl-C included. So the library runs in a child process (``python -m
 formflight.mocap.lab``) that writes every frame, host-stamped with ``time.monotonic()``
-(system-wide on Linux and macOS), to a pipe; a thread here reads the pipe (blocking reads
-release the GIL), keeps a queue of samples and each body's "last seen" time, and the
-control side's watchdog decides from those that a body is lost. Closing kills the child
+(system-wide on Linux and macOS), to a pipe; the control loop waits on the pipe with
+``select`` and parses it itself, keeping a queue of samples and each body's "last seen"
+time, from which its watchdog decides that a body is lost. Closing kills the child
 wherever it is blocked; the child also dies with its parent (Linux: PR_SET_PDEATHSIG).
 
 Pipe records: ``C`` connected; ``E`` + u16 length + UTF-8 text: an error (the child then
@@ -19,12 +19,14 @@ quaternion w, x, y, z), already in the lab's z-up frame.
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import math
+import os
+import select
 import struct
 import subprocess
 import sys
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -104,7 +106,9 @@ def to_z_up(p, q, axes: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 class MotionCaptureSource:
-    """A mocap system read in a child process (see the module docstring).
+    """A mocap system read in a child process (see the module docstring). The caller's
+    thread reads the pipe (:meth:`wait`, :meth:`drain`): no reader thread, so a frame wakes
+    the control loop directly, without a hand-over of the GIL.
 
     Attributes:
         names: the rigid bodies the station wants (others are ignored).
@@ -121,12 +125,11 @@ class MotionCaptureSource:
         self.connected = False
         self.started = False
         self.frames = 0
-        self._lock = threading.Lock()
         self._queue: deque[MocapSample] = deque(maxlen=20000)
         self._last_seen: dict[str, float] = {}
-        self.frame_event = threading.Event()  # set whenever a frame with wanted bodies arrives
+        self._buf = bytearray()
         self._proc: subprocess.Popen | None = None
-        self._thread = threading.Thread(target=self._run, name="mocap", daemon=True)
+        self._fd = -1
 
     def start(self) -> MotionCaptureSource:
         try:
@@ -143,65 +146,104 @@ class MotionCaptureSource:
             stderr=subprocess.DEVNULL,
             bufsize=0,
         )
-        self._thread.start()
+        assert self._proc.stdout is not None
+        self._fd = self._proc.stdout.fileno()
+        os.set_blocking(self._fd, False)
         self.started = True
         return self
 
-    def _read(self, n: int) -> bytes:
-        assert self._proc is not None and self._proc.stdout is not None
-        buf = b""
-        while len(buf) < n:
-            chunk = self._proc.stdout.read(n - len(buf))
+    def _pump(self) -> int:
+        """Read what the child has written and parse every complete record; returns the
+        number of new samples."""
+        if self._fd < 0:
+            return 0
+        eof = False
+        while True:
+            try:
+                chunk = os.read(self._fd, 65536)
+            except BlockingIOError:
+                break
+            except OSError:
+                eof = True
+                break
             if not chunk:
-                raise EOFError
-            buf += chunk
-        return buf
+                eof = True
+                break
+            self._buf += chunk
+        n_new = self._parse()
+        if eof:
+            self._fd = -1
+            code = self._proc.poll() if self._proc is not None else None
+            if not self.error and code not in (0, -15, -9):
+                self.error = f"{self.system} reader exited (code {code})"
+        return n_new
 
-    def _run(self) -> None:
-        try:
-            while True:
-                kind = self._read(1)
-                if kind == b"C":
-                    self.connected = True
-                elif kind == b"E":
-                    (n,) = struct.unpack("<H", self._read(2))
-                    self.error = self._read(n).decode(errors="replace")
-                    return
-                elif kind == b"F":
-                    t, count = struct.unpack("<dH", self._read(10))
-                    data = self._read(count * _BODY.size)
-                    samples = []
-                    for k in range(count):
-                        idx, *v = _BODY.unpack_from(data, k * _BODY.size)
-                        samples.append(MocapSample(t, self.names[idx], np.array(v[:3]), np.array(v[3:])))
-                    with self._lock:
-                        self.frames += 1
-                        for smp in samples:
-                            self._queue.append(smp)
-                            self._last_seen[smp.name] = t
-                    if samples:
-                        self.frame_event.set()
-                else:
-                    self.error = f"{self.system} reader: corrupt record {kind!r}"
-                    return
-        except (EOFError, OSError, ValueError, IndexError, struct.error):
-            if not self.error and self._proc is not None and self._proc.poll() not in (None, 0, -15, -9):
-                self.error = f"{self.system} reader exited with code {self._proc.returncode}"
+    def _parse(self) -> int:
+        buf, pos, n_new = self._buf, 0, 0
+        while pos < len(buf):
+            kind = buf[pos : pos + 1]
+            if kind == b"C":
+                self.connected = True
+                pos += 1
+            elif kind == b"E":
+                if len(buf) < pos + 3:
+                    break
+                (n,) = struct.unpack_from("<H", buf, pos + 1)
+                if len(buf) < pos + 3 + n:
+                    break
+                self.error = bytes(buf[pos + 3 : pos + 3 + n]).decode(errors="replace")
+                pos += 3 + n
+            elif kind == b"F":
+                if len(buf) < pos + 11:
+                    break
+                t, count = struct.unpack_from("<dH", buf, pos + 1)
+                end = pos + 11 + count * _BODY.size
+                if len(buf) < end:
+                    break
+                for k in range(count):
+                    idx, *v = _BODY.unpack_from(buf, pos + 11 + k * _BODY.size)
+                    name = self.names[idx]
+                    self._queue.append(MocapSample(t, name, np.array(v[:3]), np.array(v[3:])))
+                    self._last_seen[name] = t
+                n_new += count
+                self.frames += 1
+                pos = end
+            else:  # cannot happen with our child; do not guess at resynchronising
+                self.error = f"{self.system} reader: corrupt record {bytes(kind)!r}"
+                self._fd = -1
+                break
+        del buf[:pos]
+        return n_new
+
+    def wait(self, timeout: float) -> bool:
+        """Block up to ``timeout`` [s] until samples are pending; True if there are some."""
+        if self._queue or self._pump():
+            return True
+        if self._fd < 0:
+            time.sleep(max(0.0, timeout))
+            return False
+        deadline = time.monotonic() + max(0.0, timeout)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return False
+            readable, _, _ = select.select([self._fd], [], [], left)
+            if readable and (self._pump() or self._fd < 0):
+                return bool(self._queue)
 
     def drain(self) -> list[MocapSample]:
         """All samples that arrived since the last call, oldest first."""
-        with self._lock:
-            out = list(self._queue)
-            self._queue.clear()
+        self._pump()
+        out = list(self._queue)
+        self._queue.clear()
         return out
 
     def last_seen(self, name: str) -> float:
         """Host time [s] a body was last seen (-inf if never)."""
-        with self._lock:
-            return self._last_seen.get(name, -math.inf)
+        return self._last_seen.get(name, -math.inf)
 
     def close(self) -> None:
-        """Stop the reader process (wherever it is blocked) and its pipe thread."""
+        """Stop the reader process, wherever it is blocked."""
         if self._proc is not None and self._proc.poll() is None:
             self._proc.terminate()
             try:
@@ -209,8 +251,9 @@ class MotionCaptureSource:
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
+        if self._proc is not None and self._proc.stdout is not None:
+            self._proc.stdout.close()
+        self._fd = -1
 
 
 _BODY = struct.Struct("<H7d")
@@ -248,6 +291,8 @@ def reader_main(spec: dict) -> int:
         return fail(f"cannot connect to {spec['system']}: {exc}")
     out.write(b"C")
     out.flush()
+    gc.collect()
+    gc.freeze()
     axes = spec["axes"]
     while True:
         try:
@@ -262,8 +307,12 @@ def reader_main(spec: dict) -> int:
             if k is None:
                 continue
             r = rb.rotation
-            p, q = to_z_up(rb.position, (r.w, r.x, r.y, r.z), axes)
-            rec.append(_BODY.pack(k, *p, *q))
+            if axes == "z-up":  # plain floats: half the time of the general path, per body
+                x, y, z = rb.position.tolist()
+                rec.append(_BODY.pack(k, x, y, z, r.w, r.x, r.y, r.z))
+            else:
+                p, q = to_z_up(rb.position, (r.w, r.x, r.y, r.z), axes)
+                rec.append(_BODY.pack(k, *p, *q))
         try:
             out.write(b"F" + struct.pack("<dH", t, len(rec)) + b"".join(rec))
             out.flush()
