@@ -94,6 +94,8 @@ def test_the_link_follows_the_first_autopilot_and_ignores_other_systems():
     ap.send(ap.frame(heartbeat(armed=False), sysid=1))
     assert poll_until(v, lambda: v.autopilot is not None)
     assert v.autopilot == (1, 1) and v.target == 1
+    assert v.tm.foreign == 0  # what came before the autopilot's heartbeat is not counted
     ap.send(ap.frame(heartbeat(armed=True), sysid=7))  # a stray vehicle claims to be armed
+    ap.send(ap.frame(gcs, sysid=250))
     assert poll_until(v, lambda: v.tm.foreign >= 2)
     assert v.target == 1 and not v.tm.armed

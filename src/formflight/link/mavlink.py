@@ -198,7 +198,9 @@ class MavlinkVehicle:
             if self.autopilot is None and typ == "HEARTBEAT" and self._is_autopilot(m):
                 self.autopilot = src  # the first autopilot heard is this link's vehicle
                 self.target = src[0]
-            if self.autopilot is None or src[0] != self.autopilot[0]:
+            if self.autopilot is None:
+                continue  # nothing is attributed to the link before its autopilot's heartbeat
+            if src[0] != self.autopilot[0]:
                 self.tm.foreign += 1  # another system (a second GCS, a stray vehicle, forged)
                 continue
             self.tm.rx_messages += 1
