@@ -140,3 +140,32 @@ def test_serial_endpoint_answers_like_the_udp_one():
         lab_.stop()
         th.join()
         lab_.close()
+
+
+@pytest.mark.parametrize("dialect", ["px4", "ardupilot"])
+def test_takeoff_and_land_commands(dialect):
+    lb, th = lab(dialect=dialect)
+    try:
+        v = MavlinkVehicle(lb.vehicles[0].name, f"udp:127.0.0.1:{lb.vehicles[0].port}", dialect=dialect)
+        v.heartbeat()
+        assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
+        v.arm(True)
+        assert wait(lambda: (v.poll(), v.tm.armed)[1])
+        if dialect == "ardupilot":  # ArduPilot takes off only in GUIDED
+            v.takeoff(1.0)
+            assert wait(lambda: (v.poll(), (22, 2) in v.tm.acks)[1])  # denied
+            v.set_offboard()
+            assert wait(lambda: (v.poll(), (176, 0) in v.tm.acks)[1])
+        v.takeoff(1.0)
+        assert wait(lambda: (v.poll(), (22, 0) in v.tm.acks)[1])
+        assert wait(lambda: (v.poll(), abs(v.tm.position[2] - 1.0) < 0.05)[1], timeout=8.0)
+        time.sleep(1.5)  # no setpoints: an autonomous take-off holds, no offboard failsafe
+        v.poll()
+        assert v.tm.armed and abs(v.tm.position[2] - 1.0) < 0.1
+        v.land()
+        assert wait(lambda: (v.poll(), not v.tm.armed)[1], timeout=10.0)  # landed and disarmed
+        assert v.tm.position[2] < 0.05
+    finally:
+        lb.stop()
+        th.join(5)
+        lb.close()

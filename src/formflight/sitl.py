@@ -6,7 +6,8 @@ Each vehicle is one UDP endpoint (``udp:127.0.0.1:PORT`` for ``formflight fly``)
 ``--serial`` one serial pseudo-terminal (``serial:/dev/pts/N:57600``):
 HEARTBEAT (1 Hz), COMMAND_LONG arm/disarm (400, force-disarm with 21196), set mode (176:
 PX4 OFFBOARD = 6, ArduPilot GUIDED = 4 / GUIDED_NOGPS = 20), land (21), terminate (185),
-with COMMAND_ACK; SET_ATTITUDE_TARGET (quaternion + thrust 0..1) and
+take-off (22: climb at 1 m/s to param7 metres and hold; PX4 from any armed state, ArduPilot
+only in GUIDED), with COMMAND_ACK; SET_ATTITUDE_TARGET (quaternion + thrust 0..1) and
 SET_POSITION_TARGET_LOCAL_NED (position; velocity/acceleration fields fed forward);
 telemetry LOCAL_POSITION_NED and ATTITUDE_QUATERNION (50 Hz) and SYS_STATUS (1 Hz).
 OFFBOARD is refused unless setpoints have streamed at > 2 Hz for the last second (as PX4).
@@ -43,7 +44,9 @@ from .link.mavlink import (
     MAV_CMD_ARM,
     MAV_CMD_LAND,
     MAV_CMD_SET_MODE,
+    MAV_CMD_TAKEOFF,
     MAV_CMD_TERMINATE,
+    PX4_AUTO_TAKEOFF,
     PX4_OFFBOARD,
     load_signing_key,
     mavutil,
@@ -53,7 +56,8 @@ from .sim import C_SIZE, GP_DT, GP_FA, GP_MODEL, GP_SIZE, advance_vehicles, push
 from .ui import console
 from .vehicle import VP_FDX, VP_FMAX
 
-MODE_MANUAL, MODE_OFFBOARD, MODE_LAND = "manual", "offboard", "land"
+MODE_MANUAL, MODE_OFFBOARD, MODE_LAND, MODE_TAKEOFF = "manual", "offboard", "land", "takeoff"
+TAKEOFF_DEFAULT_M = 1.0  # when MAV_CMD_NAV_TAKEOFF gives no height (PX4's MIS_TAKEOFF_ALT is 2.5 m)
 
 
 FAULTS = {
@@ -149,6 +153,8 @@ class SitlVehicle:
     bad_data: int = 0
     vision: int = 0
     setpoints: int = 0
+    climb_to: float = 0.0  # take-off height [m]
+    mode_since: float = 0.0  # when the current offboard/guided mode was entered [s]
     events: list = field(default_factory=list)
 
 
@@ -303,8 +309,12 @@ class SitlLab:
                 if offboard:
                     recent = [s for s in v.setpoint_times if t - s <= 1.0]
                     ok = self.dialect != "px4" or (len(recent) >= 3 and t - recent[0] >= 0.8)
-                    if ok:
-                        v.mode = MODE_OFFBOARD
+                    if ok and v.mode != MODE_OFFBOARD:
+                        v.mode, v.mode_since = MODE_OFFBOARD, t
+                        if not recent:  # ArduPilot GUIDED without targets: hold where it is
+                            i = v.index
+                            v.target = np.array([self.x[i, X_PX], self.x[i, X_PX + 1], self.x[i, X_PX + 2]])
+                            v.vel, v.accel, v.accel_only = np.zeros(3), np.zeros(3), False
                 elif self.dialect == "ardupilot" and want == APM_LAND:
                     ok = True
                     self._start_land(v)
@@ -314,6 +324,17 @@ class SitlLab:
             elif cmd == MAV_CMD_LAND:
                 self._start_land(v)
                 self._ack(v, cmd, True)
+            elif cmd == MAV_CMD_TAKEOFF:
+                # PX4: from any armed state (AUTO.TAKEOFF); ArduPilot: only armed in GUIDED
+                ok = v.armed and (self.dialect == "px4" or v.mode == MODE_OFFBOARD)
+                if ok:
+                    h = float(m.param7) if math.isfinite(m.param7) and m.param7 > 0 else TAKEOFF_DEFAULT_M
+                    i = v.index
+                    v.climb_to = h
+                    v.target = np.array([self.x[i, X_PX], self.x[i, X_PX + 1], self.x[i, X_PX + 2]])
+                    v.mode = MODE_TAKEOFF
+                    self._say(v, f"take-off to {h:.2f} m")
+                self._ack(v, cmd, ok)
             elif cmd == MAV_CMD_TERMINATE:
                 v.armed, v.mode = False, MODE_MANUAL
                 self._ack(v, cmd, True)
@@ -325,12 +346,13 @@ class SitlLab:
             v.last_setpoint = t
             v.att = quat_ned_to_enu(m.q)
             v.thrust_frac = float(m.thrust)
-            v.target = None if v.mode != MODE_LAND else v.target
+            if v.mode not in (MODE_LAND, MODE_TAKEOFF):  # autonomous modes keep their own target
+                v.target = None
         elif typ == "SET_POSITION_TARGET_LOCAL_NED":
             v.setpoints += 1
             v.setpoint_times.append(t)
             v.last_setpoint = t
-            if v.mode != MODE_LAND:
+            if v.mode not in (MODE_LAND, MODE_TAKEOFF):
                 mask = int(m.type_mask)
                 v.accel = np.array(ned_to_enu((m.afx, m.afy, m.afz))) if not mask & 64 else np.zeros(3)
                 v.vel = np.array(ned_to_enu((m.vx, m.vy, m.vz))) if not mask & 8 else np.zeros(3)
@@ -354,7 +376,13 @@ class SitlLab:
         i = v.index
         cp = self.st.cp
         mass, g, tilt = cp[i, CP_MASS], cp[i, CP_G], cp[i, CP_TILT]
-        if v.armed and v.mode == MODE_OFFBOARD and t - v.last_setpoint > self.sc.autopilot.failsafe_s:
+        streamed = v.last_setpoint >= v.mode_since - 1.0  # setpoints came in this mode
+        if (
+            v.armed
+            and v.mode == MODE_OFFBOARD
+            and streamed
+            and t - v.last_setpoint > self.sc.autopilot.failsafe_s
+        ):
             self._start_land(v, "failsafe land (setpoints lost)")  # PX4 COM_OBL_RC_ACT = 4
         if not v.armed:
             push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
@@ -366,7 +394,9 @@ class SitlLab:
             )
             push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
             return
-        if v.mode == MODE_LAND or (v.mode == MODE_OFFBOARD and v.target is not None):
+        if v.mode in (MODE_LAND, MODE_TAKEOFF) or (v.mode == MODE_OFFBOARD and v.target is not None):
+            if v.mode == MODE_TAKEOFF:
+                v.target[2] = min(v.climb_to, v.target[2] + 1.0 * dt)  # climb at 1 m/s, then hold
             tgt = v.target.copy()
             if v.mode == MODE_LAND:
                 v.target[2] = max(-0.3, v.target[2] - 0.5 * dt)  # descend at 0.5 m/s
@@ -378,8 +408,8 @@ class SitlLab:
                     return
             p = self.x[i, X_PX : X_PX + 3]
             vel = self.x[i, X_VX : X_VX + 3]
-            fv = v.vel if v.mode != MODE_LAND else np.zeros(3)
-            fa = v.accel if v.mode != MODE_LAND else np.zeros(3)
+            fv = v.vel if v.mode == MODE_OFFBOARD else np.zeros(3)
+            fa = v.accel if v.mode == MODE_OFFBOARD else np.zeros(3)
             ax, ay, az, _, _ = position_control(
                 self.mem,
                 i,
@@ -428,10 +458,16 @@ class SitlLab:
                     mu.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0
                 ) | mu.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
                 if self.dialect == "px4":
-                    custom = (PX4_OFFBOARD << 16) if v.mode == MODE_OFFBOARD else 0
+                    custom = {MODE_OFFBOARD: PX4_OFFBOARD << 16, MODE_TAKEOFF: PX4_AUTO_TAKEOFF}.get(
+                        v.mode, 0
+                    )
                     ap = mu.MAV_AUTOPILOT_PX4
                 else:
-                    custom = {MODE_OFFBOARD: APM_GUIDED_NOGPS, MODE_LAND: APM_LAND}.get(v.mode, 0)
+                    custom = {
+                        MODE_OFFBOARD: APM_GUIDED_NOGPS,
+                        MODE_TAKEOFF: APM_GUIDED,
+                        MODE_LAND: APM_LAND,
+                    }.get(v.mode, 0)
                     ap = mu.MAV_AUTOPILOT_ARDUPILOTMEGA
                 mav.heartbeat_send(
                     mu.MAV_TYPE_QUADROTOR,

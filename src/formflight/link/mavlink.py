@@ -20,6 +20,8 @@ from .frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu, ya
 os.environ.setdefault("MAVLINK20", "1")
 
 MAV_CMD_ARM, MAV_CMD_SET_MODE, MAV_CMD_LAND, MAV_CMD_TERMINATE = 400, 176, 21, 185
+MAV_CMD_TAKEOFF = 22  # MAV_CMD_NAV_TAKEOFF
+PX4_AUTO_TAKEOFF = (4 << 16) | (2 << 24)  # PX4 custom mode: main AUTO, sub TAKEOFF
 FORCE_DISARM = 21196
 PX4_OFFBOARD = 6  # PX4 custom main mode
 APM_GUIDED, APM_GUIDED_NOGPS, APM_LAND = 4, 20, 9
@@ -228,6 +230,11 @@ class MavlinkVehicle:
             mu.MAV_TYPE_GCS,
             mu.MAV_TYPE_ONBOARD_CONTROLLER,
         )
+
+    def takeoff(self, height_m: float) -> None:
+        """MAV_CMD_NAV_TAKEOFF to ``height_m`` above the take-off point (the autopilot's own
+        take-off; ``fly`` takes off through its own controller and does not use it)."""
+        self._command(MAV_CMD_TAKEOFF, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, float(height_m))
 
     def _command(self, cmd: int, *params: float) -> None:
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
