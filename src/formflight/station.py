@@ -332,9 +332,9 @@ class GroundStation:
     def _frame_time(self, name: str, t_host: float) -> float:
         """Mocap frame time [s] from host stamps.
 
-        Host stamps carry the reader thread's wake-up jitter (milliseconds: it needs the GIL
-        after the library returns), which differencing at 200 Hz turns into metres per second
-        of velocity noise. Frames come on a fixed grid, so each sample is put on it: the step
+        Host stamps carry the reader process's wake-up jitter and the network's (up to
+        milliseconds on a busy machine), which differencing at 200 Hz turns into metres per
+        second of velocity noise. Frames come on a fixed grid, so each sample is put on it: the step
         from the previous sample is rounded to whole frame periods (a dropped frame is two),
         and the grid is pulled slowly (5 % per frame) toward the host clock so it cannot drift;
         a gap of more than two periods off the grid resynchronises to the host stamp.
