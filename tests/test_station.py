@@ -98,6 +98,17 @@ def stop(p):
     return out
 
 
+def fly_in_sitl(tmp_path, sitl_args=(), fly_args=(), scen=SCEN, vehicles=None):
+    """Start ``formflight sitl``, fly it once with ``formflight fly``, stop the lab:
+    (fly's exit code, stdout, stderr, the lab's output)."""
+    sitl, vargs, mocap = start_sitl(*sitl_args, vehicles=vehicles)
+    try:
+        rc, out, err = fly(tmp_path, vargs, mocap, *fly_args, scen=scen)
+    finally:
+        sitl_out = stop(sitl)
+    return rc, out, err, sitl_out
+
+
 def write_scenario(tmp_path, overrides, name):
     """The short lab scenario with overrides, as a TOML file for the CLI."""
     import tomli_w
@@ -113,11 +124,7 @@ def events(tmp_path):
 
 
 def test_nominal_flight_matches_the_simulator(tmp_path):
-    sitl, vargs, mocap = start_sitl()
-    try:
-        rc, out, err = fly(tmp_path, vargs, mocap)
-    finally:
-        sitl_out = stop(sitl)
+    rc, out, err, sitl_out = fly_in_sitl(tmp_path)
     assert rc == 0, out + err
     # disarmed by the station once landed, not by the vehicles' own failsafe
     assert "leader: disarmed" in sitl_out and "follower1: disarmed" in sitl_out
@@ -153,24 +160,16 @@ def test_nominal_flight_matches_the_simulator(tmp_path):
 
 
 def test_three_followers(tmp_path):
-    sitl, vargs, mocap = start_sitl(vehicles=4)
     followers = [{"name": f"follower{k}", "angle_deg": 90.0 * k, "distance_m": 1.0} for k in (1, 2, 3)]
     scen = write_scenario(tmp_path, {"followers": followers}, "four")
-    try:
-        rc, out, err = fly(tmp_path, vargs, mocap, scen=scen)
-    finally:
-        stop(sitl)
+    rc, out, err, _ = fly_in_sitl(tmp_path, scen=scen, vehicles=4)
     assert rc == 0, out + err
     m = compute_metrics(read_log(tmp_path / "log"), position="meas")
     assert len(m["formation"]["followers"]) == 3 and m["formation"]["rms_error_m"] < 0.06
 
 
 def test_one_body_loses_mocap(tmp_path):
-    sitl, vargs, mocap = start_sitl("--fault", "mocap-stop:follower1:9")
-    try:
-        rc, out, err = fly(tmp_path, vargs, mocap)
-    finally:
-        sitl_out = stop(sitl)
+    rc, out, err, sitl_out = fly_in_sitl(tmp_path, ("--fault", "mocap-stop:follower1:9"))
     assert rc == 1
     ev = events(tmp_path)
     lost = [e for e in ev if e[2] == "mocap_lost"]
@@ -211,11 +210,7 @@ def test_estop_lands_all(tmp_path):
 
 
 def test_geofence_refused_before_takeoff(tmp_path):
-    sitl, vargs, mocap = start_sitl()
-    try:
-        rc, out, err = fly(tmp_path, vargs, mocap, "--geofence-margin", "1.6")
-    finally:
-        stop(sitl)
+    rc, out, err, _ = fly_in_sitl(tmp_path, (), ("--geofence-margin", "1.6"))
     assert rc == 2 and "refused before take-off" in err and "geofence" in err and "Traceback" not in err
 
 
@@ -293,8 +288,8 @@ def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
 
 
 def test_over_budget_radio_is_refused(tmp_path):
-    sitl, vargs, mocap = start_sitl("--radio", "57600,10,0.0")
     scen = write_scenario(tmp_path, {"link.rate_hz": 100.0}, "fast_link")
+    sitl, vargs, mocap = start_sitl("--radio", "57600,10,0.0")
     try:
         assert "?baud=57600" in vargs[1]
         rc, out, err = fly(tmp_path, vargs, mocap, scen=scen)
@@ -302,20 +297,12 @@ def test_over_budget_radio_is_refused(tmp_path):
         stop(sitl)
     assert rc == 2 and "refused before take-off" in err and "5760 B/s" in err and "needs 6561 B/s" in err
     # the mocap forwarding rate counts: 100 x 51 B + 10 x 48 B + 21 B
-    sitl, vargs, mocap = start_sitl("--radio", "57600,10,0.0")
-    try:
-        rc, out, err = fly(tmp_path, vargs, mocap, "--vision-rate", "10", scen=scen)
-    finally:
-        stop(sitl)
+    rc, out, err, _ = fly_in_sitl(tmp_path, ("--radio", "57600,10,0.0"), ("--vision-rate", "10"), scen=scen)
     assert rc == 2 and "needs 5601 B/s" in err and "10 Hz VISION_POSITION_ESTIMATE" in err
 
 
 def test_drift_out_of_the_geofence_in_flight_lands(tmp_path):
-    sitl, vargs, mocap = start_sitl("--fault", "push:leader:8")
-    try:
-        rc, out, err = fly(tmp_path, vargs, mocap)
-    finally:
-        sitl_out = stop(sitl)
+    rc, out, err, sitl_out = fly_in_sitl(tmp_path, ("--fault", "push:leader:8"))
     assert "leader: pushed" in sitl_out
     ev = events(tmp_path)
     fence = [
@@ -343,11 +330,7 @@ def test_ardupilot_vehicles_on_serial_ports(tmp_path):
 
 
 def test_separation_violated_lands_all(tmp_path):
-    sitl, vargs, mocap = start_sitl("--fault", "collide:follower1:8")
-    try:
-        rc, out, err = fly(tmp_path, vargs, mocap)
-    finally:
-        sitl_out = stop(sitl)
+    rc, out, err, sitl_out = fly_in_sitl(tmp_path, ("--fault", "collide:follower1:8"))
     assert "follower1: pushed toward leader" in sitl_out
     assert rc == 1 and "separation" in out
     ev = events(tmp_path)
@@ -361,11 +344,9 @@ def test_separation_violated_lands_all(tmp_path):
 
 def test_nan_and_jumping_mocap_poses(tmp_path):
     # follower1 is streamed as NaN; half a second later the leader's pose jumps 2 m
-    sitl, vargs, mocap = start_sitl("--fault", "mocap-nan:follower1:8", "--fault", "mocap-jump:leader:8.5")
-    try:
-        rc, out, err = fly(tmp_path, vargs, mocap)
-    finally:
-        sitl_out = stop(sitl)
+    rc, out, err, sitl_out = fly_in_sitl(
+        tmp_path, ("--fault", "mocap-nan:follower1:8", "--fault", "mocap-jump:leader:8.5")
+    )
     assert rc == 1 and "Traceback" not in err
     ev = events(tmp_path)
     lost = {e[1]: str(e[3]) for e in ev if e[2] == "mocap_lost"}
@@ -379,11 +360,7 @@ def test_nan_and_jumping_mocap_poses(tmp_path):
 
 
 def test_malformed_mavlink_to_the_station_is_ignored(tmp_path):
-    sitl, vargs, mocap = start_sitl("--fault", "garbage:leader:7")
-    try:
-        rc, out, err = fly(tmp_path, vargs, mocap)
-    finally:
-        sitl_out = stop(sitl)
+    rc, out, err, sitl_out = fly_in_sitl(tmp_path, ("--fault", "garbage:leader:7"))
     assert "leader: sending malformed MAVLink" in sitl_out
     assert rc == 0, out + err
     stats = json.loads((tmp_path / "log" / "meta.json").read_text())["link_stats"]["leader"]

@@ -312,8 +312,7 @@ class SitlLab:
                     if ok and v.mode != MODE_OFFBOARD:
                         v.mode, v.mode_since = MODE_OFFBOARD, t
                         if not recent:  # ArduPilot GUIDED without targets: hold where it is
-                            i = v.index
-                            v.target = np.array([self.x[i, X_PX], self.x[i, X_PX + 1], self.x[i, X_PX + 2]])
+                            v.target = self._here(v)
                             v.vel, v.accel, v.accel_only = np.zeros(3), np.zeros(3), False
                 elif self.dialect == "ardupilot" and want == APM_LAND:
                     ok = True
@@ -329,9 +328,8 @@ class SitlLab:
                 ok = v.armed and (self.dialect == "px4" or v.mode == MODE_OFFBOARD)
                 if ok:
                     h = float(m.param7) if math.isfinite(m.param7) and m.param7 > 0 else TAKEOFF_DEFAULT_M
-                    i = v.index
                     v.climb_to = h
-                    v.target = np.array([self.x[i, X_PX], self.x[i, X_PX + 1], self.x[i, X_PX + 2]])
+                    v.target = self._here(v)
                     v.mode = MODE_TAKEOFF
                     self._say(v, f"take-off to {h:.2f} m")
                 self._ack(v, cmd, ok)
@@ -364,11 +362,15 @@ class SitlLab:
     def _say(self, v: SitlVehicle, what: str) -> None:
         console.print(f"{v.name}: {what}")
 
+    def _here(self, v: SitlVehicle) -> np.ndarray:
+        """The vehicle's true position [m; ENU] (3,), a copy: a hold or land target."""
+        return self.x[v.index, X_PX : X_PX + 3].copy()
+
     def _start_land(self, v: SitlVehicle, why: str = "land command") -> None:
         if v.mode != MODE_LAND:
             self._say(v, why)
             v.mode = MODE_LAND
-            v.target = np.array([self.x[v.index, X_PX], self.x[v.index, X_PX + 1], self.x[v.index, X_PX + 2]])
+            v.target = self._here(v)
             v.events.append(("land", time.monotonic()))
 
     # ---- onboard behaviour ------------------------------------------------------------
