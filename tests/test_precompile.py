@@ -23,6 +23,7 @@ from formflight import precompile
 from formflight.scenario import load_scenario, with_overrides
 from formflight.sim import simulate
 sc = with_overrides(load_scenario("paper"), json.loads(sys.argv[1]))
+warm_before = precompile.cache_is_warm()
 res = simulate(sc, seed=5)
 np.save(sys.argv[2], res.log.data)
 out = {}
@@ -31,6 +32,7 @@ for name, (fn, _) in precompile.signatures(res.world).items():
                  "misses": sum(fn.stats.cache_misses.values())}
 from formflight.sim import advance
 out["advance"] = {"n_signatures": len(advance.signatures)}
+out["warm_before"], out["warm_after"] = warm_before, precompile.cache_is_warm()
 print(json.dumps(out))
 """
 
@@ -48,6 +50,7 @@ def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert (tmp_path / "cache" / precompile.STAMP).exists()
+    assert out["warm_before"] is False and out["warm_after"] is True
     for name in precompile.HELPER_PART:
         # compiled by the helper process, loaded here from the disk cache, never recompiled
         assert out[name] == {"n_signatures": 1, "hits": 1, "misses": 0}, name

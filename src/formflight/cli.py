@@ -78,6 +78,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         sc = with_overrides(sc, overrides, source="command line")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    from .precompile import cache_is_warm
+
+    if not cache_is_warm():
+        console.print("first run: compiling the simulator (a few seconds; cached for later runs)")
     with progress(f"simulating {sc.name}") as prog:
         task = prog.add_task("sim", total=1.0)
         res = simulate(

@@ -133,6 +133,13 @@ def _wanted() -> bool:
     )
 
 
+def cache_is_warm() -> bool:
+    """Whether the simulator's compiled code is already on disk (or the JIT is off): the
+    CLI says it is compiling when it is not."""
+    cache = _cache_dir()
+    return bool(config.DISABLE_JIT) or (cache is not None and (cache / STAMP).exists())
+
+
 def _helper_env() -> dict[str, str]:
     env = dict(os.environ, FORMFLIGHT_PRECOMPILE="0")  # the helper does not start helpers
     src = str(Path(__file__).resolve().parents[1])
