@@ -109,6 +109,23 @@ def fly_in_sitl(tmp_path, sitl_args=(), fly_args=(), scen=SCEN, vehicles=None):
     return rc, out, err, sitl_out
 
 
+def fly_then_signal(tmp_path, *steps, settle_s=0.0):
+    """Start the simulated lab and ``formflight fly``; send each ``(delay_s, signal)`` of
+    ``steps`` to the ground station in turn; wait for it to end, then ``settle_s`` more;
+    stop the lab. Returns the station's process and the lab's output."""
+    sitl, vargs, mocap = start_sitl()
+    try:
+        p = fly(tmp_path, vargs, mocap, wait=False)
+        for delay, sig in steps:
+            time.sleep(delay)
+            os.kill(p.pid, sig)
+        p.communicate(timeout=60)
+        time.sleep(settle_s)
+    finally:
+        sitl_out = stop(sitl)
+    return p, sitl_out
+
+
 def write_scenario(tmp_path, overrides, name):
     """The short lab scenario with overrides, as a TOML file for the CLI."""
     import tomli_w
@@ -179,15 +196,8 @@ def test_one_body_loses_mocap(tmp_path):
 
 
 def test_station_killed_vehicles_failsafe(tmp_path):
-    sitl, vargs, mocap = start_sitl()
-    try:
-        p = fly(tmp_path, vargs, mocap, wait=False)
-        time.sleep(14.0)
-        os.kill(p.pid, signal.SIGKILL)
-        p.wait()
-        time.sleep(6.0)  # failsafe after 1 s, then a descent from 1 m at 0.5 m/s
-    finally:
-        sitl_out = stop(sitl)
+    # killed after 14 s; then the failsafe after 1 s and a descent from 1 m at 0.5 m/s
+    _, sitl_out = fly_then_signal(tmp_path, (14.0, signal.SIGKILL), settle_s=6.0)
     assert "leader: failsafe land" in sitl_out and "leader: landed" in sitl_out
     assert "follower1: landed" in sitl_out
     log = read_log(tmp_path / "log")  # readable up to the last flush
@@ -195,14 +205,7 @@ def test_station_killed_vehicles_failsafe(tmp_path):
 
 
 def test_estop_lands_all(tmp_path):
-    sitl, vargs, mocap = start_sitl()
-    try:
-        p = fly(tmp_path, vargs, mocap, wait=False)
-        time.sleep(10.0)
-        p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=60)
-    finally:
-        stop(sitl)
+    fly_then_signal(tmp_path, (10.0, signal.SIGINT))
     ev = events(tmp_path)
     lands = {e[1] for e in ev if e[2] == "land" and "e-stop" in str(e[3])}
     assert lands == {"leader", "follower1"}
@@ -239,16 +242,7 @@ def test_link_that_never_answers_and_unknown_body(tmp_path):
 
 
 def test_second_estop_kills(tmp_path):
-    sitl, vargs, mocap = start_sitl()
-    try:
-        p = fly(tmp_path, vargs, mocap, wait=False)
-        time.sleep(9.0)
-        p.send_signal(signal.SIGINT)
-        time.sleep(0.5)
-        p.send_signal(signal.SIGINT)
-        p.communicate(timeout=60)
-    finally:
-        stop(sitl)
+    fly_then_signal(tmp_path, (9.0, signal.SIGINT), (0.5, signal.SIGINT))
     ev = events(tmp_path)
     assert {e[1] for e in ev if e[2] == "kill"} == {"leader", "follower1"}
 

@@ -60,27 +60,17 @@ def run_one(
         world.advance(info.t_end)
         wall = time.perf_counter() - t1
         log = log_of(world, info, sc)
+        metrics, status, reason = None, "ok", ""
         if not np.all(np.isfinite(world.x)):
-            return RunResult(
-                index,
-                seed,
-                "failed",
-                "diverged: non-finite vehicle state",
-                None,
-                wall,
-                time.perf_counter() - t0,
-                int(world.clock[C_NPHYS]),
-                len(info.names),
-                log if keep_log else None,
-            )
-        metrics = compute_metrics(log, wall, info.t_end)
-        status, reason = "ok", ""
-        left = metrics["flight"]["left_arena"]
-        if left:
-            status = "failed"
-            reason = "left the arena: " + ", ".join(f"{k} at {v:.1f} s" for k, v in left.items())
-        elif not metrics["flight"]["all_landed_disarmed"]:
-            status, reason = "failed", "did not end landed and disarmed"
+            status, reason = "failed", "diverged: non-finite vehicle state"
+        else:
+            metrics = compute_metrics(log, wall, info.t_end)
+            left = metrics["flight"]["left_arena"]
+            if left:
+                status = "failed"
+                reason = "left the arena: " + ", ".join(f"{k} at {v:.1f} s" for k, v in left.items())
+            elif not metrics["flight"]["all_landed_disarmed"]:
+                status, reason = "failed", "did not end landed and disarmed"
         return RunResult(
             index,
             seed,
