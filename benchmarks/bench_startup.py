@@ -1,12 +1,18 @@
-"""Start-up: first-run compile time with an empty cache, and a second fresh process that
+"""Start-up: what a first run costs with an empty compile cache, against a second run that
 loads the compiled code from the disk cache.
 
-Usage: python benchmarks/bench_startup.py
-Each measurement is a fresh Python process with its own empty NUMBA_CACHE_DIR (a temporary
-folder), timing import, the first simulation of a short paper run, and a second process
-with the same (now warm) cache; both with the default two-process compile
-(``formflight.precompile``) and with ``FORMFLIGHT_PRECOMPILE=0`` (one process).
-Writes benchmarks/results/startup.json.
+Usage: python benchmarks/bench_startup.py [--repeats 3]
+Each measurement is a fresh process with its own empty NUMBA_CACHE_DIR (a temporary
+folder), then a second fresh process on the same (now warm) cache:
+
+- ``cli``: the whole command a user types, ``formflight simulate --duration 20 --no-plots``,
+  start to exit (imports, scenario load and checks, compile or cache load, the run,
+  metrics, log files). compile = cold - warm.
+- ``api``: the Python API in one process, timing import, ``load_scenario`` and the first
+  ``simulate`` separately (the helper process starts when the first world is built).
+
+Both with the default two-process compile (``formflight.precompile``) and with
+``FORMFLIGHT_PRECOMPILE=0`` (one process). Writes benchmarks/results/startup.json.
 """
 
 from __future__ import annotations
@@ -18,60 +24,86 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_json
 
-CODE = r"""
+API = r"""
 import json, time
 t0 = time.perf_counter()
 from formflight.scenario import load_scenario, with_overrides
 from formflight.sim import simulate
 t1 = time.perf_counter()
-sc = with_overrides(load_scenario("paper"), {"duration_s": 12.0, "settle_s": 1.0})
+sc = with_overrides(load_scenario("paper"), {"duration_s": 20.0})
 t2 = time.perf_counter()
 res = simulate(sc)
 t3 = time.perf_counter()
-print(json.dumps({"import_s": t1 - t0, "first_simulate_s": t3 - t2, "loop_s": res.wall_s}))
+print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "first_simulate_s": t3 - t2}))
 """
 
 
-def run(cache: str, precompile: bool) -> dict:
-    env = dict(os.environ, NUMBA_CACHE_DIR=cache, FORMFLIGHT_PRECOMPILE="1" if precompile else "0")
-    out = subprocess.run([sys.executable, "-c", CODE], env=env, capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+def _env(cache: str, precompile: bool) -> dict:
+    return dict(os.environ, NUMBA_CACHE_DIR=cache, FORMFLIGHT_PRECOMPILE="1" if precompile else "0")
+
+
+def run_cli(cache: str, precompile: bool, out: str) -> float:
+    cmd = [sys.executable, "-m", "formflight.cli", "simulate", "--duration", "20", "--no-plots", "--out", out]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, env=_env(cache, precompile), capture_output=True, text=True, check=True)
+    return time.perf_counter() - t0
+
+
+def run_api(cache: str, precompile: bool) -> dict:
+    r = subprocess.run(
+        [sys.executable, "-c", API], env=_env(cache, precompile), capture_output=True, text=True, check=True
+    )
+    return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=3, help="cold compiles per mode (median reported)")
+    ap.add_argument("--repeats", type=int, default=3, help="cold starts per mode (median reported)")
     args = ap.parse_args()
     results: dict = {}
     for mode, pre in (("two_processes", True), ("one_process", False)):
-        colds, warms = [], []
+        cli_cold, cli_warm, api_cold, api_warm = [], [], [], []
         for _ in range(args.repeats):
+            with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
+                cli_cold.append(run_cli(cache, pre, out))
+                cli_warm.append(run_cli(cache, pre, out))
             with tempfile.TemporaryDirectory() as cache:
-                colds.append(run(cache, pre))
-                warms.append(run(cache, pre))
-        first = statistics.median(c["first_simulate_s"] for c in colds)
-        cached = statistics.median(w["first_simulate_s"] for w in warms)
-        results[mode] = {
-            "cold_first_simulate_s": [c["first_simulate_s"] for c in colds],
-            "warm_first_simulate_s": [w["first_simulate_s"] for w in warms],
-            "import_s": statistics.median(c["import_s"] for c in colds),
-            "compile_s": first - cached,
+                api_cold.append(run_api(cache, pre))
+                api_warm.append(run_api(cache, pre))
+        med = statistics.median
+        r = {
+            "cli_cold_s": cli_cold,
+            "cli_warm_s": cli_warm,
+            "cli_compile_s": med(cli_cold) - med(cli_warm),
+            "api_cold": api_cold,
+            "api_warm": api_warm,
+            "api_compile_s": med(a["load_s"] + a["first_simulate_s"] for a in api_cold)
+            - med(a["load_s"] + a["first_simulate_s"] for a in api_warm),
         }
+        results[mode] = r
         print(
-            f"{mode:>14}: first simulate on a cold cache {first:.2f} s (median of {args.repeats}: "
-            + ", ".join(f"{c['first_simulate_s']:.2f}" for c in colds)
-            + f"), from the warm cache {cached:.3f} s, import {results[mode]['import_s']:.2f} s"
+            f"{mode:>14}: formflight simulate cold {med(cli_cold):.2f} s "
+            f"({', '.join(f'{x:.2f}' for x in cli_cold)}), warm {med(cli_warm):.2f} s: "
+            f"compile {r['cli_compile_s']:.2f} s"
+        )
+        a = {k: med(x[k] for x in api_cold) for k in api_cold[0]}
+        w = {k: med(x[k] for x in api_warm) for k in api_warm[0]}
+        print(
+            f"{'':>14}  API: import {a['import_s']:.2f} s, load_scenario {a['load_s']:.2f} s "
+            f"(warm {w['load_s']:.2f}), first simulate {a['first_simulate_s']:.2f} s "
+            f"(warm {w['first_simulate_s']:.3f}): compile {r['api_compile_s']:.2f} s"
         )
     print(
-        f"compile time: {results['two_processes']['compile_s']:.2f} s with the helper process "
-        f"(default), {results['one_process']['compile_s']:.2f} s in one process"
+        f"first-run compile: {results['two_processes']['cli_compile_s']:.2f} s with the helper process "
+        f"(default), {results['one_process']['cli_compile_s']:.2f} s in one process"
     )
-    p = write_json("startup", {**results, "compile_s": results["two_processes"]["compile_s"]})
+    p = write_json("startup", {**results, "compile_s": results["two_processes"]["cli_compile_s"]})
     print(f"wrote {p}")
 
 

@@ -27,11 +27,12 @@ warm_before = precompile.cache_is_warm()
 res = simulate(sc, seed=5)
 np.save(sys.argv[2], res.log.data)
 out = {}
-for name, (fn, _) in precompile.signatures(res.world).items():
+stages = {name: fn for name, (fn, _) in precompile.signatures(res.world).items()}
+from formflight.sim import advance
+stages["advance"] = advance
+for name, fn in stages.items():
     out[name] = {"n_signatures": len(fn.signatures), "hits": sum(fn.stats.cache_hits.values()),
                  "misses": sum(fn.stats.cache_misses.values())}
-from formflight.sim import advance
-out["advance"] = {"n_signatures": len(advance.signatures)}
 out["warm_before"], out["warm_after"] = warm_before, precompile.cache_is_warm()
 print(json.dumps(out))
 """
@@ -55,8 +56,8 @@ def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
         # compiled by the helper process, loaded here from the disk cache, never recompiled
         assert out[name] == {"n_signatures": 1, "hits": 1, "misses": 0}, name
     for name in precompile.MAIN_PART:
-        assert out[name]["n_signatures"] == 1, name  # advance used the signature compiled here
-    assert out["advance"]["n_signatures"] == 1
+        # each compiled here once, for the one signature advance calls it through
+        assert out[name]["n_signatures"] == 1, name
     # the same numbers as this process's ordinary compile
     here = simulate(with_overrides(load_scenario("paper"), OVERRIDES), seed=5)
     assert np.array_equal(np.load(tmp_path / "log.npy"), here.log.data)
@@ -64,10 +65,15 @@ def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
 
 def test_signatures_cover_every_kernel_split_between_the_processes():
     w = simulate(with_overrides(load_scenario("paper"), OVERRIDES), seed=1).world
-    names = set(precompile.signatures(w))
+    names = set(precompile.signatures(w)) | {"advance"}
     assert names == set(precompile.HELPER_PART) | set(precompile.MAIN_PART)
     assert not set(precompile.HELPER_PART) & set(precompile.MAIN_PART)
-    assert len(precompile.advance_signature(w)) == 1 + len(type(w).__dataclass_fields__)
+    # advance takes every stage as a function pointer of exactly the signature compiled
+    sig = precompile.advance_signature(w)
+    assert len(sig) == 1 + len(precompile.signatures(w)) + len(type(w).__dataclass_fields__)
+    for (fn, stage_sig), ptr in zip(precompile.signatures(w).values(), sig[1:], strict=False):
+        assert ptr.signature == stage_sig
+        assert fn.overloads[stage_sig.args].signature == stage_sig, fn.__name__
     # the helper's stand-in world has exactly the types of real worlds (any scenario)
     stand_in = precompile.type_world()
     for sc in (load_scenario("paper"), load_scenario("three_followers")):

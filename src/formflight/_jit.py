@@ -1,19 +1,28 @@
-"""The one decorator every compiled function uses.
+"""The decorators every compiled function uses.
 
 ``cache=True``: compiled code is kept on disk (see ``formflight._configure_numba_cache``).
 ``nogil=True``: batches run on threads in parallel. ``error_model="numpy"``: float division
 follows IEEE (no Python ZeroDivisionError check before every division), which removes a
 branch per division from the hot loops; valid states never divide by zero, and the pure
 Python path (``NUMBA_DISABLE_JIT=1``) gives the same numbers. No fastmath: results stay
-bit-comparable with that path.
+bit-comparable with that path. ``no_cfunc_wrapper=True``: no C-callable wrapper (only
+needed to call a function through a pointer), which saves about 8 ms of compile per
+function on a cold cache.
 """
 
 from __future__ import annotations
 
 from numba import njit
 
-kernel = njit(cache=True, nogil=True, error_model="numpy")
+_OPTIONS = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+kernel = njit(**_OPTIONS, no_cfunc_wrapper=True)
 
 #: the same, inlined into its callers at numba-IR level (small helpers called per vehicle
 #: per tick, whose array arguments would otherwise cost reference-count traffic per call)
-inline_kernel = njit(cache=True, nogil=True, error_model="numpy", inline="always")
+inline_kernel = njit(**_OPTIONS, no_cfunc_wrapper=True, inline="always")
+
+#: a stage of the simulator's loop: :func:`formflight.sim.advance` calls it through a
+#: function pointer (its C-callable wrapper), so that each stage and the loop itself
+#: compile independently, on two processes on a cold cache (``formflight.precompile``)
+stage_kernel = njit(**_OPTIONS)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._jit import kernel
+from ._jit import kernel, stage_kernel
 from .control import (
     OP_FAILSAFE_S,
     OP_FAILSAFE_THRUST,
@@ -86,7 +86,7 @@ def init_autopilot(sp) -> None:
         sp[i, SP_Q] = 1.0
 
 
-@kernel
+@stage_kernel
 def autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t: float, dt: float, ev, evn) -> None:
     """One onboard tick at time t [s] for every vehicle: receive, failsafe, attitude loop,
     allocation. Writes motor thrust commands (N, 4) [N] into ``fcmd``."""

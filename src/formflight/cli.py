@@ -62,9 +62,14 @@ def summary_tables(metrics: dict) -> list[Table]:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from .precompile import begin, cache_is_warm
+
+    if not cache_is_warm():
+        console.print("first run: compiling the simulator (a few seconds; cached for later runs)")
+    begin()  # on a cold cache a helper compiles while this process imports, loads and checks
+
     from .log import write_log
     from .metrics import compute_metrics
-    from .plots import paper_figures
     from .scenario import load_scenario, with_overrides
     from .sim import simulate
 
@@ -78,10 +83,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         sc = with_overrides(sc, overrides, source="command line")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    from .precompile import cache_is_warm
-
-    if not cache_is_warm():
-        console.print("first run: compiling the simulator (a few seconds; cached for later runs)")
     with progress(f"simulating {sc.name}") as prog:
         task = prog.add_task("sim", total=1.0)
         res = simulate(
@@ -93,6 +94,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     files = write_log(res.log, out)
     if not args.no_plots:
+        from .plots import paper_figures  # matplotlib: imported only when plotting
+
         files += paper_figures(res.log, out)
     for table in summary_tables(metrics):
         console.print(table)
@@ -299,6 +302,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _cancel_compile() -> None:
+    """A command that ends on an error leaves no compile running behind it."""
+    from .precompile import cancel
+
+    cancel()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: parse, run, turn user mistakes into one clear line and exit status 2."""
     parser = build_parser()
@@ -307,9 +317,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc = args.func(args)
     except UserError as exc:
+        _cancel_compile()
         err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
         return 2
     except KeyboardInterrupt:
+        _cancel_compile()
         err_console.print("interrupted")
         return 130
     if getattr(args, "verbose", False):

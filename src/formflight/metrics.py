@@ -12,7 +12,6 @@ import math
 from functools import lru_cache
 
 import numpy as np
-from scipy import signal
 
 from .formation import FollowerSpec, formation_errors, reference_path
 from .log import LF, FlightLog
@@ -45,12 +44,16 @@ def settled_window(log: FlightLog) -> np.ndarray:
 
 @lru_cache(maxsize=16)
 def _highpass(fc_hz: float, fs_hz: float) -> np.ndarray:
+    from scipy import signal  # imported on use: it costs 0.7 s, and every command loads this module
+
     return signal.butter(4, fc_hz, btype="highpass", fs=fs_hz, output="sos")
 
 
 def _welch_pair(a: np.ndarray, fs: float, nper: int) -> tuple[np.ndarray, np.ndarray]:
     """PSD of x plus PSD of y of a (T, 2) command, after a zero-phase 0.25 Hz high-pass that
     removes the path's own (sub-hertz) acceleration so it cannot leak into the band."""
+    from scipy import signal
+
     a = signal.sosfiltfilt(_highpass(SPECTRUM_HP_HZ, fs), a, axis=0)
     f, p = signal.welch(a.T, fs=fs, nperseg=nper, detrend=False, axis=-1)
     return f, p.sum(axis=0)
@@ -86,6 +89,8 @@ def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, floa
     above = f >= PEAK_MIN_HZ
     peak = float(f[above][np.argmax(p[above])]) if above.any() else math.nan
     if fs > 2.5 * TILT_HP_HZ:
+        from scipy import signal
+
         cols = [LF["roll"], LF["pitch"], LF["p"], LF["q"]]
         hf = signal.sosfiltfilt(_highpass(TILT_HP_HZ, fs), log.data[mask, vehicle][:, cols], axis=0)
         tilt = float(math.degrees(math.sqrt(np.mean(hf[:, 0] ** 2 + hf[:, 1] ** 2))))

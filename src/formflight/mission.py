@@ -12,7 +12,7 @@ Controller state is one float64 row per vehicle (``CS_*`` offsets); parameters a
 
 from __future__ import annotations
 
-from ._jit import kernel
+from ._jit import kernel, stage_kernel
 from .control import (
     CP_ALPHA,
     CP_AZMAX,
@@ -221,7 +221,7 @@ def phase_at(mp, t: float) -> int:
     return PH_LAND
 
 
-@kernel
+@stage_kernel
 def control_tick(cs, cp, tp, mp, t: float, dt: float, ev, evn) -> None:
     """One ground-station control tick at time t [s] for every vehicle.
 

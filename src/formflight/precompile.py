@@ -2,13 +2,14 @@
 
 numba compiles one function at a time under a global lock, and on a cold cache the
 simulator's chain of kernels takes several seconds, almost all of it numba's own type
-inference and lowering (``docs/performance.md``). The chain splits into independent
-kernels (physics, estimation, control, autopilot, sensors, log) that :func:`advance` only
-calls, so on a cold cache a helper process compiles one half into the shared on-disk
-cache while this process compiles the other half; :func:`advance` itself is compiled
-last and loads both halves from the cache. The compiled code is the same either way:
-the helper is only a way to get there sooner, and if it fails for any reason this
-process compiles whatever is missing itself.
+inference and lowering (``docs/performance.md``). The loop (:func:`formflight.sim.advance`)
+calls its stages (physics, mocap capture and delivery, control, link, autopilot, log)
+through function pointers, so the loop and every stage compile independently of each
+other: on a cold cache a helper process compiles one part into the shared on-disk cache
+while this process compiles the other (:data:`HELPER_PART`, :data:`MAIN_PART`), then loads
+the helper's part from the cache. The compiled code is the same either way: the helper
+is only a way to get there sooner, and if it fails for any reason this process compiles
+whatever is missing itself.
 
 A stamp file in the cache folder (which is keyed by a hash of formflight's source, see
 ``formflight._configure_numba_cache``) records that the cache is complete; a file lock
@@ -41,10 +42,10 @@ if TYPE_CHECKING:
 STAMP = "formflight-compiled"
 HELPER_TIMEOUT_S = 300.0
 
-#: which kernels each process compiles; the split balances the measured compile times
-#: (this process also compiles the initialisation kernels while it builds the world)
-HELPER_PART = ("control_tick", "_integrate", "capture_frame", "send")
-MAIN_PART = ("_consume_mocap", "autopilot_tick", "_write_log")
+#: which stages each process compiles; the split balances the measured compile times
+#: (this process also compiles what loading a scenario and building a world need)
+HELPER_PART = ("control_tick", "_integrate", "capture_frame", "send", "_write_log")
+MAIN_PART = ("_consume_mocap", "autopilot_tick", "advance")
 
 #: dtype and number of dimensions of every :class:`formflight.sim.World` array: all the
 #: helper needs to know to compile for any scenario (tests check it against built worlds)
@@ -61,28 +62,25 @@ WORLD_TYPES = {
 _begun = False
 _done = False
 _thread: threading.Thread | None = None
+_helper: subprocess.Popen | None = None
 
 
 def signatures(w: World) -> dict[str, tuple]:
-    """Each kernel that :func:`formflight.sim.advance` calls, with the argument types it
-    calls it with (the arrays of world ``w``; floats; int64 indices and counters)."""
-    from .autopilot import autopilot_tick
-    from .link.simulated import send
-    from .mission import CS_CMD, control_tick
-    from .mocap.simulated import capture_frame
-    from .sim import _consume_mocap, _integrate, _write_log
+    """Each stage of :func:`formflight.sim.advance` (in the order it takes them), with the
+    signature it is called with (the arrays of world ``w``; floats; int64 indices and
+    counters) as a ``(function, numba signature)`` pair."""
+    from .sim import stages
 
     t = typeof
-    f8, i8 = types.float64, types.int64
-    return {
-        "control_tick": (control_tick, (t(w.cs), t(w.cp), t(w.tp), t(w.mp), f8, f8, t(w.ev), t(w.evn))),
-        "_integrate": (_integrate, (t(w.x), t(w.vp), t(w.fcmd), t(w.sp), t(w.gusts), f8, f8, f8, i8)),
-        "_consume_mocap": (
-            _consume_mocap,
-            (t(w.cs), t(w.cp), t(w.mring), i8, f8, f8, i8, t(w.ev), t(w.evn)),
-        ),
+    f8, i8, none = types.float64, types.int64, types.none
+    args = {
+        "_integrate": (i8, (t(w.x), t(w.vp), t(w.fcmd), t(w.sp), t(w.gusts), f8, f8, f8, i8)),
+        "capture_frame": (none, (t(w.x), t(w.mring), i8, f8, t(w.mnoise), t(w.mmiss))),
+        "_consume_mocap": (none, (t(w.cs), t(w.cp), t(w.mring), i8, f8, f8, i8, t(w.ev), t(w.evn))),
+        "control_tick": (none, (t(w.cs), t(w.cp), t(w.tp), t(w.mp), f8, f8, t(w.ev), t(w.evn))),
+        "send": (none, (t(w.cs), i8, t(w.lring), t(w.lcount), i8, f8, f8, t(w.lloss))),
         "autopilot_tick": (
-            autopilot_tick,
+            none,
             (
                 t(w.x),
                 t(w.vp),
@@ -97,25 +95,61 @@ def signatures(w: World) -> dict[str, tuple]:
                 t(w.evn),
             ),
         ),
-        "capture_frame": (capture_frame, (t(w.x), t(w.mring), i8, f8, t(w.mnoise), t(w.mmiss))),
-        "send": (send, (t(w.cs), types.literal(CS_CMD), t(w.lring), t(w.lcount), i8, f8, f8, t(w.lloss))),
-        "_write_log": (_write_log, (t(w.x), t(w.cs), t(w.sp), t(w.log_t), t(w.log), i8, f8)),
+        "_write_log": (none, (t(w.x), t(w.cs), t(w.sp), t(w.log_t), t(w.log), i8, f8)),
     }
+    out = {}
+    for fn in stages():
+        ret, a = args[fn.__name__]
+        out[fn.__name__] = (fn, ret(*a))
+    return out
 
 
 def advance_signature(w: World) -> tuple:
-    """Argument types of :func:`formflight.sim.advance` for world ``w``."""
-    from .sim import World
+    """Argument types of :func:`formflight.sim.advance` for world ``w``: the stages as
+    function pointers of their signatures, then the world's arrays."""
+    from .sim import WORLD_FIELDS
 
-    return (types.float64, *(typeof(getattr(w, f)) for f in World.__dataclass_fields__))
+    fns = tuple(types.FunctionType(sig) for _, sig in signatures(w).values())
+    return (types.float64, *fns, *(typeof(getattr(w, f)) for f in WORLD_FIELDS))
 
 
 def compile_part(w: World, names: tuple[str, ...]) -> None:
-    """Compile the named kernels for world ``w``'s argument types (into the disk cache)."""
+    """Compile the named stages (or ``"advance"``) for world ``w``'s argument types, into
+    the disk cache (or load them from it)."""
     sigs = signatures(w)
     for name in names:
+        if name == "advance":
+            from .sim import advance
+
+            advance.compile(advance_signature(w))
+            continue
         fn, sig = sigs[name]
+        # the full signature (with its return type), as advance's pointer type asks for it
+        # when it is called: the disk cache is keyed by exactly that
         fn.compile(sig)
+
+
+_entry = None
+_entry_lock = threading.Lock()
+
+
+def compiled_advance(w: World):
+    """The compiled :func:`formflight.sim.advance` for ``w``'s types, ready to call (the
+    plain Python function when the JIT is off). On a cold cache it is compiled on two
+    processes (:func:`ensure_compiled`); otherwise it is loaded from the disk cache once
+    per process. Thread-safe (batches call it from many threads)."""
+    global _entry
+    if _entry is None:
+        with _entry_lock:
+            if _entry is None:
+                from .sim import advance
+
+                if config.DISABLE_JIT:
+                    _entry = advance
+                else:
+                    ensure_compiled(w)
+                    _entry = advance.compile(advance_signature(w))
+    return _entry
 
 
 def _cache_dir() -> Path | None:
@@ -153,7 +187,7 @@ def begin() -> None:
 
     The lock file is held only while the helper runs, by a thread that waits for it, so
     no process ever waits on another that could be waiting on it."""
-    global _begun, _thread
+    global _begun, _thread, _helper
     if _begun or not _wanted():
         return
     _begun = True
@@ -181,6 +215,8 @@ def begin() -> None:
         fh.close()
         return
 
+    _helper = helper
+
     def wait() -> None:
         try:
             helper.wait(timeout=HELPER_TIMEOUT_S)
@@ -195,12 +231,20 @@ def begin() -> None:
     _thread.start()
 
 
+def cancel() -> None:
+    """Stop the helper if it is still compiling (the command it was started for ended
+    early, e.g. on a user error); what it already wrote to the cache stays valid."""
+    if _helper is not None and _helper.poll() is None:
+        _helper.kill()
+    if _thread is not None:
+        _thread.join()
+
+
 def ensure_compiled(w: World) -> float | None:
-    """Make sure :func:`formflight.sim.advance` is compiled for ``w``'s types; on a cold
-    cache, compile this process's half while the helper compiles the other, then
-    ``advance`` (which loads the helper's half from the cache, or compiles whatever the
-    helper did not deliver). Returns the seconds spent, or None when nothing was done
-    (cache warm, JIT disabled, one core, or ``FORMFLIGHT_PRECOMPILE=0``)."""
+    """On a cold cache, compile this process's part (:data:`MAIN_PART`) while the helper
+    compiles the other, then load the helper's part from the cache (or compile whatever
+    it did not deliver). Returns the seconds spent, or None when nothing was done (cache
+    warm, JIT disabled, one core, or ``FORMFLIGHT_PRECOMPILE=0``)."""
     global _done
     if _done:
         return None
@@ -208,8 +252,6 @@ def ensure_compiled(w: World) -> float | None:
     cache = _cache_dir()
     if not _wanted() or cache is None or (cache / STAMP).exists():
         return None
-    from .sim import advance
-
     t0 = time.perf_counter()
     compile_part(w, MAIN_PART)
     if _thread is not None:
@@ -218,9 +260,9 @@ def ensure_compiled(w: World) -> float | None:
         with open(cache / (STAMP + ".lock"), "a+") as fh:
             fcntl.flock(fh, fcntl.LOCK_EX)
             fcntl.flock(fh, fcntl.LOCK_UN)
-    advance.compile(advance_signature(w))
+    compile_part(w, HELPER_PART)  # loads the helper's stages (compiles any it did not deliver)
     dt = time.perf_counter() - t0
-    (cache / STAMP).write_text(f"advance and its kernels compiled; last step {dt:.2f} s\n")
+    (cache / STAMP).write_text(f"advance and its stages compiled; last step {dt:.2f} s\n")
     return dt
 
 

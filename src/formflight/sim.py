@@ -7,9 +7,10 @@ link packet, autopilot tick, log tick), so every event happens at its own exact 
 Order at a shared instant: mocap capture, ground-station control, link send, autopilot,
 log.
 
-The whole loop is one compiled function (:func:`advance`) over arrays with the vehicle as
-leading axis; it can be called in chunks (progress bars, live use) because all state lives
-in the arrays of a :class:`World`.
+The whole loop is compiled: :func:`advance` over arrays with the vehicle as leading axis,
+calling its compiled stages (:func:`stages`) through function pointers; it can be called
+in chunks (progress bars, live use) because all state lives in the arrays of a
+:class:`World`.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._jit import inline_kernel, kernel
+from ._jit import inline_kernel, kernel, stage_kernel
 from .autopilot import (
     SP_ARMED,
     SP_GUST,
@@ -146,7 +147,7 @@ from .mission import (
 )
 from .mocap.simulated import MR_P, MR_Q, MR_T, MR_VALID, MocapConfig, capture_frame, generate_noise
 from .mocap.simulated import ring_size as mocap_ring
-from .precompile import begin, ensure_compiled
+from .precompile import begin, compiled_advance
 from .vehicle import VP_TAU, VehicleParams, motor_lag_factor, pack_vehicles
 
 # ---- clock (int64) ----
@@ -197,33 +198,11 @@ class World:
 
     def advance(self, t_stop: float) -> None:
         """Run the compiled loop until simulated time ``t_stop`` [s]."""
-        ensure_compiled(self)
-        advance(
-            t_stop,
-            self.x,
-            self.vp,
-            self.cp,
-            self.cs,
-            self.op,
-            self.sp,
-            self.fcmd,
-            self.mring,
-            self.lring,
-            self.lcount,
-            self.mnoise,
-            self.mmiss,
-            self.lloss,
-            self.gusts,
-            self.log_t,
-            self.log,
-            self.ev,
-            self.evn,
-            self.clock,
-            self.tnow,
-            self.gp,
-            self.mp,
-            self.tp,
-        )
+        compiled_advance(self)(t_stop, *stages(), *(getattr(self, f) for f in WORLD_FIELDS))
+
+
+#: the World's arrays in the order :func:`advance` takes them (after the stages)
+WORLD_FIELDS = tuple(World.__dataclass_fields__)
 
 
 def new_world(
@@ -299,7 +278,7 @@ def _gust_force(gusts, sp, i: int, t: float):
     return s * gusts[i, g, 2], s * gusts[i, g, 3], s * gusts[i, g, 4]
 
 
-@kernel
+@stage_kernel
 def _integrate(x, vp, fcmd, sp, gusts, t: float, t_ev: float, inv_dt: float, model: int) -> int:
     """Physics from t to t_ev [s] in equal steps of at most the physics period; returns the
     number of steps. Vehicles do not interact between events, so each one is integrated
@@ -316,7 +295,7 @@ def _integrate(x, vp, fcmd, sp, gusts, t: float, t_ev: float, inv_dt: float, mod
     return nsub
 
 
-@kernel
+@stage_kernel
 def _consume_mocap(cs, cp, mring, i: int, t: float, latency: float, k_written: int, ev, evn) -> None:
     """Deliver to the ground station every frame of body i that has arrived by t."""
     r = mring.shape[1]
@@ -346,7 +325,7 @@ def _consume_mocap(cs, cp, mring, i: int, t: float, latency: float, k_written: i
     cs[i, CS_MNEXT] = k
 
 
-@kernel
+@stage_kernel
 def _write_log(x, cs, sp, log_t, log, k: int, t: float) -> None:
     log_t[k] = t
     n = x.shape[0]
@@ -383,6 +362,13 @@ def _write_log(x, cs, sp, log_t, log, k: int, t: float) -> None:
 @kernel
 def advance(
     t_stop,
+    integrate,
+    capture,
+    consume,
+    control,
+    send_packet,
+    autopilot,
+    write_log,
     x,
     vp,
     cp,
@@ -407,7 +393,13 @@ def advance(
     mp,
     tp,
 ) -> None:
-    """Advance the world to ``t_stop`` [s] (see :class:`World` for the arrays)."""
+    """Advance the world to ``t_stop`` [s] (see :class:`World` for the arrays).
+
+    The loop's stages come in as arguments (:func:`stages`, in that order) and are called
+    through function pointers: this function then compiles without them and links none of
+    their code, so it and each stage compile independently (``formflight.precompile``).
+    Each stage does many vehicle-steps per call, so the indirect call costs nothing
+    measurable (``benchmarks/bench_batch.py``)."""
     n = x.shape[0]
     dt = gp[GP_DT]
     fm, fc, fl, fa, flog = gp[GP_FM], gp[GP_FC], gp[GP_FL], gp[GP_FA], gp[GP_FLOG]
@@ -425,16 +417,16 @@ def advance(
     while t < t_stop - eps:
         t_ev = min(t_m, t_c, t_l, t_a, t_g, t_stop)
         if t_ev > t + eps:
-            clock[C_NPHYS] += _integrate(x, vp, fcmd, sp, gusts, t, t_ev, inv_dt, model)
+            clock[C_NPHYS] += integrate(x, vp, fcmd, sp, gusts, t, t_ev, inv_dt, model)
         t = t_ev
         if t >= t_m - eps:
-            capture_frame(x, mring, clock[C_KM], t_m, mnoise, mmiss)
+            capture(x, mring, clock[C_KM], t_m, mnoise, mmiss)
             clock[C_KM] += 1
             t_m = clock[C_KM] / fm
         if t >= t_c - eps:
             for i in range(n):
-                _consume_mocap(cs, cp, mring, i, t, mlat, clock[C_KM], ev, evn)
-            control_tick(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
+                consume(cs, cp, mring, i, t, mlat, clock[C_KM], ev, evn)
+            control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
             for i in range(n):
                 out = (
                     x[i, X_PX] < gp[GP_ARENA]
@@ -449,21 +441,27 @@ def advance(
             clock[C_KC] += 1
             t_c = clock[C_KC] / fc
         if t >= t_l - eps:
-            send(cs, CS_CMD, lring, lcount, clock[C_KL], t, llat, lloss)
+            send_packet(cs, CS_CMD, lring, lcount, clock[C_KL], t, llat, lloss)
             clock[C_KL] += 1
             t_l = clock[C_KL] / fl
         if t >= t_a - eps:
-            autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa, ev, evn)
+            autopilot(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa, ev, evn)
             clock[C_KA] += 1
             t_a = clock[C_KA] / fa
         if t >= t_g - eps:
             k = clock[C_NLOG]
             if k < log.shape[0]:
-                _write_log(x, cs, sp, log_t, log, k, t)
+                write_log(x, cs, sp, log_t, log, k, t)
                 clock[C_NLOG] = k + 1
             clock[C_KLOG] += 1
             t_g = clock[C_KLOG] / flog
     tnow[0] = t
+
+
+def stages() -> tuple:
+    """The loop's stages in the order :func:`advance` takes them: physics, mocap capture,
+    mocap delivery, control, link, autopilot, log."""
+    return (_integrate, capture_frame, _consume_mocap, control_tick, send, autopilot_tick, _write_log)
 
 
 def timed_advance(world: World, t_stop: float) -> float:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._jit import inline_kernel, kernel
+from .._jit import inline_kernel, stage_kernel
 
 LR_T, LR_Q, LR_THRUST, LR_ARMED = 0, 1, 5, 6  # arrival time, quaternion (4), thrust [N], armed
 LR_SIZE = 7
@@ -39,7 +39,7 @@ def generate_loss(cfg: LinkConfig, n_packets: int, n_vehicles: int, rng: np.rand
     return (rng.random((n_packets, n_vehicles)) < cfg.loss).astype(np.uint8)
 
 
-@kernel
+@stage_kernel
 def send(cmd_src, off: int, lring, lcount, k: int, t: float, latency: float, lost) -> None:
     """Send packet ``k`` at time t [s]: every vehicle's command ``cmd_src[i, off:off+6]``
     (qw, qx, qy, qz, thrust, armed) enters its ring unless lost."""

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._jit import kernel
+from .._jit import stage_kernel
 from ..dynamics import X_PX, X_QW, quat_mul
 
 MR_T, MR_VALID, MR_P, MR_Q = 0, 1, 2, 5
@@ -78,7 +78,7 @@ def generate_noise(
     return noise, missing
 
 
-@kernel
+@stage_kernel
 def capture_frame(x, mring, k: int, t: float, noise, missing) -> None:
     """Capture frame ``k`` at time t [s] of every body into the ring buffer (N, R, MR_SIZE).
 
