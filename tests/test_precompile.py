@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -81,3 +82,38 @@ def test_signatures_cover_every_kernel_split_between_the_processes():
         assert set(vars(stand_in)) == set(type(real).__dataclass_fields__)
         for name in vars(stand_in):
             assert numba.typeof(getattr(stand_in, name)) == numba.typeof(getattr(real, name)), name
+
+
+def _helpers_of(cache) -> list[int]:
+    """PIDs of live helper processes compiling into ``cache``."""
+    pids = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{d}/cmdline").read_bytes()
+            env = Path(f"/proc/{d}/environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"formflight.precompile" in cmd and f"NUMBA_CACHE_DIR={cache}".encode() in env:
+            pids.append(int(d))
+    return pids
+
+
+@pytest.mark.skipif(
+    not precompile._wanted() or not os.path.isdir("/proc"), reason="needs the helper and /proc"
+)
+def test_a_command_that_fails_on_a_cold_cache_leaves_no_compile_behind(tmp_path):
+    cache = tmp_path / "cache"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), FORMFLIGHT_PRECOMPILE="1")
+    r = subprocess.run(
+        [sys.executable, "-m", "formflight.cli", "simulate", "--duration", "5", "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "settle_s" in r.stderr
+    assert (cache / (precompile.STAMP + ".lock")).exists()  # the helper was started
+    assert _helpers_of(cache) == []  # and stopped with the command
+    assert not (cache / precompile.STAMP).exists()
