@@ -18,8 +18,11 @@ _OPTIONS = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 kernel = njit(**_OPTIONS, no_cfunc_wrapper=True)
 
-#: the same, inlined into its callers at numba-IR level (small helpers called per vehicle
-#: per tick, whose array arguments would otherwise cost reference-count traffic per call)
+#: the same, inlined into its callers at numba-IR level: small helpers called per vehicle
+#: per tick, whose array arguments would otherwise cost reference-count traffic per call,
+#: and small helpers with a single compiled caller, which then never compile on their own
+#: (about 40 ms each on a cold cache; helpers with several callers stay separate, as
+#: inlining types them again at every call site)
 inline_kernel = njit(**_OPTIONS, no_cfunc_wrapper=True, inline="always")
 
 #: a stage of the simulator's loop: :func:`formflight.sim.advance` calls it through a

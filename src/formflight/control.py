@@ -61,7 +61,7 @@ OP_FAILSAFE_S, OP_FAILSAFE_THRUST = 6, 7
 OP_SIZE = 8
 
 
-@kernel
+@inline_kernel
 def switching(mode: int, sigma: float, delta: float) -> float:
     """Switching function of the sliding term: eq 17's smooth sigma/(|sigma|+delta) (default),
     sat(sigma/delta) or sign(sigma). Output in [-1, 1]."""
@@ -169,7 +169,7 @@ def position_control(
     return out0, out1, out2, sig0, sig1
 
 
-@kernel
+@inline_kernel
 def reset_position_memory(mem, i: int, base: int) -> None:
     """Clear integrals and previous errors (on the ground, before take-off)."""
     for k in range(PL_SIZE):

@@ -92,7 +92,7 @@ def euler_to_quat(phi: float, theta: float, psi: float):
     )
 
 
-@kernel
+@inline_kernel
 def quat_body_z(qw: float, qx: float, qy: float, qz: float):
     """Third column of R(q): the body z axis in the world frame (unit vector)."""
     return (

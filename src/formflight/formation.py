@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._jit import kernel
+from ._jit import inline_kernel
 
 GEOMETRY_ATAN2 = 0
 GEOMETRY_PAPER = 1
@@ -61,13 +61,13 @@ class FollowerSpec:
         return math.radians(self.angle_deg)
 
 
-@kernel
+@inline_kernel
 def wrap_angle(a: float) -> float:
     """Wrap an angle [rad] to (-pi, pi]."""
     return math.atan2(math.sin(a), math.cos(a))
 
 
-@kernel
+@inline_kernel
 def follower_reference(
     xl: float,
     yl: float,
@@ -123,7 +123,7 @@ def follower_reference(
     return rho * math.cos(bearing), rho * math.sin(bearing), wrap_angle(bearing), flags
 
 
-@kernel
+@inline_kernel
 def follower_reference_derivatives(
     px: float, py: float, vx: float, vy: float, ax: float, ay: float, alpha: float, d_lf: float, geometry: int
 ):

@@ -12,7 +12,7 @@ Controller state is one float64 row per vehicle (``CS_*`` offsets); parameters a
 
 from __future__ import annotations
 
-from ._jit import kernel, stage_kernel
+from ._jit import inline_kernel, kernel, stage_kernel
 from .control import (
     CP_ALPHA,
     CP_AZMAX,
@@ -205,7 +205,7 @@ def consume_sample(
             cs[j, CS_ADIFF + 1] = (cs[j, CS_REF + CH_OUT1 + 1] - v1) / (t - t_prev)
 
 
-@kernel
+@inline_kernel
 def phase_at(mp, t: float) -> int:
     """Scheduled phase at time t [s] (LANDED is reached from LAND by touchdown, not time)."""
     if t < mp[MP_T_ARM]:

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ._jit import kernel
+from ._jit import inline_kernel, kernel
 
 PATH_CIRCLE = 0
 PATH_FIGURE8 = 1
@@ -98,7 +98,7 @@ def min_jerk(u: float):
     )
 
 
-@kernel
+@inline_kernel
 def ramped_phase(tau: float, duration: float, ramp: float, omega: float):
     """Phase s(tau) [rad], rate s' and s'' of a path whose rate ramps smoothly from 0 to
     ``omega`` over ``ramp`` seconds, holds, and ramps back to 0 by ``duration``.

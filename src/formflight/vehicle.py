@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ._jit import kernel
+from ._jit import inline_kernel, kernel
 
 # ---- packed layout of one vehicle's parameters (row of an (N, VP_SIZE) float64 array) ----
 VP_MASS = 0
@@ -139,7 +139,7 @@ def pack_vehicles(params: tuple[VehicleParams, ...] | list[VehicleParams]) -> np
     return out
 
 
-@kernel
+@inline_kernel
 def mix(f1: float, f2: float, f3: float, f4: float, arm: float, km: float):
     """Eq 5: motor thrusts [N] -> (U1 [N], U2, U3, U4 [N m]).
 
