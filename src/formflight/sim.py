@@ -398,8 +398,8 @@ def advance(
     The loop's stages come in as arguments (:func:`stages`, in that order) and are called
     through function pointers: this function then compiles without them and links none of
     their code, so it and each stage compile independently (``formflight.precompile``).
-    Each stage does many vehicle-steps per call, so the indirect call costs nothing
-    measurable (``benchmarks/bench_batch.py``)."""
+    The indirect calls cost 4-7 % of the loop at two vehicles, less with more (each call
+    serves every vehicle); ``docs/performance.md`` has the measurements."""
     n = x.shape[0]
     dt = gp[GP_DT]
     fm, fc, fl, fa, flog = gp[GP_FM], gp[GP_FC], gp[GP_FL], gp[GP_FA], gp[GP_FLOG]
