@@ -60,7 +60,6 @@ WORLD_TYPES = {
 }
 
 _begun = False
-_done = False
 _thread: threading.Thread | None = None
 _helper: subprocess.Popen | None = None
 
@@ -244,11 +243,8 @@ def ensure_compiled(w: World) -> float | None:
     """On a cold cache, compile this process's part (:data:`MAIN_PART`) while the helper
     compiles the other, then load the helper's part from the cache (or compile whatever
     it did not deliver). Returns the seconds spent, or None when nothing was done (cache
-    warm, JIT disabled, one core, or ``FORMFLIGHT_PRECOMPILE=0``)."""
-    global _done
-    if _done:
-        return None
-    _done = True
+    warm, JIT disabled, one core, or ``FORMFLIGHT_PRECOMPILE=0``). Called once per process,
+    by :func:`compiled_advance`."""
     cache = _cache_dir()
     if not _wanted() or cache is None or (cache / STAMP).exists():
         return None
