@@ -1,0 +1,145 @@
+"""The ground station's per-tick work (mission.py), shared by the simulator and the real
+station: schedule, sample consumption (eq 14' references), phase changes and commands."""
+
+import math
+
+import numpy as np
+import pytest
+
+from formflight.control import CP_ALPHA, CP_DLF, CP_G, CP_GEOM, CP_MASS, CP_RHOMAX, CP_RHOMIN
+from formflight.estimation import CH_P
+from formflight.formation import follower_reference
+from formflight.mission import (
+    CS_BEARING,
+    CS_CMD,
+    CS_FORCE,
+    CS_MTIME,
+    CS_NSAMP,
+    CS_OWN,
+    CS_PHASE,
+    CS_QMEAS,
+    CS_REF,
+    CS_SIZE,
+    EV_PHASE,
+    LANDED_Z_M,
+    MP_IDLE_FRAC,
+    MP_T_ARM,
+    MP_T_FORM,
+    MP_T_JOIN,
+    MP_T_LAND,
+    MP_T_TAKEOFF,
+    PH_ARMED,
+    PH_FORMATION,
+    PH_JOIN,
+    PH_LAND,
+    PH_LANDED,
+    PH_PREFLIGHT,
+    PH_TAKEOFF,
+    consume_sample,
+    control_tick,
+    init_controller,
+    log_event,
+    phase_at,
+)
+from formflight.sim import setup
+
+PHASES_IN_ORDER = [PH_PREFLIGHT, PH_ARMED, PH_TAKEOFF, PH_JOIN, PH_FORMATION, PH_LAND]
+
+
+@pytest.fixture(scope="module")
+def st(paper):
+    return setup(paper)
+
+
+def fresh(st, events=16):
+    cs = np.zeros((len(st.names), CS_SIZE))
+    init_controller(cs, st.cp, st.mp)
+    return cs, np.zeros((events, 4)), np.zeros(1, dtype=np.int64)
+
+
+def test_schedule_phases_in_order_at_their_boundaries(st):
+    mp = st.mp
+    starts = [mp[MP_T_ARM], mp[MP_T_TAKEOFF], mp[MP_T_JOIN], mp[MP_T_FORM], mp[MP_T_LAND]]
+    assert starts == sorted(starts) and starts[0] > 0.0
+    assert phase_at(mp, 0.0) == PH_PREFLIGHT
+    for k, t0 in enumerate(starts):
+        assert phase_at(mp, t0 - 1e-9) == PHASES_IN_ORDER[k]
+        assert phase_at(mp, t0) == PHASES_IN_ORDER[k + 1]
+    assert phase_at(mp, 1e9) == PH_LAND  # LANDED comes from touchdown, never from the clock
+
+
+def test_a_leader_sample_sets_every_follower_reference_by_eq14(st):
+    cs, ev, evn = fresh(st)
+    cp = st.cp
+    xl, yl = 0.6, -0.8
+    consume_sample(cs, cp, 0, 1.0, xl, yl, 1.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
+    assert cs[0, CS_OWN + CH_P] == xl and cs[0, CS_OWN + CH_P + 1] == yl
+    assert cs[0, CS_MTIME] == 1.0 and cs[0, CS_NSAMP] == 1.0
+    xf, yf, bearing, _ = follower_reference(
+        xl, yl, cp[1, CP_ALPHA], cp[1, CP_DLF], int(cp[1, CP_GEOM]), cp[1, CP_RHOMIN], cp[1, CP_RHOMAX], 0.0
+    )
+    assert (cs[1, CS_REF + CH_P], cs[1, CS_REF + CH_P + 1], cs[1, CS_BEARING]) == (xf, yf, bearing)
+    # closed form of eq 14' for the paper's geometry: opposite side, radius D_LF - r_L
+    r = math.hypot(xl, yl)
+    assert math.hypot(xf, yf) == pytest.approx(cp[1, CP_DLF] - r, abs=1e-12)
+    angle = math.atan2(yl, xl) - math.atan2(yf, xf)
+    assert math.remainder(angle - cp[1, CP_ALPHA], 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_a_follower_sample_updates_only_itself(st):
+    cs, ev, evn = fresh(st)
+    before = cs.copy()
+    consume_sample(cs, st.cp, 1, 2.0, 0.1, 0.2, 0.3, 0.0, 1.0, 0.0, 0.0, ev, evn)
+    assert np.array_equal(cs[0], before[0])
+    assert cs[1, CS_QMEAS : CS_QMEAS + 4].tolist() == [0.0, 1.0, 0.0, 0.0]
+    assert cs[1, CS_REF + CH_P] == before[1, CS_REF + CH_P]
+
+
+def test_on_the_pad_commands_are_disarmed_then_idle(st):
+    cs, ev, evn = fresh(st)
+    mp, cp = st.mp, st.cp
+    control_tick(cs, cp, st.tp, mp, 0.5 * mp[MP_T_ARM], 0.005, ev, evn)
+    assert np.all(cs[:, CS_CMD + 4] == 0.0) and np.all(cs[:, CS_CMD + 5] == 0.0)
+    assert evn[0] == 0
+    control_tick(cs, cp, st.tp, mp, mp[MP_T_ARM], 0.005, ev, evn)
+    assert np.all(cs[:, CS_PHASE] == PH_ARMED)
+    idle = mp[MP_IDLE_FRAC] * cp[:, CP_MASS] * cp[:, CP_G]
+    assert np.array_equal(cs[:, CS_CMD + 4], idle) and np.all(cs[:, CS_CMD + 5] == 1.0)
+    assert np.array_equal(cs[:, CS_CMD : CS_CMD + 4], np.tile([1.0, 0.0, 0.0, 0.0], (2, 1)))
+    # one phase event per vehicle: (t, vehicle, EV_PHASE, new phase)
+    assert evn[0] == 2 and ev[:2, 2].tolist() == [EV_PHASE] * 2 and ev[:2, 3].tolist() == [PH_ARMED] * 2
+
+
+def test_landing_ends_disarmed_once_on_the_floor(st):
+    cs, ev, evn = fresh(st)
+    mp = st.mp
+    t = mp[MP_T_LAND] + 0.5
+    cs[:, CS_PHASE] = PH_LAND
+    cs[:, CS_OWN + CH_P + 2] = 0.5  # still in the air: keeps landing, armed
+    control_tick(cs, st.cp, st.tp, mp, t, 0.005, ev, evn)
+    assert np.all(cs[:, CS_PHASE] == PH_LAND) and np.all(cs[:, CS_CMD + 5] == 1.0)
+    cs[:, CS_OWN + CH_P + 2] = 0.5 * LANDED_Z_M
+    control_tick(cs, st.cp, st.tp, mp, t + 30.0, 0.005, ev, evn)  # reference below the floor
+    assert np.all(cs[:, CS_PHASE] == PH_LANDED)
+    assert np.all(cs[:, CS_CMD + 4] == 0.0) and np.all(cs[:, CS_CMD + 5] == 0.0)
+    n = int(evn[0])
+    control_tick(cs, st.cp, st.tp, mp, t + 31.0, 0.005, ev, evn)  # landed stays landed
+    assert np.all(cs[:, CS_PHASE] == PH_LANDED) and evn[0] == n
+
+
+def test_a_forced_land_from_the_pad_stays_on_the_ground(st):
+    cs, ev, evn = fresh(st)
+    mp = st.mp
+    cs[:, CS_FORCE] = PH_LAND  # the supervisor lands everyone before take-off
+    control_tick(cs, st.cp, st.tp, mp, mp[MP_T_ARM] + 0.1, 0.005, ev, evn)
+    assert np.all(cs[:, CS_PHASE] == PH_LANDED) and np.all(cs[:, CS_CMD + 5] == 0.0)
+    control_tick(cs, st.cp, st.tp, mp, mp[MP_T_FORM] + 1.0, 0.005, ev, evn)
+    assert np.all(cs[:, CS_PHASE] == PH_LANDED)
+
+
+def test_event_table_counts_overflow_without_failing():
+    ev, evn = np.zeros((2, 4)), np.zeros(1, dtype=np.int64)
+    for k in range(5):
+        log_event(ev, evn, float(k), 1, EV_PHASE, 3.0)
+    assert evn[0] == 5
+    assert ev.tolist() == [[0.0, 1.0, EV_PHASE, 3.0], [1.0, 1.0, EV_PHASE, 3.0]]
