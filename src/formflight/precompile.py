@@ -24,6 +24,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 from typing import TYPE_CHECKING
@@ -128,11 +129,11 @@ def compile_part(w: World, names: tuple[str, ...]) -> None:
         fn.compile(sig)
 
 
-_entry = None
+_entry: Callable[..., None] | None = None
 _entry_lock = threading.Lock()
 
 
-def compiled_advance(w: World):
+def compiled_advance(w: World) -> Callable[..., None]:
     """The compiled :func:`formflight.sim.advance` for ``w``'s types, ready to call (the
     plain Python function when the JIT is off). On a cold cache it is compiled on two
     processes (:func:`ensure_compiled`); otherwise it is loaded from the disk cache once
