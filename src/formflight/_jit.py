@@ -12,20 +12,33 @@ function on a cold cache.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Literal, TypedDict
+
 from numba import njit
 
-_OPTIONS = {"cache": True, "nogil": True, "error_model": "numpy"}
+if TYPE_CHECKING:
+    from numba.core.decorators import _JITWrapper
 
-kernel = njit(**_OPTIONS, no_cfunc_wrapper=True)
+
+class _Options(TypedDict):
+    cache: bool
+    nogil: bool
+    error_model: Literal["python", "numpy"]
+
+
+_OPTIONS: _Options = {"cache": True, "nogil": True, "error_model": "numpy"}
+
+# numba's stubs do not list the (real) ``no_cfunc_wrapper`` option of njit
+kernel: _JITWrapper = njit(**_OPTIONS, no_cfunc_wrapper=True)  # type: ignore[call-overload]
 
 #: the same, inlined into its callers at numba-IR level: small helpers called per vehicle
 #: per tick, whose array arguments would otherwise cost reference-count traffic per call,
 #: and small helpers with a single compiled caller, which then never compile on their own
 #: (about 40 ms each on a cold cache; helpers with several callers stay separate, as
 #: inlining types them again at every call site)
-inline_kernel = njit(**_OPTIONS, no_cfunc_wrapper=True, inline="always")
+inline_kernel: _JITWrapper = njit(**_OPTIONS, no_cfunc_wrapper=True, inline="always")  # type: ignore[call-overload]
 
 #: a stage of the simulator's loop: :func:`formflight.sim.advance` calls it through a
 #: function pointer (its C-callable wrapper), so that each stage and the loop itself
 #: compile independently, on two processes on a cold cache (``formflight.precompile``)
-stage_kernel = njit(**_OPTIONS)
+stage_kernel: _JITWrapper = njit(**_OPTIONS)

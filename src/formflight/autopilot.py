@@ -78,7 +78,7 @@ def pack_autopilot(params: list[AutopilotParams]) -> np.ndarray:
 
 
 @kernel
-def init_autopilot(sp) -> None:
+def init_autopilot(sp: np.ndarray) -> None:
     """Disarmed, level setpoint, no packet yet."""
     for i in range(sp.shape[0]):
         for k in range(SP_SIZE):
@@ -87,7 +87,19 @@ def init_autopilot(sp) -> None:
 
 
 @stage_kernel
-def autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t: float, dt: float, ev, evn) -> None:
+def autopilot_tick(
+    x: np.ndarray,
+    vp: np.ndarray,
+    op: np.ndarray,
+    sp: np.ndarray,
+    fcmd: np.ndarray,
+    lring: np.ndarray,
+    lcount: np.ndarray,
+    t: float,
+    dt: float,
+    ev: np.ndarray,
+    evn: np.ndarray,
+) -> None:
     """One onboard tick at time t [s] for every vehicle: receive, failsafe, attitude loop,
     allocation. Writes motor thrust commands (N, 4) [N] into ``fcmd``."""
     n = x.shape[0]

@@ -23,9 +23,13 @@ a tilt limit (default 25 deg).
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 from ._jit import inline_kernel, kernel
 from .dynamics import quat_mul
+
+if TYPE_CHECKING:
+    import numpy as np
 
 # ---- per-vehicle controller parameters: row of an (N, CP_SIZE) float64 array ----
 CP_KP, CP_KI, CP_KD, CP_KDP, CP_KDV = 0, 1, 2, 3, 4
@@ -81,10 +85,10 @@ def switching(mode: int, sigma: float, delta: float) -> float:
 
 @inline_kernel
 def position_control(
-    mem,
+    mem: np.ndarray,
     i: int,
     base: int,
-    cp,
+    cp: np.ndarray,
     dt: float,
     px: float,
     py: float,
@@ -102,8 +106,8 @@ def position_control(
     ray: float,
     raz: float,
     sliding: bool,
-    integrate: bool,
-):
+    integrate: bool | np.bool_,
+) -> tuple[float, float, float, float, float]:
     """Eq 9-11 plus the eq 16-17 sliding term: acceleration command [m/s^2; world].
 
     Args:
@@ -170,7 +174,7 @@ def position_control(
 
 
 @inline_kernel
-def reset_position_memory(mem, i: int, base: int) -> None:
+def reset_position_memory(mem: np.ndarray, i: int, base: int) -> None:
     """Clear integrals and previous errors (on the ground, before take-off)."""
     for k in range(PL_SIZE):
         mem[i, base + k] = 0.0
@@ -187,7 +191,7 @@ def acceleration_to_attitude(
     tilt_max: float,
     az_min: float,
     az_max: float,
-):
+) -> tuple[float, float, float, float, float, float, float, float]:
     """Acceleration command [m/s^2; world] -> attitude setpoint and thrust (eqs 7-8 corrected).
 
     The body z axis is aligned with ``a + g e_z`` (exact form; for small angles this is
@@ -256,7 +260,7 @@ def acceleration_to_attitude(
 
 @inline_kernel
 def attitude_control(
-    op,
+    op: np.ndarray,
     i: int,
     qw: float,
     qx: float,
@@ -272,10 +276,10 @@ def attitude_control(
     jxx: float,
     jyy: float,
     jzz: float,
-    st,
+    st: np.ndarray,
     off: int,
     dt: float,
-):
+) -> tuple[float, float, float]:
     """Onboard attitude loop (the Pixhawk's role): attitude setpoint -> body torques [N m].
 
     Quaternion error ``q_e = q^-1 q_sp`` (body frame) -> rate setpoint

@@ -26,6 +26,7 @@ quaternion, renormalised). Steps are at most the physics period (1 ms by default
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 from ._jit import inline_kernel, kernel
 from .vehicle import (
@@ -47,6 +48,9 @@ from .vehicle import (
     mix,
 )
 
+if TYPE_CHECKING:
+    import numpy as np
+
 X_PX, X_PY, X_PZ = 0, 1, 2
 X_VX, X_VY, X_VZ = 3, 4, 5
 X_QW, X_QX, X_QY, X_QZ = 6, 7, 8, 9
@@ -60,7 +64,7 @@ MODEL_PAPER = 1
 
 
 @kernel
-def quat_to_euler(qw: float, qx: float, qy: float, qz: float):
+def quat_to_euler(qw: float, qx: float, qy: float, qz: float) -> tuple[float, float, float]:
     """Quaternion (body -> world) -> ZYX Euler angles (roll phi, pitch theta, yaw psi) [rad].
 
     Convention of eq 2: world -> body is R_x(phi) R_y(theta) R_z(psi) transposed, i.e.
@@ -79,7 +83,7 @@ def quat_to_euler(qw: float, qx: float, qy: float, qz: float):
 
 
 @kernel
-def euler_to_quat(phi: float, theta: float, psi: float):
+def euler_to_quat(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
     """ZYX Euler angles [rad] -> quaternion (qw, qx, qy, qz; body -> world)."""
     cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
     cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
@@ -93,7 +97,7 @@ def euler_to_quat(phi: float, theta: float, psi: float):
 
 
 @inline_kernel
-def quat_body_z(qw: float, qx: float, qy: float, qz: float):
+def quat_body_z(qw: float, qx: float, qy: float, qz: float) -> tuple[float, float, float]:
     """Third column of R(q): the body z axis in the world frame (unit vector)."""
     return (
         2.0 * (qx * qz + qw * qy),
@@ -103,7 +107,9 @@ def quat_body_z(qw: float, qx: float, qy: float, qz: float):
 
 
 @kernel
-def quat_mul(aw, ax, ay, az, bw, bx, by, bz):
+def quat_mul(
+    aw: float, ax: float, ay: float, az: float, bw: float, bx: float, by: float, bz: float
+) -> tuple[float, float, float, float]:
     """Hamilton product a * b of two quaternions given as scalars (w, x, y, z)."""
     return (
         aw * bw - ax * bx - ay * by - az * bz,
@@ -115,7 +121,16 @@ def quat_mul(aw, ax, ay, az, bw, bx, by, bz):
 
 @inline_kernel
 def step_vehicle(
-    x, i: int, vp, fcmd, h: float, alpha: float, model: int, fx_ext: float, fy_ext: float, fz_ext: float
+    x: np.ndarray,
+    i: int,
+    vp: np.ndarray,
+    fcmd: np.ndarray,
+    h: float,
+    alpha: float,
+    model: int,
+    fx_ext: float,
+    fy_ext: float,
+    fz_ext: float,
 ) -> None:
     """Advance vehicle ``i`` by ``h`` seconds in place.
 

@@ -65,7 +65,7 @@ def validate_weights(weights: Sequence[float], mode: str = "fir") -> tuple[float
         raise ValueError(f"weights must sum to 1 (unit DC gain), got sum {sum(w):.6g} for {list(w)}")
     if mode == "recursive" and w[2] <= 0.0:
         raise ValueError("recursive filter needs l3 > 0 (l1 + l2 < 1), else it never sees new data")
-    return w  # type: ignore[return-value]
+    return w
 
 
 @kernel
@@ -86,7 +86,7 @@ def filter_step(
 
 @inline_kernel
 def channel_push(
-    st,
+    st: np.ndarray,
     i: int,
     off: int,
     t: float,

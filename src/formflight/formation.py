@@ -77,7 +77,7 @@ def follower_reference(
     rho_min: float,
     rho_max: float,
     last_bearing: float,
-):
+) -> tuple[float, float, float, int]:
     """Follower reference position from the leader's position (eq 14' or printed eq 14).
 
     Args:
@@ -126,7 +126,7 @@ def follower_reference(
 @inline_kernel
 def follower_reference_derivatives(
     px: float, py: float, vx: float, vy: float, ax: float, ay: float, alpha: float, d_lf: float, geometry: int
-):
+) -> tuple[float, float, float, float]:
     """Velocity and acceleration of the eq-14' reference for a leader moving with
     (p, v, a) [m, m/s, m/s^2; world xy], e.g. its plan.
 

@@ -87,7 +87,7 @@ class FlightLog:
     names: list[str]
     t: np.ndarray
     data: np.ndarray
-    events: list[tuple[float, str, str, float]] = field(default_factory=list)
+    events: list[tuple[float, str, str, float | str]] = field(default_factory=list)
     meta: dict = field(default_factory=dict)
 
     def field(self, name: str, vehicle: int | str | None = None) -> np.ndarray:
@@ -193,4 +193,4 @@ def read_log(path: Path) -> FlightLog:
             data=z["data"],
             events=events,
             meta=json.loads(str(z["meta"])),
-        )  # type: ignore[arg-type]
+        )

@@ -12,6 +12,8 @@ Controller state is one float64 row per vehicle (``CS_*`` offsets); parameters a
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from ._jit import inline_kernel, kernel, stage_kernel
 from .control import (
     CP_ALPHA,
@@ -48,6 +50,9 @@ from .control import (
 from .estimation import CH_OUT1, CH_P, CH_SIZE, CH_T, FILTER_NONE, channel_push
 from .formation import follower_reference, follower_reference_derivatives
 from .trajectory import min_jerk, plan
+
+if TYPE_CHECKING:
+    import numpy as np
 
 # ---- controller-state row layout ----
 CS_OWN = 0  # own-velocity estimator channel
@@ -103,7 +108,7 @@ LANDED_Z_M = 0.03
 
 
 @kernel
-def log_event(ev, evn, t: float, vehicle: int, code: float, value: float) -> None:
+def log_event(ev: np.ndarray, evn: np.ndarray, t: float, vehicle: int, code: float, value: float) -> None:
     """Append (t, vehicle, code, value) to the event table; counts overflow but never fails."""
     k = evn[0]
     if k < ev.shape[0]:
@@ -115,7 +120,7 @@ def log_event(ev, evn, t: float, vehicle: int, code: float, value: float) -> Non
 
 
 @kernel
-def init_controller(cs, cp, mp) -> None:
+def init_controller(cs: np.ndarray, cp: np.ndarray, mp: np.ndarray) -> None:
     """Initial controller state: on the pads, preflight, bearings from the pads."""
     n = cs.shape[0]
     for i in range(n):
@@ -133,8 +138,8 @@ def init_controller(cs, cp, mp) -> None:
 
 @kernel
 def consume_sample(
-    cs,
-    cp,
+    cs: np.ndarray,
+    cp: np.ndarray,
     i: int,
     t: float,
     px: float,
@@ -144,8 +149,8 @@ def consume_sample(
     qx: float,
     qy: float,
     qz: float,
-    ev,
-    evn,
+    ev: np.ndarray,
+    evn: np.ndarray,
 ) -> None:
     """Feed one valid mocap sample of vehicle ``i`` (taken at time t [s]) to the estimators.
 
@@ -206,7 +211,7 @@ def consume_sample(
 
 
 @inline_kernel
-def phase_at(mp, t: float) -> int:
+def phase_at(mp: np.ndarray, t: float) -> int:
     """Scheduled phase at time t [s] (LANDED is reached from LAND by touchdown, not time)."""
     if t < mp[MP_T_ARM]:
         return PH_PREFLIGHT
@@ -222,7 +227,16 @@ def phase_at(mp, t: float) -> int:
 
 
 @stage_kernel
-def control_tick(cs, cp, tp, mp, t: float, dt: float, ev, evn) -> None:
+def control_tick(
+    cs: np.ndarray,
+    cp: np.ndarray,
+    tp: np.ndarray,
+    mp: np.ndarray,
+    t: float,
+    dt: float,
+    ev: np.ndarray,
+    evn: np.ndarray,
+) -> None:
     """One ground-station control tick at time t [s] for every vehicle.
 
     Reads the estimators (own position = last valid mocap sample, velocity = channel

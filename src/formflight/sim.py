@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -150,6 +152,19 @@ from .mocap.simulated import ring_size as mocap_ring
 from .precompile import begin, compiled_advance
 from .vehicle import VP_TAU, VehicleParams, motor_lag_factor, pack_vehicles
 
+if TYPE_CHECKING:
+    from .scenario import Disturbance, Scenario
+
+    _A = np.ndarray
+    #: the stages' signatures, as :func:`advance` calls them (see :func:`stages`)
+    IntegrateFn = Callable[[_A, _A, _A, _A, _A, float, float, float, int], int]
+    CaptureFn = Callable[[_A, _A, int, float, _A, _A], None]
+    ConsumeFn = Callable[[_A, _A, _A, int, float, float, int, _A, _A], None]
+    ControlFn = Callable[[_A, _A, _A, _A, float, float, _A, _A], None]
+    SendFn = Callable[[_A, int, _A, _A, int, float, float, _A], None]
+    AutopilotFn = Callable[[_A, _A, _A, _A, _A, _A, _A, float, float, _A, _A], None]
+    WriteLogFn = Callable[[_A, _A, _A, _A, _A, int, float], None]
+
 # ---- clock (int64) ----
 C_KM, C_KC, C_KL, C_KA, C_KLOG, C_NPHYS, C_NLOG = 0, 1, 2, 3, 4, 5, 6
 C_SIZE = 7
@@ -265,7 +280,7 @@ def _touched(shape: tuple[int, ...]) -> np.ndarray:
 
 
 @inline_kernel
-def _gust_force(gusts, sp, i: int, t: float):
+def _gust_force(gusts: np.ndarray, sp: np.ndarray, i: int, t: float) -> tuple[float, float, float]:
     """World-frame gust force on vehicle i at time t [N]: 1-cosine pulses, one at a time."""
     g = int(sp[i, SP_GUST])
     ng = gusts.shape[1]
@@ -279,7 +294,17 @@ def _gust_force(gusts, sp, i: int, t: float):
 
 
 @stage_kernel
-def _integrate(x, vp, fcmd, sp, gusts, t: float, t_ev: float, inv_dt: float, model: int) -> int:
+def _integrate(
+    x: np.ndarray,
+    vp: np.ndarray,
+    fcmd: np.ndarray,
+    sp: np.ndarray,
+    gusts: np.ndarray,
+    t: float,
+    t_ev: float,
+    inv_dt: float,
+    model: int,
+) -> int:
     """Physics from t to t_ev [s] in equal steps of at most the physics period; returns the
     number of steps. Vehicles do not interact between events, so each one is integrated
     through the whole interval (motor-lag factor computed once per vehicle and interval)."""
@@ -296,7 +321,17 @@ def _integrate(x, vp, fcmd, sp, gusts, t: float, t_ev: float, inv_dt: float, mod
 
 
 @stage_kernel
-def _consume_mocap(cs, cp, mring, i: int, t: float, latency: float, k_written: int, ev, evn) -> None:
+def _consume_mocap(
+    cs: np.ndarray,
+    cp: np.ndarray,
+    mring: np.ndarray,
+    i: int,
+    t: float,
+    latency: float,
+    k_written: int,
+    ev: np.ndarray,
+    evn: np.ndarray,
+) -> None:
     """Deliver to the ground station every frame of body i that has arrived by t."""
     r = mring.shape[1]
     k = int(cs[i, CS_MNEXT])
@@ -326,7 +361,9 @@ def _consume_mocap(cs, cp, mring, i: int, t: float, latency: float, k_written: i
 
 
 @stage_kernel
-def _write_log(x, cs, sp, log_t, log, k: int, t: float) -> None:
+def _write_log(
+    x: np.ndarray, cs: np.ndarray, sp: np.ndarray, log_t: np.ndarray, log: np.ndarray, k: int, t: float
+) -> None:
     log_t[k] = t
     n = x.shape[0]
     for i in range(n):
@@ -361,37 +398,37 @@ def _write_log(x, cs, sp, log_t, log, k: int, t: float) -> None:
 
 @kernel
 def advance(
-    t_stop,
-    integrate,
-    capture,
-    consume,
-    control,
-    send_packet,
-    autopilot,
-    write_log,
-    x,
-    vp,
-    cp,
-    cs,
-    op,
-    sp,
-    fcmd,
-    mring,
-    lring,
-    lcount,
-    mnoise,
-    mmiss,
-    lloss,
-    gusts,
-    log_t,
-    log,
-    ev,
-    evn,
-    clock,
-    tnow,
-    gp,
-    mp,
-    tp,
+    t_stop: float,
+    integrate: IntegrateFn,
+    capture: CaptureFn,
+    consume: ConsumeFn,
+    control: ControlFn,
+    send_packet: SendFn,
+    autopilot: AutopilotFn,
+    write_log: WriteLogFn,
+    x: np.ndarray,
+    vp: np.ndarray,
+    cp: np.ndarray,
+    cs: np.ndarray,
+    op: np.ndarray,
+    sp: np.ndarray,
+    fcmd: np.ndarray,
+    mring: np.ndarray,
+    lring: np.ndarray,
+    lcount: np.ndarray,
+    mnoise: np.ndarray,
+    mmiss: np.ndarray,
+    lloss: np.ndarray,
+    gusts: np.ndarray,
+    log_t: np.ndarray,
+    log: np.ndarray,
+    ev: np.ndarray,
+    evn: np.ndarray,
+    clock: np.ndarray,
+    tnow: np.ndarray,
+    gp: np.ndarray,
+    mp: np.ndarray,
+    tp: np.ndarray,
 ) -> None:
     """Advance the world to ``t_stop`` [s] (see :class:`World` for the arrays).
 
@@ -458,7 +495,7 @@ def advance(
     tnow[0] = t
 
 
-def stages() -> tuple:
+def stages() -> tuple[IntegrateFn, CaptureFn, ConsumeFn, ControlFn, SendFn, AutopilotFn, WriteLogFn]:
     """The loop's stages in the order :func:`advance` takes them: physics, mocap capture,
     mocap delivery, control, link, autopilot, log."""
     return (_integrate, capture_frame, _consume_mocap, control_tick, send, autopilot_tick, _write_log)
@@ -490,7 +527,7 @@ class RunInfo:
     scenario: str
 
 
-def schedule(sc) -> np.ndarray:
+def schedule(sc: Scenario) -> np.ndarray:
     """Flight schedule (MP_* layout) from a scenario: arm, spin up, take off, join, formation
     for ``duration_s``, land at ``land_speed_m_s``."""
     m = sc.mission
@@ -510,7 +547,7 @@ def schedule(sc) -> np.ndarray:
     return mp
 
 
-def _gust_events(d, t_end: float, rng: np.random.Generator, max_events: int) -> np.ndarray:
+def _gust_events(d: Disturbance, t_end: float, rng: np.random.Generator, max_events: int) -> np.ndarray:
     """1-cosine gust events (t0, duration, fx, fy, fz) for one vehicle: Poisson arrivals,
     horizontal direction uniform, peak force ``gust_peak_n``; never overlapping."""
     out = np.zeros((max_events, 5))
@@ -539,7 +576,7 @@ class Setup:
     """
 
     names: list[str]
-    params: list
+    params: list[VehicleParams]
     model: int
     vp: np.ndarray
     cp: np.ndarray
@@ -554,7 +591,7 @@ class Setup:
         return float(self.mp[MP_T_LAND] + self.mp[MP_LAND_DUR] + 2.0)
 
 
-def run_info(sc, st: Setup, seed: int) -> RunInfo:
+def run_info(sc: Scenario, st: Setup, seed: int) -> RunInfo:
     """Names, schedule and metric settings of a run of ``sc`` (simulated or flown)."""
     return RunInfo(
         names=st.names,
@@ -568,7 +605,7 @@ def run_info(sc, st: Setup, seed: int) -> RunInfo:
     )
 
 
-def setup(sc) -> Setup:
+def setup(sc: Scenario) -> Setup:
     """Build the deterministic arrays of a scenario (see :class:`Setup`)."""
     names = sc.names
     n = len(names)
@@ -637,7 +674,7 @@ def setup(sc) -> Setup:
     )
 
 
-def build_world(sc, seed: int | None = None, log_hz: float | None = None) -> tuple[World, RunInfo]:
+def build_world(sc: Scenario, seed: int | None = None, log_hz: float | None = None) -> tuple[World, RunInfo]:
     """Turn a validated scenario into a :class:`World` ready to :meth:`World.advance`.
 
     Randomness: one ``SeedSequence(seed)`` spawns independent streams for mocap noise,
@@ -729,7 +766,7 @@ class SimResult:
     ``wall_s`` is the compiled loop alone; ``prepare_s`` the one-off compile (or cache load)
     before it."""
 
-    log: object  # FlightLog
+    log: FlightLog
     info: RunInfo
     prepare_s: float  # compiling or loading the compiled loop (not in wall_s)
     wall_s: float
@@ -743,7 +780,7 @@ class SimResult:
         return self.sim_s / self.wall_s if self.wall_s > 0 else math.inf
 
 
-def events_of(world: World, names: list[str]) -> list[tuple[float, str, str, float]]:
+def events_of(world: World, names: list[str]) -> list[tuple[float, str, str, float | str]]:
     """The world's event table as (t, vehicle, event name, value) rows."""
     out = []
     for k in range(min(int(world.evn[0]), world.ev.shape[0])):
@@ -758,7 +795,12 @@ def events_of(world: World, names: list[str]) -> list[tuple[float, str, str, flo
 
 
 def simulate(
-    sc, seed: int | None = None, *, log_hz: float | None = None, progress=None, chunk_s: float = 10.0
+    sc: Scenario,
+    seed: int | None = None,
+    *,
+    log_hz: float | None = None,
+    progress: Callable[[float, float], None] | None = None,
+    chunk_s: float = 10.0,
 ) -> SimResult:
     """Run a scenario to the end of its landing.
 
@@ -796,7 +838,7 @@ def simulate(
     )
 
 
-def log_of(world: World, info: RunInfo, sc) -> FlightLog:
+def log_of(world: World, info: RunInfo, sc: Scenario) -> FlightLog:
     """The run's log as a :class:`~formflight.log.FlightLog` (views of the world's arrays)."""
     n = int(world.clock[C_NLOG])
     return FlightLog(
@@ -808,7 +850,7 @@ def log_of(world: World, info: RunInfo, sc) -> FlightLog:
     )
 
 
-def run_meta(sc, info: RunInfo) -> dict:
+def run_meta(sc: Scenario, info: RunInfo) -> dict:
     """Metadata that metrics and plots need from a run (also stored in the log)."""
     return {
         "scenario": sc.name,
@@ -831,7 +873,22 @@ def run_meta(sc, info: RunInfo) -> dict:
 
 
 @kernel
-def advance_vehicles(t_stop, x, vp, op, sp, fcmd, lring, lcount, gusts, ev, evn, clock, tnow, gp) -> None:
+def advance_vehicles(
+    t_stop: float,
+    x: np.ndarray,
+    vp: np.ndarray,
+    op: np.ndarray,
+    sp: np.ndarray,
+    fcmd: np.ndarray,
+    lring: np.ndarray,
+    lcount: np.ndarray,
+    gusts: np.ndarray,
+    ev: np.ndarray,
+    evn: np.ndarray,
+    clock: np.ndarray,
+    tnow: np.ndarray,
+    gp: np.ndarray,
+) -> None:
     """Vehicles only (physics + autopilot), for the software-in-the-loop lab: setpoints come
     from outside through ``lring`` (see :func:`push_setpoint`). Same clock rules as
     :func:`advance`."""
@@ -854,7 +911,13 @@ def advance_vehicles(t_stop, x, vp, op, sp, fcmd, lring, lcount, gusts, ev, evn,
 
 
 def push_setpoint(
-    lring: np.ndarray, lcount: np.ndarray, i: int, t_arrival: float, q, thrust_n: float, armed: bool
+    lring: np.ndarray,
+    lcount: np.ndarray,
+    i: int,
+    t_arrival: float,
+    q: Sequence[float],
+    thrust_n: float,
+    armed: bool,
 ) -> None:
     """Hand vehicle ``i``'s autopilot a setpoint (quaternion body FLU -> ENU, thrust [N])."""
     r = lring.shape[1]

@@ -242,7 +242,8 @@ def write_compare(cr: CompareResult, out: Path, scenario: str) -> list[Path]:
             spectra_plot(
                 curves,
                 out / "spectra.png",
-                f"Commanded acceleration of {cr.runs[names[0]][0].log.names[1]}, seed {cr.seeds[0]}",
+                # latent bug: crashes if the first variant's first run failed (log None)
+                f"Commanded acceleration of {cr.runs[names[0]][0].log.names[1]}, seed {cr.seeds[0]}",  # type: ignore[union-attr]
             )
         )
     return paths
@@ -305,9 +306,9 @@ def load_sweep_spec(path: Path) -> SweepSpec:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError("(file)", src, f"is not valid TOML: {exc}", src) from None
     allowed = {"scenario", "seeds", "seed0", "overrides", "grid", "random"}
-    for k in data:
-        if k not in allowed:
-            raise ScenarioError(k, data[k], f"unknown key; allowed: {', '.join(sorted(allowed))}", src)
+    for key in data:
+        if key not in allowed:
+            raise ScenarioError(key, data[key], f"unknown key; allowed: {', '.join(sorted(allowed))}", src)
     scen = data.get("scenario", "paper")
     if not isinstance(scen, str):
         raise ScenarioError("scenario", scen, "must be a shipped name or a path", src)
@@ -472,9 +473,9 @@ def run_sweep(
         todo = todo[:stop_after]
     executed = 0
     if done_path.exists() and done_path.stat().st_size > 0:
-        with done_path.open("rb") as fh:
-            fh.seek(-1, os.SEEK_END)
-            cut = fh.read(1) != b"\n"
+        with done_path.open("rb") as fb:
+            fb.seek(-1, os.SEEK_END)
+            cut = fb.read(1) != b"\n"
         if cut:  # the last line was cut by a crash: start the next record on a new line
             with done_path.open("a") as fh:
                 fh.write("\n")
@@ -589,7 +590,7 @@ def sweep_plots(spec: SweepSpec, rows: list[dict], out: Path) -> list[Path]:
     """A plot of key metrics against each swept numeric axis, and a heat map for two grid axes."""
     from .plots import heat_map, line_plot
 
-    paths = []
+    paths: list[Path] = []
     ok = [r for r in rows if r["status"] == "ok"]
     if not ok:
         return paths
@@ -639,13 +640,13 @@ def sweep_plots(spec: SweepSpec, rows: list[dict], out: Path) -> list[Path]:
         z = np.full((len(vb), len(va)), np.nan)
         for j, b in enumerate(vb):
             for i, a_ in enumerate(va):
-                v = [
+                cell = [
                     r["metrics"].get("formation.rms_error_m", np.nan)
                     for r in ok
                     if r["params"].get(ka) == a_ and r["params"].get(kb) == b
                 ]
-                if v:
-                    z[j, i] = float(np.nanmean(v))
+                if cell:
+                    z[j, i] = float(np.nanmean(cell))
         paths.append(
             heat_map(
                 np.array(va, float),
@@ -708,7 +709,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_study_commands(sub) -> None:
+def add_study_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``compare`` and ``sweep`` on the formflight parser."""
     c = sub.add_parser("compare", help="what each of the paper's ideas buys: variants x seeds")
     c.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")

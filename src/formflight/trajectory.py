@@ -66,7 +66,9 @@ def pack_figure8(
     return tp
 
 
-def pack_waypoints(times: Sequence[float], points: Sequence[Sequence[float]], duration: float) -> np.ndarray:
+def pack_waypoints(
+    times: Sequence[float] | np.ndarray, points: Sequence[Sequence[float]] | np.ndarray, duration: float
+) -> np.ndarray:
     """Waypoints ``points`` (M, 3) [m] reached at ``times`` (M,) [s, from formation start,
     increasing, first 0]; minimum-jerk between consecutive ones, at rest at each."""
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
@@ -82,7 +84,7 @@ def pack_waypoints(times: Sequence[float], points: Sequence[Sequence[float]], du
 
 
 @kernel
-def min_jerk(u: float):
+def min_jerk(u: float) -> tuple[float, float, float]:
     """Minimum-jerk blend s(u) = 10u^3 - 15u^4 + 6u^5 on [0, 1] and its first two
     derivatives with respect to u (clamped outside [0, 1])."""
     if u <= 0.0:
@@ -99,7 +101,7 @@ def min_jerk(u: float):
 
 
 @inline_kernel
-def ramped_phase(tau: float, duration: float, ramp: float, omega: float):
+def ramped_phase(tau: float, duration: float, ramp: float, omega: float) -> tuple[float, float, float]:
     """Phase s(tau) [rad], rate s' and s'' of a path whose rate ramps smoothly from 0 to
     ``omega`` over ``ramp`` seconds, holds, and ramps back to 0 by ``duration``.
 
@@ -132,7 +134,7 @@ def ramped_phase(tau: float, duration: float, ramp: float, omega: float):
 
 
 @kernel
-def plan(tp, tau: float):
+def plan(tp: np.ndarray, tau: float) -> tuple[float, float, float, float, float, float, float, float, float]:
     """Planned leader state at ``tau`` [s]: (px, py, pz, vx, vy, vz, ax, ay, az) [SI, world]."""
     kind = int(tp[TP_KIND])
     if kind == PATH_WAYPOINTS:

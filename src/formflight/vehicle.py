@@ -140,7 +140,9 @@ def pack_vehicles(params: tuple[VehicleParams, ...] | list[VehicleParams]) -> np
 
 
 @inline_kernel
-def mix(f1: float, f2: float, f3: float, f4: float, arm: float, km: float):
+def mix(
+    f1: float, f2: float, f3: float, f4: float, arm: float, km: float
+) -> tuple[float, float, float, float]:
     """Eq 5: motor thrusts [N] -> (U1 [N], U2, U3, U4 [N m]).
 
     U1 = F1+F2+F3+F4, U2 = (F3-F4) L (roll), U3 = (F2-F1) L (pitch), U4 = M3-M1+M4-M2 with
@@ -155,7 +157,9 @@ def mix(f1: float, f2: float, f3: float, f4: float, arm: float, km: float):
 
 
 @kernel
-def allocate(u1: float, u2: float, u3: float, u4: float, arm: float, km: float, fmin: float, fmax: float):
+def allocate(
+    u1: float, u2: float, u3: float, u4: float, arm: float, km: float, fmin: float, fmax: float
+) -> tuple[float, float, float, float]:
     """Inverse of eq 5 with motor saturation: (U1, U2, U3, U4) -> (F1, F2, F3, F4) [N].
 
     Unsaturated, it is the exact inverse of :func:`mix`. When the request does not fit in

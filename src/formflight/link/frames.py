@@ -10,27 +10,31 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 S2 = 1.0 / math.sqrt(2.0)
 
 
-def enu_to_ned(v: Sequence[float]) -> tuple[float, float, float]:
+def enu_to_ned(v: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
     """Vector ENU -> NED (position [m], velocity [m/s], acceleration [m/s^2])."""
     return (float(v[1]), float(v[0]), -float(v[2]))
 
 
-def ned_to_enu(v: Sequence[float]) -> tuple[float, float, float]:
+def ned_to_enu(v: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
     """Vector NED -> ENU (the same swap; it is its own inverse)."""
     return (float(v[1]), float(v[0]), -float(v[2]))
 
 
-def quat_enu_to_ned(q: Sequence[float]) -> tuple[float, float, float, float]:
+def quat_enu_to_ned(q: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
     """Attitude (w, x, y, z), body FLU -> world ENU, to body FRD -> world NED."""
     w, x, y, z = (float(c) for c in q)
     return ((w + z) * S2, (x + y) * S2, (x - y) * S2, (w - z) * S2)
 
 
-def quat_ned_to_enu(q: Sequence[float]) -> tuple[float, float, float, float]:
+def quat_ned_to_enu(q: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
     """Inverse of :func:`quat_enu_to_ned`."""
     a, b, c, d = (float(v) for v in q)
     # w + z = a s2^-1, w - z = d s2^-1, x + y = b s2^-1, x - y = c s2^-1

@@ -40,7 +40,16 @@ def generate_loss(cfg: LinkConfig, n_packets: int, n_vehicles: int, rng: np.rand
 
 
 @stage_kernel
-def send(cmd_src, off: int, lring, lcount, k: int, t: float, latency: float, lost) -> None:
+def send(
+    cmd_src: np.ndarray,
+    off: int,
+    lring: np.ndarray,
+    lcount: np.ndarray,
+    k: int,
+    t: float,
+    latency: float,
+    lost: np.ndarray,
+) -> None:
     """Send packet ``k`` at time t [s]: every vehicle's command ``cmd_src[i, off:off+6]``
     (qw, qx, qy, qz, thrust, armed) enters its ring unless lost."""
     n = cmd_src.shape[0]
@@ -57,7 +66,7 @@ def send(cmd_src, off: int, lring, lcount, k: int, t: float, latency: float, los
 
 
 @inline_kernel
-def receive(lring, lcount, i: int, t: float) -> int:
+def receive(lring: np.ndarray, lcount: np.ndarray, i: int, t: float) -> int:
     """Index into ``lring[i]`` of the newest packet arrived by t [s], or -1 if none is new.
 
     ``lcount[i] = (written, consumed)``; packets arrive in order (constant latency).

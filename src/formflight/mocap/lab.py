@@ -29,12 +29,17 @@ import subprocess
 import sys
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
 from ..errors import UserError
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 SYSTEMS = {"vicon": "vicon", "optitrack": "optitrack", "qualisys": "qualisys", "vrpn": "vrpn", "mock": "mock"}
 _R_YUP = (math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0)  # +90 deg about x: y-up -> z-up
@@ -79,11 +84,13 @@ def parse_mocap_url(url: str) -> tuple[str, dict[str, str], str]:
     elif u.scheme == "mock":
         opts = {"rigid_bodies": q.get("bodies", ""), "frequency": q.get("hz", "100")}
     else:
-        opts = {"hostname": u.hostname if not u.port else f"{u.hostname}:{u.port}"}
+        opts = {"hostname": (u.hostname or "") if not u.port else f"{u.hostname}:{u.port}"}
     return SYSTEMS[u.scheme], opts, axes
 
 
-def _qmul(a, b):
+def _qmul(
+    a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray
+) -> tuple[float, float, float, float]:
     aw, ax, ay, az = a
     bw, bx, by, bz = b
     return (
@@ -94,7 +101,7 @@ def _qmul(a, b):
     )
 
 
-def to_z_up(p, q, axes: str) -> tuple[np.ndarray, np.ndarray]:
+def to_z_up(p: ArrayLike, q: ArrayLike, axes: str) -> tuple[np.ndarray, np.ndarray]:
     """Convert a pose from the server's axes to the lab's z-up frame."""
     p = np.asarray(p, dtype=float)
     q = np.asarray(q, dtype=float)

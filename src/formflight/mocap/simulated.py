@@ -79,7 +79,9 @@ def generate_noise(
 
 
 @stage_kernel
-def capture_frame(x, mring, k: int, t: float, noise, missing) -> None:
+def capture_frame(
+    x: np.ndarray, mring: np.ndarray, k: int, t: float, noise: np.ndarray, missing: np.ndarray
+) -> None:
     """Capture frame ``k`` at time t [s] of every body into the ring buffer (N, R, MR_SIZE).
 
     Position = true + noise; orientation = true * exp(noise/2) (body-frame perturbation).
