@@ -1,19 +1,28 @@
-"""End-to-end: the formflight command as a user runs it."""
+"""End-to-end: the formflight command as a user runs it.
+
+Most commands run in process (``cli.main``, the same entry point as the installed script);
+a few run as real processes, to check what only a process shows (exit status, no
+traceback on stderr, the script's own start-up)."""
 
 import json
+import math
 import subprocess
 import sys
+
+import pytest
+
+from formflight.cli import main
 
 
 def run(*args, cwd=None):
     return subprocess.run(
-        [sys.executable, "-m", "formflight.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=600
+        [sys.executable, "-m", "formflight.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=280
     )
 
 
 def test_simulate_paper_reproduces_the_experiment(tmp_path):
     out = tmp_path / "out"
-    r = run("simulate", "--out", str(out))
+    r = run("simulate", "--out", str(out))  # a real process: the README's first command
     assert r.returncode == 0, r.stderr
     for f in (
         "trajectory.png",
@@ -36,69 +45,140 @@ def test_simulate_paper_reproduces_the_experiment(tmp_path):
     assert "real-time factor" in r.stdout
 
 
-def test_seed_and_duration_options(tmp_path):
+def test_seed_and_duration_options(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
-    assert run("simulate", "--out", str(a), "--seed", "3", "--duration", "20", "--no-plots").returncode == 0
-    assert run("simulate", "--out", str(b), "--seed", "3", "--duration", "20", "--no-plots").returncode == 0
+    assert main(["simulate", "--out", str(a), "--seed", "3", "--duration", "20", "--no-plots"]) == 0
+    assert main(["simulate", "--out", str(b), "--seed", "3", "--duration", "20", "--no-plots"]) == 0
     ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
     ma.pop("timing"), mb.pop("timing")
     assert ma == mb and ma["seed"] == 3 and ma["duration_s"] == 20.0
     assert not (a / "trajectory.png").exists()
+    assert main(["simulate", "--out", str(b), "--seed", "4", "--duration", "20", "--no-plots"]) == 0
+    mc = json.loads((b / "metrics.json").read_text())
+    assert mc["seed"] == 4 and mc["formation"] != ma["formation"]  # another seed, other noise
 
 
 def test_bad_scenario_gives_one_clear_line(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_text("[vehicle]\nmass_kg = -1.0\n")
-    r = run("simulate", str(p), "--out", str(tmp_path / "o"))
+    r = run("simulate", str(p), "--out", str(tmp_path / "o"))  # a real process: exit status 2
     assert r.returncode == 2
     assert "vehicle.mass_kg = -1.0" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
 
 
-def test_unknown_scenario_name():
-    r = run("simulate", "no_such_scenario")
-    assert r.returncode == 2 and "shipped" in r.stderr and "Traceback" not in r.stderr
+def error_of(capsys, *argv) -> str:
+    """Run the CLI in process; it must fail with a user error (status 2): its one line."""
+    assert main(list(argv)) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and err.startswith("error:"), err
+    return err
 
 
-def test_duration_too_short_is_explained(tmp_path):
-    r = run("simulate", "--duration", "5", "--out", str(tmp_path))
-    assert r.returncode == 2 and "settle_s" in r.stderr
+def test_user_errors_name_the_option_and_what_is_allowed(tmp_path, capsys):
+    assert "shipped" in error_of(capsys, "simulate", "no_such_scenario")
+    assert "settle_s" in error_of(capsys, "simulate", "--duration", "5", "--out", str(tmp_path))
+    assert "duration_s = nan: must be a finite number" in error_of(
+        capsys, "simulate", "--duration", "nan", "--out", str(tmp_path)
+    )
+    nan = tmp_path / "nan.toml"
+    nan.write_text("duration_s = nan\n")
+    assert "duration_s = nan: must be a finite number" in error_of(capsys, "simulate", str(nan))
+    inf = tmp_path / "inf.toml"
+    inf.write_text("[leader.path]\nradius_m = inf\n")
+    assert "leader.path.radius_m = inf: must be a finite number" in error_of(capsys, "simulate", str(inf))
+    # --out naming an existing file
+    f = tmp_path / "afile"
+    f.write_text("x")
+    assert "--out = " in error_of(capsys, "simulate", "--out", str(f), "--no-plots")
+    assert "no such file" in error_of(capsys, "plot", str(tmp_path / "missing"))
+    assert "not a formflight log" in error_of(capsys, "plot", str(f))
 
 
-def test_plot_from_a_log(tmp_path):
+def test_lab_command_errors(capsys):
+    err = error_of(capsys, "fly", "--mocap", "mavlink", "--vehicle", "leader")
+    assert "--vehicle = 'leader': expected NAME=LINK" in err
+    for margin in ("-0.1", "2.5"):
+        err = error_of(capsys, "fly", "--mocap", "mavlink", "--geofence-margin", margin)
+        assert f"--geofence-margin = {float(margin)}: allowed 0 to 2 m" in err
+    err = error_of(capsys, "fly", "--mocap", "mavlink", "--vehicle", "leader=udp:127.0.0.1:9")
+    assert "missing ['follower1']" in err
+    err = error_of(
+        capsys,
+        "fly",
+        "--mocap",
+        "webcam://x",
+        "--vehicle",
+        "leader=udp:127.0.0.1:9",
+        "--vehicle",
+        "follower1=udp:127.0.0.1:9",
+    )
+    assert "--mocap = 'webcam://x': expected vicon://HOST" in err
+    err = error_of(capsys, "fly", "--mocap", "mavlink", "--vision-rate", "500", *_links())
+    assert "--vision-rate = 500.0" in err
+    assert "--vehicles = 0: must be >= 1" in error_of(capsys, "sitl", "--vehicles", "0")
+    assert "--fault = 'wobble:leader:3'" in error_of(capsys, "sitl", "--fault", "wobble:leader:3")
+    assert "--radio = 'fast'" in error_of(capsys, "sitl", "--radio", "fast", "--mavlink-base-port", "0")
+    assert "--host = '10.0.0.1'" in error_of(capsys, "sitl", "--host", "10.0.0.1")
+
+
+def _links():
+    return ["--vehicle", "leader=udp:127.0.0.1:9", "--vehicle", "follower1=udp:127.0.0.1:9"]
+
+
+def test_markup_in_a_message_is_printed_as_is(capsys, monkeypatch):
+    """Error text is not rich markup: ``formflight[lab]`` reaches the user whole."""
+    import formflight.cli as cli
+    from formflight.errors import UserError
+
+    def fail(_args):
+        raise UserError("MAVLink links need the lab extra: pip install 'formflight[lab]'")
+
+    monkeypatch.setattr(cli, "cmd_plot", fail)
+    assert "pip install 'formflight[lab]'" in error_of(capsys, "plot", "x")
+
+
+def test_plot_from_a_log(tmp_path, capsys):
     out = tmp_path / "sim"
-    assert run("simulate", "--out", str(out), "--duration", "20", "--no-plots").returncode == 0
-    r = run("plot", str(out), "--out", str(tmp_path / "plots"))
-    assert r.returncode == 0, r.stderr
-    assert (tmp_path / "plots" / "trajectory.png").exists()
+    assert main(["simulate", "--out", str(out), "--duration", "20", "--no-plots"]) == 0
+    assert main(["plot", str(out), "--out", str(tmp_path / "plots")]) == 0
+    assert (tmp_path / "plots" / "trajectory.png").stat().st_size > 0
     m1 = json.loads((out / "metrics.json").read_text())
     m2 = json.loads((tmp_path / "plots" / "metrics.json").read_text())
     assert m1["formation"] == m2["formation"]
-    r = run("plot", str(tmp_path / "missing"))
-    assert r.returncode == 2 and "no such file" in r.stderr
+    err = error_of(capsys, "plot", str(out), "--out", str(out / "metrics.json"))
+    assert "--out = " in err and "is an existing file" in err
 
 
-def test_compare_command(tmp_path):
-    r = run("compare", "--seeds", "1", "--duration", "20", "--out", str(tmp_path / "c"))
-    assert r.returncode == 0, r.stderr
+def test_compare_command(tmp_path, capsys):
+    assert main(["compare", "--seeds", "1", "--duration", "20", "--out", str(tmp_path / "c")]) == 0
     data = json.loads((tmp_path / "c" / "compare.json").read_text())
     assert len(data["variants"]) == 11
+    for v in data["variants"]:
+        rms = v["formation.rms_error_m"]
+        assert not v["failed"] and math.isfinite(rms["mean"]) and rms["mean"] > 0
     assert (tmp_path / "c" / "compare.md").exists() and (tmp_path / "c" / "spectra.png").exists()
-    r = run("compare", "--seeds", "0")
-    assert r.returncode == 2 and "--seeds" in r.stderr
+    assert "--seeds" in error_of(capsys, "compare", "--seeds", "0")
 
 
-def test_sweep_command_and_resume(tmp_path):
+def test_sweep_command_and_resume(tmp_path, capsys):
     spec = tmp_path / "spec.toml"
     spec.write_text(
         'scenario = "paper"\nseeds = 1\n[overrides]\nduration_s = 12.0\nsettle_s = 2.0\n'
         '[[grid]]\nkey = "control.kp"\nvalues = [4.0, 8.0]\n'
     )
     out = tmp_path / "s"
-    r = run("sweep", str(spec), "--out", str(out), "--workers", "2")
+    r = run("sweep", str(spec), "--out", str(out), "--workers", "2")  # a real process: its pool
     assert r.returncode == 0, r.stderr
     assert "2 new" in r.stdout and (out / "results.csv").exists() and (out / "summary.csv").exists()
-    r = run("sweep", str(spec), "--out", str(out))
-    assert r.returncode == 0 and "0 new, 2 already done" in r.stdout
+    assert main(["sweep", str(spec), "--out", str(out)]) == 0
+    assert "0 new, 2 already done" in capsys.readouterr().out
     spec.write_text('scenario = "paper"\n[[grid]]\nkey = "control.kpp"\nvalues = [1.0]\n')
-    r = run("sweep", str(spec))
-    assert r.returncode == 2 and "control.kpp" in r.stderr and "Traceback" not in r.stderr
+    assert "control.kpp" in error_of(capsys, "sweep", str(spec))
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["simulate", "--help"], ["fly", "--help"], ["sitl", "--help"]])
+def test_help(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 0 and "usage: formflight" in capsys.readouterr().out

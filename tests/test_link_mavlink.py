@@ -1,17 +1,12 @@
 """The ground station's MAVLink link: URLs, byte budget, robust parsing, which system it follows."""
 
-import os
 import socket
 import time
 
 import pytest
 
-pytest.importorskip("pymavlink")
-
 from formflight.errors import UserError
 from formflight.link.mavlink import MSG_BYTES, MavlinkVehicle, link_budget, mavutil, parse_link
-
-_port = [47000 + (os.getpid() % 400) * 10]
 
 
 def test_parse_link_forms_and_errors():
@@ -35,11 +30,10 @@ class FakeAutopilot:
     """A UDP socket that answers the station like a vehicle's endpoint."""
 
     def __init__(self) -> None:
-        _port[0] += 1
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", _port[0]))
-        self.sock.settimeout(2.0)
-        self.url = f"udp:127.0.0.1:{_port[0]}"
+        self.sock.bind(("127.0.0.1", 0))  # a free port, read back
+        self.sock.settimeout(60.0)
+        self.url = f"udp:127.0.0.1:{self.sock.getsockname()[1]}"
         self.peer = None
 
     def learn_peer(self) -> None:
@@ -60,7 +54,7 @@ def heartbeat(armed: bool = False):
     )
 
 
-def poll_until(v: MavlinkVehicle, cond, timeout: float = 2.0) -> bool:
+def poll_until(v: MavlinkVehicle, cond, timeout: float = 60.0) -> bool:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         v.poll()
@@ -99,3 +93,34 @@ def test_the_link_follows_the_first_autopilot_and_ignores_other_systems():
     ap.send(ap.frame(gcs, sysid=250))
     assert poll_until(v, lambda: v.tm.foreign >= 2)
     assert v.target == 1 and not v.tm.armed
+
+
+def test_tcp_link_reads_telemetry_and_sends_commands():
+    """``tcp:HOST:PORT`` (e.g. ArduPilot's SITL serial port 0 on 5760): the station connects,
+    follows the autopilot's heartbeat through the stream parser and its commands arrive."""
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    server.settimeout(60.0)
+    port = server.getsockname()[1]
+    v = MavlinkVehicle("leader", f"tcp:127.0.0.1:{port}", dialect="ardupilot")
+    conn, _ = server.accept()
+    conn.settimeout(60.0)
+    try:
+        mav = mavutil().mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        hb = heartbeat(armed=True).pack(mav)
+        conn.sendall(hb[:7])  # a frame split across TCP segments still parses
+        conn.sendall(hb[7:] + b"\x00garbage\xfd" + heartbeat(armed=True).pack(mav))
+        assert poll_until(v, lambda: v.tm.t_heartbeat > 0 and v.tm.armed)
+        assert v.autopilot == (1, 1) and v.kind == "tcp"
+        v.arm(False)
+        parser = mavutil().mavlink.MAVLink(None)
+        got = []
+        t0 = time.monotonic()
+        while not got and time.monotonic() - t0 < 60.0:
+            got = [m for m in (parser.parse_buffer(conn.recv(4096)) or []) if m.get_type() == "COMMAND_LONG"]
+        assert got and int(got[0].command) == 400 and got[0].param1 == 0.0 and got[0].target_system == 1
+    finally:
+        v.close()
+        conn.close()
+        server.close()

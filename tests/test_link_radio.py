@@ -19,7 +19,7 @@ def test_parse_radio():
 def test_relay_limits_bytes_and_adds_latency():
     vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     vehicle.bind(("127.0.0.1", 0))
-    vehicle.settimeout(3.0)
+    vehicle.settimeout(60.0)
     relay = RadioRelay(parse_radio("9600,20"), 0, vehicle.getsockname()[1])  # 960 B/s
     try:
         gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -30,10 +30,19 @@ def test_relay_limits_bytes_and_adds_latency():
         got = [vehicle.recvfrom(100) for _ in range(10)]
         took = time.monotonic() - t0
         assert all(len(d) == 48 for d, _ in got)
-        assert 0.45 < took < 1.2  # 480 B at 960 B/s + 20 ms, on a busy machine
+        assert took >= 0.5  # never faster than the air allows (a busy machine is only slower)
+        # what the relay scheduled: each datagram leaves 48 B / 960 B/s after the one before
+        # (they queue behind each other), plus 20 ms of latency after its air time
+        sched = [s for s in relay.schedule if s[0] == "up"]
+        assert len(sched) == 10
+        due = [d for _, _, d in sched]
+        assert due[0] == pytest.approx(sched[0][1] + 0.05 + 0.02, abs=1e-9)
+        for a, b, (_, arrival, _) in zip(due, due[1:], sched[1:], strict=False):
+            assert b == pytest.approx(max(a - 0.02, arrival) + 0.05 + 0.02, abs=1e-9)
+        assert due[-1] - sched[0][1] >= 0.5 + 0.02 - 1e-9
         # the reply goes back to the ground station's address through the relay
         vehicle.sendto(b"ack", got[0][1])
-        gcs.settimeout(3.0)
+        gcs.settimeout(60.0)
         assert gcs.recvfrom(10)[0] == b"ack"
     finally:
         relay.close()
@@ -49,8 +58,16 @@ def test_relay_drops_with_the_given_probability():
             gcs.sendto(b"y", ("127.0.0.1", relay.outer.getsockname()[1]))
             if k % 50 == 0:
                 time.sleep(0.002)  # do not overflow the socket buffer: count what the radio saw
-        time.sleep(0.5)
-        seen = relay.dropped["up"] + relay.delivered["up"]
+
+        def counted() -> int:
+            return relay.dropped["up"] + relay.delivered["up"]
+
+        # wait until the relay has handled everything that reached it (its count stops rising)
+        last, t0 = -1, time.monotonic()
+        while counted() != last and time.monotonic() - t0 < 60.0:
+            last = counted()
+            time.sleep(0.2)
+        seen = counted()
         assert seen > 1000 and 0.25 < relay.dropped["up"] / seen < 0.35
     finally:
         relay.close()

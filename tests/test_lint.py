@@ -1,17 +1,24 @@
-"""The code base is ruff clean (part of the test command so CI and the README agree)."""
+"""The code base is ruff clean and src/ type-checks (part of the test command, so CI and the
+README agree; both tools are pinned in the [test] extra and run as modules, never skipped)."""
 
-import shutil
 import subprocess
+import sys
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.skipif(shutil.which("ruff") is None, reason="ruff is installed by the [test] extra")
 def test_ruff_clean():
     r = subprocess.run(
-        ["ruff", "check", "src", "tests", "benchmarks", "examples"], cwd=ROOT, capture_output=True, text=True
+        [sys.executable, "-m", "ruff", "check", "src", "tests", "benchmarks", "examples"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_mypy_clean():
+    r = subprocess.run([sys.executable, "-m", "mypy"], cwd=ROOT, capture_output=True, text=True, timeout=280)
     assert r.returncode == 0, r.stdout + r.stderr

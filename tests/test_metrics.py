@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -44,34 +45,38 @@ def test_low_frequency_content_is_outside_the_band():
 
 
 def test_paper_metrics_schema(paper_run):
-    _, m = paper_run
-    for key in ("scenario", "seed", "duration_s", "formation", "circles", "chattering", "timing"):
-        assert key in m
-    for key in (
-        "rms_error_m",
-        "max_error_m",
-        "rms_distance_error_m",
-        "rms_angle_error_deg",
-        "min_separation_m",
-        "followers",
-    ):
-        assert key in m["formation"]
-    assert set(m["formation"]["followers"]["follower1"]) >= {
-        "rms_error_m",
-        "max_error_m",
-        "rms_distance_error_m",
-        "rms_angle_error_deg",
-        "min_separation_m",
-    }
+    """Every figure is there, is a finite number of the right sign, and agrees with the
+    others (per-follower vs overall, RMS vs max, the window vs the schedule)."""
+    res, m = paper_run
+    assert (m["scenario"], m["seed"], m["duration_s"]) == ("paper", 1, 60.0)
+    f = m["formation"]
+    fol = f["followers"]["follower1"]
+    keys = ("rms_error_m", "max_error_m", "rms_distance_error_m", "rms_angle_error_deg", "min_separation_m")
+    for key in keys:
+        assert math.isfinite(f[key]) and f[key] >= 0.0, key
+        assert f[key] == fol[key], key  # one follower: its figures are the formation's
+    assert 0.0 < f["rms_error_m"] <= f["max_error_m"]
+    assert f["rms_distance_error_m"] <= f["rms_error_m"] + 1e-12  # a component of the error
+    assert f["min_separation_m"] > 0.8  # the scenario's minimum separation held
     for name in ("leader", "follower1"):
-        assert set(m["chattering"][name]) >= {
-            "accel_tv_per_s",
-            "accel_band_rms",
-            "spectral_peak_hz",
-            "tilt_hf_rms_deg",
-        }
-        assert len(m["circles"][name]["center_m"]) == 2
-    assert m["timing"]["real_time_factor"] > 0 and m["timing"]["wall_s"] > 0
+        ch = m["chattering"][name]
+        for key in ("accel_tv_per_s", "accel_band_rms", "spectral_peak_hz", "tilt_hf_rms_deg"):
+            assert math.isfinite(ch[key]) and ch[key] >= 0.0, (name, key)
+        assert 0.0 < ch["spectral_peak_hz"] <= 100.0  # within the 200 Hz log's Nyquist band
+        circ = m["circles"][name]
+        assert len(circ["center_m"]) == 2 and math.hypot(*circ["center_m"]) < 0.05
+        assert abs(circ["radius_m"] - 1.0) < 0.05  # both fly the 1 m circle (eq 14')
+        v = m["flight"]["vehicles"][name]
+        assert v["landed"] and v["disarmed"] and v["final_position_m"][2] == pytest.approx(0.0, abs=0.05)
+    fl = m["flight"]
+    assert fl["all_landed_disarmed"] and fl["left_arena"] == {}
+    assert 0.0 < fl["leader_tracking_rms_m"] < f["rms_error_m"] + 0.05
+    t0, t1 = fl["window_s"]
+    # the settled window: the formation phase less settle_s and the leader's ramp
+    assert t1 - t0 == pytest.approx(60.0 - 10.0 - 3.0, abs=0.01)
+    tm = m["timing"]
+    assert tm["real_time_factor"] == pytest.approx(tm["sim_s"] / tm["wall_s"])
+    assert tm["wall_s"] > 0 and tm["sim_s"] == pytest.approx(res.sim_s)
 
 
 def test_metrics_from_measured_positions(paper_run):

@@ -11,17 +11,14 @@ import pytest
 
 from formflight.mocap.lab import MotionCaptureSource, parse_mocap_url, to_z_up
 
-motioncapture = pytest.importorskip("motioncapture")
-
-
 SERVER = r"""
 import math, sys, time
 from formflight.mocap.natnet import NatNetServer
-srv = NatNetServer(["leader", "follower1"], command_port=int(sys.argv[1]), data_port=int(sys.argv[1]) + 1)
-print("ready", flush=True)
+srv = NatNetServer(["leader", "follower1"], command_port=0, data_port=None)  # free ports
+print("ready", srv.command_port, flush=True)
 t0 = time.monotonic()
 k = 0
-while time.monotonic() - t0 < 20.0:
+while time.monotonic() - t0 < 120.0:
     srv.send_frame([((1.0, 0.0, 0.5), (1.0, 0.0, 0.0, 0.0), True),
                     ((0.0, -1.0, 0.5), (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)), k % 2 == 0)], k * 0.005)
     k += 1
@@ -32,19 +29,19 @@ while time.monotonic() - t0 < 20.0:
 def test_real_client_reads_the_server():
     # motioncapture's connect() holds the GIL while it waits for the server's reply, so the
     # server runs in its own process (as formflight sitl does)
-    proc = subprocess.Popen([sys.executable, "-c", SERVER, "16510"], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-c", SERVER], stdout=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout.readline().strip() == "ready"
+        word, port = proc.stdout.readline().split()  # the server's chosen port
+        assert word == "ready"
         src = MotionCaptureSource(
-            "optitrack://127.0.0.1:16510?interface=127.0.0.1", ["leader", "follower1"]
+            f"optitrack://127.0.0.1:{port}?interface=127.0.0.1", ["leader", "follower1"]
         ).start()
         t0 = time.monotonic()
         got: list = []
-        while time.monotonic() - t0 < 5.0 and len({s.name for s in got}) < 2:
+        # until 200 frames of the leader have arrived (the follower is in every other one)
+        while time.monotonic() - t0 < 60.0 and sum(s.name == "leader" for s in got) < 200:
             got += src.drain()
             time.sleep(0.05)
-        time.sleep(0.5)
-        got += src.drain()
         assert src.error == "" and src.connected
         lead = [s for s in got if s.name == "leader"]
         fol = [s for s in got if s.name == "follower1"]

@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numba
@@ -117,3 +118,38 @@ def test_a_command_that_fails_on_a_cold_cache_leaves_no_compile_behind(tmp_path)
     assert (cache / (precompile.STAMP + ".lock")).exists()  # the helper was started
     assert _helpers_of(cache) == []  # and stopped with the command
     assert not (cache / precompile.STAMP).exists()
+
+
+def test_stale_caches_are_pruned_and_live_ones_kept(tmp_path):
+    base = tmp_path / "numba"
+    here, fresh, stale, other = (base / n for n in ("aaaa", "bbbb", "cccc", "not-a-cache"))
+    for d in (here, fresh, stale, other):
+        d.mkdir(parents=True)
+    (fresh / precompile.USED).touch()  # another checkout's cache, in use
+    (stale / precompile.STAMP).write_text("compiled\n")
+    (stale / precompile.USED).touch()
+    old = time.time() - (precompile.PRUNE_AFTER_DAYS + 1) * 86400.0
+    os.utime(stale / precompile.USED, (old, old))
+    os.utime(other, (old, old))  # old, but holds nothing of formflight's: left alone
+    assert precompile.prune_stale_caches(here) == [stale]
+    assert here.exists() and fresh.exists() and other.exists() and not stale.exists()
+
+
+def test_importing_formflight_deletes_nothing(tmp_path):
+    base = tmp_path / "numba"
+    someone_elses = base / "0123456789abcdef"  # another version's cache, maybe mid-run
+    someone_elses.mkdir(parents=True)
+    (someone_elses / precompile.STAMP).write_text("compiled\n")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["FORMFLIGHT_CACHE_DIR"] = str(base)
+    r = subprocess.run(
+        [sys.executable, "-c", "import os, formflight; print(os.environ['NUMBA_CACHE_DIR'])"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    mine = Path(r.stdout.strip())
+    assert mine.parent == base and mine.is_dir() and mine != someone_elses
+    assert (someone_elses / precompile.STAMP).exists()

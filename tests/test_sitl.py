@@ -1,30 +1,28 @@
 """The simulated autopilot's MAVLink behaviour, in process (no flight needed)."""
 
-import os
 import threading
 import time
 
 import numpy as np
 import pytest
 
-pytest.importorskip("pymavlink")
-
 from formflight.link.mavlink import MavlinkVehicle, load_signing_key
 from formflight.scenario import load_scenario
 from formflight.sitl import SitlLab
 
-_port = [41000 + (os.getpid() % 400) * 20]  # distinct per test process
+pytestmark = pytest.mark.xdist_group("sitl")  # real time, in this process: one test at a time
 
 
 def lab(**kw):
-    _port[0] += 10
-    lab = SitlLab(load_scenario("paper"), base_port=_port[0], mocap_port=_port[0] + 5, **kw)
-    th = threading.Thread(target=lab.run, kwargs={"duration_s": 30.0}, daemon=True)
+    """A lab on ports the system chooses, run in a thread for at most 120 s."""
+    lab = SitlLab(load_scenario("paper"), base_port=0, mocap_port=0, **kw)
+    th = threading.Thread(target=lab.run, kwargs={"duration_s": 120.0}, daemon=True)
     th.start()
     return lab, th
 
 
-def wait(cond, timeout=5.0):
+def wait(cond, timeout=60.0):
+    """Poll ``cond`` until true (generous timeout: it costs nothing when the event comes)."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if cond():
@@ -33,8 +31,21 @@ def wait(cond, timeout=5.0):
     return False
 
 
+def stream_until(v, send, cond, timeout=60.0):
+    """Send a setpoint every 20 ms (``send()``) and poll until ``cond()``."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        send()
+        v.poll()
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
 def gs(lab_, i=0, key=None):
     v = MavlinkVehicle(lab_.vehicles[i].name, f"udp:127.0.0.1:{lab_.vehicles[i].port}", signing_key=key)
+    assert lab_.vehicles[i].port != 0  # the port the system chose, read back
     v.heartbeat()
     assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
     return v
@@ -48,20 +59,18 @@ def test_arm_offboard_refusal_and_takeoff_by_attitude():
         assert wait(lambda: (v.poll(), v.tm.armed)[1])
         v.set_offboard()  # no setpoint stream yet: PX4 refuses OFFBOARD (MAV_RESULT_DENIED = 2)
         assert wait(lambda: (v.poll(), any(a == (176, 2) for a in v.tm.acks))[1])
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 1.2:  # stream, then ask again
-            v.send_attitude((1.0, 0.0, 0.0, 0.0), 0.0)
-            time.sleep(0.02)
+        level = (1.0, 0.0, 0.0, 0.0)
+        n0 = lb.vehicles[0].setpoints
+        # stream (the lab counts what it received: at least a second of it), then ask again
+        assert stream_until(
+            v, lambda: v.send_attitude(level, 0.0), lambda: lb.vehicles[0].setpoints > n0 + 60
+        )
         v.set_offboard()
         assert wait(lambda: (v.poll(), any(a == (176, 0) for a in v.tm.acks))[1])
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 1.0:  # 56 % of max thrust (1.12 m g) for 1 s: it climbs
-            v.send_attitude((1.0, 0.0, 0.0, 0.0), 0.56)
-            v.poll()
-            time.sleep(0.02)
-        assert v.tm.position[2] > 0.2
+        # 56 % of max thrust (1.12 m g): it climbs
+        assert stream_until(v, lambda: v.send_attitude(level, 0.56), lambda: v.tm.position[2] > 0.2)
         # the setpoints stop: after the failsafe time the vehicle lands itself and disarms
-        assert wait(lambda: (v.poll(), not v.tm.armed)[1], timeout=20.0)
+        assert wait(lambda: (v.poll(), not v.tm.armed)[1])
         assert v.tm.position[2] < 0.05
     finally:
         lb.stop()
@@ -74,14 +83,18 @@ def test_position_target_is_tracked_by_the_onboard_loop():
     try:
         v = gs(lb)
         v.arm(True)
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 6.0:
-            v.send_position((1.0, 0.0, 1.0))
-            if time.monotonic() - t0 > 1.1 and not any(a == (176, 0) for a in v.tm.acks):
-                v.set_offboard()
-            v.poll()
-            time.sleep(0.02)
-        assert np.allclose(v.tm.position, (1.0, 0.0, 1.0), atol=0.1)
+        target = (1.0, 0.0, 1.0)
+
+        def offboard_then_there() -> bool:
+            if not any(a == (176, 0) for a in v.tm.acks) and lb.vehicles[0].setpoints > 60:
+                v.set_offboard()  # asked again until accepted (after a second of stream)
+            return v.tm.position is not None and np.allclose(v.tm.position, target, atol=0.1)
+
+        assert stream_until(v, lambda: v.send_position(target), offboard_then_there)
+        # and it stays there (half a second more of telemetry, by the lab's own clock)
+        n = lb.vehicles[0].setpoints
+        assert stream_until(v, lambda: v.send_position(target), lambda: lb.vehicles[0].setpoints > n + 25)
+        assert np.allclose(v.tm.position, target, atol=0.1)
     finally:
         lb.stop()
         th.join(5)
@@ -95,10 +108,12 @@ def test_unsigned_commands_are_ignored_by_a_signing_vehicle(tmp_path):
     lb, th = lab(signing_key=key)
     try:
         plain = gs(lb, key=None)  # signed heartbeats are still readable
+        bad0 = lb.vehicles[0].bad_data
         plain.arm(True)
-        time.sleep(0.5)
-        plain.poll()
-        assert not plain.tm.armed and lb.vehicles[0].bad_data > 0
+        assert wait(lambda: lb.vehicles[0].bad_data > bad0)  # the arm arrived, and was rejected
+        hb = plain.tm.t_heartbeat
+        assert wait(lambda: (plain.poll(), plain.tm.t_heartbeat > hb)[1])  # a heartbeat after it
+        assert not plain.tm.armed and not lb.vehicles[0].armed
         signed = gs(lb, key=key)
         signed.arm(True)
         assert wait(lambda: (signed.poll(), signed.tm.armed)[1])
@@ -138,7 +153,7 @@ def test_serial_endpoint_answers_like_the_udp_one():
         assert wait(lambda: (v.poll(), (400, 0) in v.tm.acks)[1])  # arm accepted on the pads
     finally:
         lab_.stop()
-        th.join()
+        th.join(5)
         lab_.close()
 
 
@@ -158,12 +173,15 @@ def test_takeoff_and_land_commands(dialect):
             assert wait(lambda: (v.poll(), (176, 0) in v.tm.acks)[1])
         v.takeoff(1.0)
         assert wait(lambda: (v.poll(), (22, 0) in v.tm.acks)[1])
-        assert wait(lambda: (v.poll(), abs(v.tm.position[2] - 1.0) < 0.05)[1], timeout=8.0)
-        time.sleep(1.5)  # no setpoints: an autonomous take-off holds, no offboard failsafe
-        v.poll()
+        assert wait(lambda: (v.poll(), abs(v.tm.position[2] - 1.0) < 0.05)[1])
+        # no setpoints: an autonomous take-off holds (no offboard failsafe) for longer than
+        # the failsafe time, measured on the telemetry's arrival stamps
+        t_hold = v.tm.t_position
+        failsafe = lb.sc.autopilot.failsafe_s
+        assert wait(lambda: (v.poll(), v.tm.t_position - t_hold > failsafe + 0.5)[1])
         assert v.tm.armed and abs(v.tm.position[2] - 1.0) < 0.1
         v.land()
-        assert wait(lambda: (v.poll(), not v.tm.armed)[1], timeout=10.0)  # landed and disarmed
+        assert wait(lambda: (v.poll(), not v.tm.armed)[1])  # landed and disarmed
         assert v.tm.position[2] < 0.05
     finally:
         lb.stop()

@@ -1,345 +1,326 @@
 """End to end on loopback: `formflight sitl` and `formflight fly` as a user runs them, through
-real MAVLink 2 (UDP) and the real motioncapture OptiTrack client."""
+real MAVLink 2 (UDP, serial pseudo-terminals) and the real motioncapture OptiTrack client.
+
+Every flight waits for events (lines the lab prints, rows of the station's event log) and
+asserts what the programs recorded; the flights are split into three groups of about equal
+length that run side by side (``xdist_group``), so no more than three real-time flights
+share the machine (they run at a raised priority, ``lab._real_time_priority``).
+The supervisor's rules without real time are in ``test_station_supervisor.py``.
+"""
 
 import json
-import os
 import re
 import signal
-import subprocess
-import sys
-import time
-from pathlib import Path
+import socket
+import threading
 
 import numpy as np
 import pytest
 
-pytest.importorskip("motioncapture")
-pytest.importorskip("pymavlink")
-
 from formflight.log import read_log
 from formflight.metrics import compute_metrics
-from formflight.scenario import load_scenario, with_overrides
+from formflight.scenario import load_scenario
 from formflight.sim import simulate
+from lab import FAULTS, SHORT, Flight, Lab, events, fly_in_lab, phases, write_scenario
 
-SCEN = str(Path(__file__).parent / "data" / "lab_short.toml")
-_port = [30000 + (os.getpid() % 400) * 25]  # distinct per test process
-
-
-def ports():
-    _port[0] += 20
-    return _port[0], _port[0] + 10
+group_a = pytest.mark.xdist_group("flights-a")
+group_b = pytest.mark.xdist_group("flights-b")
+group_c = pytest.mark.xdist_group("flights-c")
 
 
-def start_sitl(*extra, vehicles=None):
-    mav, moc = ports()
-    cmd = [
-        sys.executable,
-        "-m",
-        "formflight.cli",
-        "sitl",
-        SCEN,
-        "--mavlink-base-port",
-        str(mav),
-        "--mocap-port",
-        str(moc),
-        "--duration",
-        "80",
-        *extra,
-    ]
-    if vehicles:
-        cmd += ["--vehicles", str(vehicles)]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines = []
-    while True:
-        line = p.stdout.readline()
-        assert line, "sitl exited: " + "".join(lines)
-        lines.append(line)
-        if line.startswith("ready"):
-            break
-    vehicles_args = []
-    mocap = None
-    for ln in lines:
-        ln = ln.strip()
-        if ln.startswith("--vehicle "):
-            vehicles_args += ["--vehicle", ln.split(" ", 1)[1]]
-        if ln.startswith("--mocap "):
-            mocap = ln.split(" ", 1)[1]
-    return p, vehicles_args, mocap
+@pytest.fixture(scope="module")
+def sim_short():
+    return compute_metrics(simulate(load_scenario(SHORT)).log)
 
 
-def fly(tmp_path, vehicles_args, mocap, *extra, scen=SCEN, wait=True):
-    cmd = [
-        sys.executable,
-        "-m",
-        "formflight.cli",
-        "fly",
-        scen,
-        "--mocap",
-        mocap,
-        *vehicles_args,
-        "--log",
-        str(tmp_path / "log"),
-        *extra,
-    ]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    if not wait:
-        return p
-    out, err = p.communicate(timeout=120)
-    return p.returncode, out, err
+@pytest.fixture(scope="module")
+def sim_faults():
+    return compute_metrics(simulate(load_scenario(FAULTS)).log)
 
 
-def stop(p):
-    p.send_signal(signal.SIGINT)
-    try:
-        out, _ = p.communicate(timeout=10)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        out, _ = p.communicate()
-    return out
+def received(lab_out: str, name: str) -> tuple[int, int]:
+    """(setpoints, vision estimates) that the lab's vehicle ``name`` says it received."""
+    got = re.search(rf"{name}: received (\d+) setpoints, (\d+) vision estimates", lab_out)
+    assert got, lab_out
+    return int(got[1]), int(got[2])
 
 
-def fly_in_sitl(tmp_path, sitl_args=(), fly_args=(), scen=SCEN, vehicles=None):
-    """Start ``formflight sitl``, fly it once with ``formflight fly``, stop the lab:
-    (fly's exit code, stdout, stderr, the lab's output)."""
-    sitl, vargs, mocap = start_sitl(*sitl_args, vehicles=vehicles)
-    try:
-        rc, out, err = fly(tmp_path, vargs, mocap, *fly_args, scen=scen)
-    finally:
-        sitl_out = stop(sitl)
-    return rc, out, err, sitl_out
+def meta(tmp_path) -> dict:
+    return json.loads((tmp_path / "log" / "meta.json").read_text())
 
 
-def fly_then_signal(tmp_path, *steps, settle_s=0.0):
-    """Start the simulated lab and ``formflight fly``; send each ``(delay_s, signal)`` of
-    ``steps`` to the ground station in turn; wait for it to end, then ``settle_s`` more;
-    stop the lab. Returns the station's process and the lab's output."""
-    sitl, vargs, mocap = start_sitl()
-    try:
-        p = fly(tmp_path, vargs, mocap, wait=False)
-        for delay, sig in steps:
-            time.sleep(delay)
-            os.kill(p.pid, sig)
-        p.communicate(timeout=60)
-        time.sleep(settle_s)
-    finally:
-        sitl_out = stop(sitl)
-    return p, sitl_out
+# ---- full-length nominal flight, compared with the simulator ------------------------------
 
 
-def write_scenario(tmp_path, overrides, name):
-    """The short lab scenario with overrides, as a TOML file for the CLI."""
-    import tomli_w
-
-    sc = with_overrides(load_scenario(SCEN), overrides)
-    path = tmp_path / f"{name}.toml"
-    path.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
-    return str(path)
-
-
-def events(tmp_path):
-    return read_log(tmp_path / "log").events
-
-
-def test_nominal_flight_matches_the_simulator(tmp_path):
-    rc, out, err, sitl_out = fly_in_sitl(tmp_path)
+@group_a
+def test_nominal_flight_matches_the_simulator(tmp_path, sim_short):
+    rc, out, err, lab_out = fly_in_lab(tmp_path)
     assert rc == 0, out + err
+    assert "flight completed" in out
     # disarmed by the station once landed, not by the vehicles' own failsafe
-    assert "leader: disarmed" in sitl_out and "follower1: disarmed" in sitl_out
-    assert "failsafe" not in sitl_out
-    # mocap forwarded to each autopilot at 30 Hz over the ~20 s flight; setpoints at 50 Hz
-    got = re.search(r"leader: received (\d+) setpoints, (\d+) vision estimates", sitl_out)
-    assert got and 800 < int(got[1]) < 1300 and 450 < int(got[2]) < 750
+    assert "leader: disarmed" in lab_out and "follower1: disarmed" in lab_out
+    assert "failsafe" not in lab_out
     ev = events(tmp_path)
     for name in ("leader", "follower1"):
-        phases = [e[3] for e in ev if e[1] == name and e[2] == "phase"]
-        assert phases[:4] == ["armed", "takeoff", "join", "formation"] and phases[-1] == "landed"
+        ph = phases(ev, name)
+        assert ph[:4] == ["armed", "takeoff", "join", "formation"] and ph[-2:] == ["land", "landed"]
+    # every message the station sent reached the vehicle (loopback), and the vision stream
+    # went out once every vision period of the station's own ticks (30 Hz of 200 Hz)
+    m = meta(tmp_path)
+    for name in ("leader", "follower1"):
+        sent = m["messages_sent"][name]
+        got_sp, got_vis = received(lab_out, name)
+        assert 0.98 * sent["setpoint"] <= got_sp <= sent["setpoint"]
+        assert 0.98 * sent["vision"] <= got_vis <= sent["vision"]
+        assert m["ticks"] / 7 - 10 <= sent["vision"] <= m["ticks"] / 7 + 1  # round(200 / 30) = 7
     log = read_log(tmp_path / "log")
-    m = compute_metrics(log, position="meas")
-    sim = compute_metrics(simulate(load_scenario(SCEN)).log)
-    assert m["formation"]["rms_error_m"] < sim["formation"]["rms_error_m"] + 0.03
-    assert m["formation"]["min_separation_m"] > 0.8
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "formflight.cli",
-            "plot",
-            str(tmp_path / "log"),
-            "--out",
-            str(tmp_path / "plots"),
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert r.returncode == 0 and (tmp_path / "plots" / "trajectory.png").exists()
-    meta = json.loads((tmp_path / "log" / "meta.json").read_text())
-    assert meta["position"] == "meas"
+    fm = compute_metrics(log, position="meas")
+    assert fm["formation"]["rms_error_m"] < sim_short["formation"]["rms_error_m"] + 0.03
+    assert fm["formation"]["min_separation_m"] > 0.8
+    assert log.meta["position"] == "meas"
+    # the flight log makes the paper's figures, through the CLI
+    from formflight.cli import main
+
+    assert main(["plot", str(tmp_path / "log"), "--out", str(tmp_path / "plots")]) == 0
+    assert (tmp_path / "plots" / "trajectory.png").stat().st_size > 0
 
 
+# ---- other nominal flights (short) -------------------------------------------------------
+
+
+@group_c
 def test_three_followers(tmp_path):
     followers = [{"name": f"follower{k}", "angle_deg": 90.0 * k, "distance_m": 1.0} for k in (1, 2, 3)]
-    scen = write_scenario(tmp_path, {"followers": followers}, "four")
-    rc, out, err, _ = fly_in_sitl(tmp_path, scen=scen, vehicles=4)
+    scen = write_scenario(tmp_path, {"followers": followers}, "four", base=FAULTS)
+    rc, out, err, _ = fly_in_lab(tmp_path, scen=scen, vehicles=4)
     assert rc == 0, out + err
     m = compute_metrics(read_log(tmp_path / "log"), position="meas")
     assert len(m["formation"]["followers"]) == 3 and m["formation"]["rms_error_m"] < 0.06
 
 
-def test_one_body_loses_mocap(tmp_path):
-    rc, out, err, sitl_out = fly_in_sitl(tmp_path, ("--fault", "mocap-stop:follower1:9"))
-    assert rc == 1
-    ev = events(tmp_path)
-    lost = [e for e in ev if e[2] == "mocap_lost"]
-    assert lost and lost[0][1] == "follower1"
-    assert any(e[1] == "leader" and e[2] == "land" for e in ev)  # the other vehicle lands
-    assert "follower1: landed" in sitl_out  # its autopilot brought it down
-
-
-def test_station_killed_vehicles_failsafe(tmp_path):
-    # killed after 14 s; then the failsafe after 1 s and a descent from 1 m at 0.5 m/s
-    _, sitl_out = fly_then_signal(tmp_path, (14.0, signal.SIGKILL), settle_s=6.0)
-    assert "leader: failsafe land" in sitl_out and "leader: landed" in sitl_out
-    assert "follower1: landed" in sitl_out
-    log = read_log(tmp_path / "log")  # readable up to the last flush
-    assert log.t[-1] > 10.0 and np.all(np.isfinite(log.data))
-
-
-def test_estop_lands_all(tmp_path):
-    fly_then_signal(tmp_path, (10.0, signal.SIGINT))
-    ev = events(tmp_path)
-    lands = {e[1] for e in ev if e[2] == "land" and "e-stop" in str(e[3])}
-    assert lands == {"leader", "follower1"}
-    assert [e[3] for e in ev if e[1] == "leader" and e[2] == "phase"][-1] == "landed"
-
-
-def test_geofence_refused_before_takeoff(tmp_path):
-    rc, out, err, _ = fly_in_sitl(tmp_path, (), ("--geofence-margin", "1.6"))
-    assert rc == 2 and "refused before take-off" in err and "geofence" in err and "Traceback" not in err
-
-
-def test_link_that_never_answers_and_unknown_body(tmp_path):
-    sitl, vargs, mocap = start_sitl()
-    try:
-        dead = ["--vehicle", vargs[1], "--vehicle", "follower1=udp:127.0.0.1:9"]  # nobody there
-        rc, out, err = fly(tmp_path, dead, mocap, "--preflight-timeout", "3")
-        assert rc == 2 and "no heartbeat from follower1" in err and "Traceback" not in err
-        scen = write_scenario(tmp_path, {"followers[0].name": "ghost"}, "ghost")
-        links = ["--vehicle", vargs[1], "--vehicle", "ghost=" + vargs[3].split("=", 1)[1]]
-        rc, out, err = fly(tmp_path, links, mocap, "--preflight-timeout", "3", scen=scen)
-        assert rc == 2 and "mocap too slow or missing: ghost" in err
-        rc, out, err = fly(tmp_path, vargs[:2], mocap, "--preflight-timeout", "3")
-        assert rc == 2 and "missing ['follower1']" in err
-        # a mocap server that never answers: motioncapture blocks forever in connect(), in
-        # its own process, so the station still times out, says so and exits
-        t0 = time.monotonic()
-        rc, out, err = fly(
-            tmp_path, vargs, "optitrack://127.0.0.1:9?interface=127.0.0.1", "--preflight-timeout", "3"
-        )
-        assert rc == 2 and "no answer from the mocap server" in err and "Traceback" not in err
-        assert time.monotonic() - t0 < 30.0
-    finally:
-        stop(sitl)
-
-
-def test_second_estop_kills(tmp_path):
-    fly_then_signal(tmp_path, (9.0, signal.SIGINT), (0.5, signal.SIGINT))
-    ev = events(tmp_path)
-    assert {e[1] for e in ev if e[2] == "kill"} == {"leader", "follower1"}
-
-
-def test_garbage_to_the_vehicle_ports_is_ignored(tmp_path):
-    import socket
-
-    sitl, vargs, mocap = start_sitl()
-    try:
-        p = fly(tmp_path, vargs, mocap, wait=False)
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        rng = np.random.default_rng(0)
-        port = int(vargs[1].rsplit(":", 1)[1])
-        for _ in range(200):  # random bytes and truncated MAVLink 2 frames
-            s.sendto(
-                rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes(), ("127.0.0.1", port)
-            )
-            s.sendto(bytes([0xFD, 9, 0, 0, 0, 1, 1, 0, 0]), ("127.0.0.1", port))
-            time.sleep(0.01)
-        out, err = p.communicate(timeout=120)
-    finally:
-        stop(sitl)
-    assert p.returncode == 0, out + err
-
-
+@group_b
 def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
     key = tmp_path / "key"
     key.write_text("lab secret\n")
-    sitl, vargs, _ = start_sitl("--signing-key", str(key))
-    try:
-        rc, out, err = fly(tmp_path, vargs, "mavlink", "--signing-key", str(key), "--command", "position")
-    finally:
-        stop(sitl)
+    with Lab("--signing-key", str(key), scen=FAULTS) as lab:
+        fl = Flight(
+            lab,
+            tmp_path / "log",
+            "--signing-key",
+            str(key),
+            "--command",
+            "position",
+            scen=FAULTS,
+            mocap="mavlink",
+        )
+        rc, out, err = fl.finish()
     assert rc == 0, out + err
     m = compute_metrics(read_log(tmp_path / "log"), position="meas")
     assert m["formation"]["rms_error_m"] < 0.06
 
 
-def test_over_budget_radio_is_refused(tmp_path):
-    scen = write_scenario(tmp_path, {"link.rate_hz": 100.0}, "fast_link")
-    sitl, vargs, mocap = start_sitl("--radio", "57600,10,0.0")
-    try:
-        assert "?baud=57600" in vargs[1]
-        rc, out, err = fly(tmp_path, vargs, mocap, scen=scen)
-    finally:
-        stop(sitl)
-    assert rc == 2 and "refused before take-off" in err and "5760 B/s" in err and "needs 6561 B/s" in err
-    # the mocap forwarding rate counts: 100 x 51 B + 10 x 48 B + 21 B
-    rc, out, err, _ = fly_in_sitl(tmp_path, ("--radio", "57600,10,0.0"), ("--vision-rate", "10"), scen=scen)
-    assert rc == 2 and "needs 5601 B/s" in err and "10 Hz VISION_POSITION_ESTIMATE" in err
-
-
-def test_drift_out_of_the_geofence_in_flight_lands(tmp_path):
-    rc, out, err, sitl_out = fly_in_sitl(tmp_path, ("--fault", "push:leader:8"))
-    assert "leader: pushed" in sitl_out
-    ev = events(tmp_path)
-    fence = [
-        e
-        for e in ev
-        if e[1] == "leader" and e[2] in ("land", "kill") and ("geofence" in str(e[3]) or "arena" in str(e[3]))
-    ]
-    assert fence, ev
-    assert any(e[1] == "follower1" and e[2] == "land" and "leader" in str(e[3]) for e in ev)
-    assert rc == 1
-
-
-def test_ardupilot_vehicles_on_serial_ports(tmp_path):
-    sitl, vargs, mocap = start_sitl("--serial", "--autopilot", "ardupilot")
-    try:
-        assert vargs[1].startswith("leader=serial:/dev/") and vargs[1].endswith(":57600")
-        rc, out, err = fly(tmp_path, vargs, mocap, "--autopilot", "ardupilot")
-    finally:
-        sitl_out = stop(sitl)
+@group_c
+def test_ardupilot_vehicles_on_serial_ports(tmp_path, sim_faults):
+    with Lab("--serial", "--autopilot", "ardupilot", scen=FAULTS) as lab:
+        assert lab.link("leader").startswith("serial:/dev/") and lab.link("leader").endswith(":57600")
+        rc, out, err = Flight(lab, tmp_path / "log", "--autopilot", "ardupilot", scen=FAULTS).finish()
+        lab_out = lab.stop()
     assert rc == 0, out + err  # GUIDED_NOGPS confirmed by the ArduPilot heartbeat's custom mode
-    assert "leader: disarmed" in sitl_out and "follower1: disarmed" in sitl_out
+    assert "leader: disarmed" in lab_out and "follower1: disarmed" in lab_out
     m = compute_metrics(read_log(tmp_path / "log"), position="meas")
-    sim = compute_metrics(simulate(load_scenario(SCEN)).log)
-    assert m["formation"]["rms_error_m"] < sim["formation"]["rms_error_m"] + 0.03
+    assert m["formation"]["rms_error_m"] < sim_faults["formation"]["rms_error_m"] + 0.03
 
 
+@group_a
+def test_flight_through_radios_with_latency_and_loss(tmp_path, sim_faults):
+    rc, out, err, lab_out = fly_in_lab(tmp_path, ("--radio", "57600,10,0.02"), scen=FAULTS)
+    assert rc == 0, out + err
+    assert "flight completed" in out
+    for name in ("leader", "follower1"):
+        assert f"{name}: disarmed" in lab_out
+        sent = meta(tmp_path)["messages_sent"][name]["setpoint"]
+        got, _ = received(lab_out, name)
+        assert 0.9 * sent < got < sent  # 2 % of the radio's packets lost (and some queued)
+    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
+    assert m["formation"]["rms_error_m"] < sim_faults["formation"]["rms_error_m"] + 0.03
+
+
+@group_c
+def test_acceleration_commands_without_vision_forwarding(tmp_path, sim_faults):
+    rc, out, err, lab_out = fly_in_lab(
+        tmp_path, (), ("--command", "acceleration", "--vision-rate", "0"), scen=FAULTS
+    )
+    assert rc == 0, out + err
+    assert meta(tmp_path)["messages_sent"]["leader"]["vision"] == 0
+    for name in ("leader", "follower1"):
+        assert received(lab_out, name)[1] == 0 and f"{name}: disarmed" in lab_out
+    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
+    assert m["formation"]["rms_error_m"] < sim_faults["formation"]["rms_error_m"] + 0.03
+
+
+@group_c
+def test_malformed_mavlink_both_ways_is_ignored(tmp_path):
+    # the lab's leader sends 3 s of malformed MAVLink to the station in formation, and
+    # random bytes and truncated frames go to both vehicles' ports for the whole flight
+    done = threading.Event()
+    with Lab("--fault", "garbage:leader:5.5", scen=FAULTS) as lab:
+        ports = [int(lab.link(n).rsplit(":", 1)[1]) for n in ("leader", "follower1")]
+        fl = Flight(lab, tmp_path / "log", scen=FAULTS)
+
+        def spray() -> None:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            rng = np.random.default_rng(0)
+            while not done.is_set():
+                for port in ports:
+                    junk = rng.integers(0, 256, int(rng.integers(1, 300)), dtype=np.uint8).tobytes()
+                    s.sendto(junk, ("127.0.0.1", port))
+                    s.sendto(bytes([0xFD, 9, 0, 0, 0, 1, 1, 0, 0]), ("127.0.0.1", port))
+                done.wait(0.05)  # 20 junk datagrams a second per port, for the whole flight
+
+        th = threading.Thread(target=spray, daemon=True)
+        th.start()
+        try:
+            rc, out, err = fl.finish()
+        finally:
+            done.set()
+            th.join(timeout=10)
+        lab_out = lab.stop()
+    assert "leader: sending malformed MAVLink" in lab_out
+    assert rc == 0, out + err
+    assert "flight completed" in out and "malformed frames" in out
+    for name in ("leader", "follower1"):
+        assert phases(events(tmp_path), name)[-1] == "landed"
+        bad = re.search(rf"{name}: received \d+ setpoints, \d+ vision estimates, (\d+) malformed", lab_out)
+        assert bad and int(bad[1]) > 100  # what the vehicles were sprayed with was counted
+    stats = meta(tmp_path)["link_stats"]["leader"]
+    assert stats["malformed"] > 100 and stats["foreign"] > 20  # 3 s of it, all of it counted
+    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
+    assert m["formation"]["rms_error_m"] < 0.06
+
+
+# ---- faults in flight ----------------------------------------------------------------------
+
+
+@group_b
+def test_one_body_loses_mocap(tmp_path):
+    rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "mocap-stop:follower1:5.5"), scen=FAULTS)
+    assert rc == 1
+    ev = events(tmp_path)
+    lost = [e for e in ev if e[2] == "mocap_lost"]
+    assert lost and lost[0][1] == "follower1"
+    assert any(e[1] == "leader" and e[2] == "land" and "follower1 lost mocap" in str(e[3]) for e in ev)
+    assert phases(ev, "leader")[-1] == "landed"
+    assert "follower1: land command" in lab_out and "follower1: landed, disarmed" in lab_out
+
+
+@group_b
+def test_station_side_link_loss(tmp_path):
+    rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "link-stop:follower1:5.5"), scen=FAULTS)
+    assert rc == 1, out + err
+    assert "follower1: link silent" in lab_out
+    ev = events(tmp_path)
+    lost = [e for e in ev if e[2] == "link_lost"]
+    assert [e[1] for e in lost] == ["follower1"]
+    assert any(e[1] == "leader" and e[2] == "land" and "follower1 lost its link" in str(e[3]) for e in ev)
+    assert phases(ev, "leader")[-1] == "landed" and "leader: disarmed" in lab_out
+    # the silent vehicle's own setpoint-loss failsafe landed it
+    assert "follower1: failsafe land (setpoints lost)" in lab_out
+    assert "follower1: landed, disarmed" in lab_out
+    assert not [e for e in ev if e[2] == "disarm_unconfirmed"]  # a silent link is not waited for
+
+
+@group_b
+def test_landed_but_still_armed(tmp_path):
+    rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "disarm-refused:leader:1"), scen=FAULTS)
+    assert rc == 1, out + err
+    assert "leader did not confirm disarming" in out
+    ev = events(tmp_path)
+    assert [e[1] for e in ev if e[2] == "disarm_unconfirmed"] == ["leader"]
+    assert phases(ev, "leader")[-1] == "landed"
+    assert "disarms refused" in lab_out and "follower1: disarmed" in lab_out
+
+
+@group_a
+def test_station_killed_vehicles_failsafe(tmp_path):
+    with Lab(scen=FAULTS) as lab:
+        fl = Flight(lab, tmp_path / "log", scen=FAULTS)
+        t_form = fl.wait_event("leader", "phase", "formation")[0]
+        fl.signal(signal.SIGKILL)
+        fl.finish()
+        # no station: each vehicle's setpoint-loss failsafe lands it and disarms it
+        for name in ("leader", "follower1"):
+            lab.wait_for(f"{name}: failsafe land")
+            lab.wait_for(f"{name}: landed, disarmed")
+    log = read_log(tmp_path / "log")  # readable up to the last flush
+    assert log.t[-1] >= t_form - 1.0 and np.all(np.isfinite(log.data))
+
+
+@group_b
+def test_estop_lands_all(tmp_path):
+    with Lab(scen=FAULTS) as lab:
+        fl = Flight(lab, tmp_path / "log", scen=FAULTS)
+        fl.wait_event("leader", "phase", "formation")
+        fl.signal(signal.SIGINT)
+        rc, out, err = fl.finish()
+        lab_out = lab.stop()
+    assert rc == 1, out + err
+    ev = events(tmp_path)
+    lands = {e[1] for e in ev if e[2] == "land" and "e-stop" in str(e[3])}
+    assert lands == {"leader", "follower1"}
+    assert not [e for e in ev if e[2] == "kill"]
+    for name in ("leader", "follower1"):
+        assert phases(ev, name)[-1] == "landed" and f"{name}: disarmed" in lab_out
+
+
+@group_c
+def test_second_estop_kills(tmp_path):
+    with Lab(scen=FAULTS) as lab:
+        fl = Flight(lab, tmp_path / "log", scen=FAULTS)
+        fl.wait_event("leader", "phase", "formation")
+        fl.signal(signal.SIGINT)
+        fl.wait_event("follower1", "land", "e-stop")
+        fl.signal(signal.SIGINT)
+        fl.finish()
+        # the motors stopped: each vehicle was force-disarmed (in the air)
+        lab.wait_for("leader: force-disarmed")
+        lab.wait_for("follower1: force-disarmed")
+    ev = events(tmp_path)
+    assert {e[1] for e in ev if e[2] == "kill"} == {"leader", "follower1"}
+
+
+@group_c
+def test_drift_out_of_the_geofence_in_flight_lands(tmp_path):
+    rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "push:leader:5.5"), scen=FAULTS)
+    assert "leader: pushed" in lab_out
+    assert rc == 1
+    ev = events(tmp_path)
+    acts = [e for e in ev if e[1] == "leader" and e[2] in ("land", "kill")]
+    # the first action is the geofence's landing, inside the arena (the fence is 0.15 m in)
+    assert acts and acts[0][2] == "land" and "geofence at" in acts[0][3], acts
+    x = float(re.search(r"geofence at \(([-\d.]+),", acts[0][3])[1])
+    assert 2.35 - 0.05 < x <= 2.5
+    assert any(e[1] == "follower1" and e[2] == "land" and "leader" in str(e[3]) for e in ev)
+
+
+@group_b
 def test_separation_violated_lands_all(tmp_path):
-    rc, out, err, sitl_out = fly_in_sitl(tmp_path, ("--fault", "collide:follower1:8"))
-    assert "follower1: pushed toward leader" in sitl_out
+    rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "collide:follower1:5.5"), scen=FAULTS)
+    assert "follower1: pushed toward leader" in lab_out
     assert rc == 1 and "separation" in out
     ev = events(tmp_path)
     lands = {e[1] for e in ev if e[2] == "land" and "separation leader-follower1" in str(e[3])}
     assert lands == {"leader", "follower1"}
     assert not [e for e in ev if e[2] == "kill"]
     for name in ("leader", "follower1"):
-        assert [e[3] for e in ev if e[1] == name and e[2] == "phase"][-1] == "landed"
-        assert f"{name}: disarmed" in sitl_out
+        assert phases(ev, name)[-1] == "landed"
+        assert f"{name}: disarmed" in lab_out
 
 
+@group_a
 def test_nan_and_jumping_mocap_poses(tmp_path):
     # follower1 is streamed as NaN; half a second later the leader's pose jumps 2 m
-    rc, out, err, sitl_out = fly_in_sitl(
-        tmp_path, ("--fault", "mocap-nan:follower1:8", "--fault", "mocap-jump:leader:8.5")
+    rc, out, err, lab_out = fly_in_lab(
+        tmp_path, ("--fault", "mocap-nan:follower1:5.5", "--fault", "mocap-jump:leader:6"), scen=FAULTS
     )
     assert rc == 1 and "Traceback" not in err
     ev = events(tmp_path)
@@ -348,17 +329,51 @@ def test_nan_and_jumping_mocap_poses(tmp_path):
     assert "jump of" in lost["leader"]
     assert not [e for e in ev if e[2] == "kill"]  # no action taken on a pose that was rejected
     # each lost vehicle was landed by its own autopilot (LAND), and disarmed on the floor
-    assert "follower1: landed, disarmed" in sitl_out and "leader: landed, disarmed" in sitl_out
+    assert "follower1: landed, disarmed" in lab_out and "leader: landed, disarmed" in lab_out
     log = read_log(tmp_path / "log")
     assert np.all(np.isfinite(log.data))  # nothing non-finite reached the estimator or the log
 
 
-def test_malformed_mavlink_to_the_station_is_ignored(tmp_path):
-    rc, out, err, sitl_out = fly_in_sitl(tmp_path, ("--fault", "garbage:leader:7"))
-    assert "leader: sending malformed MAVLink" in sitl_out
-    assert rc == 0, out + err
-    stats = json.loads((tmp_path / "log" / "meta.json").read_text())["link_stats"]["leader"]
-    assert stats["malformed"] > 100 and stats["foreign"] > 20  # 3 s of it, all of it counted
-    assert "malformed frames" in out
-    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
-    assert m["formation"]["rms_error_m"] < 0.06
+# ---- refused before take-off ----------------------------------------------------------------
+
+
+@group_a
+def test_refusals_before_takeoff(tmp_path):
+    with Lab(scen=FAULTS) as lab:
+
+        def fly(*extra, vehicle_args=None, mocap=None, scen=FAULTS):
+            return Flight(
+                lab, tmp_path / "log", *extra, scen=scen, vehicle_args=vehicle_args, mocap=mocap
+            ).finish()
+
+        rc, out, err = fly("--geofence-margin", "1.6")
+        assert rc == 2 and "refused before take-off" in err and "geofence" in err and "Traceback" not in err
+        dead = ["--vehicle", "leader=" + lab.link("leader"), "--vehicle", "follower1=udp:127.0.0.1:9"]
+        rc, out, err = fly("--preflight-timeout", "3", vehicle_args=dead)  # nobody on port 9
+        assert rc == 2 and "no heartbeat from follower1" in err and "Traceback" not in err
+        scen = write_scenario(tmp_path, {"followers[0].name": "ghost"}, "ghost", base=FAULTS)
+        links = ["--vehicle", "leader=" + lab.link("leader"), "--vehicle", "ghost=" + lab.link("follower1")]
+        rc, out, err = fly("--preflight-timeout", "3", vehicle_args=links, scen=scen)
+        assert rc == 2 and "mocap too slow or missing: ghost" in err
+        rc, out, err = fly(
+            "--preflight-timeout", "3", vehicle_args=["--vehicle", "leader=" + lab.link("leader")]
+        )
+        assert rc == 2 and "missing ['follower1']" in err
+        # a mocap server that never answers: motioncapture blocks forever in connect(), in
+        # its own process, so the station still times out, says so and exits
+        rc, out, err = fly("--preflight-timeout", "3", mocap="optitrack://127.0.0.1:9?interface=127.0.0.1")
+        assert rc == 2 and "no answer from the mocap server" in err and "Traceback" not in err
+        lab_out = lab.stop()
+    assert "armed" not in lab_out.replace("disarmed", "")  # nothing was ever armed
+
+
+@group_a
+def test_over_budget_radio_is_refused(tmp_path):
+    scen = write_scenario(tmp_path, {"link.rate_hz": 100.0}, "fast_link", base=FAULTS)
+    with Lab("--radio", "57600,10,0.0", scen=scen) as lab:
+        assert "?baud=57600" in lab.link("leader")
+        rc, out, err = Flight(lab, tmp_path / "log", scen=scen).finish()
+        assert rc == 2 and "refused before take-off" in err and "5760 B/s" in err and "needs 6561 B/s" in err
+        # the mocap forwarding rate counts: 100 x 51 B + 10 x 48 B + 21 B
+        rc, out, err = Flight(lab, tmp_path / "log", "--vision-rate", "10", scen=scen).finish()
+        assert rc == 2 and "needs 5601 B/s" in err and "10 Hz VISION_POSITION_ESTIMATE" in err

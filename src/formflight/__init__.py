@@ -4,11 +4,20 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 import sys
 from pathlib import Path
 
 __version__ = "0.1.0"
+
+
+def cache_base() -> Path:
+    """The folder that holds one compile cache per formflight version:
+    ``$FORMFLIGHT_CACHE_DIR`` if set (the test suite sets its own), else
+    ``$XDG_CACHE_HOME/formflight/numba`` (``~/.cache/formflight/numba``)."""
+    own = os.environ.get("FORMFLIGHT_CACHE_DIR")
+    if own:
+        return Path(own)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "formflight" / "numba"
 
 
 def _configure_numba_cache() -> None:
@@ -18,6 +27,11 @@ def _configure_numba_cache() -> None:
     function it calls (and inlines) changes in another module, so a stale kernel could
     survive an edit or an upgrade. Keying the folder by the whole package's source makes
     every version compile once and never mix. ``NUMBA_CACHE_DIR`` set by the user wins.
+
+    Nothing is deleted here: two checkouts (a developer's and CI's) share the base folder
+    and must not remove each other's cache mid-run. Versions unused for
+    :data:`formflight.precompile.PRUNE_AFTER_DAYS` are pruned after a cold compile
+    (``formflight.precompile.prune_stale_caches``).
     """
     if os.environ.get("NUMBA_CACHE_DIR"):
         return
@@ -26,13 +40,9 @@ def _configure_numba_cache() -> None:
     for p in sorted(src.rglob("*.py")):
         h.update(p.relative_to(src).as_posix().encode())
         h.update(p.read_bytes())
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "formflight" / "numba"
-    target = base / h.hexdigest()[:16]
+    target = cache_base() / h.hexdigest()[:16]
     try:
         target.mkdir(parents=True, exist_ok=True)
-        for old in base.iterdir():  # keep only the current version's cache
-            if old != target and old.is_dir():
-                shutil.rmtree(old, ignore_errors=True)
     except OSError:
         return  # read-only home: numba falls back to its own default locations
     os.environ["NUMBA_CACHE_DIR"] = str(target)

@@ -8,11 +8,16 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from rich.markup import escape
 from rich.table import Table
 
 from .errors import UserError
 from .ui import console, err_console, progress
+
+if TYPE_CHECKING:
+    from .station import GroundStation
 
 
 def _fmt(v: float, unit: str = "", digits: int = 3) -> str:
@@ -61,6 +66,22 @@ def summary_tables(metrics: dict) -> list[Table]:
     return [f, v]
 
 
+def output_dir(path: str, option: str = "--out") -> Path:
+    """The output folder ``path``, created if missing.
+
+    Raises:
+        UserError: ``path`` names an existing file, or cannot be created (naming the option).
+    """
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{option} = {path!r}: is an existing file; give a folder (it is created if missing)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{option} = {path!r}: cannot create the folder ({exc.strerror})") from None
+    return out
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from .precompile import begin, cache_is_warm
 
@@ -81,8 +102,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         overrides["seed"] = args.seed
     if overrides:
         sc = with_overrides(sc, overrides, source="command line")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(args.out)
     with progress(f"simulating {sc.name}") as prog:
         task = prog.add_task("sim", total=1.0)
         res = simulate(
@@ -122,10 +142,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
         log = read_log(path)
     except (OSError, ValueError, KeyError) as exc:
         raise UserError(f"LOG = {str(path)!r}: not a formflight log ({exc})") from None
-    out = Path(args.out)
+    out = output_dir(args.out)
     position = log.meta.get("position", "true")
     metrics = compute_metrics(log, position=position)
-    out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     paper_figures(log, out, position)
     for table in summary_tables(metrics):
@@ -173,7 +192,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     try:
         res = gs.fly(args.duration)
     except UserError as exc:
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
         return _leave(gs, 2)
     for name, st in gs.link_stats().items():
         if st["malformed"] or st["foreign"]:
@@ -185,7 +204,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     return _leave(gs, 0 if res.completed else 1)
 
 
-def _leave(gs, rc: int) -> int:
+def _leave(gs: GroundStation, rc: int) -> int:
     """Exit code of ``fly``, after stopping the mocap reader process (a no-op if it already
     stopped at the end of the flight; needed when the flight was refused before take-off)."""
     if gs.mocap is not None:
@@ -215,9 +234,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
     s.add_argument("--vehicles", type=int, help="number of vehicles (default: the scenario's)")
     s.add_argument(
-        "--mavlink-base-port", type=int, default=14540, help="first vehicle's UDP port (default 14540)"
+        "--mavlink-base-port",
+        type=int,
+        default=14540,
+        help="first vehicle's UDP port, the others follow (default 14540; 0: free ports, printed)",
     )
-    s.add_argument("--mocap-port", type=int, default=1510, help="NatNet command port (default 1510)")
+    s.add_argument(
+        "--mocap-port",
+        type=int,
+        default=1510,
+        help="NatNet command port; data on the next one (default 1510; 0: free ports, printed)",
+    )
     s.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
     s.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     s.add_argument("--allow-remote", action="store_true", help=argparse.SUPPRESS)
@@ -227,7 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--fault",
         action="append",
         help="inject a fault KIND:VEHICLE:SECONDS after the first arm; KIND: mocap-stop, mocap-nan, "
-        "mocap-jump, push, collide, garbage (docs/lab-guide.md)",
+        "mocap-jump, push, collide, garbage, link-stop, disarm-refused (docs/lab-guide.md)",
     )
     s.add_argument(
         "--serial",
@@ -318,12 +345,17 @@ def main(argv: list[str] | None = None) -> int:
         rc = args.func(args)
     except UserError as exc:
         _cancel_compile()
-        err_console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        err_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
         return 2
     except KeyboardInterrupt:
         _cancel_compile()
         err_console.print("interrupted")
         return 130
+    except (FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError) as exc:
+        # an output path that cannot be written: the user's to fix, so one line, no traceback
+        _cancel_compile()
+        err_console.print(f"[bold red]error:[/] {escape(str(exc.filename))}: {exc.strerror}", highlight=False)
+        return 2
     if getattr(args, "verbose", False):
         err_console.print(f"done in {time.perf_counter() - t0:.1f} s")
     return rc

@@ -19,7 +19,9 @@ each doing all of it. Set ``FORMFLIGHT_PRECOMPILE=0`` to compile serially in-pro
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -27,10 +29,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numba import config, typeof, types
+from numba import config as _numba_config
+from numba import typeof, types
 
 try:
     import fcntl
@@ -40,8 +43,12 @@ except ImportError:  # not POSIX: no cross-process lock, so no helper (serial co
 if TYPE_CHECKING:
     from .sim import World
 
+config: Any = _numba_config  # numba's settings (DISABLE_JIT, CACHE_DIR: not in its type stubs)
+
 STAMP = "formflight-compiled"
+USED = "formflight-last-used"  # touched by every process that loads the cache
 HELPER_TIMEOUT_S = 300.0
+PRUNE_AFTER_DAYS = 14.0  # other versions' caches unused for this long are removed
 
 #: which stages each process compiles; the split balances the measured compile times
 #: (this process also compiles what loading a scenario and building a world need)
@@ -149,7 +156,40 @@ def compiled_advance(w: World) -> Callable[..., None]:
                 else:
                     ensure_compiled(w)
                     _entry = advance.compile(advance_signature(w))
+                    _mark_used()
     return _entry
+
+
+def _mark_used() -> None:
+    """Record that this version's cache is in use (its age decides pruning)."""
+    cache = _cache_dir()
+    if cache is not None:
+        with contextlib.suppress(OSError):
+            (cache / USED).touch()
+
+
+def prune_stale_caches(cache: Path, max_age_days: float = PRUNE_AFTER_DAYS) -> list[Path]:
+    """Remove the sibling version folders of ``cache`` (other formflight versions under
+    the same base folder) that no process has used for ``max_age_days``; returns them.
+    A folder is judged by its last-used file (or, without one, its own modification
+    time), so a cache that another checkout is using is never removed."""
+    removed: list[Path] = []
+    now = time.time()
+    try:
+        siblings = [d for d in cache.parent.iterdir() if d.is_dir() and d != cache]
+    except OSError:
+        return removed
+    for d in siblings:
+        if not (d / STAMP).exists() and not (d / USED).exists() and not any(d.glob("*.nbi")):
+            continue  # not a formflight cache folder
+        try:
+            used = (d / USED).stat().st_mtime if (d / USED).exists() else d.stat().st_mtime
+        except OSError:
+            continue
+        if now - used > max_age_days * 86400.0:
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d)
+    return removed
 
 
 def _cache_dir() -> Path | None:
@@ -260,6 +300,10 @@ def ensure_compiled(w: World) -> float | None:
     compile_part(w, HELPER_PART)  # loads the helper's stages (compiles any it did not deliver)
     dt = time.perf_counter() - t0
     (cache / STAMP).write_text(f"advance and its stages compiled; last step {dt:.2f} s\n")
+    from . import cache_base
+
+    if cache.parent == cache_base():  # one of formflight's version folders (not a user's own)
+        prune_stale_caches(cache)
     return dt
 
 

@@ -35,7 +35,8 @@ class ScenarioError(UserError, ValueError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # no NaN or infinity anywhere: every number in a scenario is a finite quantity
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Rates(_Section):
@@ -382,6 +383,8 @@ def scenario_from_dict(data: dict, source: str = "scenario") -> Scenario:
             allowed = _allowed_keys(loc)
             hint = f"unknown key; allowed here: {', '.join(allowed)}" if allowed else "unknown key"
             raise ScenarioError(key, err.get("input"), hint, source) from None
+        if err["type"] == "finite_number":
+            raise ScenarioError(key, err.get("input"), "must be a finite number", source) from None
         raise ScenarioError(key, err.get("input"), err["msg"], source) from None
     check_scenario(sc, source)
     return sc

@@ -20,14 +20,17 @@ the wall clock.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import gc
 import math
 import os
 import signal
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -56,6 +59,10 @@ from .sim import C_SIZE, GP_DT, GP_FA, GP_MODEL, GP_SIZE, advance_vehicles, push
 from .ui import console
 from .vehicle import VP_FDX, VP_FMAX
 
+if TYPE_CHECKING:
+    from .link.radio import RadioSpec
+    from .scenario import Scenario
+
 MODE_MANUAL, MODE_OFFBOARD, MODE_LAND, MODE_TAKEOFF = "manual", "offboard", "land", "takeoff"
 TAKEOFF_DEFAULT_M = 1.0  # when MAV_CMD_NAV_TAKEOFF gives no height (PX4's MIS_TAKEOFF_ALT is 2.5 m)
 
@@ -67,6 +74,9 @@ FAULTS = {
     "push": "a 6 N push along +x, more than the 25 deg tilt limit can hold: it drifts out",
     "collide": "a push toward the nearest other vehicle until the two are 0.35 m apart",
     "garbage": "the vehicle's endpoint sends 3 s of malformed MAVLink to the ground station",
+    "link-stop": "the vehicle's link goes silent both ways (a radio out of range): no telemetry, "
+    "no commands; its own setpoint-loss failsafe lands it",
+    "disarm-refused": "the vehicle answers every (non-forced) disarm with MAV_RESULT_FAILED and stays armed",
 }
 
 
@@ -94,14 +104,14 @@ def parse_fault(text: str, names: list[str] | None = None) -> Fault:
         raise UserError(f"--fault = {text!r}: SECONDS must be a number") from None
 
 
-def _pty_link_class():
+def _pty_link_class() -> Any:
     """A pymavlink ``mavfile`` on the master side of a pseudo-terminal: the vehicle's serial
     port, which ``fly`` opens as ``serial:/dev/pts/N:BAUD`` through pyserial like a radio's
     USB serial port. The slave side is kept open here, so the port survives the ground
     station closing and reopening it. No byte rate is imposed (use ``--radio`` for that)."""
     mu = mavutil()
 
-    class _PtyLink(mu.mavfile):
+    class _PtyLink(mu.mavfile):  # type: ignore[name-defined]  # pymavlink: no type stubs
         def __init__(self, source_system: int) -> None:
             import tty
 
@@ -114,19 +124,19 @@ def _pty_link_class():
                 self, self.master, self.device, source_system=source_system, source_component=1
             )
 
-        def recv(self, n=None):
+        def recv(self, n: int | None = None) -> bytes:
             try:
                 return os.read(self.master, n or 4096)
             except (BlockingIOError, OSError):
                 return b""
 
-        def write(self, buf):
+        def write(self, buf: bytes) -> int:
             try:
                 return os.write(self.master, buf)
             except (BlockingIOError, OSError):  # nobody reading and the buffer is full: dropped
                 return 0
 
-        def close(self):
+        def close(self) -> None:
             for fd in (self.master, self._slave):
                 with contextlib.suppress(OSError):
                     os.close(fd)
@@ -134,12 +144,39 @@ def _pty_link_class():
     return _PtyLink
 
 
+def _udp_server_class() -> Any:
+    """pymavlink's UDP server (``udpin:``) that also records the sender of the datagram it
+    read last (``sender``): the lab answers only the last sender of valid MAVLink, where
+    pymavlink's own server sends to every address it has heard from, garbage included."""
+    mu = mavutil()
+
+    class _UdpServer(mu.mavudp):  # type: ignore[name-defined]  # pymavlink: no type stubs
+        sender: tuple | None = None
+
+        def __init__(self, address: str, source_system: int, source_component: int) -> None:
+            super().__init__(
+                address, input=True, source_system=source_system, source_component=source_component
+            )
+
+        def recv(self, n: int | None = None) -> bytes | str:
+            try:
+                data, addr = self.port.recvfrom(65535)
+            except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+                return ""
+            self.sender = addr
+            self.clients.add(addr)
+            self.clients_last_alive[addr] = time.time()
+            return data
+
+    return _UdpServer
+
+
 @dataclass
 class SitlVehicle:
     name: str
     index: int
     port: int
-    conn: object
+    conn: Any  # a pymavlink connection (UDP server or pseudo-terminal)
     mode: str = MODE_MANUAL
     armed: bool = False
     setpoint_times: deque = field(default_factory=lambda: deque(maxlen=64))
@@ -151,6 +188,10 @@ class SitlVehicle:
     accel: np.ndarray = field(default_factory=lambda: np.zeros(3))  # acceleration target/ff [m/s^2]
     accel_only: bool = False
     bad_data: int = 0
+    dropped: int = 0  # messages lost to a link-stop fault
+    refused: int = 0  # disarm commands refused by a disarm-refused fault
+    link_stopped: bool = False
+    peer: tuple | None = None  # UDP: the address of the last sender of valid MAVLink
     vision: int = 0
     setpoints: int = 0
     climb_to: float = 0.0  # take-off height [m]
@@ -163,14 +204,15 @@ class SitlLab:
 
     Args:
         sc: scenario (vehicles, pads, noise, autopilot gains).
-        base_port: first vehicle's UDP port (127.0.0.1).
-        mocap_port: NatNet command port (data port = mocap_port + 1).
+        base_port: first vehicle's UDP port (127.0.0.1); the others follow; 0: free ports
+            chosen by the system (each vehicle's ``port`` holds the one bound).
+        mocap_port: NatNet command port (data port = mocap_port + 1); 0: free ports.
         dialect: "px4" or "ardupilot" (mode numbers, heartbeat autopilot id).
     """
 
     def __init__(
         self,
-        sc,
+        sc: Scenario,
         base_port: int = 14540,
         mocap_port: int = 1510,
         dialect: str = "px4",
@@ -211,23 +253,26 @@ class SitlLab:
         self.fmax_total = 4.0 * self.st.vp[:, VP_FMAX]
         self.vehicles: list[SitlVehicle] = []
         for i, name in enumerate(self.st.names):
-            port = base_port + i
+            port = base_port + i if base_port else 0  # 0: a free port chosen by the system
             try:
                 if serial:
                     conn = _pty_link_class()(i + 1)
                 else:
-                    conn = mu.mavlink_connection(
-                        f"udpin:{host}:{port}", source_system=i + 1, source_component=1
-                    )
+                    conn = _udp_server_class()(f"{host}:{port}", source_system=i + 1, source_component=1)
             except OSError as exc:
                 where = "a pseudo-terminal" if serial else f"{host}:{port}"
                 raise UserError(f"--mavlink-base-port: cannot open {where} ({exc})") from None
+            if not serial:
+                port = conn.port.getsockname()[1]  # the port actually bound
             if signing_key is not None:  # require signed commands: unsigned ones are rejected
                 conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=lambda *_: False)
             self.vehicles.append(SitlVehicle(name, i, port, conn))
         try:
             self.natnet = NatNetServer(
-                self.st.names, host=host, command_port=mocap_port, data_port=mocap_port + 1
+                self.st.names,
+                host=host,
+                command_port=mocap_port,
+                data_port=mocap_port + 1 if mocap_port else None,
             )
         except OSError as exc:
             raise UserError(f"--mocap-port: cannot listen on {host}:{mocap_port} ({exc})") from None
@@ -248,7 +293,31 @@ class SitlLab:
         is ready: a first call compiles (or loads from the cache), and a stall of a few
         tenths of a second in the middle of a flight would stop the mocap stream."""
         cp = self.st.cp
-        position_control(np.zeros_like(self.mem), 0, 0, cp, 0.01, *([0.0] * 15), False, np.bool_(True))
+        z = 0.0
+        position_control(
+            np.zeros_like(self.mem),
+            0,
+            0,
+            cp,
+            0.01,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            z,
+            False,
+            np.bool_(True),
+        )
         acceleration_to_attitude(0.0, 0.0, 0.0, 0.0, cp[0, CP_MASS], cp[0, CP_G], cp[0, CP_TILT], -5.0, 5.0)
         lring, lcount = self.lring.copy(), self.lcount.copy()
         push_setpoint(lring, lcount, 0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, False)
@@ -277,10 +346,21 @@ class SitlLab:
         res = self.mu.mavlink.MAV_RESULT_ACCEPTED if ok else self.mu.mavlink.MAV_RESULT_DENIED
         v.conn.mav.command_ack_send(cmd, res)
 
-    def _handle(self, v: SitlVehicle, m, t: float) -> None:
+    def _fault_active(self, kind: str, name: str, t: float) -> bool:
+        """Whether a fault of ``kind`` on vehicle ``name`` has begun by lab time ``t``."""
+        if self.t_first_arm is None:
+            return False
+        return any(
+            f.kind == kind and f.vehicle == name and t - self.t_first_arm >= f.seconds for f in self.faults
+        )
+
+    def _handle(self, v: SitlVehicle, m: Any, t: float) -> None:
         typ = m.get_type()
         if typ == "BAD_DATA":
             v.bad_data += 1
+            return
+        if self._fault_active("link-stop", v.name, t):
+            v.dropped += 1  # the radio is out: nothing reaches the autopilot
             return
         if typ == "COMMAND_LONG":
             cmd = int(m.command)
@@ -293,7 +373,12 @@ class SitlLab:
                     if ok and self.t_first_arm is None:
                         self.t_first_arm = t
                 else:
-                    ok = bool(self.x[v.index, X_GROUND] > 0.5 or int(m.param2) == FORCE_DISARM)
+                    forced = int(m.param2) == FORCE_DISARM
+                    ok = bool(self.x[v.index, X_GROUND] > 0.5 or forced)
+                    if not forced and self._fault_active("disarm-refused", v.name, t):
+                        v.conn.mav.command_ack_send(cmd, self.mu.mavlink.MAV_RESULT_FAILED)
+                        v.refused += 1
+                        return
                     if ok and v.armed:
                         self._say(v, "disarmed" if int(m.param2) != FORCE_DISARM else "force-disarmed")
                     if ok:
@@ -346,6 +431,7 @@ class SitlLab:
             v.thrust_frac = float(m.thrust)
             if v.mode not in (MODE_LAND, MODE_TAKEOFF):  # autonomous modes keep their own target
                 v.target = None
+                v.accel_only = False  # an attitude target switches offboard to attitude control
         elif typ == "SET_POSITION_TARGET_LOCAL_NED":
             v.setpoints += 1
             v.setpoint_times.append(t)
@@ -396,14 +482,15 @@ class SitlLab:
             )
             push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
             return
-        if v.mode in (MODE_LAND, MODE_TAKEOFF) or (v.mode == MODE_OFFBOARD and v.target is not None):
+        target = v.target  # always set in LAND and TAKEOFF (on entry)
+        if target is not None and v.mode in (MODE_LAND, MODE_TAKEOFF, MODE_OFFBOARD):
             if v.mode == MODE_TAKEOFF:
-                v.target[2] = min(v.climb_to, v.target[2] + 1.0 * dt)  # climb at 1 m/s, then hold
-            tgt = v.target.copy()
+                target[2] = min(v.climb_to, target[2] + 1.0 * dt)  # climb at 1 m/s, then hold
+            tgt = target.copy()
             if v.mode == MODE_LAND:
-                v.target[2] = max(-0.3, v.target[2] - 0.5 * dt)  # descend at 0.5 m/s
-                tgt = v.target
-                if self.x[i, X_GROUND] > 0.5 and v.target[2] < 0.0:
+                target[2] = max(-0.3, target[2] - 0.5 * dt)  # descend at 0.5 m/s
+                tgt = target
+                if self.x[i, X_GROUND] > 0.5 and target[2] < 0.0:
                     v.armed, v.mode = False, MODE_MANUAL  # landed: disarm
                     self._say(v, "landed, disarmed")
                     push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
@@ -445,6 +532,11 @@ class SitlLab:
 
     def _telemetry(self, v: SitlVehicle, t: float, full: bool) -> None:
         i = v.index
+        if self._fault_active("link-stop", v.name, t):
+            if not v.link_stopped:
+                v.link_stopped = True
+                self._say(v, "link silent (fault)")
+            return
         ms = int(t * 1000) & 0xFFFFFFFF
         x, y, z = enu_to_ned(self.x[i, X_PX : X_PX + 3])
         vx, vy, vz = enu_to_ned(self.x[i, X_VX : X_VX + 3])
@@ -575,7 +667,7 @@ class SitlLab:
             self.natnet.send_frame(ps, ts)
 
     # ---- loop -------------------------------------------------------------------------
-    def add_radios(self, spec, base_port: int) -> None:
+    def add_radios(self, spec: RadioSpec, base_port: int) -> None:
         """Put a radio relay (byte rate, latency, loss) in front of every vehicle; the printed
         endpoints become the relays' ports, which carry ``?baud=`` so that ``fly`` checks its
         byte budget against them."""
@@ -583,7 +675,8 @@ class SitlLab:
 
         self.radio = spec
         self.relays = [
-            RadioRelay(spec, base_port + k, v.port, self.host, seed=k) for k, v in enumerate(self.vehicles)
+            RadioRelay(spec, base_port + k if base_port else 0, v.port, self.host, seed=k)
+            for k, v in enumerate(self.vehicles)
         ]
 
     def endpoints(self) -> list[str]:
@@ -597,7 +690,7 @@ class SitlLab:
             ]
         return [f"{v.name}=udp:{self.host}:{v.port}" for v in self.vehicles]
 
-    def stop(self, *_args) -> None:
+    def stop(self, *_args: object) -> None:
         self._stop = True
 
     def run(self, duration_s: float | None = None) -> None:
@@ -621,7 +714,14 @@ class SitlLab:
                         continue
                     if msg is None:
                         break
+                    if not self.serial and msg.get_type() != "BAD_DATA":
+                        v.peer = v.conn.sender  # a sender of valid MAVLink: the station
                     self._handle(v, msg, time.monotonic() - t0)
+                if v.peer is not None and v.conn.clients != {v.peer}:
+                    # pymavlink's UDP server sends to every address it has heard a datagram
+                    # from, garbage included; the vehicle answers the last sender of valid
+                    # MAVLink only
+                    v.conn.clients = {v.peer}
             if t >= next_ctrl:
                 for v in self.vehicles:
                     self._onboard(v, t, 0.01)
@@ -653,7 +753,7 @@ class SitlLab:
                 v.conn.close()
 
 
-def cmd_sitl(args) -> int:
+def cmd_sitl(args: argparse.Namespace) -> int:
     """``formflight sitl``: serve a simulated lab until Ctrl-C."""
     from .scenario import load_scenario, with_overrides
 
@@ -687,15 +787,17 @@ def cmd_sitl(args) -> int:
     if args.radio:
         from .link.radio import parse_radio
 
-        lab.add_radios(parse_radio(args.radio), args.mavlink_base_port + 1000)
+        lab.add_radios(
+            parse_radio(args.radio), args.mavlink_base_port + 1000 if args.mavlink_base_port else 0
+        )
     signal.signal(signal.SIGINT, lab.stop)
     signal.signal(signal.SIGTERM, lab.stop)
     console.print(f"formflight sitl: {len(lab.vehicles)} vehicles ({args.autopilot}), scenario {sc.name}")
     for e in lab.endpoints():
         console.print(f"  --vehicle {e}")
-    console.print(f"  --mocap optitrack://{lab.host}:{args.mocap_port}?interface={lab.host}")
+    console.print(f"  --mocap optitrack://{lab.host}:{lab.natnet.command_port}?interface={lab.host}")
     console.print("ready (Ctrl-C to stop)")
-    os.sys.stdout.flush()
+    sys.stdout.flush()
     try:
         lab.run(args.duration)
     finally:
@@ -703,6 +805,8 @@ def cmd_sitl(args) -> int:
     for v in lab.vehicles:
         console.print(
             f"{v.name}: received {v.setpoints} setpoints, {v.vision} vision estimates, {v.bad_data} malformed"
+            + (f", {v.dropped} lost to the silent link" if v.dropped else "")
+            + (f", {v.refused} disarms refused" if v.refused else "")
         )
     console.print("sitl stopped")
     return 0

@@ -20,6 +20,7 @@ disarmed (or after ``DISARM_TIMEOUT_S``, as not completed).
 
 from __future__ import annotations
 
+import csv
 import gc
 import json
 import math
@@ -29,6 +30,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -80,6 +82,12 @@ from .mission import (
 from .sim import run_info, run_meta, setup
 from .ui import console
 from .vehicle import VP_FMAX
+
+if TYPE_CHECKING:
+    from rich.live import Live
+    from rich.table import Table
+
+    from .scenario import Scenario
 
 DISARM_TIMEOUT_S = 5.0  # after landing, how long the vehicles have to confirm disarming
 
@@ -141,7 +149,7 @@ class VehicleStatus:
     safety: str
 
 
-def status_table(t: float, rows: list[VehicleStatus]):
+def status_table(t: float, rows: list[VehicleStatus]) -> Table:
     """The live view: per vehicle, phase, position, formation error, mocap and link rates,
     battery (if reported) and safety state."""
     from rich.table import Table
@@ -186,8 +194,9 @@ class FlightLogWriter:
         self.f = (out / "flight.csv").open("w")
         self.f.write("t,vehicle," + ",".join(LOG_FIELDS) + "\n")
         self._fmt = "%.4f,%s," + ",".join(["%.7g"] * len(LOG_FIELDS)) + "\n"
-        self.e = (out / "events.csv").open("w")
-        self.e.write("t,vehicle,event,value\n")
+        self.e = (out / "events.csv").open("w", newline="")
+        self._events = csv.writer(self.e)  # values hold commas ("at (x, y, z) m"): quoted
+        self._events.writerow(("t", "vehicle", "event", "value"))
         self.last_flush = time.monotonic()
 
     def rows(self, t: float, vehicles: list[str], block: np.ndarray) -> None:
@@ -195,8 +204,8 @@ class FlightLogWriter:
         fmt = self._fmt
         self.f.write("".join(fmt % (t, v, *r) for v, r in zip(vehicles, block.tolist(), strict=True)))
 
-    def event(self, t: float, vehicle: str, event: str, value) -> None:
-        self.e.write(f"{t:.4f},{vehicle},{event},{value}\n")
+    def event(self, t: float, vehicle: str, event: str, value: object) -> None:
+        self._events.writerow((f"{t:.4f}", vehicle, event, value))
 
     def maybe_flush(self, force: bool = False) -> None:
         now = time.monotonic()
@@ -225,7 +234,7 @@ class GroundStation:
 
     def __init__(
         self,
-        sc,
+        sc: Scenario,
         mocap: str,
         links: dict[str, str],
         log_dir: Path,
@@ -255,7 +264,7 @@ class GroundStation:
         self.seen_times: dict[str, deque] = {}
         self.rx_prev: dict[str, int] = {}
         self.status_prev = time.monotonic()
-        self.live_view = None
+        self.live_view: Live | None = None
         self.telemetry_used: dict[str, float] = {}  # telemetry-as-mocap: last position consumed
         self.sc = sc
         self.st = setup(sc)
@@ -293,18 +302,19 @@ class GroundStation:
         self.estops = 0
         self.events: list[tuple[float, str, str, object]] = []
         self.lost: set[str] = set()
+        self.silent: set[str] = set()  # lost their link (a subset of ``lost``)
         self.killed: set[str] = set()
-        self.last_pos = {n: None for n in self.names}
+        self.last_pos: dict[str, tuple[float, np.ndarray, np.ndarray] | None] = dict.fromkeys(self.names)
         self.accepted = dict.fromkeys(self.names, -math.inf)  # host time of the last plausible pose
         self.last_rejection: dict[str, str] = {}
         self.log_rows = np.zeros((len(self.names), len(LOG_FIELDS)))
         self.interventions: list[tuple[float, str, str]] = []  # supervisor landings (t, vehicle, cause)
         self.t0 = 0.0
         self.missed_ticks = 0
-        self.writer = None
+        self.writer: FlightLogWriter | None = None
 
     # ---- events ---------------------------------------------------------------------
-    def _event(self, t: float, vehicle: str, what: str, value="") -> None:
+    def _event(self, t: float, vehicle: str, what: str, value: object = "") -> None:
         self.events.append((t, vehicle, what, value))
         if self.writer:
             self.writer.event(t, vehicle, what, value)
@@ -317,7 +327,8 @@ class GroundStation:
             self.interventions.append((t, self.names[i], cause))
             if i == 0:  # the followers' references come from the leader: they land too
                 for j in range(1, len(self.names)):
-                    self._land(j, t, f"leader landing ({cause})")
+                    if self.names[j] not in self.lost:  # a lost one's autopilot is landing it
+                        self._land(j, t, f"leader landing ({cause})")
 
     def _kill(self, i: int, t: float, cause: str) -> None:
         name = self.names[i]
@@ -350,7 +361,7 @@ class GroundStation:
         self.frame_clock[name] = t
         return t
 
-    def _offboard(self, v) -> bool:
+    def _offboard(self, v: MavlinkVehicle) -> bool:
         if v.dialect == "px4":
             return (v.tm.custom_mode >> 16) & 0xFF == 6
         return v.tm.custom_mode in (4, 20)
@@ -364,7 +375,7 @@ class GroundStation:
         consume_sample(cs, self.st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
         control_tick(cs, self.st.cp, self.st.tp, self.st.mp, 0.0, 0.005, ev, evn)
 
-    def on_sigint(self, *_a) -> None:
+    def on_sigint(self, *_a: object) -> None:
         self.estops += 1
 
     # ---- checks before take-off -------------------------------------------------------
@@ -483,7 +494,7 @@ class GroundStation:
         self.writer = None
         self.warm_up()
         self.preflight()
-        self.writer = FlightLogWriter(self.log_dir, meta)
+        self.writer = writer = FlightLogWriter(self.log_dir, meta)
         old = signal.signal(signal.SIGINT, self.on_sigint)
         self.seen_times = {n: deque(maxlen=2000) for n in self.names}
         if self.live:
@@ -587,8 +598,9 @@ class GroundStation:
                     v.poll()
                 if vision_every and k % vision_every == 0:
                     for name in self.names:
-                        if self.last_pos[name] is not None:
-                            _, pv, qv = self.last_pos[name]
+                        last = self.last_pos[name]
+                        if last is not None:
+                            _, pv, qv = last
                             self.vehicles[name].send_vision(pv, qv, self.t0 + t)
                 if t - last_hb >= 1.0:
                     for v in self.vehicles.values():
@@ -596,7 +608,7 @@ class GroundStation:
                     last_hb = t
                 if np.all(self.cs[:, CS_NSAMP] > 0):  # log once every body has a pose
                     self._log(t)
-                self.writer.maybe_flush()
+                writer.maybe_flush()
                 if self.live and t >= next_status:
                     self._status(t)
                     next_status = t + 0.5
@@ -604,7 +616,11 @@ class GroundStation:
                     int(self.cs[i, CS_PHASE]) == PH_LANDED or n in self.killed or n in self.lost
                     for i, n in enumerate(self.names)
                 ]
-                armed = [n for n in self.names if n not in self.killed and self.vehicles[n].tm.armed]
+                armed = [  # a vehicle whose link is lost cannot confirm anything: not waited for
+                    n
+                    for n in self.names
+                    if n not in self.killed and n not in self.silent and self.vehicles[n].tm.armed
+                ]
                 if all(landed) and t > mp[MP_T_TAKEOFF]:
                     # done once every vehicle's own heartbeat says disarmed (commands repeat above)
                     t_all_landed = t if t_all_landed is None else t_all_landed
@@ -625,7 +641,15 @@ class GroundStation:
             if self.live_view is not None:
                 self.live_view.stop()
             signal.signal(signal.SIGINT, old)
-            self.writer.close({"link_stats": self.link_stats()})
+            writer.close(
+                {
+                    "link_stats": self.link_stats(),
+                    "messages_sent": {n: dict(v.sent_by_kind) for n, v in self.vehicles.items()},
+                    "ticks": len(self.tick_times),
+                    "missed_ticks": self.missed_ticks,
+                    "flight_s": self.tick_times[-1] if self.tick_times else 0.0,
+                }
+            )
             if self.mocap is not None:
                 self.mocap.close()
         completed = (
@@ -691,6 +715,7 @@ class GroundStation:
             link_age = now_host - self.vehicles[name].tm.t_rx
             if name not in self.lost and link_age > s.link_timeout_s:
                 self.lost.add(name)
+                self.silent.add(name)
                 self._event(t, name, "link_lost", f"{link_age:.2f} s without a message")
                 self._others(i, t, f"{name} lost its link")
             if name in self.lost:
@@ -749,7 +774,8 @@ class GroundStation:
             L[i, L_ROLL : L_ROLL + 3] = quat_to_euler(*cs[i, CS_QMEAS : CS_QMEAS + 4])
             L[i, L_ROLLCMD : L_ROLLCMD + 2] = quat_to_euler(*cs[i, CS_CMD : CS_CMD + 4])[:2]
             L[i, L_ARMED] = 1.0 if self.vehicles[name].tm.armed else 0.0
-        self.writer.rows(t, self.names, L)
+        if self.writer is not None:
+            self.writer.rows(t, self.names, L)
 
     def _status(self, t: float) -> None:
         """Refresh the live view: one row per vehicle."""

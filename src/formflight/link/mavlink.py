@@ -12,10 +12,17 @@ import contextlib
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 from ..errors import UserError
 from .frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu, yaw_enu_to_ned
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    Vector = Sequence[float] | np.ndarray  # a 3-vector or quaternion, as a sequence or an array
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -34,7 +41,7 @@ MSG_BYTES = {
 }
 
 
-def mavutil():
+def mavutil() -> Any:
     """pymavlink's mavutil, imported lazily (optional extra ``formflight[lab]``)."""
     try:
         from pymavlink import mavutil as mu
@@ -148,7 +155,14 @@ class MavlinkVehicle:
         self.autopilot: tuple[int, int] | None = None  # (system, component) of the vehicle
         self.tm = Telemetry()
         self.sent = 0
+        #: messages sent, by kind: setpoints (attitude or position targets), vision
+        #: estimates, commands (COMMAND_LONG), heartbeats
+        self.sent_by_kind = {"setpoint": 0, "vision": 0, "command": 0, "heartbeat": 0}
         self._boot = time.monotonic()
+
+    def _count(self, kind: str) -> None:
+        self.sent += 1
+        self.sent_by_kind[kind] += 1
 
     def _ms(self) -> int:
         return int((time.monotonic() - self._boot) * 1000) & 0xFFFFFFFF
@@ -224,7 +238,7 @@ class MavlinkVehicle:
         return len(msgs)
 
     @staticmethod
-    def _is_autopilot(m) -> bool:
+    def _is_autopilot(m: Any) -> bool:
         mu = mavutil().mavlink
         return int(m.autopilot) != mu.MAV_AUTOPILOT_INVALID and int(m.type) not in (
             mu.MAV_TYPE_GCS,
@@ -239,12 +253,12 @@ class MavlinkVehicle:
     def _command(self, cmd: int, *params: float) -> None:
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
         self.mav.command_long_send(self.target, 1, cmd, 0, *p)
-        self.sent += 1
+        self._count("command")
 
     def heartbeat(self) -> None:
         mu = mavutil()
         self.mav.heartbeat_send(mu.mavlink.MAV_TYPE_GCS, mu.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        self.sent += 1
+        self._count("heartbeat")
 
     def arm(self, on: bool = True) -> None:
         self._command(MAV_CMD_ARM, 1.0 if on else 0.0)
@@ -263,15 +277,15 @@ class MavlinkVehicle:
         """Motors off now: force-disarm (works in flight on PX4 and ArduPilot)."""
         self._command(MAV_CMD_ARM, 0.0, float(FORCE_DISARM))
 
-    def send_attitude(self, q_enu, thrust_frac: float) -> None:
+    def send_attitude(self, q_enu: Vector, thrust_frac: float) -> None:
         """SET_ATTITUDE_TARGET: attitude (w, x, y, z; body FLU -> ENU) and thrust 0..1."""
         q = quat_enu_to_ned(q_enu)
         self.mav.set_attitude_target_send(
             self._ms(), self.target, 1, 7, list(q), 0.0, 0.0, 0.0, float(min(1.0, max(0.0, thrust_frac)))
         )
-        self.sent += 1
+        self._count("setpoint")
 
-    def send_position(self, p_enu, yaw_enu: float = 0.0) -> None:
+    def send_position(self, p_enu: Vector, yaw_enu: float = 0.0) -> None:
         """SET_POSITION_TARGET_LOCAL_NED (position + yaw)."""
         x, y, z = enu_to_ned(p_enu)
         self.mav.set_position_target_local_ned_send(
@@ -292,9 +306,11 @@ class MavlinkVehicle:
             yaw_enu_to_ned(yaw_enu),
             0,
         )
-        self.sent += 1
+        self._count("setpoint")
 
-    def send_velocity_acceleration(self, p_enu, v_enu, a_enu, yaw_enu: float = 0.0) -> None:
+    def send_velocity_acceleration(
+        self, p_enu: Vector, v_enu: Vector, a_enu: Vector, yaw_enu: float = 0.0
+    ) -> None:
         """SET_POSITION_TARGET_LOCAL_NED with position, velocity and acceleration (mask 2048)."""
         x, y, z = enu_to_ned(p_enu)
         vx, vy, vz = enu_to_ned(v_enu)
@@ -302,17 +318,17 @@ class MavlinkVehicle:
         self.mav.set_position_target_local_ned_send(
             self._ms(), self.target, 1, 1, 2048, x, y, z, vx, vy, vz, ax, ay, az, yaw_enu_to_ned(yaw_enu), 0
         )
-        self.sent += 1
+        self._count("setpoint")
 
-    def send_acceleration(self, a_enu, yaw_enu: float = 0.0) -> None:
+    def send_acceleration(self, a_enu: Vector, yaw_enu: float = 0.0) -> None:
         """SET_POSITION_TARGET_LOCAL_NED with acceleration + yaw only (mask 2111)."""
         ax, ay, az = enu_to_ned(a_enu)
         self.mav.set_position_target_local_ned_send(
             self._ms(), self.target, 1, 1, 2111, 0, 0, 0, 0, 0, 0, ax, ay, az, yaw_enu_to_ned(yaw_enu), 0
         )
-        self.sent += 1
+        self._count("setpoint")
 
-    def send_vision(self, p_enu, q_enu, t_host: float) -> None:
+    def send_vision(self, p_enu: Vector, q_enu: Vector, t_host: float) -> None:
         """VISION_POSITION_ESTIMATE (mocap into the autopilot's estimator; covariance unknown)."""
         from .frames import quat_enu_to_ned as qn
 
@@ -324,7 +340,7 @@ class MavlinkVehicle:
         self.mav.vision_position_estimate_send(
             int(t_host * 1e6), x, y, z, roll, pitch, yaw, [math.nan] + [0.0] * 20
         )
-        self.sent += 1
+        self._count("vision")
 
     def close(self) -> None:
         with contextlib.suppress(OSError):

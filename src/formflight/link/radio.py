@@ -16,6 +16,7 @@ import select
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 from ..errors import UserError
@@ -65,6 +66,8 @@ class RadioRelay:
         self.free_at = {"up": 0.0, "down": 0.0}  # when each direction's air is free again
         self.queue: list[tuple[float, int, str, bytes]] = []
         self.delivered = {"up": 0, "down": 0}
+        #: (direction, arrival, due) of the latest datagrams accepted for the air [s, monotonic]
+        self.schedule: deque[tuple[str, float, float]] = deque(maxlen=4096)
         self.dropped = {"up": 0, "down": 0}
         self._n = 0
         self._stop = threading.Event()
@@ -79,6 +82,7 @@ class RadioRelay:
         start = max(now, self.free_at[direction])
         done = start + len(data) / self.spec.bytes_per_s
         self.free_at[direction] = done
+        self.schedule.append((direction, now, done + self.spec.latency_s))
         self._n += 1
         heapq.heappush(self.queue, (done + self.spec.latency_s, self._n, direction, data))
 

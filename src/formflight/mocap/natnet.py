@@ -57,18 +57,35 @@ def frame_of_data(
     return struct.pack("<HH", NAT_FRAMEOFDATA, len(b)) + b
 
 
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port that is free now (bound and released). The NatNet client binds the data
+    port itself, so the server can only name one; the system hands out each free port once
+    in turn, so another process taking it in between is unlikely, not impossible."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
 class NatNetServer:
     """Answers NatNet commands on ``host:command_port`` and sends frames to
-    ``host:data_port``. Call :meth:`send_frame` at the mocap rate; :meth:`close` to stop."""
+    ``host:data_port``. Call :meth:`send_frame` at the mocap rate; :meth:`close` to stop.
+    ``command_port=0`` binds a free port; ``data_port=None`` picks a free one."""
 
     def __init__(
-        self, names: Sequence[str], host: str = "127.0.0.1", command_port: int = 1510, data_port: int = 1511
+        self,
+        names: Sequence[str],
+        host: str = "127.0.0.1",
+        command_port: int = 1510,
+        data_port: int | None = 1511,
     ) -> None:
         self.names = list(names)
-        self.host, self.command_port, self.data_port = host, command_port, data_port
         self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._cmd.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._cmd.bind((host, command_port))
+        if data_port is None:
+            data_port = free_udp_port(host)
+        #: the ports in use (``command_port=0`` binds a free one, read back here)
+        self.host, self.command_port, self.data_port = host, self._cmd.getsockname()[1], data_port
         self._cmd.settimeout(0.2)
         self._data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._stop = threading.Event()

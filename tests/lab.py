@@ -1,0 +1,220 @@
+"""Helpers for the loopback flights: ``formflight sitl`` and ``formflight fly`` run as a user
+runs them, each in its own process, on ports the system chooses (port 0, read back from
+what ``sitl`` prints).
+
+Nothing here bets on the wall clock: every wait is for an event (a line the lab printed, a
+row in the station's event log) with a generous timeout that costs nothing when the event
+comes, and a flight that hangs fails with the output seen so far.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from formflight.log import read_log
+from formflight.scenario import load_scenario, with_overrides
+
+DATA = Path(__file__).parent / "data"
+SHORT = str(DATA / "lab_short.toml")  # the paper flight, 12 s in formation (about 21 s)
+FAULTS = str(DATA / "lab_faults.toml")  # 4 s in formation, for the fault and e-stop flights
+
+STARTUP_TIMEOUT_S = 180.0  # a cold compile cache on a slow, busy machine
+FLIGHT_TIMEOUT_S = 240.0
+EVENT_TIMEOUT_S = 120.0
+
+ENV = dict(os.environ, PYTHONUNBUFFERED="1")  # the lab's lines are readable as they are printed
+
+
+def _real_time_priority() -> None:
+    """Run the lab and the station ahead of the compute-bound tests (and of anything else
+    competing for the cores): in a real lab each has a machine of its own, here they share
+    two cores with the rest of the suite. Raising the priority needs root (CI runs as
+    root); without it they run at the normal priority."""
+    with contextlib.suppress(OSError):
+        os.nice(-10)
+
+
+def wait_until(cond: Callable[[], object], timeout: float, what: str, poll_s: float = 0.05) -> object:
+    """Poll ``cond`` until it returns something true; fail naming ``what`` after ``timeout``."""
+    t0 = time.monotonic()
+    while True:
+        got = cond()
+        if got:
+            return got
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(poll_s)
+
+
+class Lab:
+    """``formflight sitl`` in a child process; its output is collected line by line."""
+
+    def __init__(self, *extra: str, scen: str = SHORT, vehicles: int | None = None) -> None:
+        cmd = [sys.executable, "-m", "formflight.cli", "sitl", scen, "--mavlink-base-port", "0"]
+        cmd += ["--mocap-port", "0", "--duration", "600", *extra]
+        if vehicles:
+            cmd += ["--vehicles", str(vehicles)]
+        self.proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=ENV,
+            bufsize=1,
+            preexec_fn=_real_time_priority,
+        )
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        try:
+            wait_until(
+                lambda: self.has("ready") or self.proc.poll() is not None,
+                STARTUP_TIMEOUT_S,
+                "the lab to start",
+            )
+        except AssertionError:
+            self.stop()
+            raise
+        assert self.has("ready"), "sitl exited: " + self.output
+        self.vehicle_args: list[str] = []
+        self.mocap = ""
+        for ln in self.lines:
+            ln = ln.strip()
+            if ln.startswith("--vehicle "):
+                self.vehicle_args += ["--vehicle", ln.split(" ", 1)[1]]
+            if ln.startswith("--mocap "):
+                self.mocap = ln.split(" ", 1)[1]
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def has(self, text: str) -> bool:
+        return any(text in ln for ln in self.lines)
+
+    def link(self, name: str) -> str:
+        """The printed link of vehicle ``name`` (``udp:127.0.0.1:PORT`` or ``serial:...``)."""
+        for k in range(1, len(self.vehicle_args), 2):
+            if self.vehicle_args[k].startswith(name + "="):
+                return self.vehicle_args[k].split("=", 1)[1]
+        raise KeyError(name)
+
+    def wait_for(self, text: str, timeout: float = EVENT_TIMEOUT_S) -> None:
+        wait_until(lambda: self.has(text), timeout, f"the lab to print {text!r}\n--- lab:\n{self.output}")
+
+    def stop(self) -> str:
+        """Stop the lab (SIGINT: it prints its counters) and return everything it printed."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=30)
+        self._reader.join(timeout=30)
+        return self.output
+
+    def __enter__(self) -> Lab:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+
+
+class Flight:
+    """``formflight fly`` against a :class:`Lab`, in a child process."""
+
+    def __init__(
+        self, lab: Lab, log_dir: Path, *extra: str, scen: str = SHORT, vehicle_args=None, mocap=None
+    ) -> None:
+        self.log_dir = Path(log_dir)
+        cmd = [sys.executable, "-m", "formflight.cli", "fly", scen, "--mocap", mocap or lab.mocap]
+        cmd += [*(lab.vehicle_args if vehicle_args is None else vehicle_args), "--log", str(self.log_dir)]
+        self.proc = subprocess.Popen(
+            [*cmd, *extra],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=ENV,
+            preexec_fn=_real_time_priority,
+        )
+        self.out = self.err = ""
+
+    def events(self) -> list[tuple[float, str, str, str]]:
+        """The station's event log as written so far (flushed at least once a second)."""
+        path = self.log_dir / "events.csv"
+        if not path.exists():
+            return []
+        with path.open(newline="") as fh:
+            rows = list(csv.reader(fh))
+        return [(float(r[0]), r[1], r[2], ",".join(r[3:])) for r in rows[1:] if len(r) >= 3]
+
+    def wait_event(self, vehicle: str, event: str, value: str = "", timeout: float = EVENT_TIMEOUT_S):
+        """The first logged event ``(t, vehicle, event, value)`` that matches, once it is written."""
+
+        def find():
+            for e in self.events():
+                if e[1] == vehicle and e[2] == event and value in e[3]:
+                    return e
+            if self.proc.poll() is not None:
+                raise AssertionError(f"fly ended before {vehicle} {event} {value}: {self.finish()}")
+            return None
+
+        return wait_until(find, timeout, f"{vehicle}: {event} {value} in the station's event log")
+
+    def signal(self, sig: int) -> None:
+        os.kill(self.proc.pid, sig)
+
+    def finish(self, timeout: float = FLIGHT_TIMEOUT_S) -> tuple[int, str, str]:
+        """Wait for ``fly`` to end: (exit code, stdout, stderr)."""
+        try:
+            out, err = self.proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, err = self.proc.communicate()
+            raise AssertionError(f"fly did not end within {timeout:.0f} s:\n{out}\n{err}") from None
+        self.out += out or ""
+        self.err += err or ""
+        return self.proc.returncode, self.out, self.err
+
+
+def fly_in_lab(
+    tmp_path: Path, sitl_args=(), fly_args=(), scen: str = SHORT, vehicles: int | None = None
+) -> tuple[int, str, str, str]:
+    """Start a lab, fly it once, stop the lab: (fly's exit code, stdout, stderr, the lab's output)."""
+    with Lab(*sitl_args, scen=scen, vehicles=vehicles) as lab:
+        rc, out, err = Flight(lab, tmp_path / "log", *fly_args, scen=scen).finish()
+        lab_out = lab.stop()
+    return rc, out, err, lab_out
+
+
+def events(tmp_path: Path) -> list:
+    return read_log(tmp_path / "log").events
+
+
+def phases(ev: list, name: str) -> list[str]:
+    return [e[3] for e in ev if e[1] == name and e[2] == "phase"]
+
+
+def write_scenario(tmp_path: Path, overrides: dict, name: str, base: str = SHORT) -> str:
+    """A lab scenario with overrides, as a TOML file for the CLI."""
+    import tomli_w
+
+    sc = with_overrides(load_scenario(base), overrides)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
+    return str(path)

@@ -1,0 +1,202 @@
+"""The ground station's safety supervisor and pre-flight checks, in process, on hand-set
+state: no flight and no real time (each rule is given the state that must trigger it).
+
+The links point at the discard port (nothing listens there): commands the supervisor
+sends (land, kill) go nowhere, and what it decided is read from the station's state and
+events."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from formflight.errors import UserError
+from formflight.link.mavlink import Telemetry
+from formflight.mission import CS_FORCE, CS_OWN, CS_PHASE, PH_ARMED, PH_FORMATION, PH_HOLD, PH_LAND
+from formflight.scenario import load_scenario, with_overrides
+from formflight.station import GroundStation, SafetyConfig, implausible
+from lab import FAULTS
+
+T = 10.0  # flight time of the supervised tick [s]
+NAMES = ("leader", "follower1")
+
+
+def station(tmp_path, sc=None, **safety) -> GroundStation:
+    sc = sc or load_scenario(FAULTS)
+    links = {n: "udp:127.0.0.1:9" for n in NAMES}
+    cfg = SafetyConfig(min_separation_m=0.6 * sc.formation.min_separation_m, **safety)
+    gs = GroundStation(sc, "mavlink", links, tmp_path / "log", safety=cfg, live=False)
+    # airborne in formation, every pose and link fresh, 1.41 m apart
+    gs.t0 = time.monotonic() - T
+    now = gs.t0 + T
+    for i, name in enumerate(NAMES):
+        gs.cs[i, CS_PHASE] = PH_FORMATION
+        gs.accepted[name] = now
+        gs.vehicles[name].tm.t_rx = now
+    gs.cs[0, CS_OWN : CS_OWN + 3] = (1.0, 0.0, 1.0)
+    gs.cs[1, CS_OWN : CS_OWN + 3] = (0.0, 1.0, 1.0)
+    return gs
+
+
+def acts(gs: GroundStation) -> dict[str, list[tuple[str, str]]]:
+    """Per vehicle, the supervisor's actions (event, cause) in order."""
+    out: dict[str, list[tuple[str, str]]] = {n: [] for n in NAMES}
+    for _, who, what, why in gs.events:
+        out[who].append((what, str(why)))
+    return out
+
+
+def test_a_healthy_formation_is_left_alone(tmp_path):
+    gs = station(tmp_path)
+    gs._supervise(T)
+    assert gs.events == [] and list(gs.cs[:, CS_FORCE]) == [-1.0, -1.0]
+
+
+@pytest.mark.parametrize(
+    ("on_loss", "leader_force"), [("land", PH_LAND), ("hold", PH_HOLD), ("continue", -1)]
+)
+def test_mocap_loss_and_what_the_others_do(tmp_path, on_loss, leader_force):
+    gs = station(tmp_path, others_on_loss=on_loss)
+    gs.accepted["follower1"] -= 0.5  # no plausible pose for 0.5 s > 0.1 s
+    gs._supervise(T)
+    a = acts(gs)
+    assert a["follower1"][0][0] == "mocap_lost" and "0.50 s without a plausible pose" in a["follower1"][0][1]
+    assert gs.lost == {"follower1"} and gs.vehicles["follower1"].sent_by_kind["command"] == 1  # its LAND
+    assert int(gs.cs[0, CS_FORCE]) == leader_force
+    expected = {"land": [("land", "follower1 lost mocap")], "hold": [("hold", "follower1 lost mocap")]}
+    assert a["leader"] == expected.get(on_loss, [])
+    assert len(a["follower1"]) == 1  # the lost vehicle is left to its autopilot's LAND
+    gs._supervise(T + 0.005)  # decided once: nothing repeats on the next tick
+    assert acts(gs) == a
+
+
+def test_rejected_poses_are_named_when_a_body_is_lost(tmp_path):
+    gs = station(tmp_path)
+    gs.accepted["leader"] -= 0.2
+    gs.last_rejection["leader"] = "jump of 2.00 m"
+    gs._supervise(T)
+    assert "(poses rejected: jump of 2.00 m)" in acts(gs)["leader"][0][1]
+    # the leader's landing lands the follower (its references come from the leader)
+    assert acts(gs)["follower1"] == [("land", "leader lost mocap")]
+
+
+def test_link_loss_on_the_station_side(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles["follower1"].tm.t_rx -= 2.0  # 2 s without a valid message > 1.5 s
+    gs._supervise(T)
+    a = acts(gs)
+    assert a["follower1"] == [("link_lost", "2.00 s without a message")]
+    assert gs.lost == {"follower1"} and gs.silent == {"follower1"}
+    assert a["leader"] == [("land", "follower1 lost its link")]
+
+
+def test_geofence_lands_and_the_arena_edge_kills(tmp_path):
+    gs = station(tmp_path)
+    gs.cs[0, CS_OWN : CS_OWN + 3] = (2.40, 0.0, 1.0)  # fence at 2.35 m, arena at 2.5 m
+    gs._supervise(T)
+    assert acts(gs)["leader"] == [("land", "geofence at (2.40, 0.00, 1.00) m")]
+    assert acts(gs)["follower1"] == [("land", "leader landing (geofence at (2.40, 0.00, 1.00) m)")]
+    assert not gs.killed
+    gs.cs[0, CS_OWN : CS_OWN + 3] = (2.60, 0.0, 1.0)
+    gs._supervise(T + 0.005)
+    assert acts(gs)["leader"][-1] == ("kill", "outside the arena at (2.60, 0.00, 1.00) m")
+    assert gs.killed == {"leader"} and gs.vehicles["leader"].sent_by_kind["command"] == 1
+
+
+def test_ceiling_is_part_of_the_fence(tmp_path):
+    gs = station(tmp_path)
+    gs.cs[1, CS_OWN : CS_OWN + 3] = (0.0, 1.0, 2.60)  # ceiling fence 2.55 m, arena 2.7 m
+    gs._supervise(T)
+    assert acts(gs)["follower1"] == [("land", "geofence at (0.00, 1.00, 2.60) m")]
+    assert acts(gs)["leader"] == []  # a follower's landing does not land the leader
+
+
+def test_separation_lands_everyone(tmp_path):
+    gs = station(tmp_path)
+    gs.cs[1, CS_OWN : CS_OWN + 3] = (1.3, 0.0, 1.0)  # 0.30 m from the leader < 0.48 m
+    gs._supervise(T)
+    for name in NAMES:  # the follower's landing is recorded as the leader's, with its cause
+        what, why = acts(gs)[name][0]
+        assert what == "land" and "separation leader-follower1 0.30 m < 0.48 m" in why
+    # a vehicle on the floor (below 0.2 m) is not judged on separation
+    gs = station(tmp_path)
+    gs.cs[1, CS_OWN : CS_OWN + 3] = (1.3, 0.0, 0.1)
+    gs._supervise(T)
+    assert gs.events == []
+
+
+def test_estops_land_then_kill(tmp_path):
+    gs = station(tmp_path)
+    gs.on_sigint()
+    gs._supervise(T)
+    for name in NAMES:
+        assert [(w, "operator e-stop" in why) for w, why in acts(gs)[name]] == [("land", True)]
+    assert not gs.killed
+    gs.on_sigint()
+    gs._supervise(T + 0.005)
+    assert gs.killed == set(NAMES)
+    assert all(acts(gs)[n][-1] == ("kill", "operator e-stop (second)") for n in NAMES)
+
+
+def test_fence_and_watchdogs_wait_for_take_off(tmp_path):
+    gs = station(tmp_path)
+    gs.cs[:, CS_PHASE] = PH_ARMED  # on the pads
+    gs.cs[0, CS_OWN : CS_OWN + 3] = (2.60, 0.0, 0.0)
+    gs.accepted["leader"] -= 5.0
+    gs._supervise(T)
+    assert gs.events == []
+
+
+def test_preflight_refuses_a_plan_above_the_ceiling(tmp_path):
+    sc = with_overrides(load_scenario(FAULTS), {"leader.path.height_m": 2.3})
+    gs = station(tmp_path, sc=sc, geofence_margin_m=0.5)
+    with pytest.raises(UserError, match=r"flight height above the geofence ceiling 2\.20 m"):
+        gs.preflight(timeout_s=1.0)
+
+
+def test_preflight_refuses_a_plan_outside_the_fence(tmp_path):
+    gs = station(tmp_path, geofence_margin_m=1.6)
+    with pytest.raises(UserError, match=r"leader's planned path reaches .* outside the geofence x \[-0\.90"):
+        gs.preflight(timeout_s=1.0)
+
+
+class FakeVehicle:
+    """A vehicle whose telemetry (its position as mocap) is set by the test."""
+
+    url, baud = "udp:127.0.0.1:9", None
+
+    def __init__(self, position) -> None:
+        self.tm = Telemetry(position=position, quaternion=(1.0, 0.0, 0.0, 0.0))
+
+    def poll(self) -> int:
+        now = time.monotonic()
+        self.tm.t_heartbeat = self.tm.t_rx = self.tm.t_position = now  # fresh every call
+        return 1
+
+    def heartbeat(self) -> None:
+        pass
+
+    def send_attitude(self, q, thrust) -> None:
+        pass
+
+
+def test_preflight_refuses_implausible_poses(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = {"leader": FakeVehicle((1.0, 0.0, 0.0)), "follower1": FakeVehicle((math.nan, 0.0, 0.0))}
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=1.0)
+    msg = str(exc.value)
+    assert "refused before take-off" in msg and "implausible poses of follower1 (non-finite pose)" in msg
+    assert "leader" not in msg.split("implausible")[0].split("missing:")[-1]
+
+
+def test_implausible_names_each_reason():
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    assert implausible(None, 0.0, np.array([0.0, 0.0, 1.0]), q, 12.0, 0.005) == ""
+    assert implausible(None, 0.0, np.array([math.inf, 0.0, 1.0]), q, 12.0, 0.005) == "non-finite pose"
+    assert implausible(None, 0.0, np.array([0.0, 150.0, 1.0]), q, 12.0, 0.005).startswith("absurd position")
+    assert "non-unit quaternion" in implausible(None, 0.0, np.zeros(3), 2 * q, 12.0, 0.005)
+    prev = (0.0, np.zeros(3), q)
+    assert implausible(prev, 0.005, np.array([0.05, 0.0, 0.0]), q, 12.0, 0.005) == ""  # 10 m/s
+    assert implausible(prev, 0.005, np.array([0.1, 0.0, 0.0]), q, 12.0, 0.005) == "jump of 0.10 m"
