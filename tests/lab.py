@@ -9,7 +9,6 @@ comes, and a flight that hangs fails with the output seen so far.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import os
 import signal
@@ -32,15 +31,6 @@ FLIGHT_TIMEOUT_S = 240.0
 EVENT_TIMEOUT_S = 120.0
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")  # the lab's lines are readable as they are printed
-
-
-def _real_time_priority() -> None:
-    """Run the lab and the station ahead of the compute-bound tests (and of anything else
-    competing for the cores): in a real lab each has a machine of its own, here they share
-    two cores with the rest of the suite. Raising the priority needs root (CI runs as
-    root); without it they run at the normal priority."""
-    with contextlib.suppress(OSError):
-        os.nice(-10)
 
 
 def wait_until(cond: Callable[[], object], timeout: float, what: str, poll_s: float = 0.05) -> object:
@@ -70,7 +60,6 @@ class Lab:
             text=True,
             env=ENV,
             bufsize=1,
-            preexec_fn=_real_time_priority,
         )
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -150,7 +139,6 @@ class Flight:
             stderr=subprocess.PIPE,
             text=True,
             env=ENV,
-            preexec_fn=_real_time_priority,
         )
         self.out = self.err = ""
 

@@ -111,3 +111,25 @@ def test_live_status_table_shows_the_vehicle_state():
         "12.5",
     ):
         assert piece in text
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.floats(-math.pi + 1e-3, math.pi - 1e-3),
+    st.floats(-math.pi / 2 + 1e-3, math.pi / 2 - 1e-3),
+    st.floats(-math.pi + 1e-3, math.pi - 1e-3),
+)
+def test_mavlink_attitude_angles_round_trip(roll, pitch, yaw):
+    from formflight.link.frames import euler_to_quat_frd, quat_to_euler_frd
+
+    q = euler_to_quat_frd(roll, pitch, yaw)
+    assert math.isclose(sum(c * c for c in q), 1.0, rel_tol=1e-12)
+    assert np.allclose(quat_to_euler_frd(q), (roll, pitch, yaw), atol=1e-9)
+
+
+def test_mavlink_attitude_of_a_known_heading():
+    from formflight.link.frames import euler_to_quat_frd, quat_ned_to_enu
+
+    # level, nose east (NED yaw +90 deg): in ENU, the body x axis points along +x (yaw 0)
+    q_enu = quat_ned_to_enu(euler_to_quat_frd(0.0, 0.0, math.pi / 2))
+    assert np.allclose(np.abs(q_enu), (1.0, 0.0, 0.0, 0.0), atol=1e-12)

@@ -11,6 +11,8 @@ from formflight.link.mavlink import MSG_BYTES, MavlinkVehicle, link_budget, mavu
 
 def test_parse_link_forms_and_errors():
     assert parse_link("udp:127.0.0.1:14541") == ("udpout:127.0.0.1:14541", None, "udp")
+    assert parse_link("udpout:127.0.0.1:14581") == ("udpout:127.0.0.1:14581", None, "udp")
+    assert parse_link("udpin:0.0.0.0:14540") == ("udpin:0.0.0.0:14540", None, "udp")
     assert parse_link("udp:10.0.0.2:14550?baud=57600") == ("udpout:10.0.0.2:14550", 57600, "udp")
     assert parse_link("tcp:localhost:5760") == ("tcp:localhost:5760", None, "tcp")
     assert parse_link("serial:/dev/ttyUSB0:57600") == ("/dev/ttyUSB0", 57600, "serial")
@@ -124,3 +126,51 @@ def test_tcp_link_reads_telemetry_and_sends_commands():
         v.close()
         conn.close()
         server.close()
+
+
+def test_udpin_link_listens_and_answers_the_vehicle():
+    """``udpin:`` (PX4's SITL sends its offboard stream to 14540 + N): the station binds the
+    port, the vehicle speaks first, and the station's commands go back to its address."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()  # a free port for the station to listen on
+    v = MavlinkVehicle("leader", f"udpin:127.0.0.1:{port}")
+    ap = FakeAutopilot()
+    try:
+        ap.peer = ("127.0.0.1", port)
+        ap.send(ap.frame(heartbeat(armed=False)))
+        assert poll_until(v, lambda: v.tm.t_heartbeat > 0)
+        v.arm(True)
+        data, addr = ap.sock.recvfrom(4096)
+        assert addr == ("127.0.0.1", port)
+        msgs = mavutil().mavlink.MAVLink(None).parse_buffer(data) or []
+        assert [int(m.command) for m in msgs if m.get_type() == "COMMAND_LONG"] == [400]
+    finally:
+        v.close()
+
+
+def test_a_refused_command_is_recorded_with_the_autopilots_reason():
+    ap = FakeAutopilot()
+    v = MavlinkVehicle("leader", ap.url)
+    v.heartbeat()
+    ap.learn_peer()
+    mu = mavutil().mavlink
+    ap.send(ap.frame(heartbeat()))
+    assert poll_until(v, lambda: v.autopilot is not None)
+    v.arm(False)
+    ap.send(
+        ap.frame(mu.MAVLink_statustext_message(mu.MAV_SEVERITY_CRITICAL, b"Disarming denied: not landed"))
+    )
+    ap.send(ap.frame(mu.MAVLink_command_ack_message(400, mu.MAV_RESULT_TEMPORARILY_REJECTED)))
+    assert poll_until(v, lambda: v.tm.refusals)
+    assert v.tm.refusals[0][1:] == ("disarm", "TEMPORARILY_REJECTED", "Disarming denied: not landed")
+    v.set_offboard()
+    ap.send(ap.frame(mu.MAVLink_statustext_message(mu.MAV_SEVERITY_INFO, b"just chatting")))
+    ap.send(ap.frame(mu.MAVLink_command_ack_message(176, mu.MAV_RESULT_DENIED)))
+    assert poll_until(v, lambda: len(v.tm.refusals) == 2)
+    # an informational text is not a reason: the newest warning-or-worse text of the last
+    # 2 s is (here still the critical one)
+    assert v.tm.refusals[1][1:] == ("mode OFFBOARD", "DENIED", "Disarming denied: not landed")
+    ap.send(ap.frame(mu.MAVLink_command_ack_message(176, mu.MAV_RESULT_ACCEPTED)))
+    assert poll_until(v, lambda: (176, 0) in v.tm.acks) and len(v.tm.refusals) == 2

@@ -164,6 +164,8 @@ def test_takeoff_and_land_commands(dialect):
         v = MavlinkVehicle(lb.vehicles[0].name, f"udp:127.0.0.1:{lb.vehicles[0].port}", dialect=dialect)
         v.heartbeat()
         assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
+        v.request_streams({"LOCAL_POSITION_NED": 50.0})  # ArduPilot streams only when asked
+        assert wait(lambda: (v.poll(), v.tm.position is not None)[1])
         v.arm(True)
         assert wait(lambda: (v.poll(), v.tm.armed)[1])
         if dialect == "ardupilot":  # ArduPilot takes off only in GUIDED
@@ -183,6 +185,55 @@ def test_takeoff_and_land_commands(dialect):
         v.land()
         assert wait(lambda: (v.poll(), not v.tm.armed)[1])  # landed and disarmed
         assert v.tm.position[2] < 0.05
+    finally:
+        lb.stop()
+        th.join(5)
+        lb.close()
+
+
+def test_ardupilot_streams_only_when_asked():
+    """ArduPilot sends nothing but HEARTBEAT until a ground station asks (SRn_* default 0);
+    SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM each start a stream at the asked rate."""
+    lb, th = lab(dialect="ardupilot")
+    try:
+        v = MavlinkVehicle("leader", f"udp:127.0.0.1:{lb.vehicles[0].port}", dialect="ardupilot")
+        v.heartbeat()
+        assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
+        hb = v.tm.rx_messages
+        assert wait(lambda: (v.poll(), v.tm.rx_messages >= hb + 2)[1])  # two more heartbeats
+        assert set(v.tm.arrivals) == {"HEARTBEAT"} and lb.vehicles[0].rates == {}
+        v.request_streams({"LOCAL_POSITION_NED": 20.0})
+        assert wait(lambda: (v.poll(), (511, 0) in v.tm.acks and v.tm.position is not None)[1])
+        assert lb.vehicles[0].rates == {"LOCAL_POSITION_NED": 20.0}
+        v.request_streams({"ATTITUDE": 25.0}, fallback=True)  # and its SR0_EXTRA1 group
+        assert wait(lambda: (v.poll(), "ATTITUDE" in v.tm.arrivals)[1])
+        assert lb.vehicles[0].rates["ATTITUDE"] == 25.0
+        assert v.tm.quaternion is not None and abs(v.tm.quaternion[0]) > 0.99  # level on the pad
+    finally:
+        lb.stop()
+        th.join(5)
+        lb.close()
+
+
+def test_px4_streams_its_onboard_defaults_and_a_quiet_vehicle_nothing():
+    from formflight.sitl import DEFAULT_STREAMS, Fault
+
+    lb, th = lab(faults=[Fault("no-streams", "follower1", 0.0)])
+    try:
+        assert (
+            lb.vehicles[0].rates == DEFAULT_STREAMS["px4"]
+            and lb.vehicles[0].rates["LOCAL_POSITION_NED"] == 30
+        )
+        lead = MavlinkVehicle("leader", f"udp:127.0.0.1:{lb.vehicles[0].port}")
+        quiet = MavlinkVehicle("follower1", f"udp:127.0.0.1:{lb.vehicles[1].port}")
+        for v in (lead, quiet):
+            v.heartbeat()
+        assert wait(
+            lambda: (lead.poll(), {"LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"} <= set(lead.tm.arrivals))[1]
+        )
+        quiet.request_streams({"LOCAL_POSITION_NED": 50.0})
+        assert wait(lambda: (quiet.poll(), quiet.tm.rx_messages >= 3)[1])  # three heartbeats later
+        assert set(quiet.tm.arrivals) == {"HEARTBEAT"} and lb.vehicles[1].rates == {}
     finally:
         lb.stop()
         th.join(5)

@@ -4,7 +4,7 @@ real MAVLink 2 (UDP, serial pseudo-terminals) and the real motioncapture OptiTra
 Every flight waits for events (lines the lab prints, rows of the station's event log) and
 asserts what the programs recorded; the flights are split into three groups of about equal
 length that run side by side (``xdist_group``), so no more than three real-time flights
-share the machine (they run at a raised priority, ``lab._real_time_priority``).
+share the machine (their loops raise their own priority, ``formflight.realtime``).
 The supervisor's rules without real time are in ``test_station_supervisor.py``.
 """
 
@@ -49,6 +49,11 @@ def meta(tmp_path) -> dict:
     return json.loads((tmp_path / "log" / "meta.json").read_text())
 
 
+def m_hold(tmp_path) -> float:
+    """How long the schedule waited for the autopilots to confirm arming [s]."""
+    return meta(tmp_path)["hold_for_arming_s"]
+
+
 # ---- full-length nominal flight, compared with the simulator ------------------------------
 
 
@@ -64,6 +69,7 @@ def test_nominal_flight_matches_the_simulator(tmp_path, sim_short):
     for name in ("leader", "follower1"):
         ph = phases(ev, name)
         assert ph[:4] == ["armed", "takeoff", "join", "formation"] and ph[-2:] == ["land", "landed"]
+    assert m_hold(tmp_path) < 1.5  # the schedule waited at most for one heartbeat to confirm arming
     # every message the station sent reached the vehicle (loopback), and the vision stream
     # went out once every vision period of the station's own ticks (30 Hz of 200 Hz)
     m = meta(tmp_path)
@@ -73,6 +79,9 @@ def test_nominal_flight_matches_the_simulator(tmp_path, sim_short):
         assert 0.98 * sent["setpoint"] <= got_sp <= sent["setpoint"]
         assert 0.98 * sent["vision"] <= got_vis <= sent["vision"]
         assert m["ticks"] / 7 - 10 <= sent["vision"] <= m["ticks"] / 7 + 1  # round(200 / 30) = 7
+        # a ground station's heartbeat is 1 Hz, in pre-flight too (MAVLink's rule)
+        beats = m["preflight_s"] + m["flight_s"]
+        assert beats - 3 <= sent["heartbeat"] <= beats + 3
     log = read_log(tmp_path / "log")
     fm = compute_metrics(log, position="meas")
     assert fm["formation"]["rms_error_m"] < sim_short["formation"]["rms_error_m"] + 0.03
@@ -114,9 +123,17 @@ def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
             mocap="mavlink",
         )
         rc, out, err = fl.finish()
+        lab_out = lab.stop()
     assert rc == 0, out + err
     m = compute_metrics(read_log(tmp_path / "log"), position="meas")
     assert m["formation"]["rms_error_m"] < 0.06
+    m = meta(tmp_path)
+    assert m["position_source"] == "autopilot estimate (LOCAL_POSITION_NED)"
+    assert m["min_separation_m"] == pytest.approx(0.6 * 0.8 + 0.4)  # a margin for two estimates
+    assert "positions are the autopilots' own estimates" in out
+    # the vehicles' own estimates are the mocap here: nothing is echoed back as vision
+    for name in ("leader", "follower1"):
+        assert meta(tmp_path)["messages_sent"][name]["vision"] == 0 and received(lab_out, name)[1] == 0
 
 
 @group_c
@@ -233,11 +250,39 @@ def test_station_side_link_loss(tmp_path):
 def test_landed_but_still_armed(tmp_path):
     rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "disarm-refused:leader:1"), scen=FAULTS)
     assert rc == 1, out + err
-    assert "leader did not confirm disarming" in out
+    assert "leader did not confirm disarming (last refusal: disarm TEMPORARILY_REJECTED: " in out
     ev = events(tmp_path)
     assert [e[1] for e in ev if e[2] == "disarm_unconfirmed"] == ["leader"]
+    refused = [e for e in ev if e[2] == "refused" and e[1] == "leader"]
+    # PX4's words (the follower may be refused once or twice too, until its land detector agrees)
+    assert refused and refused[0][3] == "disarm TEMPORARILY_REJECTED: Disarming denied: not landed"
+    recorded = meta(tmp_path)["refusals"]["leader"][0][1:]
+    assert recorded == ["disarm", "TEMPORARILY_REJECTED", "Disarming denied: not landed"]
     assert phases(ev, "leader")[-1] == "landed"
     assert "disarms refused" in lab_out and "follower1: disarmed" in lab_out
+
+
+@group_c
+def test_refused_arm_aborts_before_takeoff(tmp_path):
+    rc, out, err, lab_out = fly_in_lab(
+        tmp_path,
+        ("--fault", "arm-refused:leader:0", "--autopilot", "ardupilot"),
+        ("--autopilot", "ardupilot"),
+        scen=FAULTS,
+    )
+    assert rc == 1, out + err
+    assert "aborted: leader's arm FAILED: PreArm: refused (fault) (6 times)" in out
+    ev = events(tmp_path)
+    assert [e[3] for e in ev if e[1] == "leader" and e[2] == "refused"] == [
+        "arm FAILED: PreArm: refused (fault)"
+    ]
+    # the schedule waited for the leader's arm: nobody took off, the follower was landed
+    # (disarmed) on its pad
+    holds = [e[3] for e in ev if e[2] == "hold_for_arming"]  # who was not confirmed yet, then
+    assert len(holds) == 1 and "leader" in holds[0].split(", ")
+    assert "takeoff" not in phases(ev, "leader") and "takeoff" not in phases(ev, "follower1")
+    assert phases(ev, "follower1")[-1] == "landed" and "follower1: disarmed" in lab_out
+    assert "leader: armed" not in lab_out
 
 
 @group_a
@@ -359,6 +404,11 @@ def test_refusals_before_takeoff(tmp_path):
             "--preflight-timeout", "3", vehicle_args=["--vehicle", "leader=" + lab.link("leader")]
         )
         assert rc == 2 and "missing ['follower1']" in err
+        # the station expects follower1 on another pad than the one it stands on
+        moved = write_scenario(tmp_path, {"followers[0].pad_m": [0.0, -1.6]}, "moved", base=FAULTS)
+        rc, out, err = fly(scen=moved)
+        assert rc == 2 and "refused before take-off: follower1 is at (" in err
+        assert "not on its pad (0.00, -1.60) m" in err and "leader" not in err
         # a mocap server that never answers: motioncapture blocks forever in connect(), in
         # its own process, so the station still times out, says so and exits
         rc, out, err = fly("--preflight-timeout", "3", mocap="optitrack://127.0.0.1:9?interface=127.0.0.1")

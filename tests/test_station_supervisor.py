@@ -7,6 +7,7 @@ events."""
 
 import math
 import time
+from collections import deque
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from formflight.errors import UserError
 from formflight.link.mavlink import Telemetry
 from formflight.mission import CS_FORCE, CS_OWN, CS_PHASE, PH_ARMED, PH_FORMATION, PH_HOLD, PH_LAND
 from formflight.scenario import load_scenario, with_overrides
-from formflight.station import GroundStation, SafetyConfig, implausible
+from formflight.station import ESTIMATE_ERROR_M, MAX_REFUSALS, GroundStation, SafetyConfig, implausible
 from lab import FAULTS
 
 T = 10.0  # flight time of the supervised tick [s]
@@ -27,9 +28,12 @@ def station(tmp_path, sc=None, **safety) -> GroundStation:
     links = {n: "udp:127.0.0.1:9" for n in NAMES}
     cfg = SafetyConfig(min_separation_m=0.6 * sc.formation.min_separation_m, **safety)
     gs = GroundStation(sc, "mavlink", links, tmp_path / "log", safety=cfg, live=False)
+    # "mavlink" spares the tests a mocap reader process; the rules are checked as with mocap
+    # (the margin for estimates has a test of its own)
+    gs.safety = cfg
     # airborne in formation, every pose and link fresh, 1.41 m apart
     gs.t0 = time.monotonic() - T
-    now = gs.t0 + T
+    now = gs.last_poll = gs.t0 + T  # the links were read this tick
     for i, name in enumerate(NAMES):
         gs.cs[i, CS_PHASE] = PH_FORMATION
         gs.accepted[name] = now
@@ -91,16 +95,38 @@ def test_link_loss_on_the_station_side(tmp_path):
     assert a["leader"] == [("land", "follower1 lost its link")]
 
 
-def test_geofence_lands_and_the_arena_edge_kills(tmp_path):
+def test_a_stalled_station_does_not_blame_the_links(tmp_path):
+    # the station itself was not scheduled for 2 s: the links have not been read since, so
+    # their silence says nothing (mocap, drained first, is fresh)
+    gs = station(tmp_path)
+    gs.last_poll = gs.t0 + T - 2.0
+    for name in NAMES:
+        gs.vehicles[name].tm.t_rx = gs.last_poll - 0.01
+    gs._supervise(T)
+    assert gs.events == [] and gs.lost == set()
+
+
+def test_geofence_lands_and_so_does_the_arena_edge(tmp_path):
     gs = station(tmp_path)
     gs.cs[0, CS_OWN : CS_OWN + 3] = (2.40, 0.0, 1.0)  # fence at 2.35 m, arena at 2.5 m
     gs._supervise(T)
     assert acts(gs)["leader"] == [("land", "geofence at (2.40, 0.00, 1.00) m")]
     assert acts(gs)["follower1"] == [("land", "leader landing (geofence at (2.40, 0.00, 1.00) m)")]
-    assert not gs.killed
     gs.cs[0, CS_OWN : CS_OWN + 3] = (2.60, 0.0, 1.0)
     gs._supervise(T + 0.005)
-    assert acts(gs)["leader"][-1] == ("kill", "outside the arena at (2.60, 0.00, 1.00) m")
+    assert not gs.killed and int(gs.cs[0, CS_FORCE]) == PH_LAND  # still landing: nothing falls
+    gs = station(tmp_path)
+    gs.cs[0, CS_OWN : CS_OWN + 3] = (2.60, 0.0, 1.0)
+    gs._supervise(T)
+    assert acts(gs)["leader"] == [("land", "outside the arena at (2.60, 0.00, 1.00) m")]
+
+
+def test_the_arena_edge_kills_when_the_scenario_says_so(tmp_path):
+    sc = with_overrides(load_scenario(FAULTS), {"arena.exit_action": "kill"})
+    gs = station(tmp_path, sc=sc)
+    gs.cs[0, CS_OWN : CS_OWN + 3] = (2.60, 0.0, 1.0)
+    gs._supervise(T)
+    assert acts(gs)["leader"][0] == ("kill", "outside the arena at (2.60, 0.00, 1.00) m")
     assert gs.killed == {"leader"} and gs.vehicles["leader"].sent_by_kind["command"] == 1
 
 
@@ -162,20 +188,28 @@ def test_preflight_refuses_a_plan_outside_the_fence(tmp_path):
 
 
 class FakeVehicle:
-    """A vehicle whose telemetry (its position as mocap) is set by the test."""
+    """A PX4 vehicle whose telemetry (its position as mocap) is set by the test; it streams
+    everything the station needs at 50 Hz."""
 
-    url, baud = "udp:127.0.0.1:9", None
+    url, baud, dialect = "udp:127.0.0.1:9", None, "px4"
 
-    def __init__(self, position) -> None:
+    def __init__(self, position, name: str = "leader") -> None:
+        self.name = name
         self.tm = Telemetry(position=position, quaternion=(1.0, 0.0, 0.0, 0.0))
+        self.requests: list[dict[str, float]] = []
 
     def poll(self) -> int:
         now = time.monotonic()
-        self.tm.t_heartbeat = self.tm.t_rx = self.tm.t_position = now  # fresh every call
+        self.tm.t_heartbeat = self.tm.t_rx = self.tm.t_position = self.tm.t_position_stamp = now
+        for typ in ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "SYS_STATUS"):
+            self.tm.arrivals[typ] = deque(now - 0.02 * k for k in range(50))
         return 1
 
     def heartbeat(self) -> None:
         pass
+
+    def request_streams(self, rates, fallback=False) -> None:
+        self.requests.append(rates)
 
     def send_attitude(self, q, thrust) -> None:
         pass
@@ -183,7 +217,10 @@ class FakeVehicle:
 
 def test_preflight_refuses_implausible_poses(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = {"leader": FakeVehicle((1.0, 0.0, 0.0)), "follower1": FakeVehicle((math.nan, 0.0, 0.0))}
+    gs.vehicles = {
+        "leader": FakeVehicle((1.0, 0.0, 0.0), "leader"),
+        "follower1": FakeVehicle((math.nan, 0.0, 0.0), "follower1"),
+    }
     with pytest.raises(UserError) as exc:
         gs.preflight(timeout_s=1.0)
     msg = str(exc.value)
@@ -200,3 +237,88 @@ def test_implausible_names_each_reason():
     prev = (0.0, np.zeros(3), q)
     assert implausible(prev, 0.005, np.array([0.05, 0.0, 0.0]), q, 12.0, 0.005) == ""  # 10 m/s
     assert implausible(prev, 0.005, np.array([0.1, 0.0, 0.0]), q, 12.0, 0.005) == "jump of 0.10 m"
+
+
+def test_refused_arm_is_reported_then_aborts_the_flight(tmp_path):
+    gs = station(tmp_path)
+    gs.cs[:, CS_PHASE] = PH_ARMED
+    refusals = gs.vehicles["leader"].tm.refusals
+    for k in range(MAX_REFUSALS):
+        refusals.append((T + 0.5 * k, "arm", "TEMPORARILY_REJECTED", "Arming denied: no vision"))
+        gs._refusals(0, "leader", T + 0.5 * k)
+        if k < MAX_REFUSALS - 1:
+            assert gs.aborted == "" and list(gs.cs[:, CS_FORCE]) == [-1.0, -1.0]
+    # logged once (the same refusal in a row), then the abort lands everyone
+    assert acts(gs)["leader"][0] == ("refused", "arm TEMPORARILY_REJECTED: Arming denied: no vision")
+    assert gs.aborted == f"leader's arm TEMPORARILY_REJECTED: Arming denied: no vision ({MAX_REFUSALS} times)"
+    assert [int(f) for f in gs.cs[:, CS_FORCE]] == [PH_LAND, PH_LAND]
+
+
+def test_a_refused_disarm_is_reported_and_never_aborts(tmp_path):
+    gs = station(tmp_path)
+    tm = gs.vehicles["follower1"].tm
+    for k in range(2 * MAX_REFUSALS):
+        tm.refusals.append((T + k, "disarm", "FAILED", ""))
+    gs._refusals(1, "follower1", T)
+    assert acts(gs)["follower1"] == [("refused", "disarm FAILED")] and gs.aborted == ""
+
+
+def on_pads(gs: GroundStation) -> dict[str, FakeVehicle]:
+    return {n: FakeVehicle((*gs.st.pads[i], 0.0), n) for i, n in enumerate(NAMES)}
+
+
+def test_preflight_passes_with_every_vehicle_on_its_pad(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = on_pads(gs)
+    gs.preflight(timeout_s=30.0)  # returns once the checks pass (about 1.5 s)
+
+
+def test_preflight_refuses_a_vehicle_off_its_pad(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = on_pads(gs)
+    pad = gs.st.pads[1]
+    gs.vehicles["follower1"] = FakeVehicle((pad[0] + 0.5, pad[1], 0.0), "follower1")
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=30.0)
+    msg = str(exc.value)
+    assert f"follower1 is at ({pad[0] + 0.5:.2f}, {pad[1]:.2f}, 0.00) m, not on its pad" in msg
+    assert "(allowed: 0.3 m from it, 0.3 m above the floor)" in msg and "leader" not in msg
+    assert "the autopilot's own estimate" in msg  # telemetry as mocap: said so
+
+
+def test_preflight_refuses_vehicles_without_a_common_frame(tmp_path):
+    # each autopilot's estimate starts at its own origin (ArduPilot without a common frame)
+    gs = station(tmp_path)
+    gs.vehicles = {n: FakeVehicle((0.0, 0.0, 0.0), n) for n in NAMES}
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=30.0)
+    msg = str(exc.value)
+    assert "leader is at (0.00, 0.00, 0.00) m, not on its pad" in msg
+    assert "leader and follower1 are 0.00 m apart, less than the minimum separation 0.48 m" in msg
+
+
+def test_preflight_asks_for_telemetry_and_names_what_never_comes(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = on_pads(gs)
+    quiet = gs.vehicles["follower1"]
+    quiet.poll = lambda: 0  # heard once (below), then nothing but its heartbeat's freshness
+    quiet.tm.t_heartbeat = math.inf
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=3.0)
+    msg = str(exc.value)
+    assert "mocap too slow or missing: follower1 (0 Hz)" in msg  # its telemetry is its mocap here
+    assert "follower1: LOCAL_POSITION_NED at 0 Hz, at least 10 Hz needed (asked 50 Hz with " in msg
+    assert "MAV_CMD_SET_MESSAGE_INTERVAL; PX4: the link's MAVLink instance must stream it" in msg
+    assert "follower1: ATTITUDE_QUATERNION at 0 Hz" in msg and "follower1: SYS_STATUS at 0 Hz" in msg
+    # asked once a second, for exactly what was missing
+    assert len(quiet.requests) >= 2
+    assert quiet.requests[0] == {"LOCAL_POSITION_NED": 50.0, "ATTITUDE_QUATERNION": 50.0, "SYS_STATUS": 2.0}
+    assert gs.vehicles["leader"].requests == []
+
+
+def test_estimates_as_mocap_widen_the_separation_rule(tmp_path):
+    sc = load_scenario(FAULTS)
+    links = {n: "udp:127.0.0.1:9" for n in NAMES}
+    gs = GroundStation(sc, "mavlink", links, tmp_path / "log", live=False)
+    assert gs.safety.min_separation_m == pytest.approx(0.6 * 0.8 + 2 * ESTIMATE_ERROR_M)
+    assert gs.vision_hz == 0.0  # and nothing is echoed back as vision

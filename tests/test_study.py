@@ -224,6 +224,7 @@ values = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]
 
 def test_sweep_on_dask_matches_local(tmp_path):
     import distributed
+
     spec = load_sweep_spec(write_spec(tmp_path, SPEC.replace("values = [0.0005, 0.002]", "values = [0.001]")))
     local = run_sweep(spec, tmp_path / "local", workers=1, plots=False)
     with distributed.LocalCluster(

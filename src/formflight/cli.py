@@ -254,7 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--fault",
         action="append",
         help="inject a fault KIND:VEHICLE:SECONDS after the first arm; KIND: mocap-stop, mocap-nan, "
-        "mocap-jump, push, collide, garbage, link-stop, disarm-refused (docs/lab-guide.md)",
+        "mocap-jump, push, collide, garbage, link-stop, disarm-refused, arm-refused (docs/lab-guide.md)",
     )
     s.add_argument(
         "--serial",
@@ -280,7 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="NAME=LINK",
-        help="one per vehicle: NAME=udp:HOST:PORT | tcp:HOST:PORT | serial:/dev/ttyUSB0:57600",
+        help="one per vehicle: NAME=udpout:HOST:PORT (or udp:; the vehicle listens) | udpin:HOST:PORT "
+        "(the station listens) | tcp:HOST:PORT | serial:/dev/ttyUSB0:57600",
     )
     s.add_argument("--duration", type=float, help="formation-phase duration [s] (default: the scenario's)")
     s.add_argument("--log", default="flight_log", help="flight-log folder (default: flight_log/)")
@@ -310,7 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=30.0,
         help="forward mocap to each autopilot's estimator as VISION_POSITION_ESTIMATE at this rate "
-        "[Hz] (default 30; 0: off)",
+        "[Hz] (default 30; 0: off; never with --mocap mavlink, which would echo each vehicle's own "
+        "estimate back to it)",
     )
     s.add_argument(
         "--on-loss",

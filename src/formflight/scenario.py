@@ -195,6 +195,10 @@ class Arena(_Section):
     y_m: Vec2 = (-2.5, 2.5)
     z_m: Vec2 = (0.0, 2.7)
     margin_m: float = Field(0.25, ge=0, le=2)
+    #: what the ground station does with a vehicle outside the arena itself (the geofence,
+    #: ``fly --geofence-margin`` inside it, has already landed it): ``land`` (default, as
+    #: PX4's and ArduPilot's own fences do) or ``kill`` (motors off: it falls)
+    exit_action: Literal["land", "kill"] = "land"
 
 
 class Variant(_Section):

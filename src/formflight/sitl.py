@@ -9,7 +9,11 @@ PX4 OFFBOARD = 6, ArduPilot GUIDED = 4 / GUIDED_NOGPS = 20), land (21), terminat
 take-off (22: climb at 1 m/s to param7 metres and hold; PX4 from any armed state, ArduPilot
 only in GUIDED), with COMMAND_ACK; SET_ATTITUDE_TARGET (quaternion + thrust 0..1) and
 SET_POSITION_TARGET_LOCAL_NED (position; velocity/acceleration fields fed forward);
-telemetry LOCAL_POSITION_NED and ATTITUDE_QUATERNION (50 Hz) and SYS_STATUS (1 Hz).
+telemetry as each firmware streams it (:data:`DEFAULT_STREAMS`: PX4's onboard-mode defaults,
+ArduPilot nothing but HEARTBEAT until asked), changed by MAV_CMD_SET_MESSAGE_INTERVAL (511)
+and, on ArduPilot, REQUEST_DATA_STREAM. A refused arm or disarm is answered as each firmware
+answers it (STATUSTEXT + COMMAND_ACK, :meth:`SitlLab._refuse_arming`). On UDP a vehicle
+answers the last sender of valid MAVLink.
 OFFBOARD is refused unless setpoints have streamed at > 2 Hz for the last second (as PX4).
 If setpoints stop for ``failsafe_s`` in OFFBOARD the vehicle lands itself (PX4's
 COM_OBL_RC_ACT = Land) and disarms on the floor.
@@ -25,8 +29,10 @@ import contextlib
 import gc
 import math
 import os
+import select
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -38,7 +44,7 @@ from .autopilot import SP_SIZE, init_autopilot
 from .control import CP_G, CP_MASS, CP_TILT, PL_SIZE, acceleration_to_attitude, position_control
 from .dynamics import X_GROUND, X_PX, X_QW, X_SIZE, X_VX, X_WX
 from .errors import UserError
-from .link.frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu
+from .link.frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu, quat_to_euler_frd
 from .link.mavlink import (
     APM_GUIDED,
     APM_GUIDED_NOGPS,
@@ -46,6 +52,7 @@ from .link.mavlink import (
     FORCE_DISARM,
     MAV_CMD_ARM,
     MAV_CMD_LAND,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
     MAV_CMD_SET_MODE,
     MAV_CMD_TAKEOFF,
     MAV_CMD_TERMINATE,
@@ -55,6 +62,7 @@ from .link.mavlink import (
     mavutil,
 )
 from .mocap.natnet import NatNetServer
+from .realtime import raise_priority
 from .sim import C_SIZE, GP_DT, GP_FA, GP_MODEL, GP_SIZE, advance_vehicles, push_setpoint, setup
 from .ui import console
 from .vehicle import VP_FDX, VP_FMAX
@@ -64,6 +72,20 @@ if TYPE_CHECKING:
     from .scenario import Scenario
 
 MODE_MANUAL, MODE_OFFBOARD, MODE_LAND, MODE_TAKEOFF = "manual", "offboard", "land", "takeoff"
+
+#: the telemetry each dialect streams unasked [Hz], of the messages the station reads.
+#: PX4: its MAVLink instance on the offboard port runs in onboard mode (``mavlink_main.cpp``,
+#: ``MAVLINK_MODE_ONBOARD``: LOCAL_POSITION_NED 30 Hz, ATTITUDE_QUATERNION 50 Hz; SYS_STATUS
+#: as in every mode). ArduPilot: nothing but HEARTBEAT until a ground station asks, its
+#: SRn_* stream rates default to 0 (``GCS_Mavlink.cpp``, ``Parameters.cpp``).
+DEFAULT_STREAMS: dict[str, dict[str, float]] = {
+    "px4": {"LOCAL_POSITION_NED": 30.0, "ATTITUDE_QUATERNION": 50.0, "SYS_STATUS": 1.0},
+    "ardupilot": {},
+}
+#: message ids of the streams the lab can send (MAV_CMD_SET_MESSAGE_INTERVAL's param1)
+STREAM_IDS = {32: "LOCAL_POSITION_NED", 31: "ATTITUDE_QUATERNION", 30: "ATTITUDE", 1: "SYS_STATUS"}
+#: ArduPilot's REQUEST_DATA_STREAM group of each (MAV_DATA_STREAM: POSITION, EXTRA1, EXTENDED_STATUS)
+APM_GROUP_OF = {"LOCAL_POSITION_NED": 6, "ATTITUDE": 10, "SYS_STATUS": 2}
 TAKEOFF_DEFAULT_M = 1.0  # when MAV_CMD_NAV_TAKEOFF gives no height (PX4's MIS_TAKEOFF_ALT is 2.5 m)
 
 
@@ -76,7 +98,12 @@ FAULTS = {
     "garbage": "the vehicle's endpoint sends 3 s of malformed MAVLink to the ground station",
     "link-stop": "the vehicle's link goes silent both ways (a radio out of range): no telemetry, "
     "no commands; its own setpoint-loss failsafe lands it",
-    "disarm-refused": "the vehicle answers every (non-forced) disarm with MAV_RESULT_FAILED and stays armed",
+    "disarm-refused": "every (non-forced) disarm is refused as the firmware refuses it in the air "
+    "(PX4: TEMPORARILY_REJECTED + 'Disarming denied: not landed'; ArduPilot: FAILED); it stays armed",
+    "no-streams": "the vehicle streams nothing but HEARTBEAT and ignores every request for "
+    "telemetry (SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM); SECONDS is ignored",
+    "arm-refused": "from SECONDS after the lab starts (not the first arm), every arm is refused "
+    "(PX4: TEMPORARILY_REJECTED + STATUSTEXT; ArduPilot: FAILED + 'PreArm: ...')",
 }
 
 
@@ -192,6 +219,8 @@ class SitlVehicle:
     refused: int = 0  # disarm commands refused by a disarm-refused fault
     link_stopped: bool = False
     peer: tuple | None = None  # UDP: the address of the last sender of valid MAVLink
+    rates: dict[str, float] = field(default_factory=dict)  # telemetry streams [Hz] (0: off)
+    next_send: dict[str, float] = field(default_factory=dict)  # when each stream is next due [s]
     vision: int = 0
     setpoints: int = 0
     climb_to: float = 0.0  # take-off height [m]
@@ -266,7 +295,11 @@ class SitlLab:
                 port = conn.port.getsockname()[1]  # the port actually bound
             if signing_key is not None:  # require signed commands: unsigned ones are rejected
                 conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=lambda *_: False)
-            self.vehicles.append(SitlVehicle(name, i, port, conn))
+            v = SitlVehicle(name, i, port, conn)
+            quiet = any(f.kind == "no-streams" and f.vehicle == name for f in faults or [])
+            v.rates = {} if quiet else dict(DEFAULT_STREAMS[dialect])
+            v.next_send = dict.fromkeys(["HEARTBEAT", *v.rates], 0.0)
+            self.vehicles.append(v)
         try:
             self.natnet = NatNetServer(
                 self.st.names,
@@ -346,13 +379,31 @@ class SitlLab:
         res = self.mu.mavlink.MAV_RESULT_ACCEPTED if ok else self.mu.mavlink.MAV_RESULT_DENIED
         v.conn.mav.command_ack_send(cmd, res)
 
-    def _fault_active(self, kind: str, name: str, t: float) -> bool:
-        """Whether a fault of ``kind`` on vehicle ``name`` has begun by lab time ``t``."""
-        if self.t_first_arm is None:
+    def _refuse_arming(self, v: SitlVehicle, cmd: int, arm: bool) -> None:
+        """A refused arm or disarm, as each firmware answers it. PX4 (``Commander.cpp``,
+        ``Commander::disarm``): STATUSTEXT "Disarming denied: not landed" (critical), then
+        MAV_RESULT_TEMPORARILY_REJECTED. ArduPilot (``GCS_Mavlink.cpp``,
+        ``handle_command_component_arm_disarm``): MAV_RESULT_FAILED, the reason (if any) in
+        its own STATUSTEXT ("PreArm: ..." for arming)."""
+        mu = self.mu.mavlink
+        v.refused += 1
+        with contextlib.suppress(OSError):
+            if self.dialect == "px4":
+                text = "Disarming denied: not landed" if not arm else "Arming denied: not landed"
+                v.conn.mav.statustext_send(mu.MAV_SEVERITY_CRITICAL, text.encode())
+                v.conn.mav.command_ack_send(cmd, mu.MAV_RESULT_TEMPORARILY_REJECTED)
+            else:
+                if arm:
+                    v.conn.mav.statustext_send(mu.MAV_SEVERITY_CRITICAL, b"PreArm: refused (fault)")
+                v.conn.mav.command_ack_send(cmd, mu.MAV_RESULT_FAILED)
+
+    def _fault_active(self, kind: str, name: str, t: float, from_start: bool = False) -> bool:
+        """Whether a fault of ``kind`` on vehicle ``name`` has begun by lab time ``t`` [s]
+        (its seconds count from the first arm, or with ``from_start`` from the lab's start)."""
+        t0 = 0.0 if from_start else self.t_first_arm
+        if t0 is None:
             return False
-        return any(
-            f.kind == kind and f.vehicle == name and t - self.t_first_arm >= f.seconds for f in self.faults
-        )
+        return any(f.kind == kind and f.vehicle == name and t - t0 >= f.seconds for f in self.faults)
 
     def _handle(self, v: SitlVehicle, m: Any, t: float) -> None:
         typ = m.get_type()
@@ -367,6 +418,9 @@ class SitlLab:
             if cmd == MAV_CMD_ARM:
                 if m.param1 > 0.5:
                     ok = bool(self.x[v.index, X_GROUND] > 0.5 or v.armed)
+                    if not v.armed and self._fault_active("arm-refused", v.name, t, from_start=True):
+                        self._refuse_arming(v, cmd, arm=True)
+                        return
                     if ok and not v.armed:
                         self._say(v, "armed")
                     v.armed = v.armed or ok
@@ -375,9 +429,8 @@ class SitlLab:
                 else:
                     forced = int(m.param2) == FORCE_DISARM
                     ok = bool(self.x[v.index, X_GROUND] > 0.5 or forced)
-                    if not forced and self._fault_active("disarm-refused", v.name, t):
-                        v.conn.mav.command_ack_send(cmd, self.mu.mavlink.MAV_RESULT_FAILED)
-                        v.refused += 1
+                    if not forced and (not ok or self._fault_active("disarm-refused", v.name, t)):
+                        self._refuse_arming(v, cmd, arm=False)  # its land detector disagrees
                         return
                     if ok and v.armed:
                         self._say(v, "disarmed" if int(m.param2) != FORCE_DISARM else "force-disarmed")
@@ -418,6 +471,17 @@ class SitlLab:
                     v.mode = MODE_TAKEOFF
                     self._say(v, f"take-off to {h:.2f} m")
                 self._ack(v, cmd, ok)
+            elif cmd == MAV_CMD_SET_MESSAGE_INTERVAL:
+                if self._fault_active("no-streams", v.name, t, from_start=True):
+                    return  # the request never reaches anything that streams
+                typ = STREAM_IDS.get(int(m.param1))
+                if typ is None:
+                    v.conn.mav.command_ack_send(cmd, self.mu.mavlink.MAV_RESULT_UNSUPPORTED)
+                    return
+                us = float(m.param2)  # -1: off, 0: the default rate, else the interval [us]
+                hz = 0.0 if us < 0 else DEFAULT_STREAMS[self.dialect].get(typ, 0.0) if us == 0 else 1e6 / us
+                self._set_stream(v, typ, hz, t)
+                self._ack(v, cmd, True)
             elif cmd == MAV_CMD_TERMINATE:
                 v.armed, v.mode = False, MODE_MANUAL
                 self._ack(v, cmd, True)
@@ -444,6 +508,14 @@ class SitlLab:
                 v.accel_only = bool(mask & 1)
         elif typ == "VISION_POSITION_ESTIMATE":
             v.vision += 1
+        elif typ == "REQUEST_DATA_STREAM" and self.dialect == "ardupilot":
+            # ArduPilot's SRn_* stream groups (GCS_Mavlink.cpp); PX4 does not implement it
+            if self._fault_active("no-streams", v.name, t, from_start=True):
+                return
+            hz = float(m.req_message_rate) if m.start_stop else 0.0
+            for typ, group in APM_GROUP_OF.items():
+                if int(m.req_stream_id) in (0, group):
+                    self._set_stream(v, typ, hz, t)
 
     def _say(self, v: SitlVehicle, what: str) -> None:
         console.print(f"{v.name}: {what}")
@@ -530,49 +602,69 @@ class SitlLab:
         else:  # armed, not in offboard: idle on the floor
             push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.1 * mass * g, True)
 
-    def _telemetry(self, v: SitlVehicle, t: float, full: bool) -> None:
-        i = v.index
+    def _telemetry(self, v: SitlVehicle, t: float) -> None:
+        """Send every stream of ``v`` that is due at lab time ``t`` [s] (HEARTBEAT at 1 Hz,
+        the others at the rates of :data:`DEFAULT_STREAMS` or as the station asked)."""
         if self._fault_active("link-stop", v.name, t):
             if not v.link_stopped:
                 v.link_stopped = True
                 self._say(v, "link silent (fault)")
             return
-        ms = int(t * 1000) & 0xFFFFFFFF
-        x, y, z = enu_to_ned(self.x[i, X_PX : X_PX + 3])
-        vx, vy, vz = enu_to_ned(self.x[i, X_VX : X_VX + 3])
+        for typ, due in list(v.next_send.items()):
+            if t < due:
+                continue
+            hz = 1.0 if typ == "HEARTBEAT" else v.rates.get(typ, 0.0)
+            if hz <= 0.0:
+                del v.next_send[typ]
+                continue
+            nxt = due + 1.0 / hz
+            v.next_send[typ] = nxt if nxt > t else t + 1.0 / hz  # behind: skip, no burst
+            with contextlib.suppress(OSError):  # no ground station yet
+                self._send_stream(v, typ, t)
+
+    def _send_stream(self, v: SitlVehicle, typ: str, t: float) -> None:
+        i = v.index
         mav = v.conn.mav
-        try:
+        ms = int(t * 1000) & 0xFFFFFFFF
+        if typ == "LOCAL_POSITION_NED":
+            x, y, z = enu_to_ned(self.x[i, X_PX : X_PX + 3])
+            vx, vy, vz = enu_to_ned(self.x[i, X_VX : X_VX + 3])
             mav.local_position_ned_send(ms, x, y, z, vx, vy, vz)
+        elif typ in ("ATTITUDE_QUATERNION", "ATTITUDE"):
             q = quat_enu_to_ned(self.x[i, X_QW : X_QW + 4])
             w = self.x[i, X_WX : X_WX + 3]
-            mav.attitude_quaternion_send(ms, *q, w[0], -w[1], -w[2])
-            if full:
-                mu = self.mu.mavlink
-                base = (
-                    mu.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0
-                ) | mu.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                if self.dialect == "px4":
-                    custom = {MODE_OFFBOARD: PX4_OFFBOARD << 16, MODE_TAKEOFF: PX4_AUTO_TAKEOFF}.get(
-                        v.mode, 0
-                    )
-                    ap = mu.MAV_AUTOPILOT_PX4
-                else:
-                    custom = {
-                        MODE_OFFBOARD: APM_GUIDED_NOGPS,
-                        MODE_TAKEOFF: APM_GUIDED,
-                        MODE_LAND: APM_LAND,
-                    }.get(v.mode, 0)
-                    ap = mu.MAV_AUTOPILOT_ARDUPILOTMEGA
-                mav.heartbeat_send(
-                    mu.MAV_TYPE_QUADROTOR,
-                    ap,
-                    base,
-                    custom,
-                    mu.MAV_STATE_ACTIVE if v.armed else mu.MAV_STATE_STANDBY,
-                )
-                mav.sys_status_send(0, 0, 0, 500, 16000, -1, 90, 0, 0, 0, 0, 0, 0)
-        except OSError:
-            pass  # no ground station yet
+            if typ == "ATTITUDE_QUATERNION":
+                mav.attitude_quaternion_send(ms, *q, w[0], -w[1], -w[2])
+            else:
+                mav.attitude_send(ms, *quat_to_euler_frd(q), w[0], -w[1], -w[2])
+        elif typ == "SYS_STATUS":
+            mav.sys_status_send(0, 0, 0, 500, 16000, -1, 90, 0, 0, 0, 0, 0, 0)
+        elif typ == "HEARTBEAT":
+            mu = self.mu.mavlink
+            base = (mu.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0) | mu.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            if self.dialect == "px4":
+                custom = {MODE_OFFBOARD: PX4_OFFBOARD << 16, MODE_TAKEOFF: PX4_AUTO_TAKEOFF}.get(v.mode, 0)
+                ap = mu.MAV_AUTOPILOT_PX4
+            else:
+                custom = {
+                    MODE_OFFBOARD: APM_GUIDED_NOGPS,
+                    MODE_TAKEOFF: APM_GUIDED,
+                    MODE_LAND: APM_LAND,
+                }.get(v.mode, 0)
+                ap = mu.MAV_AUTOPILOT_ARDUPILOTMEGA
+            mav.heartbeat_send(
+                mu.MAV_TYPE_QUADROTOR,
+                ap,
+                base,
+                custom,
+                mu.MAV_STATE_ACTIVE if v.armed else mu.MAV_STATE_STANDBY,
+            )
+
+    def _set_stream(self, v: SitlVehicle, typ: str, hz: float, t: float) -> None:
+        """Stream ``typ`` at ``hz`` (0: off) from lab time ``t``."""
+        v.rates[typ] = hz
+        if hz > 0.0:
+            v.next_send.setdefault(typ, t)
 
     def _apply_faults(self, t: float) -> None:
         if self.t_first_arm is None:
@@ -695,11 +787,14 @@ class SitlLab:
 
     def run(self, duration_s: float | None = None) -> None:
         """Run in real time until stopped (SIGINT/SIGTERM) or ``duration_s`` elapses."""
+        if threading.current_thread() is threading.main_thread():
+            raise_priority()  # a process of its own (``formflight sitl``): its loop first
         gc.collect()
         gc.freeze()  # start-up objects (numba, pymavlink) out of the collector's way: no long pauses
         t0 = time.monotonic()
-        next_ctrl = next_tel = next_hb = next_mocap = 0.0
+        next_ctrl = next_mocap = 0.0
         f_mocap = self.sc.mocap.rate_hz or self.sc.rates.mocap_hz
+        fds = [v.conn.master if self.serial else v.conn.port.fileno() for v in self.vehicles]
         while not self._stop:
             t = time.monotonic() - t0
             if duration_s is not None and t > duration_s:
@@ -733,16 +828,17 @@ class SitlLab:
                 if next_mocap < t:  # fell behind: skip frames rather than send a burst
                     next_mocap = t + 1.0 / f_mocap
             self._release_frames(t)
-            if t >= next_tel:
-                full = t >= next_hb
-                for v in self.vehicles:
-                    self._telemetry(v, t, full)
-                if full:
-                    next_hb += 1.0
-                next_tel += 0.02
+            for v in self.vehicles:
+                self._telemetry(v, t)
             release = self.mocap_queue[0][0] if self.mocap_queue else math.inf
+            next_tel = min(min(v.next_send.values(), default=math.inf) for v in self.vehicles)
             nxt = min(next_ctrl, next_mocap, next_tel, release) + t0
-            time.sleep(max(0.0, min(0.0005, nxt - time.monotonic())))
+            # sleep until the next scheduled event or a message, whichever comes first (a
+            # fixed short sleep would wake the loop thousands of times a second for nothing)
+            wait = max(0.0, min(0.01, nxt - time.monotonic()))
+            if wait > 0.0:
+                with contextlib.suppress(OSError, ValueError):
+                    select.select(fds, [], [], wait)
 
     def close(self) -> None:
         self.natnet.close()

@@ -9,7 +9,8 @@ supervisor -> ``mission.control_tick`` -> every link tick, SET_ATTITUDE_TARGET p
 VISION_POSITION_ESTIMATE -> log row.
 
 Safety (defaults; see docs/lab-guide.md): geofence = arena shrunk by ``geofence_margin_m``
-(outside: that vehicle lands; outside the arena itself: it is killed), minimum separation
+(outside: that vehicle lands; outside the arena itself it lands too, or is killed when the
+scenario says ``arena.exit_action = "kill"``), minimum separation
 (all land), per-body mocap loss > ``mocap_timeout_s`` without a plausible pose (that
 vehicle lands on its autopilot's own LAND, the others land), link loss > ``link_timeout_s``
 without any valid message (the vehicle's own failsafe acts; the others land), implausible
@@ -21,11 +22,14 @@ disarmed (or after ``DISARM_TIMEOUT_S``, as not completed).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import gc
+import io
 import json
 import math
 import os
 import signal
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -37,7 +41,7 @@ import numpy as np
 from .dynamics import quat_to_euler
 from .errors import UserError
 from .estimation import CH_OUT1
-from .link.mavlink import MavlinkVehicle, link_budget
+from .link.mavlink import APM_STREAMS, MavlinkVehicle, link_budget
 from .log import (
     L_ARMED,
     L_AXCMD,
@@ -79,6 +83,7 @@ from .mission import (
     control_tick,
     init_controller,
 )
+from .realtime import raise_priority
 from .sim import run_info, run_meta, setup
 from .ui import console
 from .vehicle import VP_FMAX
@@ -90,6 +95,22 @@ if TYPE_CHECKING:
     from .scenario import Scenario
 
 DISARM_TIMEOUT_S = 5.0  # after landing, how long the vehicles have to confirm disarming
+#: telemetry the station asks each autopilot for [Hz] ("attitude": ATTITUDE_QUATERNION on
+#: PX4, ATTITUDE on ArduPilot), and the least it accepts in pre-flight [Hz]
+TELEMETRY_HZ = {"LOCAL_POSITION_NED": 50.0, "attitude": 50.0, "SYS_STATUS": 2.0}
+MIN_TELEMETRY_HZ = {"LOCAL_POSITION_NED": 10.0, "attitude": 10.0, "SYS_STATUS": 0.5}
+PAD_TOLERANCE_M = 0.3  # pre-flight: a vehicle must stand within this of its pad (horizontally)
+ON_FLOOR_M = 0.3
+#: with the autopilots' estimates as mocap (``--mocap mavlink``) each position may be off by
+#: this much (measured on PX4 with simulated GPS: 0.14-0.19 m): the separation rule adds it
+#: for both vehicles of a pair
+ESTIMATE_ERROR_M = 0.2  # pre-flight: ... and no higher than this (it is on the floor, not held up)
+#: a refused arm or mode change is retried with the next command (every 0.5 s); after this
+#: many refusals of one vehicle the flight is aborted before take-off (everyone lands)
+MAX_REFUSALS = 6
+#: the schedule waits before take-off for every autopilot to confirm (by its heartbeat) that
+#: it is armed and in the command mode; after this long the flight is aborted
+ARM_TIMEOUT_S = 5.0
 
 
 @dataclass
@@ -184,40 +205,75 @@ def status_table(t: float, rows: list[VehicleStatus]) -> Table:
 
 
 class FlightLogWriter:
-    """``flight.csv`` (one row per vehicle per tick), ``events.csv`` and ``meta.json``,
-    flushed and fsynced at least once a second: a crash loses at most the last second."""
+    """``flight.csv`` (one row per vehicle per tick), ``events.csv`` and ``meta.json``.
+
+    The control loop only formats rows into memory; once a second (:meth:`maybe_flush`) it
+    hands them to a thread of its own that writes them and syncs them to the disk, so a
+    crash of ``fly`` loses at most the last second or so. No file I/O happens in the loop:
+    on ext4 a ``write`` can wait behind another process's ``fsync`` (the journal commit)
+    for a tenth of a second or more, which would stop the mocap-driven ticks.
+    """
 
     def __init__(self, out: Path, meta: dict) -> None:
         out.mkdir(parents=True, exist_ok=True)
         self.out = out
         (out / "meta.json").write_text(json.dumps(meta, indent=2))
         self.f = (out / "flight.csv").open("w")
-        self.f.write("t,vehicle," + ",".join(LOG_FIELDS) + "\n")
-        self._fmt = "%.4f,%s," + ",".join(["%.7g"] * len(LOG_FIELDS)) + "\n"
         self.e = (out / "events.csv").open("w", newline="")
-        self._events = csv.writer(self.e)  # values hold commas ("at (x, y, z) m"): quoted
+        self._fmt = "%.4f,%s," + ",".join(["%.7g"] * len(LOG_FIELDS)) + "\n"
+        self._rows: list[str] = ["t,vehicle," + ",".join(LOG_FIELDS) + "\n"]
+        self._ebuf = io.StringIO()
+        self._events = csv.writer(self._ebuf)  # values hold commas ("at (x, y, z) m"): quoted
         self._events.writerow(("t", "vehicle", "event", "value"))
         self.last_flush = time.monotonic()
+        self._handed: deque[tuple[str, str]] = deque()  # (rows, events) for the writer thread
+        self._ready = threading.Event()
+        self._closing = False
+        self._writer = threading.Thread(target=self._write_handed, name="flight-log", daemon=True)
+        self._writer.start()
+
+    def _write_handed(self) -> None:
+        while True:
+            self._ready.wait()
+            self._ready.clear()
+            closing = self._closing  # read first: close() hands its last rows before setting it
+            while self._handed:
+                rows, events = self._handed.popleft()
+                for fh, text in ((self.f, rows), (self.e, events)):
+                    if text:
+                        fh.write(text)
+                        fh.flush()
+                        os.fsync(fh.fileno())
+            if closing:
+                return
 
     def rows(self, t: float, vehicles: list[str], block: np.ndarray) -> None:
         """One CSV line per vehicle: ``block`` (n_vehicles, len(LOG_FIELDS))."""
         fmt = self._fmt
-        self.f.write("".join(fmt % (t, v, *r) for v, r in zip(vehicles, block.tolist(), strict=True)))
+        self._rows.append("".join(fmt % (t, v, *r) for v, r in zip(vehicles, block.tolist(), strict=True)))
 
     def event(self, t: float, vehicle: str, event: str, value: object) -> None:
         self._events.writerow((f"{t:.4f}", vehicle, event, value))
 
     def maybe_flush(self, force: bool = False) -> None:
+        """Hand what was logged to the writer thread (once a second, or now)."""
         now = time.monotonic()
         if force or now - self.last_flush >= 1.0:
-            for fh in (self.f, self.e):
-                fh.flush()
-                os.fsync(fh.fileno())
+            events = self._ebuf.getvalue()
+            self._ebuf.seek(0)
+            self._ebuf.truncate()
+            self._handed.append(("".join(self._rows), events))
+            self._rows = []
+            self._ready.set()
             self.last_flush = now
 
     def close(self, extra_meta: dict | None = None) -> None:
-        """Flush and close; ``extra_meta`` (end-of-flight figures) is merged into meta.json."""
+        """Write out, sync and close; ``extra_meta`` (end-of-flight figures) is merged into
+        meta.json."""
         self.maybe_flush(force=True)
+        self._closing = True
+        self._ready.set()
+        self._writer.join(timeout=30.0)
         self.f.close()
         self.e.close()
         if extra_meta:
@@ -249,7 +305,9 @@ class GroundStation:
         self.preflight_timeout_s = preflight_timeout_s
         if not 0.0 <= vision_hz <= 200.0:
             raise UserError(f"--vision-rate = {vision_hz}: allowed 0 (off) to 200 Hz")
-        self.vision_hz = vision_hz
+        # with the autopilots' own telemetry as mocap there is nothing to forward: sending a
+        # vehicle its own estimate back as vision would feed its estimator with itself
+        self.vision_hz = vision_hz if mocap != "mavlink" else 0.0
         if command not in ("attitude", "acceleration", "position"):
             raise UserError(f"--command = {command!r}: allowed attitude, acceleration, position")
         self.command = command
@@ -277,6 +335,10 @@ class GroundStation:
                 f"missing {missing or '-'}, unknown {extra or '-'}"
             )
         self.safety = safety or SafetyConfig(min_separation_m=0.6 * sc.formation.min_separation_m)
+        if mocap == "mavlink":  # positions are estimates: the separation rule keeps a margin
+            self.safety = dataclasses.replace(
+                self.safety, min_separation_m=self.safety.min_separation_m + 2.0 * ESTIMATE_ERROR_M
+            )
         key = None
         if signing_key is not None:
             from .link.mavlink import load_signing_key
@@ -309,9 +371,18 @@ class GroundStation:
         self.last_rejection: dict[str, str] = {}
         self.log_rows = np.zeros((len(self.names), len(LOG_FIELDS)))
         self.interventions: list[tuple[float, str, str]] = []  # supervisor landings (t, vehicle, cause)
+        self.refusals_seen = dict.fromkeys(self.names, 0)  # refusals already handled, per vehicle
+        self.arm_refusals = dict.fromkeys(self.names, 0)  # refused arms and mode changes
+        self.last_refusal: dict[str, str] = {}  # the last refusal logged, per vehicle
+        self.confirmed: set[str] = set()  # seen armed and in the command mode by telemetry
+        self.aborted = ""  # why the flight was aborted ("" if it was not)
+        self.hold_s = 0.0  # how long the schedule waited for arming confirmations [s]
         self.t0 = 0.0
         self.missed_ticks = 0
         self.writer: FlightLogWriter | None = None
+        self.preflight_s = 0.0  # how long the pre-flight checks took [s]
+        self.niceness = os.nice(0)  # the process's scheduling niceness in flight
+        self.last_poll = -math.inf  # when the links were last read [s, monotonic]
 
     # ---- events ---------------------------------------------------------------------
     def _event(self, t: float, vehicle: str, what: str, value: object = "") -> None:
@@ -422,6 +493,7 @@ class GroundStation:
             self.mocap.start()
         t0 = time.monotonic()
         seen: dict[str, list[float]] = {n: [] for n in self.names}  # plausible poses only
+        where: dict[str, np.ndarray] = {}  # the newest plausible position of each body
         rejected: dict[str, str] = {}
         expected = (sc.mocap.rate_hz or sc.rates.mocap_hz) if self.mocap else 40.0
 
@@ -429,20 +501,33 @@ class GroundStation:
             rates = {n: sum(1 for t in ts if now - t <= 1.0) for n, ts in seen.items()}
             return [f"{n} ({r} Hz)" for n, r in rates.items() if r < 0.5 * expected]
 
+        last_hb = -math.inf
+        asked = dict.fromkeys(self.names, 0)  # telemetry requests sent, per vehicle
         while time.monotonic() - t0 < timeout_s:
-            for v in self.vehicles.values():
+            beat = time.monotonic() - last_hb >= 1.0  # a ground station's heartbeat: 1 Hz
+            for name, v in self.vehicles.items():
                 v.poll()
-                v.heartbeat()
+                if beat:
+                    v.heartbeat()
+                    missing = self._slow_telemetry(v, time.monotonic())
+                    if missing:  # ask (again) for what does not arrive
+                        v.request_streams(missing, fallback=v.dialect == "ardupilot" and asked[name] > 0)
+                        asked[name] += 1
                 v.send_attitude((1.0, 0.0, 0.0, 0.0), 0.0)  # stream before OFFBOARD (PX4 needs it)
+            if beat:
+                last_hb = time.monotonic()
             for name, th, p, q in self._samples():
                 why = implausible(None, 0.0, p, q, self.safety.max_speed_m_s, self.frame_dt)
                 if why:
                     rejected[name] = why
                 else:
                     seen[name].append(th)
+                    where[name] = np.asarray(p, dtype=float)
             now = time.monotonic()
             links_ok = all(now - v.tm.t_heartbeat < 2.0 for v in self.vehicles.values())
-            if links_ok and not slow_bodies(now) and now - t0 >= 1.5:
+            telemetry_ok = not any(self._slow_telemetry(v, now) for v in self.vehicles.values())
+            if links_ok and telemetry_ok and not slow_bodies(now) and now - t0 >= 1.5:
+                self._check_start(where)
                 return
             time.sleep(0.02)
         now = time.monotonic()
@@ -452,6 +537,11 @@ class GroundStation:
             problems.append(f"no heartbeat from {', '.join(dead)}")
         if slow_bodies(now):
             problems.append(f"mocap too slow or missing: {', '.join(slow_bodies(now))}")
+        for name, v in self.vehicles.items():
+            if name in dead:
+                continue
+            for typ, hz in self._slow_telemetry(v, now).items():
+                problems.append(self._telemetry_problem(v, typ, hz, now))
         for name, why in rejected.items():
             problems.append(f"implausible poses of {name} ({why})")
         if self.mocap is not None and self.mocap.error:
@@ -459,6 +549,61 @@ class GroundStation:
         elif self.mocap is not None and not self.mocap.connected:
             problems.append(f"no answer from the mocap server ({self.mocap_url})")
         raise UserError("refused before take-off: " + "; ".join(problems))
+
+    @staticmethod
+    def _slow_telemetry(v: MavlinkVehicle, now: float) -> dict[str, float]:
+        """The telemetry of ``v`` that arrives slower than :data:`MIN_TELEMETRY_HZ`, as
+        message type -> the rate to ask for [Hz]."""
+        out = {}
+        for key, hz in TELEMETRY_HZ.items():
+            typ = key if key != "attitude" else ("ATTITUDE_QUATERNION" if v.dialect == "px4" else "ATTITUDE")
+            if v.tm.rate_hz(typ, now) < MIN_TELEMETRY_HZ[key]:
+                out[typ] = hz
+        return out
+
+    @staticmethod
+    def _telemetry_problem(v: MavlinkVehicle, typ: str, hz: float, now: float) -> str:
+        """A missing stream, with what was asked and the parameter that sets it."""
+        key = "attitude" if typ.startswith("ATTITUDE") else typ
+        how = "MAV_CMD_SET_MESSAGE_INTERVAL"
+        if v.dialect == "ardupilot":
+            how += " and REQUEST_DATA_STREAM"
+            hint = f"ArduPilot: set {APM_STREAMS[typ][1]} (SRn_* of the link's serial port n) to {hz:g}"
+        else:
+            hint = "PX4: the link's MAVLink instance must stream it (MAV_n_MODE, MAV_n_RATE)"
+        return (
+            f"{v.name}: {typ} at {v.tm.rate_hz(typ, now):.0f} Hz, at least "
+            f"{MIN_TELEMETRY_HZ[key]:g} Hz needed (asked {hz:g} Hz with {how}; {hint})"
+        )
+
+    def _check_start(self, where: dict[str, np.ndarray]) -> None:
+        """Refuse a start where a vehicle is not on its pad (within :data:`PAD_TOLERANCE_M`
+        horizontally and :data:`ON_FLOOR_M` of the floor) or two vehicles stand closer than
+        the minimum separation: the wrong body, a swapped pair, or (telemetry as mocap)
+        estimates that share no frame. ``where``: each vehicle's newest position [m]."""
+        problems = []
+        for i, name in enumerate(self.names):
+            p, pad = where[name], self.st.pads[i]
+            off = float(np.hypot(p[0] - pad[0], p[1] - pad[1]))
+            if off > PAD_TOLERANCE_M or p[2] > ON_FLOOR_M:
+                problems.append(
+                    f"{name} is at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m, not on its pad "
+                    f"({pad[0]:.2f}, {pad[1]:.2f}) m (allowed: {PAD_TOLERANCE_M:g} m from it, "
+                    f"{ON_FLOOR_M:g} m above the floor)"
+                )
+        for a in range(len(self.names)):
+            for b in range(a + 1, len(self.names)):
+                pa, pb = where[self.names[a]], where[self.names[b]]
+                d = float(np.linalg.norm(pa - pb))
+                if d < self.safety.min_separation_m:
+                    problems.append(
+                        f"{self.names[a]} and {self.names[b]} are {d:.2f} m apart, less than the minimum "
+                        f"separation {self.safety.min_separation_m:.2f} m"
+                    )
+        if problems:
+            if self.mocap is None:
+                problems.append("with --mocap mavlink each position is the autopilot's own estimate")
+            raise UserError("refused before take-off: " + "; ".join(problems))
 
     def _samples(self) -> list[tuple[str, float, np.ndarray, np.ndarray]]:
         """(name, host time, position, quaternion) of every new pose."""
@@ -469,8 +614,13 @@ class GroundStation:
             tm = v.tm
             if tm.position is not None and tm.t_position != self.telemetry_used.get(name):
                 self.telemetry_used[name] = tm.t_position
-                out.append(
-                    (name, tm.t_position, np.array(tm.position), np.array(tm.quaternion or (1, 0, 0, 0)))
+                out.append(  # stamped with the autopilot's own clock (see Telemetry.t_position_stamp)
+                    (
+                        name,
+                        tm.t_position_stamp,
+                        np.array(tm.position),
+                        np.array(tm.quaternion or (1, 0, 0, 0)),
+                    )
                 )
         return out
 
@@ -486,6 +636,10 @@ class GroundStation:
         meta.update(
             {
                 "position": "meas",
+                "position_source": (
+                    "mocap" if self.mocap is not None else "autopilot estimate (LOCAL_POSITION_NED)"
+                ),
+                "min_separation_m": self.safety.min_separation_m,
                 "names": self.names,
                 "mocap": self.mocap_url,
                 "links": {n: v.url for n, v in self.vehicles.items()},
@@ -493,7 +647,16 @@ class GroundStation:
         )
         self.writer = None
         self.warm_up()
+        self.niceness = raise_priority()  # start-up done: the loop (and the mocap reader) first
+        if self.mocap is None:
+            console.print(
+                "positions are the autopilots' own estimates (LOCAL_POSITION_NED), not mocap: the "
+                f"separation rule keeps {2 * ESTIMATE_ERROR_M:.2f} m more "
+                f"({self.safety.min_separation_m:.2f} m)"
+            )
+        t_pre = time.monotonic()
         self.preflight()
+        self.preflight_s = time.monotonic() - t_pre
         self.writer = writer = FlightLogWriter(self.log_dir, meta)
         old = signal.signal(signal.SIGINT, self.on_sigint)
         self.seen_times = {n: deque(maxlen=2000) for n in self.names}
@@ -547,7 +710,8 @@ class GroundStation:
                     self.newest_host = th if self.newest_host is None else max(self.newest_host, th)
                     self.seen_times[name].append(th)
                     i = self.names.index(name)
-                    ts = self._frame_time(name, th - self.t0)
+                    # mocap frames come on a fixed grid; telemetry keeps its own stamps and rate
+                    ts = self._frame_time(name, th - self.t0) if self.mocap is not None else th - self.t0
                     why = implausible(self.last_pos[name], ts, p, q, self.safety.max_speed_m_s, self.frame_dt)
                     if why:
                         if why != self.last_rejection.get(name):  # log each new reason once
@@ -561,7 +725,24 @@ class GroundStation:
                         self.cs, cp, i, ts, p[0], p[1], p[2], q[0], q[1], q[2], q[3], self.ev, self.evn
                     )
                 self._supervise(t)
-                control_tick(self.cs, cp, tp, mp, t, dt, self.ev, self.evn)
+                # the schedule waits before take-off until every autopilot confirms it is armed
+                # and in the command mode (mission time = flight time - the wait)
+                waiting = [
+                    n for n in self.names if n not in self.confirmed and n not in self.lost | self.killed
+                ]
+                if waiting and not self.aborted and t - self.hold_s >= mp[MP_T_TAKEOFF] - dt:
+                    if self.hold_s == 0.0:
+                        self._event(t, waiting[0], "hold_for_arming", ", ".join(waiting))
+                    self.hold_s = t - (mp[MP_T_TAKEOFF] - dt)
+                    if self.hold_s > ARM_TIMEOUT_S:
+                        self.aborted = (
+                            f"{', '.join(waiting)} not armed in the command mode after "
+                            f"{ARM_TIMEOUT_S:g} s of waiting"
+                        )
+                        for j in range(len(self.names)):
+                            self._land(j, t, f"aborted: {self.aborted}")
+                t_mission = t - self.hold_s
+                control_tick(self.cs, cp, tp, mp, t_mission, dt, self.ev, self.evn)
                 frame_host = self.newest_host
                 if self.newest_host is not None:  # frame arrival -> command ready
                     now = time.monotonic()
@@ -583,12 +764,27 @@ class GroundStation:
                         phases[i] = ph
                     # arm/offboard and disarm by state, repeated until telemetry agrees
                     v = self.vehicles[name]
-                    if name in self.lost or name in self.killed or t - last_cmd[i] < 0.5:
+                    if name in self.lost or name in self.killed:
+                        continue
+                    in_mode = v.tm.armed and self._offboard(v)
+                    if in_mode:
+                        self.confirmed.add(name)
+                    if t - last_cmd[i] < 0.5:
                         continue
                     if ph == PH_LANDED and v.tm.armed:
                         v.arm(False)
                         last_cmd[i] = t
-                    elif ph not in (0, PH_LANDED) and (not v.tm.armed or not self._offboard(v)):
+                    elif ph == PH_LAND and not v.tm.armed and self.cs[i, CS_OWN + 2] < 0.2:
+                        pass  # touched down and disarmed by its own land detector: landed
+                    elif ph not in (0, PH_LANDED) and not in_mode and name in self.confirmed:
+                        # it was armed and in the command mode, and now is not: the autopilot
+                        # (a failsafe, its land detector) or its pilot took it. It is never
+                        # re-armed in the air; the others act as on a lost vehicle.
+                        why = "disarmed" if not v.tm.armed else "left the command mode"
+                        self.lost.add(name)
+                        self._event(t, name, "taken_by_autopilot", f"{why} by the autopilot or its pilot")
+                        self._others(i, t, f"{name} {why} by its autopilot")
+                    elif ph not in (0, PH_LANDED) and not in_mode:
                         v.arm(True)
                         v.set_offboard()
                         last_cmd[i] = t
@@ -596,6 +792,9 @@ class GroundStation:
                 # watchdogs and arming logic use what arrived up to the previous tick)
                 for v in self.vehicles.values():
                     v.poll()
+                self.last_poll = time.monotonic()
+                for i, name in enumerate(self.names):
+                    self._refusals(i, name, t)
                 if vision_every and k % vision_every == 0:
                     for name in self.names:
                         last = self.last_pos[name]
@@ -621,7 +820,7 @@ class GroundStation:
                     for n in self.names
                     if n not in self.killed and n not in self.silent and self.vehicles[n].tm.armed
                 ]
-                if all(landed) and t > mp[MP_T_TAKEOFF]:
+                if all(landed) and (t - self.hold_s > mp[MP_T_TAKEOFF] or self.aborted):
                     # done once every vehicle's own heartbeat says disarmed (commands repeat above)
                     t_all_landed = t if t_all_landed is None else t_all_landed
                     if not armed:
@@ -629,6 +828,9 @@ class GroundStation:
                         break
                     if t - t_all_landed > DISARM_TIMEOUT_S:
                         reason = f"landed, but {', '.join(armed)} did not confirm disarming"
+                        refused = [self.last_refusal[n] for n in armed if n in self.last_refusal]
+                        if refused:
+                            reason += f" (last refusal: {refused[-1]})"
                         self._event(t, armed[0], "disarm_unconfirmed", reason)
                         break
                 else:
@@ -648,17 +850,50 @@ class GroundStation:
                     "ticks": len(self.tick_times),
                     "missed_ticks": self.missed_ticks,
                     "flight_s": self.tick_times[-1] if self.tick_times else 0.0,
+                    "preflight_s": self.preflight_s,
+                    "niceness": self.niceness,
+                    "hold_for_arming_s": self.hold_s,
+                    "refusals": {
+                        n: [list(r) for r in v.tm.refusals] for n, v in self.vehicles.items() if v.tm.refusals
+                    },
                 }
             )
             if self.mocap is not None:
                 self.mocap.close()
         completed = (
-            reason == "all vehicles landed" and not self.killed and not self.lost and not self.interventions
+            reason == "all vehicles landed"
+            and not self.killed
+            and not self.lost
+            and not self.interventions
+            and not self.aborted
         )
-        if self.interventions:
+        if self.aborted:
+            reason += f" (aborted: {self.aborted})"
+        elif self.interventions:
             _, who, cause = self.interventions[0]
             reason += f" (first safety action: {who} land, {cause})"
         return FlightResult(completed, reason, self.events, self.log_dir)
+
+    def _refusals(self, i: int, name: str, t: float) -> None:
+        """Report each command the autopilot refused (its COMMAND_ACK result and STATUSTEXT
+        reason; each distinct refusal logged once in a row), and abort the flight when one
+        vehicle's arm or mode change has been refused :data:`MAX_REFUSALS` times before
+        take-off (the others land; ``fly`` exits non-zero naming it)."""
+        v = self.vehicles[name]
+        new = v.tm.refusals[self.refusals_seen[name] :]
+        self.refusals_seen[name] = len(v.tm.refusals)
+        for _, what, result, reason in new:
+            text = f"{what} {result}" + (f": {reason}" if reason else "")
+            if text != self.last_refusal.get(name):
+                self._event(t, name, "refused", text)
+            self.last_refusal[name] = text
+            if what == "arm" or what.startswith("mode "):
+                self.arm_refusals[name] += 1
+                too_many = self.arm_refusals[name] >= MAX_REFUSALS
+                if too_many and not self.aborted and name not in self.confirmed:
+                    self.aborted = f"{name}'s {text} ({self.arm_refusals[name]} times)"
+                    for j in range(len(self.names)):
+                        self._land(j, t, f"aborted: {self.aborted}")
 
     def link_stats(self) -> dict[str, dict[str, int]]:
         """Per vehicle: valid messages from its autopilot, malformed frames, and messages
@@ -712,7 +947,8 @@ class GroundStation:
                     why += f" (poses rejected: {self.last_rejection[name]})"
                 self._event(t, name, "mocap_lost", why)
                 self._others(i, t, f"{name} lost mocap")
-            link_age = now_host - self.vehicles[name].tm.t_rx
+            # as of the last look at the link (a station that stalled has not read it since)
+            link_age = self.last_poll - self.vehicles[name].tm.t_rx
             if name not in self.lost and link_age > s.link_timeout_s:
                 self.lost.add(name)
                 self.silent.add(name)
@@ -729,8 +965,10 @@ class GroundStation:
                 and ar.y_m[0] + m <= p[1] <= ar.y_m[1] - m
                 and p[2] <= ar.z_m[1] - m
             )
-            if not inside_arena:
+            if not inside_arena and sc.arena.exit_action == "kill":
                 self._kill(i, t, f"outside the arena at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
+            elif not inside_arena:
+                self._land(i, t, f"outside the arena at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
             elif not inside_fence:
                 self._land(i, t, f"geofence at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
         # separation, all pairs at once (vehicles with a stale pose left out)

@@ -49,3 +49,26 @@ def yaw_enu_to_ned(yaw: float) -> float:
 def yaw_ned_to_enu(yaw: float) -> float:
     """Inverse of :func:`yaw_enu_to_ned` (the same map)."""
     return yaw_enu_to_ned(yaw)
+
+
+def euler_to_quat_frd(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """MAVLink ATTITUDE angles [rad] (Z-Y-X: yaw, then pitch, then roll; body FRD -> world
+    NED) -> quaternion (w, x, y, z) in the same frames."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def quat_to_euler_frd(q: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
+    """Inverse of :func:`euler_to_quat_frd`: (roll, pitch, yaw) [rad]."""
+    w, x, y, z = (float(c) for c in q)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw

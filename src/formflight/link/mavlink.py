@@ -1,6 +1,7 @@
 """MAVLink to PX4 (OFFBOARD) or ArduPilot (GUIDED) vehicles, ground-station side.
 
-Links: ``udp:HOST:PORT`` (the vehicle listens there), ``tcp:HOST:PORT``,
+Links: ``udpout:HOST:PORT`` or ``udp:HOST:PORT`` (the vehicle listens there),
+``udpin:HOST:PORT`` (the station listens there), ``tcp:HOST:PORT``,
 ``serial:/dev/ttyUSB0:57600``. Frames are converted only here (``link.frames``): the caller
 speaks ENU/FLU, SI units, and the thrust of an attitude target as a fraction 0..1 of the
 vehicle's maximum total thrust.
@@ -12,12 +13,21 @@ import contextlib
 import math
 import os
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from ..errors import UserError
-from .frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu, yaw_enu_to_ned
+from .frames import (
+    enu_to_ned,
+    euler_to_quat_frd,
+    ned_to_enu,
+    quat_enu_to_ned,
+    quat_ned_to_enu,
+    quat_to_euler_frd,
+    yaw_enu_to_ned,
+)
 
 if TYPE_CHECKING:
     import numpy as np
@@ -33,6 +43,17 @@ FORCE_DISARM = 21196
 PX4_OFFBOARD = 6  # PX4 custom main mode
 APM_GUIDED, APM_GUIDED_NOGPS, APM_LAND = 4, 20, 9
 MASK_POSITION_YAW = 2552
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+#: ArduPilot's stream group (MAV_DATA_STREAM) for each message the station needs, and the
+#: parameter that sets its rate on serial port 0 (``SRn_`` for port n; GCS_Mavlink.cpp)
+APM_STREAMS = {
+    "LOCAL_POSITION_NED": (6, "SR0_POSITION"),
+    "ATTITUDE": (10, "SR0_EXTRA1"),
+    "ATTITUDE_QUATERNION": (10, "SR0_EXTRA1"),
+    "SYS_STATUS": (2, "SR0_EXT_STAT"),
+}
+#: COMMAND_ACK results that refuse a command (MAV_RESULT), by name
+REFUSED = {1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED", 6: "CANCELLED"}
 MSG_BYTES = {
     "SET_ATTITUDE_TARGET": 51,
     "SET_POSITION_TARGET_LOCAL_NED": 65,
@@ -46,7 +67,10 @@ def mavutil() -> Any:
     try:
         from pymavlink import mavutil as mu
     except ImportError:
-        raise UserError("MAVLink links need the lab extra: pip install 'formflight[lab]'") from None
+        raise UserError(
+            "MAVLink links need pymavlink, from the lab extra: pip install 'formflight[lab]' "
+            "(from a source checkout: pip install '.[lab]')"
+        ) from None
     return mu
 
 
@@ -72,6 +96,12 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
 def parse_link(url: str) -> tuple[str, int | None, str]:
     """``udp:127.0.0.1:14541[?baud=57600]`` -> (pymavlink device, baud or None, kind).
 
+    Which side listens: ``udpout:HOST:PORT`` (or plain ``udp:``) sends to a vehicle that
+    listens on HOST:PORT; ``udpin:HOST:PORT`` listens there and answers whoever sends
+    (PX4's software-in-the-loop sends its offboard stream to 14540 + N, and listens on
+    14580 + N; ArduPilot's listens on the port its ``--out``/``-A`` option names). These
+    are pymavlink's and MAVSDK's prefixes.
+
     ``?baud=`` declares the radio behind a network link (a radio bridge, or ``sitl --radio``)
     so that the pre-flight byte-budget check applies to it.
 
@@ -90,15 +120,20 @@ def parse_link(url: str) -> tuple[str, int | None, str]:
         except ValueError:
             raise UserError(f"link {url!r}: baud must be a whole number") from None
     try:
-        if kind == "udp" and len(parts) == 3:
+        if kind in ("udp", "udpout") and len(parts) == 3:
             return f"udpout:{parts[1]}:{int(parts[2])}", declared, "udp"
+        if kind == "udpin" and len(parts) == 3:
+            return f"udpin:{parts[1]}:{int(parts[2])}", declared, "udp"
         if kind == "tcp" and len(parts) == 3:
             return f"tcp:{parts[1]}:{int(parts[2])}", declared, "tcp"
         if kind == "serial" and len(parts) == 3:
             return parts[1], int(parts[2]), "serial"
     except ValueError:
         pass
-    raise UserError(f"link {url!r}: expected udp:HOST:PORT, tcp:HOST:PORT or serial:/dev/ttyUSB0:BAUD")
+    raise UserError(
+        f"link {url!r}: expected udpout:HOST:PORT (or udp:, the vehicle listens there), "
+        "udpin:HOST:PORT (the station listens there), tcp:HOST:PORT or serial:/dev/ttyUSB0:BAUD"
+    )
 
 
 def link_budget(
@@ -120,6 +155,12 @@ class Telemetry:
     t_heartbeat: float = -math.inf
     t_rx: float = -math.inf  # any valid message from the vehicle: the link watchdog's clock
     t_position: float = -math.inf
+    #: the autopilot's own time of that position [s] (LOCAL_POSITION_NED.time_boot_ms), and
+    #: the host's estimate of it: boot time + the smallest host-minus-boot offset seen
+    #: (the least-delayed message; allowed to drift 1e-4 s per message)
+    t_position_boot: float = math.nan
+    t_position_stamp: float = -math.inf
+    _boot_offset: float = math.inf
     position: tuple[float, float, float] | None = None
     velocity: tuple[float, float, float] | None = None
     quaternion: tuple[float, float, float, float] | None = None
@@ -130,6 +171,17 @@ class Telemetry:
     bad_data: int = 0
     foreign: int = 0  # messages from other systems on the same link (ignored)
     acks: list[tuple[int, int]] = field(default_factory=list)
+    #: STATUSTEXT messages (host time, severity, text), newest last (the autopilot's reasons)
+    texts: deque[tuple[float, int, str]] = field(default_factory=lambda: deque(maxlen=64))
+    #: refused commands (host time, what was asked, result name, the autopilot's reason)
+    refusals: list[tuple[float, str, str, str]] = field(default_factory=list)
+    #: host arrival times of the newest messages, by message type (rates for pre-flight)
+    arrivals: dict[str, deque[float]] = field(default_factory=dict)
+
+    def rate_hz(self, typ: str, now: float, window_s: float = 1.0) -> float:
+        """How many ``typ`` messages arrived per second over the last ``window_s``."""
+        got = self.arrivals.get(typ, ())
+        return sum(1 for t in got if now - t <= window_s) / window_s
 
 
 class MavlinkVehicle:
@@ -154,6 +206,7 @@ class MavlinkVehicle:
         self.target = 1
         self.autopilot: tuple[int, int] | None = None  # (system, component) of the vehicle
         self.tm = Telemetry()
+        self.asked: dict[int, str] = {}  # what the last command of each id asked (for its ACK)
         self.sent = 0
         #: messages sent, by kind: setpoints (attitude or position targets), vision
         #: estimates, commands (COMMAND_LONG), heartbeats
@@ -221,20 +274,40 @@ class MavlinkVehicle:
                 continue
             self.tm.rx_messages += 1
             self.tm.t_rx = t
+            arrivals = self.tm.arrivals.get(typ)
+            if arrivals is None:
+                arrivals = self.tm.arrivals[typ] = deque(maxlen=512)
+            arrivals.append(t)
             if typ == "HEARTBEAT" and src == self.autopilot:
                 self.tm.t_heartbeat = t
                 self.tm.armed = bool(m.base_mode & 128)
                 self.tm.custom_mode = int(m.custom_mode)
             elif typ == "LOCAL_POSITION_NED":
                 self.tm.t_position = t
+                boot = m.time_boot_ms / 1000.0
+                if boot < self.tm.t_position_boot:  # the autopilot rebooted (or wrapped): start again
+                    self.tm._boot_offset = math.inf
+                self.tm.t_position_boot = boot
+                self.tm._boot_offset = min(self.tm._boot_offset + 1e-4, t - boot)
+                self.tm.t_position_stamp = boot + self.tm._boot_offset
                 self.tm.position = ned_to_enu((m.x, m.y, m.z))
                 self.tm.velocity = ned_to_enu((m.vx, m.vy, m.vz))
             elif typ == "ATTITUDE_QUATERNION":
                 self.tm.quaternion = quat_ned_to_enu((m.q1, m.q2, m.q3, m.q4))
+            elif typ == "ATTITUDE" and "ATTITUDE_QUATERNION" not in self.tm.arrivals:
+                # ArduPilot's usual attitude message (roll, pitch, yaw [rad], NED/FRD)
+                self.tm.quaternion = quat_ned_to_enu(euler_to_quat_frd(m.roll, m.pitch, m.yaw))
             elif typ == "SYS_STATUS":
                 self.tm.battery_v = m.voltage_battery / 1000.0 if m.voltage_battery != 65535 else math.nan
             elif typ == "COMMAND_ACK":
-                self.tm.acks.append((int(m.command), int(m.result)))
+                cmd, res = int(m.command), int(m.result)
+                self.tm.acks.append((cmd, res))
+                if res in REFUSED:
+                    what = self.asked.get(cmd, f"command {cmd}")
+                    self.tm.refusals.append((t, what, REFUSED[res], self._reason(t)))
+            elif typ == "STATUSTEXT":
+                text = m.text.decode(errors="replace") if isinstance(m.text, bytes) else str(m.text)
+                self.tm.texts.append((t, int(m.severity), text.rstrip("\x00").strip()))
         return len(msgs)
 
     @staticmethod
@@ -248,12 +321,39 @@ class MavlinkVehicle:
     def takeoff(self, height_m: float) -> None:
         """MAV_CMD_NAV_TAKEOFF to ``height_m`` above the take-off point (the autopilot's own
         take-off; ``fly`` takes off through its own controller and does not use it)."""
-        self._command(MAV_CMD_TAKEOFF, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, float(height_m))
+        self._command(
+            MAV_CMD_TAKEOFF, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, float(height_m), what="take-off"
+        )
 
-    def _command(self, cmd: int, *params: float) -> None:
+    def _reason(self, t: float, window_s: float = 2.0) -> str:
+        """The newest warning-or-worse STATUSTEXT of the last ``window_s`` seconds: the
+        autopilot's reason for a refusal (it sends the text just before the ACK)."""
+        for tt, severity, text in reversed(self.tm.texts):
+            if t - tt > window_s:
+                break
+            if severity <= 4:  # MAV_SEVERITY_WARNING or worse
+                return text
+        return ""
+
+    def _command(self, cmd: int, *params: float, what: str = "") -> None:
+        self.asked[cmd] = what or f"command {cmd}"
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
         self.mav.command_long_send(self.target, 1, cmd, 0, *p)
         self._count("command")
+
+    def request_streams(self, rates_hz: dict[str, float], fallback: bool = False) -> None:
+        """Ask the autopilot to stream each message at its rate: MAV_CMD_SET_MESSAGE_INTERVAL
+        (PX4 and ArduPilot). With ``fallback`` (ArduPilot, when the interval commands were
+        refused or not honoured) also REQUEST_DATA_STREAM for the stream group that carries
+        it (:data:`APM_STREAMS`), which sets the link's SRn_* rates."""
+        mu = mavutil().mavlink
+        for typ, hz in rates_hz.items():
+            msg_id = getattr(mu, f"MAVLINK_MSG_ID_{typ}")
+            self._command(MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / hz, what=f"interval {typ}")
+            if fallback and typ in APM_STREAMS:
+                stream, _ = APM_STREAMS[typ]
+                self.mav.request_data_stream_send(self.target, 1, stream, max(1, round(hz)), 1)
+                self._count("command")
 
     def heartbeat(self) -> None:
         mu = mavutil()
@@ -261,21 +361,24 @@ class MavlinkVehicle:
         self._count("heartbeat")
 
     def arm(self, on: bool = True) -> None:
-        self._command(MAV_CMD_ARM, 1.0 if on else 0.0)
+        self._command(MAV_CMD_ARM, 1.0 if on else 0.0, what="arm" if on else "disarm")
 
     def set_offboard(self) -> None:
         """PX4: OFFBOARD; ArduPilot: GUIDED_NOGPS (attitude targets)."""
         self._command(
-            MAV_CMD_SET_MODE, 1.0, float(PX4_OFFBOARD if self.dialect == "px4" else APM_GUIDED_NOGPS)
+            MAV_CMD_SET_MODE,
+            1.0,
+            float(PX4_OFFBOARD if self.dialect == "px4" else APM_GUIDED_NOGPS),
+            what="mode OFFBOARD" if self.dialect == "px4" else "mode GUIDED_NOGPS",
         )
 
     def land(self) -> None:
         """The autopilot's own landing (no position control from the station needed)."""
-        self._command(MAV_CMD_LAND)
+        self._command(MAV_CMD_LAND, what="land")
 
     def kill(self) -> None:
         """Motors off now: force-disarm (works in flight on PX4 and ArduPilot)."""
-        self._command(MAV_CMD_ARM, 0.0, float(FORCE_DISARM))
+        self._command(MAV_CMD_ARM, 0.0, float(FORCE_DISARM), what="force-disarm")
 
     def send_attitude(self, q_enu: Vector, thrust_frac: float) -> None:
         """SET_ATTITUDE_TARGET: attitude (w, x, y, z; body FLU -> ENU) and thrust 0..1."""
@@ -330,13 +433,8 @@ class MavlinkVehicle:
 
     def send_vision(self, p_enu: Vector, q_enu: Vector, t_host: float) -> None:
         """VISION_POSITION_ESTIMATE (mocap into the autopilot's estimator; covariance unknown)."""
-        from .frames import quat_enu_to_ned as qn
-
         x, y, z = enu_to_ned(p_enu)
-        w, qx, qy, qz = qn(q_enu)
-        roll = math.atan2(2 * (w * qx + qy * qz), 1 - 2 * (qx * qx + qy * qy))
-        pitch = math.asin(max(-1.0, min(1.0, 2 * (w * qy - qz * qx))))
-        yaw = math.atan2(2 * (w * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+        roll, pitch, yaw = quat_to_euler_frd(quat_enu_to_ned(q_enu))
         self.mav.vision_position_estimate_send(
             int(t_host * 1e6), x, y, z, roll, pitch, yaw, [math.nan] + [0.0] * 20
         )
