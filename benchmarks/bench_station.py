@@ -47,10 +47,13 @@ def run(n: int, duration: float, port: int, nice: int = 0) -> dict:
                 str(port + 50),
                 "--duration",
                 str(duration + 60),
+                "--guide-params",
             ],
             stdout=subprocess.PIPE,
             text=True,
             preexec_fn=(lambda: os.nice(nice)) if nice else None,
+            # a lab niced on purpose keeps that priority (it would raise its own otherwise)
+            env=dict(os.environ, FORMFLIGHT_REALTIME="0") if nice else None,
         )
         while not sitl.stdout.readline().startswith("ready"):
             pass

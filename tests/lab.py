@@ -48,9 +48,13 @@ def wait_until(cond: Callable[[], object], timeout: float, what: str, poll_s: fl
 class Lab:
     """``formflight sitl`` in a child process; its output is collected line by line."""
 
-    def __init__(self, *extra: str, scen: str = SHORT, vehicles: int | None = None) -> None:
+    def __init__(
+        self, *extra: str, scen: str = SHORT, vehicles: int | None = None, lab_params: bool = True
+    ) -> None:
         cmd = [sys.executable, "-m", "formflight.cli", "sitl", scen, "--mavlink-base-port", "0"]
         cmd += ["--mocap-port", "0", "--duration", "600", *extra]
+        if lab_params:  # the failsafe parameters the lab guide tells a lab to set
+            cmd.append("--guide-params")
         if vehicles:
             cmd += ["--vehicles", str(vehicles)]
         self.proc = subprocess.Popen(

@@ -34,3 +34,16 @@ def test_a_process_already_higher_is_left_alone():
         pytest.skip("only root can start a process below niceness 0")
     got, _ = run(preexec=lambda: os.nice(-15))
     assert got == -15
+
+
+def test_the_environment_can_keep_the_priority():
+    r = subprocess.run(
+        [sys.executable, "-c", SCRIPT],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, FORMFLIGHT_REALTIME="0"),
+        preexec_fn=lambda: os.nice(5),
+    )
+    assert r.returncode == 0, r.stderr
+    assert [int(x) for x in r.stdout.split()] == [5, 5]

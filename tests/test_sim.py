@@ -132,3 +132,20 @@ def test_other_shipped_scenarios_fly(name):
     assert m["flight"]["all_landed_disarmed"]
     assert m["formation"]["min_separation_m"] >= sc.formation.min_separation_m
     assert m["formation"]["rms_error_m"] < 0.05
+
+
+def test_touchdown_is_slow_on_every_vehicle():
+    """The landing ends with a constant slow descent: every vehicle touches the floor at
+    about LAND_FINAL_SPEED_M_S (0.15 m/s), well under 0.3 m/s, and is then disarmed."""
+    from formflight.mission import LAND_FINAL_SPEED_M_S, PH_LAND
+
+    res = simulate(load_scenario("three_followers"), seed=2)
+    log = res.log
+    for i, name in enumerate(log.names):
+        z, vz, ph = (log.data[:, i, LF[k]] for k in ("z", "vz", "phase"))
+        land = int(np.argmax(ph == PH_LAND))
+        k = land + int(np.argmax(z[land:] < 0.005))  # first sample on the floor
+        assert k > land, name
+        assert abs(vz[k - 1]) < 0.3 and abs(vz[k - 1]) == pytest.approx(LAND_FINAL_SPEED_M_S, abs=0.05), name
+        assert np.abs(vz[land:k]).max() < 1.0  # the first part of the descent is brisk, not a drop
+    assert compute_metrics(log)["flight"]["all_landed_disarmed"]

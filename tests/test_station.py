@@ -17,7 +17,7 @@ import threading
 import numpy as np
 import pytest
 
-from formflight.log import read_log
+from formflight.log import LF, read_log
 from formflight.metrics import compute_metrics
 from formflight.scenario import load_scenario
 from formflight.sim import simulate
@@ -85,6 +85,11 @@ def test_nominal_flight_matches_the_simulator(tmp_path, sim_short):
     log = read_log(tmp_path / "log")
     fm = compute_metrics(log, position="meas")
     assert fm["formation"]["rms_error_m"] < sim_short["formation"]["rms_error_m"] + 0.03
+    # a slow touchdown on the real-time loop too (estimated vertical speed near the floor)
+    for i, name in enumerate(log.names):
+        z, vz = log.data[:, i, LF["z_meas"]], log.data[:, i, LF["vz_est"]]
+        near = (z < 0.1) & (log.t > log.meta["t_land"])
+        assert near.any() and np.abs(vz[near]).max() < 0.3, name
     assert fm["formation"]["min_separation_m"] > 0.8
     assert log.meta["position"] == "meas"
     # the flight log makes the paper's figures, through the CLI
@@ -286,6 +291,24 @@ def test_refused_arm_aborts_before_takeoff(tmp_path):
 
 
 @group_a
+def test_ardupilot_position_targets_in_guided_nogps_never_take_off(tmp_path):
+    # ArduCopter's GUIDED_NOGPS ignores position targets: the vehicles sit on their pads, and
+    # the station says so instead of "flight completed"
+    rc, out, err, lab_out = fly_in_lab(
+        tmp_path,
+        ("--autopilot", "ardupilot"),
+        ("--autopilot", "ardupilot", "--command", "position"),
+        scen=FAULTS,
+    )
+    assert rc == 1, out + err
+    assert "flight completed" not in out and "did not leave the pad" in out
+    ev = events(tmp_path)
+    assert [e[2] for e in ev if e[2] == "no_progress"] == ["no_progress"]
+    for name in ("leader", "follower1"):
+        assert phases(ev, name)[-1] == "landed" and f"{name}: disarmed" in lab_out
+
+
+@group_a
 def test_station_killed_vehicles_failsafe(tmp_path):
     with Lab(scen=FAULTS) as lab:
         fl = Flight(lab, tmp_path / "log", scen=FAULTS)
@@ -317,7 +340,7 @@ def test_estop_lands_all(tmp_path):
         assert phases(ev, name)[-1] == "landed" and f"{name}: disarmed" in lab_out
 
 
-@group_c
+@group_b
 def test_second_estop_kills(tmp_path):
     with Lab(scen=FAULTS) as lab:
         fl = Flight(lab, tmp_path / "log", scen=FAULTS)
@@ -345,6 +368,19 @@ def test_drift_out_of_the_geofence_in_flight_lands(tmp_path):
     x = float(re.search(r"geofence at \(([-\d.]+),", acts[0][3])[1])
     assert 2.35 - 0.05 < x <= 2.5
     assert any(e[1] == "follower1" and e[2] == "land" and "leader" in str(e[3]) for e in ev)
+
+
+@group_c
+def test_an_estimate_that_jumps_away_from_mocap_lands(tmp_path):
+    rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "estimate-jump:leader:5.5"), scen=FAULTS)
+    assert rc == 1, out + err
+    ev = events(tmp_path)
+    lands = [e for e in ev if e[1] == "leader" and e[2] == "land"]
+    assert lands and "leader's own position estimate" in lands[0][3] and "is 1.00 m from mocap" in lands[0][3]
+    assert any(e[1] == "follower1" and e[2] == "land" and "leader landing" in e[3] for e in ev)
+    assert not [e for e in ev if e[2] == "kill"]
+    for name in ("leader", "follower1"):
+        assert phases(ev, name)[-1] == "landed" and f"{name}: disarmed" in lab_out
 
 
 @group_b
@@ -415,6 +451,32 @@ def test_refusals_before_takeoff(tmp_path):
         assert rc == 2 and "no answer from the mocap server" in err and "Traceback" not in err
         lab_out = lab.stop()
     assert "armed" not in lab_out.replace("disarmed", "")  # nothing was ever armed
+
+
+@group_b
+def test_unsafe_failsafe_parameters_are_refused(tmp_path):
+    # the firmware's defaults: ArduPilot's GCS failsafe is off (FS_GCS_ENABLE = 0)
+    with Lab("--autopilot", "ardupilot", "--param", "FS_GCS_ENABLE=1", scen=FAULTS, lab_params=False) as lab:
+        rc, out, err = Flight(lab, tmp_path / "log", "--autopilot", "ardupilot", scen=FAULTS).finish()
+        assert rc == 2 and "refused before take-off: unsafe failsafe parameters" in err
+        assert "leader: FS_GCS_ENABLE = 1 (RTL): RTL climbs to RTL_ALT = 15 m, above the 2.7 m ceiling" in err
+        assert "set FS_GCS_ENABLE = 5 (Land)" in err and "follower1: FS_GCS_ENABLE = 1" in err
+        assert "Traceback" not in err
+        lab_out = lab.stop()
+    assert "armed" not in lab_out.replace("disarmed", "")  # nothing was ever armed
+
+
+@group_c
+def test_a_vehicle_that_streams_nothing_is_refused(tmp_path):
+    with Lab("--autopilot", "ardupilot", "--fault", "no-streams:follower1:0", scen=FAULTS) as lab:
+        fl = Flight(
+            lab, tmp_path / "log", "--autopilot", "ardupilot", "--preflight-timeout", "4", scen=FAULTS
+        )
+        rc, out, err = fl.finish()
+    assert rc == 2 and "refused before take-off" in err and "Traceback" not in err
+    assert "follower1: LOCAL_POSITION_NED at 0 Hz, at least 10 Hz needed (asked 50 Hz with " in err
+    assert "MAV_CMD_SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM; ArduPilot: set SR0_POSITION" in err
+    assert "follower1: ATTITUDE at 0 Hz" in err and "leader: LOCAL_POSITION_NED" not in err
 
 
 @group_a

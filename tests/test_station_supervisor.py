@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from formflight.errors import UserError
+from formflight.link.failsafe import DEFAULTS, LAB_VALUES
 from formflight.link.mavlink import Telemetry
 from formflight.mission import CS_FORCE, CS_OWN, CS_PHASE, PH_ARMED, PH_FORMATION, PH_HOLD, PH_LAND
 from formflight.scenario import load_scenario, with_overrides
@@ -196,7 +197,12 @@ class FakeVehicle:
     def __init__(self, position, name: str = "leader") -> None:
         self.name = name
         self.tm = Telemetry(position=position, quaternion=(1.0, 0.0, 0.0, 0.0))
+        self.tm.params = {**DEFAULTS["px4"], **LAB_VALUES["px4"]}  # configured as the lab guide says
         self.requests: list[dict[str, float]] = []
+        self.param_requests: list[list[str]] = []
+
+    def request_params(self, names) -> None:
+        self.param_requests.append(list(names))
 
     def poll(self) -> int:
         now = time.monotonic()
@@ -322,3 +328,113 @@ def test_estimates_as_mocap_widen_the_separation_rule(tmp_path):
     gs = GroundStation(sc, "mavlink", links, tmp_path / "log", live=False)
     assert gs.safety.min_separation_m == pytest.approx(0.6 * 0.8 + 2 * ESTIMATE_ERROR_M)
     assert gs.vision_hz == 0.0  # and nothing is echoed back as vision
+
+
+class FakeMocap:
+    """A mocap source with every body at a fixed position, five frames per read."""
+
+    error, connected = "", True
+
+    def __init__(self, poses: dict[str, tuple[float, float, float]]) -> None:
+        self.poses = poses
+
+    def start(self) -> "FakeMocap":
+        return self
+
+    def drain(self) -> list:
+        from formflight.mocap.lab import MocapSample
+
+        now = time.monotonic()
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+        return [
+            MocapSample(now - 0.005 * k, n, np.array(p, dtype=float), q)
+            for k in range(5)
+            for n, p in self.poses.items()
+        ]
+
+    def wait(self, timeout: float) -> bool:
+        time.sleep(min(timeout, 0.005))
+        return True
+
+    def close(self) -> None:
+        pass
+
+
+def test_preflight_refuses_an_estimate_that_disagrees_with_mocap(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = on_pads(gs)
+    pads = {n: (*gs.st.pads[i], 0.0) for i, n in enumerate(NAMES)}
+    gs.mocap = FakeMocap(pads)
+    gs.preflight(timeout_s=30.0)  # estimates on the pads: agree with mocap, accepted
+    p = pads["leader"]
+    gs.vehicles["leader"].tm.position = (p[0], p[1], 489.4)  # PX4's vision-fusion height jump
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=30.0)
+    msg = str(exc.value)
+    assert f"leader's own position estimate ({p[0]:.2f}, {p[1]:.2f}, 489.40) m is 489.40 m from mocap" in msg
+    assert "(allowed 0.3 m; is vision fused? EKF2_EV_CTRL, EKF2_HGT_REF = 3 (vision))" in msg
+    assert "follower1" not in msg
+
+
+def test_an_estimate_that_drifts_from_mocap_in_flight_lands_the_vehicle(tmp_path):
+    gs = station(tmp_path)
+    gs.mocap = FakeMocap({})
+    tm = gs.vehicles["follower1"].tm
+    tm.position, tm.t_position = (0.0, 1.0, 1.6), gs.last_poll  # 0.6 m above its mocap pose
+    gs._supervise(T)
+    assert gs.events == []  # not yet: it must disagree for longer than the grace time
+    for later in (0.3, 0.6):
+        gs.last_poll = tm.t_position = gs.t0 + T + later
+        for name in NAMES:
+            gs.accepted[name] = gs.vehicles[name].tm.t_rx = gs.last_poll
+        gs._supervise(T + later)
+    (what, why), *_ = acts(gs)["follower1"]
+    assert what == "land" and why.startswith(
+        "follower1's own position estimate (0.00, 1.00, 1.60) m is 0.60 m"
+    )
+    assert acts(gs)["leader"] == []
+
+
+def test_preflight_refuses_unsafe_failsafe_parameters_unless_allowed(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = on_pads(gs)
+    gs.vehicles["follower1"].tm.params["NAV_RCL_ACT"] = 2.0  # PX4's default: Return on RC loss
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=30.0)
+    msg = str(exc.value)
+    assert "unsafe failsafe parameters" in msg and "follower1: NAV_RCL_ACT = 2 (Return)" in msg
+    assert "set NAV_RCL_ACT = 3 (Land)" in msg and "leader:" not in msg
+    gs.allow_unsafe_failsafe = True
+    gs.preflight(timeout_s=30.0)  # flies, warned and recorded
+    assert len(gs.unsafe_failsafes) == 1 and gs.unsafe_failsafes[0].startswith("follower1: NAV_RCL_ACT")
+
+
+def test_preflight_reads_missing_parameters(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = on_pads(gs)
+    del gs.vehicles["leader"].tm.params["GF_ACTION"]
+    with pytest.raises(UserError, match=r"leader: parameters GF_ACTION not read \(no PARAM_VALUE\)"):
+        gs.preflight(timeout_s=2.5)
+    assert gs.vehicles["leader"].param_requests[0] == ["GF_ACTION"]  # asked, once a second
+    assert gs.vehicles["follower1"].param_requests == []
+
+
+def test_take_off_progress_is_verified(tmp_path):
+    from formflight.mission import PH_FORMATION, PH_JOIN
+    from formflight.station import TAKEOFF_TOLERANCE_M
+
+    gs = station(tmp_path)
+    gs.cs[0, CS_OWN + 2], gs.cs[1, CS_OWN + 2] = 0.9, 0.9  # 1.0 m take-off height
+    for i, name in enumerate(NAMES):
+        gs._check_progress(i, name, PH_JOIN, T)
+        gs._check_progress(i, name, PH_FORMATION, T)
+    assert gs.aborted == "" and gs.events == []
+    gs = station(tmp_path)
+    gs.cs[1, CS_OWN + 2] = 0.04  # still on its pad when the take-off ended
+    gs._check_progress(1, "follower1", PH_JOIN, T)
+    assert gs.aborted == "follower1 did not leave the pad: at 0.04 m when the take-off to 1.00 m ended"
+    assert [int(f) for f in gs.cs[:, CS_FORCE]] == [PH_LAND, PH_LAND]
+    gs = station(tmp_path)
+    gs.cs[0, CS_OWN + 2] = 1.0 + TAKEOFF_TOLERANCE_M + 0.35  # overshot (thrust read as a climb rate)
+    gs._check_progress(0, "leader", PH_FORMATION, T)
+    assert gs.aborted.startswith("leader did not reach its take-off height 1.00 m: at 1.60 m")

@@ -188,6 +188,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         signing_key=args.signing_key,
         command=args.command,
         vision_hz=args.vision_rate,
+        allow_unsafe_failsafe=args.allow_unsafe_failsafe,
     )
     try:
         res = gs.fly(args.duration)
@@ -254,7 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--fault",
         action="append",
         help="inject a fault KIND:VEHICLE:SECONDS after the first arm; KIND: mocap-stop, mocap-nan, "
-        "mocap-jump, push, collide, garbage, link-stop, disarm-refused, arm-refused (docs/lab-guide.md)",
+        "mocap-jump, push, collide, garbage, link-stop, disarm-refused, arm-refused, no-streams, "
+        "estimate-jump (docs/lab-guide.md)",
     )
     s.add_argument(
         "--serial",
@@ -265,6 +267,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--signing-key", help="require MAVLink 2 signing with this key file (unsigned commands ignored)"
     )
     s.add_argument("--radio", help="a radio per link: BAUD[,LATENCY_MS[,LOSS]], e.g. 57600,10,0.01")
+    s.add_argument(
+        "--param",
+        action="append",
+        metavar="NAME=VALUE",
+        help="set an autopilot parameter on every vehicle (default: the firmware's defaults; "
+        "docs/lab-guide.md lists what a lab sets, e.g. FS_GCS_ENABLE=5)",
+    )
+    s.add_argument(
+        "--guide-params",
+        action="store_true",
+        help="set the failsafe parameters docs/lab-guide.md tells a lab to set (each lands in place), "
+        "as a configured vehicle has them; --param overrides",
+    )
     s.set_defaults(func=_cmd_sitl)
 
     s = sub.add_parser("fly", help="fly a scenario: mocap in, formation control, MAVLink out")
@@ -313,6 +328,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="forward mocap to each autopilot's estimator as VISION_POSITION_ESTIMATE at this rate "
         "[Hz] (default 30; 0: off; never with --mocap mavlink, which would echo each vehicle's own "
         "estimate back to it)",
+    )
+    s.add_argument(
+        "--allow-unsafe-failsafe",
+        action="store_true",
+        help="fly even when an autopilot's link-loss or geofence failsafe would climb out of the arena "
+        "(warned, and recorded in meta.json)",
     )
     s.add_argument(
         "--on-loss",

@@ -80,7 +80,8 @@ CS_SIZE = CS_PHASE_T0 + 1
 # ---- schedule ----
 MP_T_ARM, MP_T_TAKEOFF, MP_TO_DUR, MP_T_JOIN, MP_JOIN_DUR = 0, 1, 2, 3, 4
 MP_T_FORM, MP_FORM_DUR, MP_T_LAND, MP_LAND_DUR, MP_LAND_DEPTH, MP_IDLE_FRAC = 5, 6, 7, 8, 9, 10
-MP_SIZE = 11
+MP_LAND_SPEED = 11  # descent speed of the landing's first part [m/s] (mission.land_speed_m_s)
+MP_SIZE = 12
 
 PH_PREFLIGHT, PH_ARMED, PH_TAKEOFF, PH_JOIN, PH_FORMATION, PH_LAND, PH_LANDED, PH_HOLD = (
     0,
@@ -105,6 +106,11 @@ EVENT_NAMES = {
 }
 
 LANDED_Z_M = 0.03
+#: the landing's final part: from this height [m] the reference descends at a constant
+#: :data:`LAND_FINAL_SPEED_M_S` to the landing depth, so the vehicle touches down slowly
+#: (the autopilots' own landings do the same: PX4 MPC_LAND_SPEED, ArduPilot LAND_SPEED)
+LAND_FINAL_Z_M = 0.3
+LAND_FINAL_SPEED_M_S = 0.15
 
 
 @kernel
@@ -331,13 +337,20 @@ def control_tick(
             sliding = not leader
         elif ph == PH_HOLD:  # hover where the hold began
             rx, ry, rz, rvx, rvy, rvz, rax, ray, raz = sx, sy, sz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        else:  # PH_LAND: hold xy where the landing began, descend below the floor
-            T = max(mp[MP_LAND_DUR] * (sz + mp[MP_LAND_DEPTH]) / max(h + mp[MP_LAND_DEPTH], 1e-6), 0.5)
-            s, ds, dds = min_jerk((t - cs[i, CS_PHASE_T0]) / T)
-            dz = -mp[MP_LAND_DEPTH] - sz
-            rx, ry, rz = sx, sy, sz + s * dz
-            rvx, rvy, rvz = 0.0, 0.0, ds * dz / T
-            rax, ray, raz = 0.0, 0.0, dds * dz / (T * T)
+        else:  # PH_LAND: hold xy where the landing began; a min-jerk descent at the
+            # landing speed to LAND_FINAL_Z_M, then a slow constant one to below the floor
+            z1 = min(sz, LAND_FINAL_Z_M)
+            T = max((sz - z1) / mp[MP_LAND_SPEED], 0.5)
+            tau = t - cs[i, CS_PHASE_T0]
+            rx, ry, rvx, rvy, rax, ray = sx, sy, 0.0, 0.0, 0.0, 0.0
+            if tau < T:
+                s, ds, dds = min_jerk(tau / T)
+                dz = z1 - sz
+                rz, rvz, raz = sz + s * dz, ds * dz / T, dds * dz / (T * T)
+            else:
+                rz, rvz, raz = z1 - LAND_FINAL_SPEED_M_S * (tau - T), -LAND_FINAL_SPEED_M_S, 0.0
+                if rz < -mp[MP_LAND_DEPTH]:
+                    rz, rvz = -mp[MP_LAND_DEPTH], 0.0
             integrate = False
             if pz < LANDED_Z_M and rz < 0.0:
                 cs[i, CS_PHASE] = PH_LANDED

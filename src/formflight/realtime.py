@@ -18,8 +18,12 @@ REALTIME_NICE = -10  # the niceness the loops ask for (the default is 0; -20 is 
 
 def raise_priority(nice: int = REALTIME_NICE) -> int:
     """Lower this process's niceness to ``nice`` if it is higher and the system allows it;
-    returns the niceness in force afterwards. Child processes started later inherit it."""
+    returns the niceness in force afterwards. Child processes started later inherit it.
+    ``FORMFLIGHT_REALTIME=0`` in the environment leaves the priority as it was started (a
+    benchmark that runs the lab at a lower priority on purpose)."""
     now = os.nice(0)
+    if os.environ.get("FORMFLIGHT_REALTIME", "1") == "0":
+        return now
     if now > nice:
         with contextlib.suppress(OSError):  # not permitted: keep the one we have
             now = os.nice(nice - now)

@@ -129,11 +129,14 @@ from .mission import (
     EV_ARENA_EXIT,
     EV_PHASE,
     EVENT_NAMES,
+    LAND_FINAL_SPEED_M_S,
+    LAND_FINAL_Z_M,
     MP_FORM_DUR,
     MP_IDLE_FRAC,
     MP_JOIN_DUR,
     MP_LAND_DEPTH,
     MP_LAND_DUR,
+    MP_LAND_SPEED,
     MP_SIZE,
     MP_T_ARM,
     MP_T_FORM,
@@ -541,8 +544,11 @@ def schedule(sc: Scenario) -> np.ndarray:
     mp[MP_FORM_DUR] = sc.duration_s
     mp[MP_T_LAND] = mp[MP_T_FORM] + sc.duration_s
     mp[MP_LAND_DEPTH] = 0.15
+    mp[MP_LAND_SPEED] = m.land_speed_m_s
     top = max([sc.leader_height] + [sc.follower_height(k) for k in range(len(sc.followers))])
-    mp[MP_LAND_DUR] = (top + mp[MP_LAND_DEPTH]) / m.land_speed_m_s
+    # the longest landing: the min-jerk part from the highest vehicle, then the final part
+    first = max(top - min(top, LAND_FINAL_Z_M), 0.0) / m.land_speed_m_s
+    mp[MP_LAND_DUR] = max(first, 0.5) + (min(top, LAND_FINAL_Z_M) + mp[MP_LAND_DEPTH]) / LAND_FINAL_SPEED_M_S
     mp[MP_IDLE_FRAC] = m.idle_thrust_frac
     return mp
 

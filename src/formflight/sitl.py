@@ -44,6 +44,7 @@ from .autopilot import SP_SIZE, init_autopilot
 from .control import CP_G, CP_MASS, CP_TILT, PL_SIZE, acceleration_to_attitude, position_control
 from .dynamics import X_GROUND, X_PX, X_QW, X_SIZE, X_VX, X_WX
 from .errors import UserError
+from .link import failsafe
 from .link.frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu, quat_to_euler_frd
 from .link.mavlink import (
     APM_GUIDED,
@@ -100,6 +101,8 @@ FAULTS = {
     "no commands; its own setpoint-loss failsafe lands it",
     "disarm-refused": "every (non-forced) disarm is refused as the firmware refuses it in the air "
     "(PX4: TEMPORARILY_REJECTED + 'Disarming denied: not landed'; ArduPilot: FAILED); it stays armed",
+    "estimate-jump": "the vehicle's own position estimate (LOCAL_POSITION_NED) jumps 1 m up and stays "
+    "there (a vision fusion that starts wrong)",
     "no-streams": "the vehicle streams nothing but HEARTBEAT and ignores every request for "
     "telemetry (SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM); SECONDS is ignored",
     "arm-refused": "from SECONDS after the lab starts (not the first arm), every arm is refused "
@@ -218,8 +221,10 @@ class SitlVehicle:
     dropped: int = 0  # messages lost to a link-stop fault
     refused: int = 0  # disarm commands refused by a disarm-refused fault
     link_stopped: bool = False
+    nogps: bool = False  # ArduPilot: in GUIDED_NOGPS (not GUIDED)
     peer: tuple | None = None  # UDP: the address of the last sender of valid MAVLink
     rates: dict[str, float] = field(default_factory=dict)  # telemetry streams [Hz] (0: off)
+    params: dict[str, float] = field(default_factory=dict)  # parameters (PARAM_REQUEST_READ)
     next_send: dict[str, float] = field(default_factory=dict)  # when each stream is next due [s]
     vision: int = 0
     setpoints: int = 0
@@ -250,6 +255,7 @@ class SitlLab:
         seed: int = 0,
         signing_key: bytes | None = None,
         serial: bool = False,
+        params: dict[str, float] | None = None,
     ) -> None:
         mu = mavutil()
         self.mu = mu
@@ -299,6 +305,7 @@ class SitlLab:
             quiet = any(f.kind == "no-streams" and f.vehicle == name for f in faults or [])
             v.rates = {} if quiet else dict(DEFAULT_STREAMS[dialect])
             v.next_send = dict.fromkeys(["HEARTBEAT", *v.rates], 0.0)
+            v.params = {**failsafe.DEFAULTS[dialect], **(params or {})}
             self.vehicles.append(v)
         try:
             self.natnet = NatNetServer(
@@ -445,6 +452,7 @@ class SitlLab:
                     else want in (APM_GUIDED, APM_GUIDED_NOGPS)
                 )
                 if offboard:
+                    v.nogps = self.dialect == "ardupilot" and want == APM_GUIDED_NOGPS
                     recent = [s for s in v.setpoint_times if t - s <= 1.0]
                     ok = self.dialect != "px4" or (len(recent) >= 3 and t - recent[0] >= 0.8)
                     if ok and v.mode != MODE_OFFBOARD:
@@ -500,7 +508,9 @@ class SitlLab:
             v.setpoints += 1
             v.setpoint_times.append(t)
             v.last_setpoint = t
-            if v.mode not in (MODE_LAND, MODE_TAKEOFF):
+            # ArduCopter's GUIDED_NOGPS takes attitude targets only (mode_guided_nogps.cpp):
+            # position, velocity and acceleration targets are ignored there
+            if v.mode not in (MODE_LAND, MODE_TAKEOFF) and not (v.nogps and v.mode == MODE_OFFBOARD):
                 mask = int(m.type_mask)
                 v.accel = np.array(ned_to_enu((m.afx, m.afy, m.afz))) if not mask & 64 else np.zeros(3)
                 v.vel = np.array(ned_to_enu((m.vx, m.vy, m.vz))) if not mask & 8 else np.zeros(3)
@@ -508,6 +518,19 @@ class SitlLab:
                 v.accel_only = bool(mask & 1)
         elif typ == "VISION_POSITION_ESTIMATE":
             v.vision += 1
+        elif typ == "PARAM_REQUEST_READ":
+            name = m.param_id.decode(errors="replace") if isinstance(m.param_id, bytes) else str(m.param_id)
+            name = name.rstrip("\x00")
+            if name in v.params:  # an unknown name gets no answer (as on both firmwares)
+                names = sorted(v.params)
+                with contextlib.suppress(OSError):
+                    v.conn.mav.param_value_send(
+                        name.encode(),
+                        v.params[name],
+                        self.mu.mavlink.MAV_PARAM_TYPE_REAL32,
+                        len(names),
+                        names.index(name),
+                    )
         elif typ == "REQUEST_DATA_STREAM" and self.dialect == "ardupilot":
             # ArduPilot's SRn_* stream groups (GCS_Mavlink.cpp); PX4 does not implement it
             if self._fault_active("no-streams", v.name, t, from_start=True):
@@ -628,6 +651,8 @@ class SitlLab:
         ms = int(t * 1000) & 0xFFFFFFFF
         if typ == "LOCAL_POSITION_NED":
             x, y, z = enu_to_ned(self.x[i, X_PX : X_PX + 3])
+            if self._fault_active("estimate-jump", v.name, t):
+                z -= 1.0  # its estimator believes it is 1 m higher (NED z is down)
             vx, vy, vz = enu_to_ned(self.x[i, X_VX : X_VX + 3])
             mav.local_position_ned_send(ms, x, y, z, vx, vy, vz)
         elif typ in ("ATTITUDE_QUATERNION", "ATTITUDE"):
@@ -647,7 +672,7 @@ class SitlLab:
                 ap = mu.MAV_AUTOPILOT_PX4
             else:
                 custom = {
-                    MODE_OFFBOARD: APM_GUIDED_NOGPS,
+                    MODE_OFFBOARD: APM_GUIDED_NOGPS if v.nogps else APM_GUIDED,
                     MODE_TAKEOFF: APM_GUIDED,
                     MODE_LAND: APM_LAND,
                 }.get(v.mode, 0)
@@ -867,8 +892,18 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         raise UserError(
             f"--host = {args.host!r}: the lab binds to loopback; pass --allow-remote to bind elsewhere"
         )
+    params = dict(failsafe.LAB_VALUES[args.autopilot]) if args.guide_params else {}
+    for item in args.param or []:
+        name, sep, value = item.partition("=")
+        try:
+            params[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise UserError(f"--param = {item!r}: expected NAME=NUMBER, e.g. FS_GCS_ENABLE=5")
     lab = SitlLab(
         sc,
+        params=params,
         base_port=args.mavlink_base_port,
         mocap_port=args.mocap_port,
         dialect=args.autopilot,

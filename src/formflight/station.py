@@ -15,8 +15,13 @@ scenario says ``arena.exit_action = "kill"``), minimum separation
 vehicle lands on its autopilot's own LAND, the others land), link loss > ``link_timeout_s``
 without any valid message (the vehicle's own failsafe acts; the others land), implausible
 mocap (NaN, absurd, jumps: the sample is rejected), operator e-stop (SIGINT: first = all
-land, second = all kill). The flight ends when every vehicle's heartbeat confirms it is
-disarmed (or after ``DISARM_TIMEOUT_S``, as not completed).
+land, second = all kill), an autopilot's own estimate far from mocap (that vehicle lands), a
+take-off that did not happen (aborted: all land), refused commands (reported with the
+autopilot's reason; arming refused 6 times aborts). Before take-off: telemetry requested and
+its rates checked, failsafe parameters read and judged (:mod:`formflight.link.failsafe`),
+every vehicle on its pad; the schedule waits for every autopilot to confirm it is armed.
+The flight ends when every vehicle's heartbeat confirms it is disarmed (or after
+``DISARM_TIMEOUT_S``, as not completed).
 """
 
 from __future__ import annotations
@@ -38,9 +43,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .control import CP_HEIGHT
 from .dynamics import quat_to_euler
 from .errors import UserError
 from .estimation import CH_OUT1
+from .link import failsafe
 from .link.mavlink import APM_STREAMS, MavlinkVehicle, link_budget
 from .log import (
     L_ARMED,
@@ -75,7 +82,9 @@ from .mission import (
     CS_SIGMA,
     CS_SIZE,
     MP_T_TAKEOFF,
+    PH_FORMATION,
     PH_HOLD,
+    PH_JOIN,
     PH_LAND,
     PH_LANDED,
     PHASE_NAMES,
@@ -104,13 +113,20 @@ ON_FLOOR_M = 0.3
 #: with the autopilots' estimates as mocap (``--mocap mavlink``) each position may be off by
 #: this much (measured on PX4 with simulated GPS: 0.14-0.19 m): the separation rule adds it
 #: for both vehicles of a pair
-ESTIMATE_ERROR_M = 0.2  # pre-flight: ... and no higher than this (it is on the floor, not held up)
+ESTIMATE_ERROR_M = 0.2
+#: with real mocap: the farthest a vehicle's own position estimate may be from mocap before
+#: take-off, and in flight (for longer than the grace time it lands) [m, s]
+ESTIMATE_PREFLIGHT_M = 0.3
+ESTIMATE_FLIGHT_M = 0.5
+ESTIMATE_GRACE_S = 0.5  # pre-flight: ... and no higher than this (it is on the floor, not held up)
 #: a refused arm or mode change is retried with the next command (every 0.5 s); after this
 #: many refusals of one vehicle the flight is aborted before take-off (everyone lands)
 MAX_REFUSALS = 6
 #: the schedule waits before take-off for every autopilot to confirm (by its heartbeat) that
 #: it is armed and in the command mode; after this long the flight is aborted
 ARM_TIMEOUT_S = 5.0
+#: when the formation begins every vehicle must be within this of its take-off height [m]
+TAKEOFF_TOLERANCE_M = 0.25
 
 
 @dataclass
@@ -301,8 +317,11 @@ class GroundStation:
         signing_key: str | None = None,
         command: str = "attitude",
         vision_hz: float = 30.0,
+        allow_unsafe_failsafe: bool = False,
     ) -> None:
         self.preflight_timeout_s = preflight_timeout_s
+        self.allow_unsafe_failsafe = allow_unsafe_failsafe
+        self.unsafe_failsafes: list[str] = []  # warned about and flown anyway (meta.json)
         if not 0.0 <= vision_hz <= 200.0:
             raise UserError(f"--vision-rate = {vision_hz}: allowed 0 (off) to 200 Hz")
         # with the autopilots' own telemetry as mocap there is nothing to forward: sending a
@@ -376,6 +395,7 @@ class GroundStation:
         self.last_refusal: dict[str, str] = {}  # the last refusal logged, per vehicle
         self.confirmed: set[str] = set()  # seen armed and in the command mode by telemetry
         self.aborted = ""  # why the flight was aborted ("" if it was not)
+        self.bad_estimate_since: dict[str, float] = {}  # host time an estimate began to disagree
         self.hold_s = 0.0  # how long the schedule waited for arming confirmations [s]
         self.t0 = 0.0
         self.missed_ticks = 0
@@ -513,6 +533,9 @@ class GroundStation:
                     if missing:  # ask (again) for what does not arrive
                         v.request_streams(missing, fallback=v.dialect == "ardupilot" and asked[name] > 0)
                         asked[name] += 1
+                    unread = [n for n in failsafe.PARAMS[v.dialect] if n not in v.tm.params]
+                    if unread:
+                        v.request_params(unread)
                 v.send_attitude((1.0, 0.0, 0.0, 0.0), 0.0)  # stream before OFFBOARD (PX4 needs it)
             if beat:
                 last_hb = time.monotonic()
@@ -526,7 +549,11 @@ class GroundStation:
             now = time.monotonic()
             links_ok = all(now - v.tm.t_heartbeat < 2.0 for v in self.vehicles.values())
             telemetry_ok = not any(self._slow_telemetry(v, now) for v in self.vehicles.values())
-            if links_ok and telemetry_ok and not slow_bodies(now) and now - t0 >= 1.5:
+            params_ok = all(
+                all(n in v.tm.params for n in failsafe.PARAMS[v.dialect]) for v in self.vehicles.values()
+            )
+            if links_ok and telemetry_ok and params_ok and not slow_bodies(now) and now - t0 >= 1.5:
+                self._check_failsafes()
                 self._check_start(where)
                 return
             time.sleep(0.02)
@@ -542,6 +569,9 @@ class GroundStation:
                 continue
             for typ, hz in self._slow_telemetry(v, now).items():
                 problems.append(self._telemetry_problem(v, typ, hz, now))
+            unread = [n for n in failsafe.PARAMS[v.dialect] if n not in v.tm.params]
+            if unread:
+                problems.append(f"{name}: parameters {', '.join(unread)} not read (no PARAM_VALUE)")
         for name, why in rejected.items():
             problems.append(f"implausible poses of {name} ({why})")
         if self.mocap is not None and self.mocap.error:
@@ -576,6 +606,49 @@ class GroundStation:
             f"{MIN_TELEMETRY_HZ[key]:g} Hz needed (asked {hz:g} Hz with {how}; {hint})"
         )
 
+    def _check_failsafes(self) -> None:
+        """Refuse (or, with ``allow_unsafe_failsafe``, warn about) failsafe parameters that
+        would climb out of the arena or leave a vehicle flying (:mod:`formflight.link.failsafe`)."""
+        ceiling = self.sc.arena.z_m[1]
+        found = [
+            f"{name}: {p}"
+            for name, v in self.vehicles.items()
+            for p in failsafe.problems(v.dialect, v.tm.params, ceiling)
+        ]
+        if not found:
+            return
+        if self.allow_unsafe_failsafe:
+            for p in found:
+                console.print(f"[bold yellow]warning:[/] unsafe failsafe (--allow-unsafe-failsafe): {p}")
+            self.unsafe_failsafes = found
+            return
+        raise UserError(
+            "refused before take-off: unsafe failsafe parameters (in a "
+            f"{ceiling:g} m lab every failsafe must land in place; docs/lab-guide.md): " + "; ".join(found)
+        )
+
+    def _estimate_problem(self, name: str, mocap_p: np.ndarray, bound_m: float) -> str:
+        """With real mocap: how far the vehicle's own position estimate (LOCAL_POSITION_NED,
+        at most 0.5 s old) is from its mocap position ``mocap_p`` [m], if beyond ``bound_m``
+        ("" if within, or if there is nothing to compare)."""
+        tm = self.vehicles[name].tm
+        if self.mocap is None or tm.position is None or self.last_poll - tm.t_position > 0.5:
+            return ""
+        est = np.asarray(tm.position, dtype=float)
+        off = float(np.linalg.norm(est - mocap_p))
+        if off <= bound_m:
+            return ""
+        hint = (
+            "EK3_SRC1_POSXY/POSZ = 6, VISO_TYPE = 1"
+            if self.vehicles[name].dialect == "ardupilot"
+            else "EKF2_EV_CTRL, EKF2_HGT_REF = 3 (vision)"
+        )
+        return (
+            f"{name}'s own position estimate ({est[0]:.2f}, {est[1]:.2f}, {est[2]:.2f}) m is {off:.2f} m "
+            f"from mocap ({mocap_p[0]:.2f}, {mocap_p[1]:.2f}, {mocap_p[2]:.2f}) m (allowed {bound_m:g} m; "
+            f"is vision fused? {hint})"
+        )
+
     def _check_start(self, where: dict[str, np.ndarray]) -> None:
         """Refuse a start where a vehicle is not on its pad (within :data:`PAD_TOLERANCE_M`
         horizontally and :data:`ON_FLOOR_M` of the floor) or two vehicles stand closer than
@@ -583,6 +656,9 @@ class GroundStation:
         estimates that share no frame. ``where``: each vehicle's newest position [m]."""
         problems = []
         for i, name in enumerate(self.names):
+            bad = self._estimate_problem(name, where[name], ESTIMATE_PREFLIGHT_M)
+            if bad:
+                problems.append(bad)
             p, pad = where[name], self.st.pads[i]
             off = float(np.hypot(p[0] - pad[0], p[1] - pad[1]))
             if off > PAD_TOLERANCE_M or p[2] > ON_FLOOR_M:
@@ -762,6 +838,7 @@ class GroundStation:
                     if ph != phases[i]:
                         self._event(t, name, "phase", PHASE_NAMES[ph])
                         phases[i] = ph
+                        self._check_progress(i, name, ph, t)
                     # arm/offboard and disarm by state, repeated until telemetry agrees
                     v = self.vehicles[name]
                     if name in self.lost or name in self.killed:
@@ -853,6 +930,8 @@ class GroundStation:
                     "preflight_s": self.preflight_s,
                     "niceness": self.niceness,
                     "hold_for_arming_s": self.hold_s,
+                    "failsafe_params": {n: dict(v.tm.params) for n, v in self.vehicles.items()},
+                    "unsafe_failsafes": self.unsafe_failsafes,
                     "refusals": {
                         n: [list(r) for r in v.tm.refusals] for n, v in self.vehicles.items() if v.tm.refusals
                     },
@@ -873,6 +952,29 @@ class GroundStation:
             _, who, cause = self.interventions[0]
             reason += f" (first safety action: {who} land, {cause})"
         return FlightResult(completed, reason, self.events, self.log_dir)
+
+    def _check_progress(self, i: int, name: str, ph: int, t: float) -> None:
+        """Verify, not assume, that the take-off happened: when the join begins a vehicle must
+        have left the pad (half its take-off height), when the formation begins it must be
+        within :data:`TAKEOFF_TOLERANCE_M` of that height. Otherwise the flight is aborted
+        (everyone lands) naming it: "flight completed" means every phase was flown."""
+        if name in self.lost or name in self.killed or self.aborted:
+            return
+        h = float(self.st.cp[i, CP_HEIGHT])
+        z = float(self.cs[i, CS_OWN + 2])
+        why = ""
+        if ph == PH_JOIN and z < 0.5 * h:
+            why = f"{name} did not leave the pad: at {z:.2f} m when the take-off to {h:.2f} m ended"
+        elif ph == PH_FORMATION and abs(z - h) > TAKEOFF_TOLERANCE_M:
+            why = (
+                f"{name} did not reach its take-off height {h:.2f} m: at {z:.2f} m when the formation "
+                f"began (allowed {TAKEOFF_TOLERANCE_M:g} m)"
+            )
+        if why:
+            self.aborted = why
+            self._event(t, name, "no_progress", why)
+            for j in range(len(self.names)):
+                self._land(j, t, f"aborted: {why}")
 
     def _refusals(self, i: int, name: str, t: float) -> None:
         """Report each command the autopilot refused (its COMMAND_ACK result and STATUSTEXT
@@ -957,6 +1059,13 @@ class GroundStation:
             if name in self.lost:
                 continue  # its autopilot is landing it; its mocap pose is no longer trusted
             p = self.cs[i, CS_OWN : CS_OWN + 3]
+            # the autopilot's own estimate must agree with mocap: its position loop and its
+            # failsafe landing fly on it
+            bad = self._estimate_problem(name, p, ESTIMATE_FLIGHT_M)
+            if not bad:
+                self.bad_estimate_since.pop(name, None)
+            elif now_host - self.bad_estimate_since.setdefault(name, now_host) > ESTIMATE_GRACE_S:
+                self._land(i, t, bad)
             inside_arena = (
                 ar.x_m[0] <= p[0] <= ar.x_m[1] and ar.y_m[0] <= p[1] <= ar.y_m[1] and p[2] <= ar.z_m[1]
             )

@@ -175,6 +175,8 @@ class Telemetry:
     texts: deque[tuple[float, int, str]] = field(default_factory=lambda: deque(maxlen=64))
     #: refused commands (host time, what was asked, result name, the autopilot's reason)
     refusals: list[tuple[float, str, str, str]] = field(default_factory=list)
+    #: parameters read (PARAM_VALUE), by name
+    params: dict[str, float] = field(default_factory=dict)
     #: host arrival times of the newest messages, by message type (rates for pre-flight)
     arrivals: dict[str, deque[float]] = field(default_factory=dict)
 
@@ -305,6 +307,11 @@ class MavlinkVehicle:
                 if res in REFUSED:
                     what = self.asked.get(cmd, f"command {cmd}")
                     self.tm.refusals.append((t, what, REFUSED[res], self._reason(t)))
+            elif typ == "PARAM_VALUE":
+                pid = (
+                    m.param_id.decode(errors="replace") if isinstance(m.param_id, bytes) else str(m.param_id)
+                )
+                self.tm.params[pid.rstrip("\x00")] = float(m.param_value)
             elif typ == "STATUSTEXT":
                 text = m.text.decode(errors="replace") if isinstance(m.text, bytes) else str(m.text)
                 self.tm.texts.append((t, int(m.severity), text.rstrip("\x00").strip()))
@@ -340,6 +347,12 @@ class MavlinkVehicle:
         p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
         self.mav.command_long_send(self.target, 1, cmd, 0, *p)
         self._count("command")
+
+    def request_params(self, names: Sequence[str]) -> None:
+        """PARAM_REQUEST_READ for each name (answered with PARAM_VALUE, read by :meth:`poll`)."""
+        for name in names:
+            self.mav.param_request_read_send(self.target, 1, name.encode(), -1)
+            self._count("command")
 
     def request_streams(self, rates_hz: dict[str, float], fallback: bool = False) -> None:
         """Ask the autopilot to stream each message at its rate: MAV_CMD_SET_MESSAGE_INTERVAL
