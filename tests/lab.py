@@ -30,6 +30,11 @@ STARTUP_TIMEOUT_S = 180.0  # a cold compile cache on a slow, busy machine
 FLIGHT_TIMEOUT_S = 240.0
 EVENT_TIMEOUT_S = 120.0
 
+#: the flights' mocap-loss timeout [s]: the default 0.1 s is 20 frames of a lab's own mocap
+#: PC; here three simulated labs share two cores with the rest of the suite, and the
+#: simulated mocap path (lab process, NatNet, the station's reader process) can pause for a
+#: tenth of a second (the station's own loop does not: see docs/performance.md)
+MOCAP_TIMEOUT_S = 0.3
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")  # the lab's lines are readable as they are printed
 
 
@@ -137,6 +142,7 @@ class Flight:
         self.log_dir = Path(log_dir)
         cmd = [sys.executable, "-m", "formflight.cli", "fly", scen, "--mocap", mocap or lab.mocap]
         cmd += [*(lab.vehicle_args if vehicle_args is None else vehicle_args), "--log", str(self.log_dir)]
+        cmd += ["--mocap-timeout", str(MOCAP_TIMEOUT_S)]
         self.proc = subprocess.Popen(
             [*cmd, *extra],
             stdout=subprocess.PIPE,

@@ -116,6 +116,11 @@ def test_lab_command_errors(capsys):
     assert "--mocap = 'webcam://x': expected vicon://HOST" in err
     err = error_of(capsys, "fly", "--mocap", "mavlink", "--vision-rate", "500", *_links())
     assert "--vision-rate = 500.0" in err
+    err = error_of(capsys, "fly", "--mocap", "mavlink", "--mocap-timeout", "5", *_links())
+    assert "--mocap-timeout = 5.0: allowed 0.02 to 1 s" in err
+    assert "--param = 'FS_GCS_ENABLE': expected NAME=NUMBER" in error_of(
+        capsys, "sitl", "--param", "FS_GCS_ENABLE", "--mavlink-base-port", "0"
+    )
     assert "--vehicles = 0: must be >= 1" in error_of(capsys, "sitl", "--vehicles", "0")
     assert "--fault = 'wobble:leader:3'" in error_of(capsys, "sitl", "--fault", "wobble:leader:3")
     assert "--radio = 'fast'" in error_of(capsys, "sitl", "--radio", "fast", "--mavlink-base-port", "0")

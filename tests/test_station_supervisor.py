@@ -241,8 +241,17 @@ def test_implausible_names_each_reason():
     assert implausible(None, 0.0, np.array([0.0, 150.0, 1.0]), q, 12.0, 0.005).startswith("absurd position")
     assert "non-unit quaternion" in implausible(None, 0.0, np.zeros(3), 2 * q, 12.0, 0.005)
     prev = (0.0, np.zeros(3), q)
-    assert implausible(prev, 0.005, np.array([0.05, 0.0, 0.0]), q, 12.0, 0.005) == ""  # 10 m/s
-    assert implausible(prev, 0.005, np.array([0.1, 0.0, 0.0]), q, 12.0, 0.005) == "jump of 0.10 m"
+    v = (10.0, 0.0, 0.0)
+    assert implausible(prev, 0.005, np.array([0.05, 0.0, 0.0]), q, 12.0, 0.005, v) == ""  # 10 m/s
+    assert implausible(prev, 0.005, np.array([0.1, 0.0, 0.0]), q, 12.0, 0.005, v) == "jump of 0.10 m"
+    # a pose that jumped 2 m and stayed: by speed alone it would pass after 0.17 s; a
+    # vehicle at rest cannot get there until 0.44 s (2 g), so it stays rejected meanwhile
+    jumped = np.array([2.0, 0.0, 0.0])
+    for dt in (0.2, 0.3, 0.4):
+        assert implausible(prev, dt, jumped, q, 12.0, 0.005, (0.0, 0.0, 0.0)) == "jump of 2.00 m", dt
+    assert implausible(prev, 0.5, jumped, q, 12.0, 0.005, (0.0, 0.0, 0.0)) == ""  # 2.5 m possible
+    # moving as predicted by the velocity estimate is plausible however far it went
+    assert implausible(prev, 0.5, np.array([0.25, 0.0, 0.0]), q, 12.0, 0.005, (0.5, 0.0, 0.0)) == ""
 
 
 def test_refused_arm_is_reported_then_aborts_the_flight(tmp_path):

@@ -172,10 +172,13 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         links[name] = link
     if not 0.0 <= args.geofence_margin < 2.0:
         raise UserError(f"--geofence-margin = {args.geofence_margin}: allowed 0 to 2 m")
+    if not 0.02 <= args.mocap_timeout <= 1.0:
+        raise UserError(f"--mocap-timeout = {args.mocap_timeout}: allowed 0.02 to 1 s")
     safety = SafetyConfig(
         min_separation_m=0.6 * sc.formation.min_separation_m,
         others_on_loss=args.on_loss,
         geofence_margin_m=args.geofence_margin,
+        mocap_timeout_s=args.mocap_timeout,
     )
     gs = GroundStation(
         sc,
@@ -328,6 +331,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="forward mocap to each autopilot's estimator as VISION_POSITION_ESTIMATE at this rate "
         "[Hz] (default 30; 0: off; never with --mocap mavlink, which would echo each vehicle's own "
         "estimate back to it)",
+    )
+    s.add_argument(
+        "--mocap-timeout",
+        type=float,
+        default=0.1,
+        help="a body without a plausible pose for this long is lost [s] (default 0.1: 20 frames at 200 Hz)",
     )
     s.add_argument(
         "--allow-unsafe-failsafe",

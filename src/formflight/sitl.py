@@ -327,6 +327,7 @@ class SitlLab:
         self._warm_up()
         self._garbage_n = 0
         self._stop = False
+        self.max_gap_s = 0.0  # longest pass of the real-time loop after the first arm [s]
 
     def _warm_up(self) -> None:
         """Run every compiled function the loop uses once, on scratch data, before the lab
@@ -820,10 +821,14 @@ class SitlLab:
         next_ctrl = next_mocap = 0.0
         f_mocap = self.sc.mocap.rate_hz or self.sc.rates.mocap_hz
         fds = [v.conn.master if self.serial else v.conn.port.fileno() for v in self.vehicles]
+        last = 0.0
         while not self._stop:
             t = time.monotonic() - t0
             if duration_s is not None and t > duration_s:
                 break
+            if t - last > self.max_gap_s and self.t_first_arm is not None:
+                self.max_gap_s = t - last  # the longest the loop was away (not scheduled, or busy)
+            last = t
             self._advance(t)
             for v in self.vehicles:
                 while True:
@@ -939,5 +944,5 @@ def cmd_sitl(args: argparse.Namespace) -> int:
             + (f", {v.dropped} lost to the silent link" if v.dropped else "")
             + (f", {v.refused} disarms refused" if v.refused else "")
         )
-    console.print("sitl stopped")
+    console.print(f"sitl stopped (longest loop pass in flight: {1000 * lab.max_gap_s:.0f} ms)")
     return 0

@@ -37,6 +37,7 @@ import signal
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -103,6 +104,10 @@ if TYPE_CHECKING:
 
     from .scenario import Scenario
 
+#: plausibility of a mocap pose after the last accepted one: the largest acceleration a
+#: quadrotor can reach (about 2 g) and a margin for noise and the velocity estimate's error
+MAX_ACCEL_M_S2 = 20.0
+JUMP_MARGIN_M = 0.05
 DISARM_TIMEOUT_S = 5.0  # after landing, how long the vehicles have to confirm disarming
 #: telemetry the station asks each autopilot for [Hz] ("attitude": ATTITUDE_QUATERNION on
 #: PX4, ATTITUDE on ArduPilot), and the least it accepts in pre-flight [Hz]
@@ -148,12 +153,23 @@ class FlightResult:
 
 
 def implausible(
-    prev: tuple | None, t: float, p: np.ndarray, q: np.ndarray, max_speed: float, frame_dt: float
+    prev: tuple | None,
+    t: float,
+    p: np.ndarray,
+    q: np.ndarray,
+    max_speed: float,
+    frame_dt: float,
+    v_prev: Sequence[float] | np.ndarray | None = None,
+    max_accel: float = MAX_ACCEL_M_S2,
 ) -> str:
     """Why a mocap pose must be rejected ("" if it is plausible): non-finite values, a
     position farther than 100 m from the origin, a non-unit quaternion, or a jump from the
-    previous accepted pose ``prev = (t, p, q)`` faster than ``max_speed`` [m/s].
-    (Plain float arithmetic: it runs for every body in every frame.)"""
+    previous accepted pose ``prev = (t, p, q)``: faster than ``max_speed`` [m/s], or farther
+    from where that pose and its velocity ``v_prev`` [m/s] (the estimate) predict than an
+    acceleration of ``max_accel`` [m/s^2] could take it (plus :data:`JUMP_MARGIN_M` for
+    noise). The second test keeps a pose that jumped and stayed rejected: by speed alone a
+    2 m jump becomes "plausible" 0.17 s later. (Plain floats: it runs for every body in
+    every frame.)"""
     x, y, z = float(p[0]), float(p[1]), float(p[2])
     qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
     if not all(map(math.isfinite, (x, y, z, qw, qx, qy, qz))):
@@ -165,8 +181,13 @@ def implausible(
         return f"non-unit quaternion (|q|^2 = {n2:.3f})"
     if prev is not None:
         pp = prev[1]
+        dt = max(t - prev[0], frame_dt)
         d = math.sqrt((x - pp[0]) ** 2 + (y - pp[1]) ** 2 + (z - pp[2]) ** 2)
-        if d / max(t - prev[0], frame_dt) > max_speed:
+        if d / dt > max_speed:
+            return f"jump of {d:.2f} m"
+        vx, vy, vz = (float(c) for c in v_prev) if v_prev is not None else (0.0, 0.0, 0.0)
+        ex, ey, ez = x - pp[0] - vx * dt, y - pp[1] - vy * dt, z - pp[2] - vz * dt
+        if math.sqrt(ex * ex + ey * ey + ez * ez) > JUMP_MARGIN_M + 0.5 * max_accel * dt * dt:
             return f"jump of {d:.2f} m"
     return ""
 
@@ -788,7 +809,15 @@ class GroundStation:
                     i = self.names.index(name)
                     # mocap frames come on a fixed grid; telemetry keeps its own stamps and rate
                     ts = self._frame_time(name, th - self.t0) if self.mocap is not None else th - self.t0
-                    why = implausible(self.last_pos[name], ts, p, q, self.safety.max_speed_m_s, self.frame_dt)
+                    why = implausible(
+                        self.last_pos[name],
+                        ts,
+                        p,
+                        q,
+                        self.safety.max_speed_m_s,
+                        self.frame_dt,
+                        self.cs[i, CS_OWN + CH_OUT1 : CS_OWN + CH_OUT1 + 3],
+                    )
                     if why:
                         if why != self.last_rejection.get(name):  # log each new reason once
                             self._event(t, name, "mocap_rejected", why)
