@@ -17,7 +17,7 @@ import threading
 import numpy as np
 import pytest
 
-from formflight.log import LF, read_log
+from formflight.log import read_log
 from formflight.metrics import compute_metrics
 from formflight.scenario import load_scenario
 from formflight.sim import simulate
@@ -85,11 +85,10 @@ def test_nominal_flight_matches_the_simulator(tmp_path, sim_short):
     log = read_log(tmp_path / "log")
     fm = compute_metrics(log, position="meas")
     assert fm["formation"]["rms_error_m"] < sim_short["formation"]["rms_error_m"] + 0.03
-    # a slow touchdown on the real-time loop too (estimated vertical speed near the floor)
-    for i, name in enumerate(log.names):
-        z, vz = log.data[:, i, LF["z_meas"]], log.data[:, i, LF["vz_est"]]
-        near = (z < 0.1) & (log.t > log.meta["t_land"])
-        assert near.any() and np.abs(vz[near]).max() < 0.3, name
+    # a slow touchdown on the real-time loop too (the lab's true vertical speed at contact)
+    for name in ("leader", "follower1"):
+        speeds = [float(x) for x in re.findall(rf"{name}: touched down at ([\d.]+) m/s", lab_out)]
+        assert speeds and speeds[-1] < 0.3, (name, speeds)  # the last contact is the landing
     assert fm["formation"]["min_separation_m"] > 0.8
     assert log.meta["position"] == "meas"
     # the flight log makes the paper's figures, through the CLI

@@ -222,6 +222,9 @@ class SitlVehicle:
     refused: int = 0  # disarm commands refused by a disarm-refused fault
     link_stopped: bool = False
     nogps: bool = False  # ArduPilot: in GUIDED_NOGPS (not GUIDED)
+    on_ground: bool = True
+    last_vz: float = 0.0  # vertical speed at the previous loop pass [m/s]
+    touchdowns: list = field(default_factory=list)  # vertical speed at each touchdown [m/s]
     peer: tuple | None = None  # UDP: the address of the last sender of valid MAVLink
     rates: dict[str, float] = field(default_factory=dict)  # telemetry streams [Hz] (0: off)
     params: dict[str, float] = field(default_factory=dict)  # parameters (PARAM_REQUEST_READ)
@@ -328,6 +331,18 @@ class SitlLab:
         self._garbage_n = 0
         self._stop = False
         self.max_gap_s = 0.0  # longest pass of the real-time loop after the first arm [s]
+
+    def _touchdowns(self) -> None:
+        """Report each touchdown with the vertical speed the vehicle had just before it
+        [m/s] (its true state, sampled every loop pass)."""
+        for v in self.vehicles:
+            i = v.index
+            on = bool(self.x[i, X_GROUND] > 0.5)
+            if on and not v.on_ground and self.t_first_arm is not None:
+                v.touchdowns.append(v.last_vz)
+                self._say(v, f"touched down at {abs(v.last_vz):.2f} m/s")
+            v.on_ground = on
+            v.last_vz = float(self.x[i, X_VX + 2])
 
     def _warm_up(self) -> None:
         """Run every compiled function the loop uses once, on scratch data, before the lab
@@ -830,6 +845,7 @@ class SitlLab:
                 self.max_gap_s = t - last  # the longest the loop was away (not scheduled, or busy)
             last = t
             self._advance(t)
+            self._touchdowns()
             for v in self.vehicles:
                 while True:
                     try:
