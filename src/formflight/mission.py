@@ -352,7 +352,10 @@ def control_tick(
                 if rz < -mp[MP_LAND_DEPTH]:
                     rz, rvz = -mp[MP_LAND_DEPTH], 0.0
             integrate = False
-            if pz < LANDED_Z_M and rz < 0.0:
+            # landed once the reference has pressed half the landing depth below the floor
+            # (0.5 s at the final speed) with the vehicle near it: contact is then certain,
+            # and the motors never stop above the floor (a drop from 3 cm is 0.8 m/s)
+            if pz < LANDED_Z_M and rz < -0.5 * mp[MP_LAND_DEPTH]:
                 cs[i, CS_PHASE] = PH_LANDED
                 log_event(ev, evn, t, i, EV_PHASE, float(PH_LANDED))
                 cs[i, CS_CMD + 4] = 0.0
