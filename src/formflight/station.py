@@ -108,6 +108,9 @@ if TYPE_CHECKING:
 #: quadrotor can reach (about 2 g) and a margin for noise and the velocity estimate's error
 MAX_ACCEL_M_S2 = 20.0
 JUMP_MARGIN_M = 0.05
+#: ... and for frames whose host stamps are late (a reader that was not scheduled, frames
+#: read in a burst): the prediction may be off by this much time at the estimated speed [s]
+TIMING_SLACK_S = 0.2
 DISARM_TIMEOUT_S = 5.0  # after landing, how long the vehicles have to confirm disarming
 #: telemetry the station asks each autopilot for [Hz] ("attitude": ATTITUDE_QUATERNION on
 #: PX4, ATTITUDE on ArduPilot), and the least it accepts in pre-flight [Hz]
@@ -167,9 +170,9 @@ def implausible(
     previous accepted pose ``prev = (t, p, q)``: faster than ``max_speed`` [m/s], or farther
     from where that pose and its velocity ``v_prev`` [m/s] (the estimate) predict than an
     acceleration of ``max_accel`` [m/s^2] could take it (plus :data:`JUMP_MARGIN_M` for
-    noise). The second test keeps a pose that jumped and stayed rejected: by speed alone a
-    2 m jump becomes "plausible" 0.17 s later. (Plain floats: it runs for every body in
-    every frame.)"""
+    noise and :data:`TIMING_SLACK_S` of late stamps at the estimated speed). The second
+    test keeps a pose that jumped and stayed rejected: by speed alone a 2 m jump becomes
+    "plausible" 0.17 s later. (Plain floats: it runs for every body in every frame.)"""
     x, y, z = float(p[0]), float(p[1]), float(p[2])
     qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
     if not all(map(math.isfinite, (x, y, z, qw, qx, qy, qz))):
@@ -187,7 +190,9 @@ def implausible(
             return f"jump of {d:.2f} m"
         vx, vy, vz = (float(c) for c in v_prev) if v_prev is not None else (0.0, 0.0, 0.0)
         ex, ey, ez = x - pp[0] - vx * dt, y - pp[1] - vy * dt, z - pp[2] - vz * dt
-        if math.sqrt(ex * ex + ey * ey + ez * ez) > JUMP_MARGIN_M + 0.5 * max_accel * dt * dt:
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        allowed = JUMP_MARGIN_M + speed * TIMING_SLACK_S + 0.5 * max_accel * dt * dt
+        if math.sqrt(ex * ex + ey * ey + ez * ez) > allowed:
             return f"jump of {d:.2f} m"
     return ""
 
