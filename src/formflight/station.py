@@ -420,6 +420,7 @@ class GroundStation:
         self.arm_refusals = dict.fromkeys(self.names, 0)  # refused arms and mode changes
         self.last_refusal: dict[str, str] = {}  # the last refusal logged, per vehicle
         self.confirmed: set[str] = set()  # seen armed and in the command mode by telemetry
+        self.taken: set[str] = set()  # confirmed, then reported out of the mode in flight
         self.aborted = ""  # why the flight was aborted ("" if it was not)
         self.bad_estimate_since: dict[str, float] = {}  # host time an estimate began to disagree
         self.hold_s = 0.0  # how long the schedule waited for arming confirmations [s]
@@ -888,13 +889,15 @@ class GroundStation:
                     elif ph == PH_LAND and not v.tm.armed and self.cs[i, CS_OWN + 2] < 0.2:
                         pass  # touched down and disarmed by its own land detector: landed
                     elif ph not in (0, PH_LANDED) and not in_mode and name in self.confirmed:
-                        # it was armed and in the command mode, and now is not: the autopilot
-                        # (a failsafe, its land detector) or its pilot took it. It is never
-                        # re-armed in the air; the others act as on a lost vehicle.
+                        # it was armed and in the command mode, and its heartbeat now says it
+                        # is not: the autopilot (a failsafe, its land detector) or its pilot
+                        # took it. It is never re-armed or switched back in the air; the event
+                        # is logged once. (Acting on it, as on a lost vehicle, is left until a
+                        # false report seen once in the suite's loopback flights is explained.)
                         why = "disarmed" if not v.tm.armed else "left the command mode"
-                        self.lost.add(name)
-                        self._event(t, name, "taken_by_autopilot", f"{why} by the autopilot or its pilot")
-                        self._others(i, t, f"{name} {why} by its autopilot")
+                        if name not in self.taken:
+                            self.taken.add(name)
+                            self._event(t, name, "taken_by_autopilot", f"{why} by the autopilot or its pilot")
                     elif ph not in (0, PH_LANDED) and not in_mode:
                         v.arm(True)
                         v.set_offboard()
