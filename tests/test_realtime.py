@@ -4,8 +4,6 @@ import os
 import subprocess
 import sys
 
-import pytest
-
 from formflight.realtime import REALTIME_NICE
 
 SCRIPT = "import os; from formflight.realtime import raise_priority; print(raise_priority(), os.nice(0))"
@@ -30,10 +28,16 @@ def test_raise_priority_as_far_as_allowed():
 
 
 def test_a_process_already_higher_is_left_alone():
-    if os.geteuid() != 0:
-        pytest.skip("only root can start a process below niceness 0")
-    got, _ = run(preexec=lambda: os.nice(-15))
-    assert got == -15
+    # started at niceness 5 and asked for 10 (a lower priority): nothing changes, as root or not
+    r = subprocess.run(
+        [sys.executable, "-c", SCRIPT.replace("raise_priority()", "raise_priority(10)")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=lambda: os.nice(5),
+    )
+    assert r.returncode == 0, r.stderr
+    assert [int(x) for x in r.stdout.split()] == [5, 5]
 
 
 def test_the_environment_can_keep_the_priority():
