@@ -216,3 +216,39 @@ def write_scenario(tmp_path: Path, overrides: dict, name: str, base: str = SHORT
     path = tmp_path / f"{name}.toml"
     path.write_text(tomli_w.dumps(sc.model_dump(mode="json", exclude_none=True)))
     return str(path)
+
+
+def simulated(scen: str, dialect: str = "px4", overrides: dict | None = None) -> dict:
+    """Metrics of ``scen`` in the simulator, its onboard attitude loop flown with the
+    dialect's default angle gain, as ``sitl --autopilot DIALECT`` flies it
+    (``formflight simulate --firmware``): the prediction a loopback flight is held to."""
+    from formflight.link import tuning
+    from formflight.metrics import compute_metrics
+    from formflight.sim import simulate
+
+    sc = with_overrides(load_scenario(scen), overrides or {})
+    gain = min(tuning.attitude_gain(dialect, tuning.DEFAULTS[dialect]))
+    sc = with_overrides(sc, {"autopilot": {**sc.autopilot.model_dump(), "att_rp": gain}}, source="test")
+    return compute_metrics(simulate(sc).log)
+
+
+def takeoff_heights(tmp_path: Path) -> dict[str, tuple[float, float]]:
+    """Per vehicle, from the flight log: (highest point before the landing, height when the
+    formation began) [m]."""
+    import numpy as np
+
+    from formflight.mission import PH_FORMATION, PH_LAND
+
+    log = read_log(tmp_path / "log")
+    out = {}
+    for name in log.names:
+        ph, z = log.field("phase", name), log.field("z", name)
+        out[name] = (float(z[ph < PH_LAND].max()), float(z[int(np.argmax(ph >= PH_FORMATION))]))
+    return out
+
+
+def touchdowns(lab_out: str, name: str) -> list[float]:
+    """The vertical speeds [m/s] at which the lab saw ``name`` touch down, in order."""
+    import re
+
+    return [float(x) for x in re.findall(rf"{name}: touched down at ([\d.]+) m/s", lab_out)]

@@ -14,8 +14,9 @@ pytestmark = pytest.mark.xdist_group("sitl")  # real time, in this process: one 
 
 
 def lab(**kw):
-    """A lab on ports the system chooses, run in a thread for at most 120 s."""
-    lab = SitlLab(load_scenario("paper"), base_port=0, mocap_port=0, **kw)
+    """A lab on ports the system chooses, run in a thread for at most 120 s (vehicles with
+    an onboard position estimate unless ``estimator="vision"`` is asked for)."""
+    lab = SitlLab(load_scenario("paper"), base_port=0, mocap_port=0, **{"estimator": "onboard", **kw})
     th = threading.Thread(target=lab.run, kwargs={"duration_s": 120.0}, daemon=True)
     th.start()
     return lab, th
@@ -52,7 +53,7 @@ def gs(lab_, i=0, key=None):
 
 
 def test_arm_offboard_refusal_and_takeoff_by_attitude():
-    lb, th = lab()
+    lb, th = lab(params={"COM_OBL_RC_ACT": 4.0})  # offboard loss: Land (the lab guide's value)
     try:
         v = gs(lb)
         v.arm(True)
@@ -69,7 +70,7 @@ def test_arm_offboard_refusal_and_takeoff_by_attitude():
         assert wait(lambda: (v.poll(), any(a == (176, 0) for a in v.tm.acks))[1])
         # 56 % of max thrust (1.12 m g): it climbs
         assert stream_until(v, lambda: v.send_attitude(level, 0.56), lambda: v.tm.position[2] > 0.2)
-        # the setpoints stop: after the failsafe time the vehicle lands itself and disarms
+        # the setpoints stop: after COM_OF_LOSS_T the vehicle lands itself and disarms
         assert wait(lambda: (v.poll(), not v.tm.armed)[1])
         assert v.tm.position[2] < 0.05
     finally:
@@ -161,7 +162,9 @@ def test_serial_endpoint_answers_like_the_udp_one():
 def test_takeoff_and_land_commands(dialect):
     lb, th = lab(dialect=dialect)
     try:
-        v = MavlinkVehicle(lb.vehicles[0].name, f"udp:127.0.0.1:{lb.vehicles[0].port}", dialect=dialect)
+        # position commands: ArduPilot's mode is GUIDED (GUIDED_NOGPS takes no take-off)
+        url = f"udp:127.0.0.1:{lb.vehicles[0].port}"
+        v = MavlinkVehicle(lb.vehicles[0].name, url, dialect=dialect, command="position")
         v.heartbeat()
         assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
         v.request_streams({"LOCAL_POSITION_NED": 50.0})  # ArduPilot streams only when asked
@@ -234,6 +237,198 @@ def test_px4_streams_its_onboard_defaults_and_a_quiet_vehicle_nothing():
         quiet.request_streams({"LOCAL_POSITION_NED": 50.0})
         assert wait(lambda: (quiet.poll(), quiet.tm.rx_messages >= 3)[1])  # three heartbeats later
         assert set(quiet.tm.arrivals) == {"HEARTBEAT"} and lb.vehicles[1].rates == {}
+    finally:
+        lb.stop()
+        th.join(5)
+        lb.close()
+
+
+# ---- each firmware's behaviour (link/tuning.py, link/failsafe.py, sitl.py's docstrings) ----
+
+
+def ask_position(v):
+    v.request_streams({"LOCAL_POSITION_NED": 50.0})  # ArduPilot streams only when asked
+    assert wait(lambda: (v.poll(), v.tm.position is not None)[1])
+
+
+def link(lb, i=0, dialect="px4", command="attitude"):
+    v = MavlinkVehicle(lb.vehicles[i].name, f"udp:127.0.0.1:{lb.vehicles[i].port}", dialect, command=command)
+    v.heartbeat()
+    assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
+    return v
+
+
+def test_px4_refuses_to_arm_on_vision_only_until_vision_arrives():
+    lb, th = lab(estimator="vision")
+    try:
+        v = link(lb)
+        v.arm(True)  # EKF2's only position source is vision, and none has come
+        assert wait(lambda: (v.poll(), (400, 1) in v.tm.acks)[1])  # TEMPORARILY_REJECTED
+        assert any("Arming denied: Resolve system health failures" in text for _, _, text in v.tm.texts)
+        assert not lb.vehicles[0].armed
+        pad = (*lb.st.pads[0], 0.0)
+        assert stream_until(
+            v, lambda: v.send_vision(pad, (1.0, 0, 0, 0), time.monotonic()), lambda: lb.vehicles[0].vision > 5
+        )
+        v.arm(True)
+        assert wait(lambda: (v.poll(), (400, 0) in v.tm.acks and v.tm.armed)[1])
+    finally:
+        lb.stop()
+        th.join(5)
+        lb.close()
+
+
+def test_ardupilot_guided_ignores_targets_on_the_floor_until_a_takeoff_command():
+    lb, th = lab(dialect="ardupilot")
+    try:
+        v = link(lb, dialect="ardupilot", command="position")
+        ask_position(v)
+        v.arm(True)
+        v.set_offboard()  # GUIDED
+        assert wait(lambda: (v.poll(), v.tm.armed and v.in_command_mode())[1])
+        pad = lb.st.pads[0]
+        above = (pad[0], pad[1], 1.0)
+        assert stream_until(v, lambda: v.send_position(above), lambda: lb.vehicles[0].ignored > 50)
+        assert v.tm.position[2] < 0.05  # a landed copter in GUIDED ignores them
+        v.takeoff(1.0)
+        assert wait(lambda: (v.poll(), (22, 0) in v.tm.acks)[1])
+        top = [0.0]
+
+        def there() -> bool:
+            v.poll()
+            top[0] = max(top[0], v.tm.position[2])
+            return "take-off complete" in str(lb.vehicles[0].mode) or abs(v.tm.position[2] - 1.0) < 0.02
+
+        assert wait(there)
+        n = v.tm.rx_messages
+        assert wait(lambda: (there(), v.tm.rx_messages > n + 100)[1])  # two more seconds of telemetry
+        assert top[0] < 1.1 and abs(v.tm.position[2] - 1.0) < 0.05  # no overshoot, holding there
+        # now it takes position targets
+        aside = (pad[0] + 0.5, pad[1], 1.0)
+        assert stream_until(
+            v, lambda: v.send_position(aside), lambda: np.allclose(v.tm.position, aside, atol=0.1)
+        )
+    finally:
+        lb.stop()
+        th.join(5)
+        lb.close()
+
+
+def test_ardupilot_guided_nogps_ignores_position_targets():
+    lb, th = lab(dialect="ardupilot")
+    try:
+        v = link(lb, dialect="ardupilot", command="attitude")
+        ask_position(v)
+        v.arm(True)
+        v.set_offboard()  # GUIDED_NOGPS
+        assert wait(lambda: (v.poll(), v.tm.armed and v.tm.custom_mode == 20)[1])
+        pad = lb.st.pads[0]
+        assert stream_until(
+            v, lambda: v.send_position((pad[0], pad[1], 1.0)), lambda: lb.vehicles[0].ignored > 50
+        )
+        assert v.tm.position[2] < 0.05
+    finally:
+        lb.stop()
+        th.join(5)
+        lb.close()
+
+
+@pytest.mark.parametrize("thrust_as_thrust", [False, True])
+def test_ardupilot_attitude_thrust_is_a_climb_rate_unless_guid_options_bit_3(thrust_as_thrust):
+    params = {"GUID_OPTIONS": 8.0} if thrust_as_thrust else {}
+    lb, th = lab(dialect="ardupilot", params=params, hover_throttle=0.4)
+    try:
+        v = link(lb, dialect="ardupilot")
+        ask_position(v)
+        v.request_params(["MOT_THST_HOVER"])
+        v.arm(True)
+        v.set_offboard()
+        assert wait(lambda: (v.poll(), v.tm.armed and v.in_command_mode())[1])
+        assert v.tm.params["MOT_THST_HOVER"] == pytest.approx(0.4)  # learned: the airframe's own
+        level = (1.0, 0.0, 0.0, 0.0)
+        if not thrust_as_thrust:
+            # 0.7: climb at 0.4 x WPNAV_SPEED_UP = 1 m/s; then 0.5: hold the height
+            assert stream_until(v, lambda: v.send_attitude(level, 0.7), lambda: v.tm.position[2] > 0.6)
+            assert v.tm.velocity[2] == pytest.approx(1.0, abs=0.15)
+            assert stream_until(v, lambda: v.send_attitude(level, 0.5), lambda: abs(v.tm.velocity[2]) < 0.05)
+            z = v.tm.position[2]
+            n = v.tm.rx_messages
+            assert stream_until(v, lambda: v.send_attitude(level, 0.5), lambda: v.tm.rx_messages > n + 50)
+            assert abs(v.tm.position[2] - z) < 0.05  # 0.5 holds
+        else:
+            # 0.5 of full thrust where the airframe hovers at 0.4: 1.25 g up, accelerating
+            assert stream_until(v, lambda: v.send_attitude(level, 0.5), lambda: v.tm.position[2] > 0.6)
+            assert v.tm.velocity[2] > 1.2
+    finally:
+        lb.stop()
+        th.join(5)
+        lb.close()
+
+
+def test_ardupilot_disarms_itself_after_disarm_delay_on_the_floor():
+    lb, th = lab(dialect="ardupilot", params={"DISARM_DELAY": 1.0})
+    try:
+        v = link(lb, dialect="ardupilot")
+        v.arm(True)
+        assert wait(lambda: (v.poll(), v.tm.armed)[1])
+        assert wait(lambda: (v.poll(), not v.tm.armed)[1])  # nobody took off: it disarmed itself
+        assert not lb.vehicles[0].armed
+    finally:
+        lb.stop()
+        th.join(5)
+        lb.close()
+
+
+@pytest.mark.parametrize("fs_gcs_enable", [5.0, 1.0])
+def test_ardupilot_gcs_failsafe_lands_or_climbs_to_rtl_alt(fs_gcs_enable):
+    lb, th = lab(dialect="ardupilot", params={"FS_GCS_ENABLE": fs_gcs_enable})
+    try:
+        v = link(lb, dialect="ardupilot", command="position")  # one heartbeat, then none
+        ask_position(v)
+        v.arm(True)
+        v.set_offboard()
+        assert wait(lambda: (v.poll(), v.tm.armed and v.in_command_mode())[1])
+        v.takeoff(1.0)
+        assert wait(lambda: (v.poll(), v.tm.position[2] > 0.5)[1])
+        if fs_gcs_enable == 5.0:  # Land, in place
+            assert wait(lambda: (v.poll(), lb.vehicles[0].mode == "land")[1])
+            assert wait(lambda: (v.poll(), not v.tm.armed)[1]) and v.tm.position[2] < 0.05
+        else:  # RTL: up to RTL_ALT = 15 m first, through a 2.7 m ceiling
+            assert wait(lambda: (v.poll(), v.tm.position[2] > 2.7)[1])
+            assert lb.vehicles[0].mode == "rtl" and lb.vehicles[0].climb_to == 15.0
+    finally:
+        lb.stop()
+        th.join(5)
+        lb.close()
+
+
+def test_px4_lands_blind_when_vision_stops():
+    lb, th = lab(estimator="vision")
+    try:
+        v = link(lb)
+        stop = threading.Event()
+
+        def vision() -> None:
+            while not stop.is_set():
+                p = lb.x[0, :3].copy()
+                v.send_vision(p, (1.0, 0.0, 0.0, 0.0), time.monotonic())
+                stop.wait(1 / 30)
+
+        sender = threading.Thread(target=vision, daemon=True)
+        sender.start()
+        assert wait(lambda: lb.vehicles[0].vision > 5)
+        v.arm(True)
+        assert wait(lambda: (v.poll(), v.tm.armed)[1])
+        v.takeoff(1.0)
+        assert wait(lambda: (v.poll(), v.tm.position is not None and v.tm.position[2] > 0.9)[1])
+        stop.set()
+        sender.join(5)
+        n = lb.vehicles[0].vision
+        assert not lb.vehicles[0].blind
+        v.land()  # from 1 m at MPC_LAND_SPEED = 0.7 m/s: longer than the 1 s vision timeout
+        assert wait(lambda: (v.poll(), lb.vehicles[0].mode == "land")[1])
+        assert wait(lambda: (v.poll(), not v.tm.armed)[1]) and v.tm.position[2] < 0.05
+        assert lb.vehicles[0].blind and lb.vehicles[0].vision == n  # down blind, level
     finally:
         lb.stop()
         th.join(5)

@@ -19,23 +19,64 @@ import pytest
 
 from formflight.log import read_log
 from formflight.metrics import compute_metrics
-from formflight.scenario import load_scenario
-from formflight.sim import simulate
-from lab import FAULTS, SHORT, Flight, Lab, events, fly_in_lab, phases, write_scenario
+from lab import (
+    FAULTS,
+    SHORT,
+    Flight,
+    Lab,
+    events,
+    fly_in_lab,
+    phases,
+    simulated,
+    takeoff_heights,
+    touchdowns,
+    wait_until,
+    write_scenario,
+)
 
 group_a = pytest.mark.xdist_group("flights-a")
 group_b = pytest.mark.xdist_group("flights-b")
 group_c = pytest.mark.xdist_group("flights-c")
 
 
+# the simulator's prediction of each flight: the same scenario, its onboard attitude loop
+# flown with the firmware's default gain as the lab's vehicles fly it
 @pytest.fixture(scope="module")
 def sim_short():
-    return compute_metrics(simulate(load_scenario(SHORT)).log)
+    return simulated(SHORT, "px4")
 
 
 @pytest.fixture(scope="module")
 def sim_faults():
-    return compute_metrics(simulate(load_scenario(FAULTS)).log)
+    return simulated(FAULTS, "px4")
+
+
+@pytest.fixture(scope="module")
+def sim_faults_apm():
+    return simulated(FAULTS, "ardupilot")
+
+
+def within_twice(tmp_path, sim: dict) -> float:
+    """The flight's formation RMS [m] (measured positions), asserted within 2x of the
+    simulator's ``sim`` (1 cm allowed where the prediction is below 1 cm)."""
+    rms = compute_metrics(read_log(tmp_path / "log"), position="meas")["formation"]["rms_error_m"]
+    assert rms <= max(2.0 * sim["formation"]["rms_error_m"], 0.01), (rms, sim["formation"]["rms_error_m"])
+    return rms
+
+
+def clean_flight(tmp_path, rc: int, out: str, err: str, lab_out: str, height: float = 1.0) -> None:
+    """Every phase flown: exit 0, "flight completed", take-off within 10 cm (no overshoot
+    beyond it, at the height when the formation begins), a touchdown below 0.3 m/s, and every
+    vehicle landed and disarmed by the station (not by its own failsafe)."""
+    assert rc == 0, out + err
+    assert "flight completed" in out
+    assert "failsafe" not in lab_out
+    for name, (top, at_formation) in takeoff_heights(tmp_path).items():
+        assert top <= height + 0.1 and abs(at_formation - height) <= 0.1, (name, top, at_formation)
+        speeds = touchdowns(lab_out, name)
+        assert speeds and speeds[-1] < 0.3, (name, speeds)  # the last contact is the landing
+        assert f"{name}: disarmed" in lab_out
+        assert phases(events(tmp_path), name)[-1] == "landed"
 
 
 def received(lab_out: str, name: str) -> tuple[int, int]:
@@ -60,36 +101,33 @@ def m_hold(tmp_path) -> float:
 @group_a
 def test_nominal_flight_matches_the_simulator(tmp_path, sim_short):
     rc, out, err, lab_out = fly_in_lab(tmp_path)
-    assert rc == 0, out + err
-    assert "flight completed" in out
-    # disarmed by the station once landed, not by the vehicles' own failsafe
-    assert "leader: disarmed" in lab_out and "follower1: disarmed" in lab_out
-    assert "failsafe" not in lab_out
+    clean_flight(tmp_path, rc, out, err, lab_out)
     ev = events(tmp_path)
     for name in ("leader", "follower1"):
         ph = phases(ev, name)
         assert ph[:4] == ["armed", "takeoff", "join", "formation"] and ph[-2:] == ["land", "landed"]
     assert m_hold(tmp_path) < 1.5  # the schedule waited at most for one heartbeat to confirm arming
     # every message the station sent reached the vehicle (loopback), and the vision stream
-    # went out once every vision period of the station's own ticks (30 Hz of 200 Hz)
+    # (sent by the mocap reader's relay, from the first pose in pre-flight) ran at 30 Hz
     m = meta(tmp_path)
+    assert m["vision_relayed"] is True
     for name in ("leader", "follower1"):
         sent = m["messages_sent"][name]
         got_sp, got_vis = received(lab_out, name)
         assert 0.98 * sent["setpoint"] <= got_sp <= sent["setpoint"]
         assert 0.98 * sent["vision"] <= got_vis <= sent["vision"]
-        assert m["ticks"] / 7 - 10 <= sent["vision"] <= m["ticks"] / 7 + 1  # round(200 / 30) = 7
+        span = m["preflight_s"] + m["flight_s"]
+        assert 0.9 * 30 * span <= sent["vision"] <= 30 * span + 5
         # a ground station's heartbeat is 1 Hz, in pre-flight too (MAVLink's rule)
         beats = m["preflight_s"] + m["flight_s"]
         assert beats - 3 <= sent["heartbeat"] <= beats + 3
     log = read_log(tmp_path / "log")
     fm = compute_metrics(log, position="meas")
-    assert fm["formation"]["rms_error_m"] < sim_short["formation"]["rms_error_m"] + 0.03
-    # a slow touchdown on the real-time loop too (the lab's true vertical speed at contact)
-    for name in ("leader", "follower1"):
-        speeds = [float(x) for x in re.findall(rf"{name}: touched down at ([\d.]+) m/s", lab_out)]
-        assert speeds and speeds[-1] < 0.3, (name, speeds)  # the last contact is the landing
+    within_twice(tmp_path, sim_short)
     assert fm["formation"]["min_separation_m"] > 0.8
+    # the onboard attitude gain is PX4's default, not the scenario's: the station said so
+    assert m["attitude_gain_advice"][0].startswith("leader: MC_ROLL_P = 4, MC_PITCH_P = 4")
+    assert m["hover_thrust"] == {"leader": 0.5, "follower1": 0.5}
     assert log.meta["position"] == "meas"
     # the flight log makes the paper's figures, through the CLI
     from formflight.cli import main
@@ -108,14 +146,16 @@ def test_three_followers(tmp_path):
     rc, out, err, _ = fly_in_lab(tmp_path, scen=scen, vehicles=4)
     assert rc == 0, out + err
     m = compute_metrics(read_log(tmp_path / "log"), position="meas")
-    assert len(m["formation"]["followers"]) == 3 and m["formation"]["rms_error_m"] < 0.06
+    assert len(m["formation"]["followers"]) == 3
+    within_twice(tmp_path, simulated(scen, "px4"))
 
 
 @group_b
-def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
+def test_signed_position_mode_with_telemetry_as_mocap(tmp_path, sim_faults):
     key = tmp_path / "key"
     key.write_text("lab secret\n")
-    with Lab("--signing-key", str(key), scen=FAULTS) as lab:
+    # the vehicles have estimates of their own here (as with GPS): --estimator onboard
+    with Lab("--signing-key", str(key), "--estimator", "onboard", scen=FAULTS) as lab:
         fl = Flight(
             lab,
             tmp_path / "log",
@@ -129,8 +169,7 @@ def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
         rc, out, err = fl.finish()
         lab_out = lab.stop()
     assert rc == 0, out + err
-    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
-    assert m["formation"]["rms_error_m"] < 0.06
+    within_twice(tmp_path, sim_faults)
     m = meta(tmp_path)
     assert m["position_source"] == "autopilot estimate (LOCAL_POSITION_NED)"
     assert m["min_separation_m"] == pytest.approx(0.6 * 0.8 + 0.4)  # a margin for two estimates
@@ -141,46 +180,72 @@ def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
 
 
 @group_c
-def test_ardupilot_vehicles_on_serial_ports(tmp_path, sim_faults):
+def test_ardupilot_attitude_on_serial_ports(tmp_path, sim_faults_apm):
     with Lab("--serial", "--autopilot", "ardupilot", scen=FAULTS) as lab:
         assert lab.link("leader").startswith("serial:/dev/") and lab.link("leader").endswith(":57600")
         rc, out, err = Flight(lab, tmp_path / "log", "--autopilot", "ardupilot", scen=FAULTS).finish()
         lab_out = lab.stop()
-    assert rc == 0, out + err  # GUIDED_NOGPS confirmed by the ArduPilot heartbeat's custom mode
-    assert "leader: disarmed" in lab_out and "follower1: disarmed" in lab_out
-    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
-    assert m["formation"]["rms_error_m"] < sim_faults["formation"]["rms_error_m"] + 0.03
+    # GUIDED_NOGPS confirmed by the ArduPilot heartbeat's custom mode, thrust as thrust
+    # (GUID_OPTIONS = 8, the lab guide's) scaled by the learned MOT_THST_HOVER; the vision
+    # relay shares the serial line with the station
+    clean_flight(tmp_path, rc, out, err, lab_out)
+    within_twice(tmp_path, sim_faults_apm)
+    m = meta(tmp_path)
+    assert m["command_mode"] == {"leader": "GUIDED_NOGPS", "follower1": "GUIDED_NOGPS"}
+    assert m["failsafe_params"]["leader"]["GUID_OPTIONS"] == 8.0
+    for name in ("leader", "follower1"):
+        assert received(lab_out, name)[1] == m["messages_sent"][name]["vision"] > 100
+
+
+@group_a
+@pytest.mark.parametrize("command", ["position", "acceleration"])
+def test_ardupilot_guided_takes_off_by_command_then_takes_targets(tmp_path, command, sim_faults_apm):
+    # ArduCopter's GUIDED: a landed copter ignores targets until MAV_CMD_NAV_TAKEOFF; the
+    # station sends it when the take-off phase begins, and targets from the join on
+    rc, out, err, lab_out = fly_in_lab(
+        tmp_path,
+        ("--autopilot", "ardupilot"),
+        ("--autopilot", "ardupilot", "--command", command),
+        scen=FAULTS,
+    )
+    clean_flight(tmp_path, rc, out, err, lab_out)
+    within_twice(tmp_path, sim_faults_apm)
+    ev = events(tmp_path)
+    for name in ("leader", "follower1"):
+        assert [e[3] for e in ev if e[1] == name and e[2] == "autopilot_takeoff"] == ["accepted"]
+        assert f"{name}: take-off to 1.00 m" in lab_out and f"{name}: take-off complete" in lab_out
+        assert "targets ignored" not in lab_out  # none came before the take-off was over
+    assert meta(tmp_path)["command_mode"]["leader"] == "GUIDED"
 
 
 @group_a
 def test_flight_through_radios_with_latency_and_loss(tmp_path, sim_faults):
     rc, out, err, lab_out = fly_in_lab(tmp_path, ("--radio", "57600,10,0.02"), scen=FAULTS)
-    assert rc == 0, out + err
-    assert "flight completed" in out
+    clean_flight(tmp_path, rc, out, err, lab_out)
     for name in ("leader", "follower1"):
-        assert f"{name}: disarmed" in lab_out
-        sent = meta(tmp_path)["messages_sent"][name]["setpoint"]
-        got, _ = received(lab_out, name)
-        assert 0.9 * sent < got < sent  # 2 % of the radio's packets lost (and some queued)
-    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
-    assert m["formation"]["rms_error_m"] < sim_faults["formation"]["rms_error_m"] + 0.03
+        sent = meta(tmp_path)["messages_sent"][name]
+        got, vision = received(lab_out, name)
+        assert 0.9 * sent["setpoint"] < got < sent["setpoint"]  # 2 % of the radio's packets lost
+        assert 0.9 * sent["vision"] < vision < sent["vision"]  # (and some queued): the relay's too
+    within_twice(tmp_path, sim_faults)
 
 
 @group_c
-def test_acceleration_commands_without_vision_forwarding(tmp_path, sim_faults):
+def test_px4_acceleration_commands_without_vision_forwarding(tmp_path, sim_faults):
+    # no vision: the vehicles have a position estimate of their own (--estimator onboard)
     rc, out, err, lab_out = fly_in_lab(
-        tmp_path, (), ("--command", "acceleration", "--vision-rate", "0"), scen=FAULTS
+        tmp_path, ("--estimator", "onboard"), ("--command", "acceleration", "--vision-rate", "0"), scen=FAULTS
     )
-    assert rc == 0, out + err
+    clean_flight(tmp_path, rc, out, err, lab_out)
     assert meta(tmp_path)["messages_sent"]["leader"]["vision"] == 0
+    assert meta(tmp_path)["vision_relayed"] is False
     for name in ("leader", "follower1"):
-        assert received(lab_out, name)[1] == 0 and f"{name}: disarmed" in lab_out
-    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
-    assert m["formation"]["rms_error_m"] < sim_faults["formation"]["rms_error_m"] + 0.03
+        assert received(lab_out, name)[1] == 0
+    within_twice(tmp_path, sim_faults)
 
 
 @group_c
-def test_malformed_mavlink_both_ways_is_ignored(tmp_path):
+def test_malformed_mavlink_both_ways_is_ignored(tmp_path, sim_faults):
     # the lab's leader sends 3 s of malformed MAVLink to the station in formation, and
     # random bytes and truncated frames go to both vehicles' ports for the whole flight
     done = threading.Event()
@@ -215,8 +280,11 @@ def test_malformed_mavlink_both_ways_is_ignored(tmp_path):
         assert bad and int(bad[1]) > 100  # what the vehicles were sprayed with was counted
     stats = meta(tmp_path)["link_stats"]["leader"]
     assert stats["malformed"] > 100 and stats["foreign"] > 20  # 3 s of it, all of it counted
+    # a vehicle's stream parser (as PX4's mavlink_parse_char and pymavlink's) loses the good
+    # message after a truncated frame: about 40 % of the setpoints here. The formation holds.
     m = compute_metrics(read_log(tmp_path / "log"), position="meas")
-    assert m["formation"]["rms_error_m"] < 0.06
+    assert m["formation"]["rms_error_m"] < 4 * sim_faults["formation"]["rms_error_m"]
+    assert m["formation"]["min_separation_m"] > 0.8
 
 
 # ---- faults in flight ----------------------------------------------------------------------
@@ -290,19 +358,15 @@ def test_refused_arm_aborts_before_takeoff(tmp_path):
 
 
 @group_a
-def test_ardupilot_position_targets_in_guided_nogps_never_take_off(tmp_path):
-    # ArduCopter's GUIDED_NOGPS ignores position targets: the vehicles sit on their pads, and
-    # the station says so instead of "flight completed"
-    rc, out, err, lab_out = fly_in_lab(
-        tmp_path,
-        ("--autopilot", "ardupilot"),
-        ("--autopilot", "ardupilot", "--command", "position"),
-        scen=FAULTS,
-    )
+def test_a_vehicle_stuck_on_its_pad_aborts_the_flight(tmp_path):
+    # the follower cannot leave the floor (tethered): the station says so instead of
+    # "flight completed", everyone lands, and fly exits non-zero
+    rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "stuck:follower1:0"), scen=FAULTS)
     assert rc == 1, out + err
-    assert "flight completed" not in out and "did not leave the pad" in out
+    assert "flight completed" not in out
+    assert "aborted: follower1 did not leave the pad: at 0.0" in out
     ev = events(tmp_path)
-    assert [e[2] for e in ev if e[2] == "no_progress"] == ["no_progress"]
+    assert [(e[1], e[2]) for e in ev if e[2] == "no_progress"] == [("follower1", "no_progress")]
     for name in ("leader", "follower1"):
         assert phases(ev, name)[-1] == "landed" and f"{name}: disarmed" in lab_out
 
@@ -314,12 +378,34 @@ def test_station_killed_vehicles_failsafe(tmp_path):
         t_form = fl.wait_event("leader", "phase", "formation")[0]
         fl.signal(signal.SIGKILL)
         fl.finish()
-        # no station: each vehicle's setpoint-loss failsafe lands it and disarms it
+        # no station: each vehicle's setpoint-loss failsafe lands it and disarms it, in place:
+        # the mocap reader's relay goes on sending vision (a blind landing says so)
         for name in ("leader", "follower1"):
             lab.wait_for(f"{name}: failsafe land")
             lab.wait_for(f"{name}: landed, disarmed")
+        assert "blind" not in lab.output
+        # the relay saw the vehicles disarmed and ended (it outlives the station, boundedly)
+        port = lab.mocap.split("?")[0].rsplit(":", 1)[1]
+        wait_until(lambda: not relay_processes(port), 120.0, "the vision relay to end")
     log = read_log(tmp_path / "log")  # readable up to the last flush
     assert log.t[-1] >= t_form - 1.0 and np.all(np.isfinite(log.data))
+
+
+def relay_processes(mocap_port: str) -> list[int]:
+    """Pids of mocap reader processes (the vision relay) reading from the lab's NatNet port."""
+    from pathlib import Path
+
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if "formflight.mocap.lab" in cmd and f'"port_command": "{mocap_port}"' in cmd:
+            out.append(int(d.name))
+    return out
 
 
 @group_b

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from formflight.errors import UserError
+from formflight.link import tuning
 from formflight.link.failsafe import DEFAULTS, LAB_VALUES
 from formflight.link.mavlink import Telemetry
 from formflight.mission import CS_FORCE, CS_OWN, CS_PHASE, PH_ARMED, PH_FORMATION, PH_HOLD, PH_LAND
@@ -189,17 +190,20 @@ def test_preflight_refuses_a_plan_outside_the_fence(tmp_path):
 
 
 class FakeVehicle:
-    """A PX4 vehicle whose telemetry (its position as mocap) is set by the test; it streams
-    everything the station needs at 50 Hz."""
+    """A PX4 (or ArduPilot) vehicle whose telemetry (its position as mocap) is set by the
+    test; it streams everything the station needs at 50 Hz, and records what it is sent."""
 
-    url, baud, dialect = "udp:127.0.0.1:9", None, "px4"
+    url, baud = "udp:127.0.0.1:9", None
 
-    def __init__(self, position, name: str = "leader") -> None:
-        self.name = name
+    def __init__(self, position, name: str = "leader", dialect: str = "px4") -> None:
+        self.name, self.dialect = name, dialect
         self.tm = Telemetry(position=position, quaternion=(1.0, 0.0, 0.0, 0.0))
-        self.tm.params = {**DEFAULTS["px4"], **LAB_VALUES["px4"]}  # configured as the lab guide says
+        # configured as the lab guide says
+        self.tm.params = {**DEFAULTS[dialect], **LAB_VALUES[dialect], **tuning.DEFAULTS[dialect]}
+        self.tm.params.update(tuning.LAB_VALUES[dialect])
         self.requests: list[dict[str, float]] = []
         self.param_requests: list[list[str]] = []
+        self.attitudes: list[tuple] = []
 
     def request_params(self, names) -> None:
         self.param_requests.append(list(names))
@@ -207,7 +211,7 @@ class FakeVehicle:
     def poll(self) -> int:
         now = time.monotonic()
         self.tm.t_heartbeat = self.tm.t_rx = self.tm.t_position = self.tm.t_position_stamp = now
-        for typ in ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "SYS_STATUS"):
+        for typ in ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATTITUDE", "SYS_STATUS"):
             self.tm.arrivals[typ] = deque(now - 0.02 * k for k in range(50))
         return 1
 
@@ -218,7 +222,7 @@ class FakeVehicle:
         self.requests.append(rates)
 
     def send_attitude(self, q, thrust) -> None:
-        pass
+        self.attitudes.append((tuple(q), thrust))
 
 
 def test_preflight_refuses_implausible_poses(tmp_path):
@@ -347,7 +351,9 @@ class FakeMocap:
     def __init__(self, poses: dict[str, tuple[float, float, float]]) -> None:
         self.poses = poses
 
-    def start(self) -> "FakeMocap":
+    relaying = False  # (vision_hz is 0 with these stations: no relay is asked for)
+
+    def start(self, relay=None, key=None) -> "FakeMocap":
         return self
 
     def drain(self) -> list:
@@ -444,6 +450,46 @@ def test_take_off_progress_is_verified(tmp_path):
     assert gs.aborted == "follower1 did not leave the pad: at 0.04 m when the take-off to 1.00 m ended"
     assert [int(f) for f in gs.cs[:, CS_FORCE]] == [PH_LAND, PH_LAND]
     gs = station(tmp_path)
-    gs.cs[0, CS_OWN + 2] = 1.0 + TAKEOFF_TOLERANCE_M + 0.35  # overshot (thrust read as a climb rate)
+    gs.cs[0, CS_OWN + 2] = 1.0 + TAKEOFF_TOLERANCE_M + 0.05  # overshot (thrust read as a climb rate)
     gs._check_progress(0, "leader", PH_FORMATION, T)
-    assert gs.aborted.startswith("leader did not reach its take-off height 1.00 m: at 1.60 m")
+    assert gs.aborted.startswith("leader did not reach its take-off height 1.00 m: at 1.15 m")
+
+
+def test_preflight_refuses_ardupilot_attitude_thrust_read_as_a_climb_rate(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = {n: FakeVehicle((*gs.st.pads[i], 0.0), n, "ardupilot") for i, n in enumerate(NAMES)}
+    gs.vehicles["leader"].tm.params["GUID_OPTIONS"] = 0.0  # ArduCopter's default
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=30.0)
+    msg = str(exc.value)
+    assert "refused before take-off: attitude commands would be misread" in msg
+    assert "leader: GUID_OPTIONS = 0: ArduCopter reads an attitude target's thrust as a climb rate" in msg
+    assert "set GUID_OPTIONS = 8" in msg and "follower1" not in msg
+    gs.command = "position"  # GUIDED's position targets have no thrust field
+    gs.preflight(timeout_s=30.0)
+
+
+def test_the_thrust_fraction_is_scaled_by_the_hover_thrust_read(tmp_path):
+    from formflight.mission import CS_CMD
+
+    gs = station(tmp_path)
+    gs.vehicles = on_pads(gs)
+    gs.vehicles["leader"].tm.params["MPC_THR_HOVER"] = 0.4
+    gs.preflight(timeout_s=30.0)
+    assert list(gs.hover) == [0.4, 0.5]  # read, not assumed from the scenario's thrust
+    gs.cs[:, CS_PHASE] = PH_ARMED
+    gs.cs[:, CS_CMD : CS_CMD + 4] = (1.0, 0.0, 0.0, 0.0)
+    gs.cs[:, CS_CMD + 4] = 1.1 * gs.weight  # 1.1 m g
+    for i, name in enumerate(NAMES):
+        gs._send_command(i, name)
+    assert gs.vehicles["leader"].attitudes[-1][1] == pytest.approx(0.44)
+    assert gs.vehicles["follower1"].attitudes[-1][1] == pytest.approx(0.55)
+
+
+def test_attitude_gains_unlike_the_scenarios_are_named(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = on_pads(gs)
+    gs.vehicles["follower1"].tm.params["MC_ROLL_P"] = gs.vehicles["follower1"].tm.params["MC_PITCH_P"] = 12.0
+    gs.preflight(timeout_s=30.0)  # a warning, not a refusal: simulate predicts either
+    assert len(gs.gain_advice) == 1 and gs.gain_advice[0].startswith("leader: MC_ROLL_P = 4, MC_PITCH_P = 4")
+    assert "autopilot.att_rp = 12 1/s" in gs.gain_advice[0]

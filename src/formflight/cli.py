@@ -100,6 +100,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         overrides["duration_s"] = args.duration
     if args.seed is not None:
         overrides["seed"] = args.seed
+    if args.firmware is not None:  # the firmware's default attitude loop (link/tuning.py)
+        from .link import tuning
+
+        gain = min(tuning.attitude_gain(args.firmware, tuning.DEFAULTS[args.firmware]))
+        overrides["autopilot"] = {**sc.autopilot.model_dump(), "att_rp": gain}
+        console.print(f"onboard attitude loop: {args.firmware}'s default angle gain, {gain:g} 1/s")
     if overrides:
         sc = with_overrides(sc, overrides, source="command line")
     out = output_dir(args.out)
@@ -227,6 +233,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
     s.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     s.add_argument("--log-hz", type=float, help="log rate [Hz] (decimation; default: the scenario's)")
+    s.add_argument(
+        "--firmware",
+        choices=["px4", "ardupilot"],
+        help="fly the onboard attitude loop with that firmware's default gain (PX4 MC_ROLL_P, "
+        "ArduCopter ATC_ANG_RLL_P) instead of the scenario's autopilot.att_rp, as `sitl` does",
+    )
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("plot", help="figures and metrics.json from a flight or simulation log")
@@ -259,7 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         help="inject a fault KIND:VEHICLE:SECONDS after the first arm; KIND: mocap-stop, mocap-nan, "
         "mocap-jump, push, collide, garbage, link-stop, disarm-refused, arm-refused, no-streams, "
-        "estimate-jump (docs/lab-guide.md)",
+        "estimate-jump, stuck (docs/lab-guide.md)",
     )
     s.add_argument(
         "--serial",
@@ -280,8 +292,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--guide-params",
         action="store_true",
-        help="set the failsafe parameters docs/lab-guide.md tells a lab to set (each lands in place), "
-        "as a configured vehicle has them; --param overrides",
+        help="set the parameters docs/lab-guide.md tells a lab to set (failsafes that land in place, "
+        "ArduPilot GUID_OPTIONS = 8), as a configured vehicle has them; --param overrides",
+    )
+    s.add_argument(
+        "--hover-throttle",
+        type=float,
+        help="the airframe's true hover throttle, 0.1-0.9 (default: from the scenario's thrust); "
+        "ArduPilot reports it as its learned MOT_THST_HOVER, PX4's MPC_THR_HOVER stays a parameter",
+    )
+    s.add_argument(
+        "--estimator",
+        choices=["vision", "onboard"],
+        default="vision",
+        help="the vehicles' position source: vision (default: only VISION_POSITION_ESTIMATE, as in a "
+        "mocap lab; none for 1 s and they have no position) or onboard (their own, e.g. GPS)",
     )
     s.set_defaults(func=_cmd_sitl)
 

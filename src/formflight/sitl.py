@@ -41,15 +41,24 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .autopilot import SP_SIZE, init_autopilot
-from .control import CP_G, CP_MASS, CP_TILT, PL_SIZE, acceleration_to_attitude, position_control
+from .control import (
+    CP_G,
+    CP_MASS,
+    CP_TILT,
+    OP_KATT_RP,
+    PL_SIZE,
+    acceleration_to_attitude,
+    position_control,
+)
 from .dynamics import X_GROUND, X_PX, X_QW, X_SIZE, X_VX, X_WX
 from .errors import UserError
-from .link import failsafe
+from .link import failsafe, tuning
 from .link.frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu, quat_to_euler_frd
 from .link.mavlink import (
     APM_GUIDED,
     APM_GUIDED_NOGPS,
     APM_LAND,
+    APM_RTL,
     FORCE_DISARM,
     MAV_CMD_ARM,
     MAV_CMD_LAND,
@@ -57,6 +66,8 @@ from .link.mavlink import (
     MAV_CMD_SET_MODE,
     MAV_CMD_TAKEOFF,
     MAV_CMD_TERMINATE,
+    PX4_AUTO_LAND,
+    PX4_AUTO_RTL,
     PX4_AUTO_TAKEOFF,
     PX4_OFFBOARD,
     load_signing_key,
@@ -73,6 +84,7 @@ if TYPE_CHECKING:
     from .scenario import Scenario
 
 MODE_MANUAL, MODE_OFFBOARD, MODE_LAND, MODE_TAKEOFF = "manual", "offboard", "land", "takeoff"
+MODE_RTL = "rtl"
 
 #: the telemetry each dialect streams unasked [Hz], of the messages the station reads.
 #: PX4: its MAVLink instance on the offboard port runs in onboard mode (``mavlink_main.cpp``,
@@ -105,6 +117,8 @@ FAULTS = {
     "there (a vision fusion that starts wrong)",
     "no-streams": "the vehicle streams nothing but HEARTBEAT and ignores every request for "
     "telemetry (SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM); SECONDS is ignored",
+    "stuck": "the vehicle is tethered to the floor (a strap 5 cm long, a snagged guard): it "
+    "cannot climb above 5 cm, whatever the thrust",
     "arm-refused": "from SECONDS after the lab starts (not the first arm), every arm is refused "
     "(PX4: TEMPORARILY_REJECTED + STATUSTEXT; ArduPilot: FAILED + 'PreArm: ...')",
 }
@@ -232,6 +246,15 @@ class SitlVehicle:
     vision: int = 0
     setpoints: int = 0
     climb_to: float = 0.0  # take-off height [m]
+    climb_v: float = 0.0  # the take-off target's climb speed [m/s]
+    took_off: bool = False  # ArduPilot GUIDED: a take-off command was accepted since arming
+    ignored: int = 0  # position/acceleration targets ignored (GUIDED_NOGPS, or landed in GUIDED)
+    last_gcs: float = -math.inf  # lab time of the station's last HEARTBEAT [s]
+    last_vision: float = -math.inf  # lab time of the last VISION_POSITION_ESTIMATE [s]
+    ground_since: float = math.inf  # armed on the floor since [s] (ArduPilot's auto-disarm)
+    gcs_failsafe: bool = False  # ArduPilot: its GCS failsafe has fired in this flight
+    blind: bool = False  # landing without a position estimate (no vision): no horizontal hold
+    rtl: bool = False  # ArduPilot RTL: climbing to RTL_ALT before returning
     mode_since: float = 0.0  # when the current offboard/guided mode was entered [s]
     events: list = field(default_factory=list)
 
@@ -244,7 +267,16 @@ class SitlLab:
         base_port: first vehicle's UDP port (127.0.0.1); the others follow; 0: free ports
             chosen by the system (each vehicle's ``port`` holds the one bound).
         mocap_port: NatNet command port (data port = mocap_port + 1); 0: free ports.
-        dialect: "px4" or "ardupilot" (mode numbers, heartbeat autopilot id).
+        dialect: "px4" or "ardupilot" (mode numbers, heartbeat autopilot id, and each
+            firmware's behaviour as the module docstring lists it).
+        params: onboard parameters set (name -> value) over the firmware's defaults
+            (:data:`formflight.link.failsafe.DEFAULTS`, :data:`formflight.link.tuning.DEFAULTS`).
+        hover_throttle: the airframe's true hover thrust, fraction 0..1 of full throttle
+            (default: m g over the scenario's maximum thrust). ArduPilot reports it as its
+            learned MOT_THST_HOVER; PX4's MPC_THR_HOVER stays at its parameter value.
+        estimator: "vision" (the vehicle's position comes only from VISION_POSITION_ESTIMATE,
+            a mocap lab's setup: without vision for 1 s it has none) or "onboard" (it has
+            its own, e.g. GPS: ``fly --mocap mavlink``, ``--vision-rate 0``).
     """
 
     def __init__(
@@ -259,6 +291,8 @@ class SitlLab:
         signing_key: bytes | None = None,
         serial: bool = False,
         params: dict[str, float] | None = None,
+        hover_throttle: float | None = None,
+        estimator: str = "vision",
     ) -> None:
         mu = mavutil()
         self.mu = mu
@@ -289,6 +323,14 @@ class SitlLab:
         self.gp[GP_MODEL] = self.st.model
         self.mem = np.zeros((n, PL_SIZE))  # onboard position-controller memory
         self.fmax_total = 4.0 * self.st.vp[:, VP_FMAX]
+        weight = self.st.cp[:, CP_MASS] * self.st.cp[:, CP_G]
+        if hover_throttle is not None and not 0.1 <= hover_throttle <= 0.9:
+            raise UserError(f"--hover-throttle = {hover_throttle}: allowed 0.1 to 0.9")
+        #: the throttle (fraction 0..1) each airframe hovers at: force = throttle x weight / it
+        self.hover_true = np.full(n, hover_throttle) if hover_throttle else weight / self.fmax_total
+        if estimator not in ("vision", "onboard"):
+            raise UserError(f"--estimator = {estimator!r}: allowed vision, onboard")
+        self.estimator = estimator
         self.vehicles: list[SitlVehicle] = []
         for i, name in enumerate(self.st.names):
             port = base_port + i if base_port else 0  # 0: a free port chosen by the system
@@ -308,7 +350,13 @@ class SitlLab:
             quiet = any(f.kind == "no-streams" and f.vehicle == name for f in faults or [])
             v.rates = {} if quiet else dict(DEFAULT_STREAMS[dialect])
             v.next_send = dict.fromkeys(["HEARTBEAT", *v.rates], 0.0)
-            v.params = {**failsafe.DEFAULTS[dialect], **(params or {})}
+            v.params = {**failsafe.DEFAULTS[dialect], **tuning.DEFAULTS[dialect]}
+            if dialect == "ardupilot":  # learned in flight and saved (MOT_HOVER_LEARN = 2)
+                v.params["MOT_THST_HOVER"] = round(float(self.hover_true[i]), 3)
+            v.params.update(params or {})
+            # the onboard attitude loop flies the firmware's angle gain (one gain for roll and
+            # pitch in this model: the lower of the two)
+            self.st.op[i, OP_KATT_RP] = min(tuning.attitude_gain(dialect, v.params))
             self.vehicles.append(v)
         try:
             self.natnet = NatNetServer(
@@ -402,23 +450,33 @@ class SitlLab:
         res = self.mu.mavlink.MAV_RESULT_ACCEPTED if ok else self.mu.mavlink.MAV_RESULT_DENIED
         v.conn.mav.command_ack_send(cmd, res)
 
-    def _refuse_arming(self, v: SitlVehicle, cmd: int, arm: bool) -> None:
+    def _refuse_arming(self, v: SitlVehicle, cmd: int, arm: bool, why: str = "") -> None:
         """A refused arm or disarm, as each firmware answers it. PX4 (``Commander.cpp``,
-        ``Commander::disarm``): STATUSTEXT "Disarming denied: not landed" (critical), then
+        ``Commander::arm``/``Commander::disarm``): a STATUSTEXT ("Disarming denied: not
+        landed", "Arming denied: Resolve system health failures first"), then
         MAV_RESULT_TEMPORARILY_REJECTED. ArduPilot (``GCS_Mavlink.cpp``,
         ``handle_command_component_arm_disarm``): MAV_RESULT_FAILED, the reason (if any) in
-        its own STATUSTEXT ("PreArm: ..." for arming)."""
+        its own STATUSTEXT ("PreArm: ..." for arming). ``why``: the text (default: the
+        fault's)."""
         mu = self.mu.mavlink
         v.refused += 1
         with contextlib.suppress(OSError):
             if self.dialect == "px4":
-                text = "Disarming denied: not landed" if not arm else "Arming denied: not landed"
+                text = why or ("Disarming denied: not landed" if not arm else "Arming denied: not landed")
                 v.conn.mav.statustext_send(mu.MAV_SEVERITY_CRITICAL, text.encode())
                 v.conn.mav.command_ack_send(cmd, mu.MAV_RESULT_TEMPORARILY_REJECTED)
             else:
-                if arm:
-                    v.conn.mav.statustext_send(mu.MAV_SEVERITY_CRITICAL, b"PreArm: refused (fault)")
+                if arm or why:
+                    v.conn.mav.statustext_send(
+                        mu.MAV_SEVERITY_CRITICAL, (why or "PreArm: refused (fault)").encode()
+                    )
                 v.conn.mav.command_ack_send(cmd, mu.MAV_RESULT_FAILED)
+
+    def _no_position(self, v: SitlVehicle, t: float) -> bool:
+        """Whether the vehicle has no position estimate at lab time ``t`` [s]: its only
+        source is vision (``estimator = "vision"``) and none has arrived for 1 s (PX4
+        COM_POS_FS_DELAY = 1 s; EKF2/EKF3 time out their external-vision fusion about then)."""
+        return self.estimator == "vision" and t - v.last_vision > 1.0
 
     def _fault_active(self, kind: str, name: str, t: float, from_start: bool = False) -> bool:
         """Whether a fault of ``kind`` on vehicle ``name`` has begun by lab time ``t`` [s]
@@ -444,8 +502,17 @@ class SitlLab:
                     if not v.armed and self._fault_active("arm-refused", v.name, t, from_start=True):
                         self._refuse_arming(v, cmd, arm=True)
                         return
+                    if not v.armed and self.dialect == "px4" and self._no_position(v, t):
+                        # EKF2 with vision as its only position source has none yet: the
+                        # health checks fail (Commander.cpp, HealthAndArmingChecks)
+                        self._refuse_arming(
+                            v, cmd, arm=True, why="Arming denied: Resolve system health failures first"
+                        )
+                        return
                     if ok and not v.armed:
                         self._say(v, "armed")
+                        v.took_off, v.gcs_failsafe, v.blind, v.rtl = False, False, False, False
+                        v.ground_since = t
                     v.armed = v.armed or ok
                     if ok and self.t_first_arm is None:
                         self.t_first_arm = t
@@ -467,6 +534,20 @@ class SitlLab:
                     if self.dialect == "px4"
                     else want in (APM_GUIDED, APM_GUIDED_NOGPS)
                 )
+                if (
+                    offboard
+                    and self.dialect == "ardupilot"
+                    and want == APM_GUIDED
+                    and self._no_position(v, t)
+                ):
+                    # GUIDED needs a position estimate (mode.cpp, Mode::requires_position)
+                    with contextlib.suppress(OSError):
+                        v.conn.mav.statustext_send(
+                            self.mu.mavlink.MAV_SEVERITY_WARNING,
+                            b"Mode change failed: GUIDED requires position",
+                        )
+                    v.conn.mav.command_ack_send(cmd, self.mu.mavlink.MAV_RESULT_FAILED)
+                    return
                 if offboard:
                     v.nogps = self.dialect == "ardupilot" and want == APM_GUIDED_NOGPS
                     recent = [s for s in v.setpoint_times if t - s <= 1.0]
@@ -478,21 +559,31 @@ class SitlLab:
                             v.vel, v.accel, v.accel_only = np.zeros(3), np.zeros(3), False
                 elif self.dialect == "ardupilot" and want == APM_LAND:
                     ok = True
-                    self._start_land(v)
+                    self._start_land(v, t)
                 else:
                     ok = False
                 self._ack(v, cmd, ok)
             elif cmd == MAV_CMD_LAND:
-                self._start_land(v)
+                self._start_land(v, t)
                 self._ack(v, cmd, True)
             elif cmd == MAV_CMD_TAKEOFF:
-                # PX4: from any armed state (AUTO.TAKEOFF); ArduPilot: only armed in GUIDED
-                ok = v.armed and (self.dialect == "px4" or v.mode == MODE_OFFBOARD)
+                # PX4: from any armed state (AUTO.TAKEOFF); ArduPilot: armed, landed, in GUIDED
+                # and to a height above the current one (takeoff.cpp, Mode::do_user_takeoff)
+                h = float(m.param7) if math.isfinite(m.param7) and m.param7 > 0 else TAKEOFF_DEFAULT_M
+                ok = v.armed and (
+                    self.dialect == "px4"
+                    or (
+                        v.mode == MODE_OFFBOARD
+                        and not v.nogps
+                        and self.x[v.index, X_GROUND] > 0.5
+                        and h > self.x[v.index, X_PX + 2]
+                    )
+                )
                 if ok:
-                    h = float(m.param7) if math.isfinite(m.param7) and m.param7 > 0 else TAKEOFF_DEFAULT_M
-                    v.climb_to = h
+                    v.climb_to, v.climb_v = h, 0.0
                     v.target = self._here(v)
                     v.mode = MODE_TAKEOFF
+                    v.took_off = True
                     self._say(v, f"take-off to {h:.2f} m")
                 self._ack(v, cmd, ok)
             elif cmd == MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -524,9 +615,18 @@ class SitlLab:
             v.setpoints += 1
             v.setpoint_times.append(t)
             v.last_setpoint = t
-            # ArduCopter's GUIDED_NOGPS takes attitude targets only (mode_guided_nogps.cpp):
-            # position, velocity and acceleration targets are ignored there
-            if v.mode not in (MODE_LAND, MODE_TAKEOFF) and not (v.nogps and v.mode == MODE_OFFBOARD):
+            # ArduCopter's GUIDED_NOGPS takes attitude targets only (mode_guided_nogps.cpp),
+            # and in GUIDED a landed copter ignores them until a take-off command
+            # (mode_guided.cpp: is_disarmed_or_landed() -> make_safe_ground_handling())
+            guided_landed = (
+                self.dialect == "ardupilot"
+                and not v.nogps
+                and not v.took_off
+                and self.x[v.index, X_GROUND] > 0.5
+            )
+            if v.mode == MODE_OFFBOARD and (v.nogps or guided_landed):
+                v.ignored += 1
+            elif v.mode not in (MODE_LAND, MODE_TAKEOFF):
                 mask = int(m.type_mask)
                 v.accel = np.array(ned_to_enu((m.afx, m.afy, m.afz))) if not mask & 64 else np.zeros(3)
                 v.vel = np.array(ned_to_enu((m.vx, m.vy, m.vz))) if not mask & 8 else np.zeros(3)
@@ -534,6 +634,9 @@ class SitlLab:
                 v.accel_only = bool(mask & 1)
         elif typ == "VISION_POSITION_ESTIMATE":
             v.vision += 1
+            v.last_vision = t
+        elif typ == "HEARTBEAT":
+            v.last_gcs = t  # the ground station's (ArduPilot's GCS failsafe watches these)
         elif typ == "PARAM_REQUEST_READ":
             name = m.param_id.decode(errors="replace") if isinstance(m.param_id, bytes) else str(m.param_id)
             name = name.rstrip("\x00")
@@ -563,28 +666,125 @@ class SitlLab:
         """The vehicle's true position [m; ENU] (3,), a copy: a hold or land target."""
         return self.x[v.index, X_PX : X_PX + 3].copy()
 
-    def _start_land(self, v: SitlVehicle, why: str = "land command") -> None:
+    def _start_land(self, v: SitlVehicle, t: float, why: str = "land command") -> None:
+        """Enter the firmware's LAND: straight down at its land speed (PX4 MPC_LAND_SPEED,
+        ArduCopter LAND_SPEED) over where it is, or, with no position estimate (vision gone),
+        a blind descent: level, no horizontal hold (PX4's Descend, ArduCopter's LAND without
+        position), drifting with the speed it had."""
         if v.mode != MODE_LAND:
-            self._say(v, why)
+            v.blind = self._no_position(v, t)
+            self._say(v, why + (" (blind: no position estimate)" if v.blind else ""))
             v.mode = MODE_LAND
             v.target = self._here(v)
             v.events.append(("land", time.monotonic()))
+
+    def _climb_force(self, i: int, climb_m_s: float, q: tuple) -> float:
+        """Total thrust [N] that flies vertical speed ``climb_m_s`` [m/s, up] at attitude
+        ``q`` (w, x, y, z): ArduCopter's vertical-speed loop (AC_PosControl, PSC_VELZ_P) as
+        its climb-rate thrust, a blind descent and a level hold use it."""
+        cp = self.st.cp
+        mass, g = cp[i, CP_MASS], cp[i, CP_G]
+        kz = self.vehicles[i].params.get("PSC_VELZ_P", 5.0)
+        tilt_cos = max(0.5, 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))
+        f = mass * (g + kz * (climb_m_s - self.x[i, X_VX + 2])) / tilt_cos
+        return float(min(max(f, 0.0), self.fmax_total[i]))
+
+    def _attitude_thrust(self, v: SitlVehicle) -> float:
+        """Total thrust [N] of the last attitude target's ``thrust`` field. PX4, and ArduCopter
+        with GUID_OPTIONS bit 3: a throttle fraction, the airframe hovering at
+        :attr:`hover_true`. ArduCopter without it: a climb rate, 0.5 = hold, up to
+        WPNAV_SPEED_UP above and WPNAV_SPEED_DN below (GCS_MAVLink_Copter.cpp,
+        handle_message_set_attitude_target)."""
+        i = v.index
+        cp = self.st.cp
+        if self.dialect == "ardupilot" and not int(v.params.get("GUID_OPTIONS", 0)) & tuning.THRUST_AS_THRUST:
+            thr = min(1.0, max(0.0, v.thrust_frac))
+            up, down = v.params["WPNAV_SPEED_UP"] / 100.0, v.params["WPNAV_SPEED_DN"] / 100.0
+            climb = (thr - 0.5) * 2.0 * up if thr >= 0.5 else (thr - 0.5) * 2.0 * down
+            if self.x[i, X_GROUND] > 0.5 and climb <= 0.0:
+                return 0.1 * cp[i, CP_MASS] * cp[i, CP_G]  # landed, not climbing: ground idle
+            return self._climb_force(i, climb, v.att)
+        thr = min(1.0, max(0.0, v.thrust_frac))
+        return float(min(thr / self.hover_true[i] * cp[i, CP_MASS] * cp[i, CP_G], self.fmax_total[i]))
+
+    def _failsafes(self, v: SitlVehicle, t: float) -> None:
+        """Each firmware's own reaction to a lost station, as configured by its parameters.
+
+        PX4: setpoints lost in OFFBOARD for COM_OF_LOSS_T (the scenario's
+        ``autopilot.failsafe_s``) -> COM_OBL_RC_ACT: 4 Land, 3 Return (climb to
+        RTL_RETURN_ALT), else hold where it is (``commander_params.yaml``).
+        ArduCopter: attitude and acceleration targets time out after GUID_TIMEOUT (3 s):
+        level and hold height, or stop (``mode_guided.cpp``); no station HEARTBEAT for
+        FS_GCS_TIMEOUT (5 s) in flight -> FS_GCS_ENABLE: 1/2/3/6 RTL (climb to RTL_ALT
+        first), 4/5/7 Land, 0 nothing (``events.cpp``, ``Parameters.cpp``); on the floor
+        armed and idle for DISARM_DELAY (10 s) it disarms itself (``motors.cpp``,
+        auto_disarm_check)."""
+        i = v.index
+        airborne = self.x[i, X_GROUND] < 0.5
+        if self.dialect == "px4":
+            streamed = v.last_setpoint >= v.mode_since - 1.0  # setpoints came in this mode
+            lost = t - v.last_setpoint > self.sc.autopilot.failsafe_s
+            if v.armed and v.mode == MODE_OFFBOARD and streamed and lost:
+                act = int(v.params.get("COM_OBL_RC_ACT", 0))
+                if act == 4 or self._no_position(v, t):  # no position to hold: down
+                    self._start_land(v, t, "failsafe land (setpoints lost)")
+                elif act == 3:
+                    self._start_rtl(
+                        v, t, v.params.get("RTL_RETURN_ALT", 60.0), "failsafe RTL (setpoints lost)"
+                    )
+                else:
+                    v.mode, v.target = MODE_TAKEOFF, self._here(v)  # AUTO.LOITER: hold here
+                    v.climb_to = float(v.target[2])
+                    self._say(v, "failsafe hold (setpoints lost)")
+            return
+        if v.armed and v.mode == MODE_OFFBOARD and t - v.last_setpoint > 3.0 and v.last_setpoint > -math.inf:
+            if v.accel_only:  # GUID_TIMEOUT: stop
+                v.target, v.accel_only = self._here(v), False
+                v.vel, v.accel = np.zeros(3), np.zeros(3)
+            elif v.target is None and v.att != (1.0, 0.0, 0.0, 0.0):  # level, hold height
+                v.att, v.thrust_frac = (1.0, 0.0, 0.0, 0.0), -1.0  # -1: climb rate 0 (see _onboard)
+        if v.armed and airborne and not v.gcs_failsafe and t - v.last_gcs > 5.0 and v.last_gcs > -math.inf:
+            v.gcs_failsafe = True
+            act = int(v.params.get("FS_GCS_ENABLE", 0))
+            if act in (1, 2, 3, 6):
+                self._start_rtl(v, t, v.params.get("RTL_ALT", 1500.0) / 100.0, "GCS failsafe: RTL")
+            elif act in (4, 5, 7):
+                self._start_land(v, t, "failsafe land (GCS lost)")
+            else:
+                self._say(v, "GCS lost (FS_GCS_ENABLE = 0: no failsafe)")
+        if not v.armed or airborne or v.mode in (MODE_TAKEOFF, MODE_RTL):
+            v.ground_since = t
+        elif t - v.ground_since > v.params.get("DISARM_DELAY", 10.0) > 0:
+            v.armed, v.mode = False, MODE_MANUAL
+            self._say(v, "auto-disarmed (DISARM_DELAY on the floor)")
+
+    def _start_rtl(self, v: SitlVehicle, t: float, alt_m: float, why: str) -> None:
+        """Return to launch: climb to ``alt_m`` [m] over where it is first (both firmwares),
+        then fly over its pad and land there."""
+        self._say(v, f"{why}, climbing to {alt_m:g} m")
+        v.mode, v.target, v.rtl = MODE_RTL, self._here(v), True
+        v.climb_to, v.climb_v = max(alt_m, float(self.x[v.index, X_PX + 2])), 0.0
 
     # ---- onboard behaviour ------------------------------------------------------------
     def _onboard(self, v: SitlVehicle, t: float, dt: float) -> None:
         i = v.index
         cp = self.st.cp
         mass, g, tilt = cp[i, CP_MASS], cp[i, CP_G], cp[i, CP_TILT]
-        streamed = v.last_setpoint >= v.mode_since - 1.0  # setpoints came in this mode
-        if (
-            v.armed
-            and v.mode == MODE_OFFBOARD
-            and streamed
-            and t - v.last_setpoint > self.sc.autopilot.failsafe_s
-        ):
-            self._start_land(v, "failsafe land (setpoints lost)")  # PX4 COM_OBL_RC_ACT = 4
+        self._failsafes(v, t)
         if not v.armed:
             push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
+            return
+        idle = 0.1 * mass * g
+        guided_landed = (
+            self.dialect == "ardupilot"
+            and v.mode == MODE_OFFBOARD
+            and not v.nogps
+            and not v.took_off
+            and self.x[i, X_GROUND] > 0.5
+            and (v.target is not None or v.accel_only)
+        )
+        if guided_landed:  # GUIDED, landed, no take-off command: make_safe_ground_handling()
+            push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), idle, True)
             return
         if v.mode == MODE_OFFBOARD and v.accel_only:  # acceleration target: onboard mapping only
             a = v.accel
@@ -593,23 +793,53 @@ class SitlLab:
             )
             push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
             return
-        target = v.target  # always set in LAND and TAKEOFF (on entry)
-        if target is not None and v.mode in (MODE_LAND, MODE_TAKEOFF, MODE_OFFBOARD):
-            if v.mode == MODE_TAKEOFF:
-                target[2] = min(v.climb_to, target[2] + 1.0 * dt)  # climb at 1 m/s, then hold
+        if v.mode == MODE_LAND:
+            speed = v.params.get("MPC_LAND_SPEED", v.params.get("LAND_SPEED", 50.0) / 100.0)
+            if self.x[i, X_GROUND] > 0.5 and v.target is not None and v.target[2] < 0.0:
+                v.armed, v.mode = False, MODE_MANUAL  # landed: disarm
+                self._say(v, "landed, disarmed")
+                push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
+                return
+            v.blind = v.blind or self._no_position(v, t)
+            if v.blind:  # no position: level, down at the land speed, no horizontal hold
+                if v.target is not None:
+                    v.target[2] = max(-0.3, v.target[2] - speed * dt)
+                level = (1.0, 0.0, 0.0, 0.0)
+                push_setpoint(self.lring, self.lcount, i, t, level, self._climb_force(i, -speed, level), True)
+                return
+        target = v.target  # always set in LAND, TAKEOFF and RTL (on entry)
+        if target is not None and v.mode in (MODE_LAND, MODE_TAKEOFF, MODE_OFFBOARD, MODE_RTL):
+            fv = v.vel.copy() if v.mode == MODE_OFFBOARD else np.zeros(3)
+            fa = v.accel.copy() if v.mode == MODE_OFFBOARD else np.zeros(3)
+            if v.mode in (MODE_TAKEOFF, MODE_RTL) and target[2] < v.climb_to:
+                # a jerk-free climb: up to the climb speed, braking so as to stop at the height
+                # (ArduCopter WPNAV_SPEED_UP / WPNAV_ACCEL_Z; PX4 1 m/s, 1 m/s^2)
+                apm = self.dialect == "ardupilot"
+                vmax = v.params["WPNAV_SPEED_UP"] / 100.0 if apm else 1.0
+                amax = v.params["WPNAV_ACCEL_Z"] / 100.0 if apm else 1.0
+                brake = math.sqrt(2.0 * amax * max(0.0, v.climb_to - target[2]))
+                v_new = min(vmax, brake, v.climb_v + amax * dt)
+                fa[2] = (v_new - v.climb_v) / dt  # the climb profile's own acceleration, fed forward
+                v.climb_v = v_new
+                target[2] = min(v.climb_to, target[2] + v.climb_v * dt)
+                fv[2] = v.climb_v
+                if target[2] >= v.climb_to and v.mode == MODE_TAKEOFF and apm:
+                    v.mode = MODE_OFFBOARD  # GUIDED's take-off is done: hold there, take targets
+                    v.vel, v.accel, v.accel_only = np.zeros(3), np.zeros(3), False
+                    self._say(v, f"take-off complete at {self.x[i, X_PX + 2]:.2f} m")
+            elif v.mode == MODE_RTL:  # at the return height: over the pad, then land
+                pad = self.st.pads[i]
+                target[0], target[1] = pad[0], pad[1]
+                if math.hypot(self.x[i, X_PX] - pad[0], self.x[i, X_PX + 1] - pad[1]) < 0.2:
+                    v.mode = MODE_LAND
+                    self._say(v, "RTL over its pad: landing")
             tgt = target.copy()
             if v.mode == MODE_LAND:
-                target[2] = max(-0.3, target[2] - 0.5 * dt)  # descend at 0.5 m/s
+                speed = v.params.get("MPC_LAND_SPEED", v.params.get("LAND_SPEED", 50.0) / 100.0)
+                target[2] = max(-0.3, target[2] - speed * dt)
                 tgt = target
-                if self.x[i, X_GROUND] > 0.5 and target[2] < 0.0:
-                    v.armed, v.mode = False, MODE_MANUAL  # landed: disarm
-                    self._say(v, "landed, disarmed")
-                    push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
-                    return
             p = self.x[i, X_PX : X_PX + 3]
             vel = self.x[i, X_VX : X_VX + 3]
-            fv = v.vel if v.mode == MODE_OFFBOARD else np.zeros(3)
-            fa = v.accel if v.mode == MODE_OFFBOARD else np.zeros(3)
             ax, ay, az, _, _ = position_control(
                 self.mem,
                 i,
@@ -637,9 +867,13 @@ class SitlLab:
             qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(ax, ay, az, 0.0, mass, g, tilt, -5.0, 5.0)
             push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
         elif v.mode == MODE_OFFBOARD:
-            push_setpoint(self.lring, self.lcount, i, t, v.att, v.thrust_frac * self.fmax_total[i], True)
+            if v.thrust_frac < 0.0:  # ArduCopter's GUID_TIMEOUT: level, hold height
+                force = self._climb_force(i, 0.0, v.att)
+            else:
+                force = self._attitude_thrust(v)
+            push_setpoint(self.lring, self.lcount, i, t, v.att, force, True)
         else:  # armed, not in offboard: idle on the floor
-            push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.1 * mass * g, True)
+            push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), idle, True)
 
     def _telemetry(self, v: SitlVehicle, t: float) -> None:
         """Send every stream of ``v`` that is due at lab time ``t`` [s] (HEARTBEAT at 1 Hz,
@@ -684,13 +918,19 @@ class SitlLab:
             mu = self.mu.mavlink
             base = (mu.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0) | mu.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
             if self.dialect == "px4":
-                custom = {MODE_OFFBOARD: PX4_OFFBOARD << 16, MODE_TAKEOFF: PX4_AUTO_TAKEOFF}.get(v.mode, 0)
+                custom = {
+                    MODE_OFFBOARD: PX4_OFFBOARD << 16,
+                    MODE_TAKEOFF: PX4_AUTO_TAKEOFF,
+                    MODE_LAND: PX4_AUTO_LAND,
+                    MODE_RTL: PX4_AUTO_RTL,
+                }.get(v.mode, 0)
                 ap = mu.MAV_AUTOPILOT_PX4
             else:
                 custom = {
                     MODE_OFFBOARD: APM_GUIDED_NOGPS if v.nogps else APM_GUIDED,
                     MODE_TAKEOFF: APM_GUIDED,
                     MODE_LAND: APM_LAND,
+                    MODE_RTL: APM_RTL,
                 }.get(v.mode, 0)
                 ap = mu.MAV_AUTOPILOT_ARDUPILOTMEGA
             mav.heartbeat_send(
@@ -734,6 +974,9 @@ class SitlLab:
                 else:
                     self.st.vp[i, VP_FDX : VP_FDX + 2] = 0.0
                     self._ended.add(k)
+            elif f.kind == "stuck":
+                weight = self.st.cp[i, CP_MASS] * self.st.cp[i, CP_G]
+                self.st.vp[i, VP_FDX + 2] = -3.0 * weight if self.x[i, X_PX + 2] > 0.05 else 0.0
             elif f.kind == "garbage" and since < 3.0:
                 if first:
                     console.print(f"{f.vehicle}: sending malformed MAVLink (fault)")
@@ -913,7 +1156,11 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         raise UserError(
             f"--host = {args.host!r}: the lab binds to loopback; pass --allow-remote to bind elsewhere"
         )
-    params = dict(failsafe.LAB_VALUES[args.autopilot]) if args.guide_params else {}
+    params = (
+        {**failsafe.LAB_VALUES[args.autopilot], **tuning.LAB_VALUES[args.autopilot]}
+        if args.guide_params
+        else {}
+    )
     for item in args.param or []:
         name, sep, value = item.partition("=")
         try:
@@ -933,6 +1180,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         seed=args.seed,
         signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
         serial=args.serial,
+        hover_throttle=args.hover_throttle,
+        estimator=args.estimator,
     )
     if args.radio and args.serial:
         raise UserError("--radio and --serial: the radio relay is a UDP relay; choose one")
@@ -959,6 +1208,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
             f"{v.name}: received {v.setpoints} setpoints, {v.vision} vision estimates, {v.bad_data} malformed"
             + (f", {v.dropped} lost to the silent link" if v.dropped else "")
             + (f", {v.refused} disarms refused" if v.refused else "")
+            + (f", {v.ignored} targets ignored" if v.ignored else "")
         )
     console.print(f"sitl stopped (longest loop pass in flight: {1000 * lab.max_gap_s:.0f} ms)")
     return 0

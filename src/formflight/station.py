@@ -37,19 +37,19 @@ import signal
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from rich.markup import escape
 
-from .control import CP_HEIGHT
+from .control import CP_G, CP_HEIGHT, CP_MASS
 from .dynamics import quat_to_euler
 from .errors import UserError
 from .estimation import CH_OUT1
-from .link import failsafe
-from .link.mavlink import APM_STREAMS, MavlinkVehicle, link_budget
+from .link import failsafe, tuning
+from .link.mavlink import APM_STREAMS, MAV_CMD_TAKEOFF, MavlinkVehicle, link_budget
 from .log import (
     L_ARMED,
     L_AXCMD,
@@ -88,11 +88,13 @@ from .mission import (
     PH_JOIN,
     PH_LAND,
     PH_LANDED,
+    PH_TAKEOFF,
     PHASE_NAMES,
     consume_sample,
     control_tick,
     init_controller,
 )
+from .mocap.plausibility import implausible
 from .realtime import raise_priority
 from .sim import run_info, run_meta, setup
 from .ui import console
@@ -104,13 +106,6 @@ if TYPE_CHECKING:
 
     from .scenario import Scenario
 
-#: plausibility of a mocap pose after the last accepted one: the largest acceleration a
-#: quadrotor can reach (about 2 g) and a margin for noise and the velocity estimate's error
-MAX_ACCEL_M_S2 = 20.0
-JUMP_MARGIN_M = 0.05
-#: ... and for frames whose host stamps are late (a reader that was not scheduled, frames
-#: read in a burst): the prediction may be off by this much time at the estimated speed [s]
-TIMING_SLACK_S = 0.2
 DISARM_TIMEOUT_S = 5.0  # after landing, how long the vehicles have to confirm disarming
 #: telemetry the station asks each autopilot for [Hz] ("attitude": ATTITUDE_QUATERNION on
 #: PX4, ATTITUDE on ArduPilot), and the least it accepts in pre-flight [Hz]
@@ -134,7 +129,8 @@ MAX_REFUSALS = 6
 #: it is armed and in the command mode; after this long the flight is aborted
 ARM_TIMEOUT_S = 5.0
 #: when the formation begins every vehicle must be within this of its take-off height [m]
-TAKEOFF_TOLERANCE_M = 0.25
+TAKEOFF_TOLERANCE_M = 0.10
+TAKEOFF_RETRY_S = 0.5  # ArduPilot GUIDED: MAV_CMD_NAV_TAKEOFF repeated until accepted
 
 
 @dataclass
@@ -153,48 +149,6 @@ class FlightResult:
     reason: str
     events: list = field(default_factory=list)
     log_dir: Path | None = None
-
-
-def implausible(
-    prev: tuple | None,
-    t: float,
-    p: np.ndarray,
-    q: np.ndarray,
-    max_speed: float,
-    frame_dt: float,
-    v_prev: Sequence[float] | np.ndarray | None = None,
-    max_accel: float = MAX_ACCEL_M_S2,
-) -> str:
-    """Why a mocap pose must be rejected ("" if it is plausible): non-finite values, a
-    position farther than 100 m from the origin, a non-unit quaternion, or a jump from the
-    previous accepted pose ``prev = (t, p, q)``: faster than ``max_speed`` [m/s], or farther
-    from where that pose and its velocity ``v_prev`` [m/s] (the estimate) predict than an
-    acceleration of ``max_accel`` [m/s^2] could take it (plus :data:`JUMP_MARGIN_M` for
-    noise and :data:`TIMING_SLACK_S` of late stamps at the estimated speed). The second
-    test keeps a pose that jumped and stayed rejected: by speed alone a 2 m jump becomes
-    "plausible" 0.17 s later. (Plain floats: it runs for every body in every frame.)"""
-    x, y, z = float(p[0]), float(p[1]), float(p[2])
-    qw, qx, qy, qz = float(q[0]), float(q[1]), float(q[2]), float(q[3])
-    if not all(map(math.isfinite, (x, y, z, qw, qx, qy, qz))):
-        return "non-finite pose"
-    if abs(x) > 100.0 or abs(y) > 100.0 or abs(z) > 100.0:
-        return f"absurd position ({x:.1f}, {y:.1f}, {z:.1f}) m"
-    n2 = qw * qw + qx * qx + qy * qy + qz * qz
-    if abs(n2 - 1.0) > 0.05:
-        return f"non-unit quaternion (|q|^2 = {n2:.3f})"
-    if prev is not None:
-        pp = prev[1]
-        dt = max(t - prev[0], frame_dt)
-        d = math.sqrt((x - pp[0]) ** 2 + (y - pp[1]) ** 2 + (z - pp[2]) ** 2)
-        if d / dt > max_speed:
-            return f"jump of {d:.2f} m"
-        vx, vy, vz = (float(c) for c in v_prev) if v_prev is not None else (0.0, 0.0, 0.0)
-        ex, ey, ez = x - pp[0] - vx * dt, y - pp[1] - vy * dt, z - pp[2] - vz * dt
-        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-        allowed = JUMP_MARGIN_M + speed * TIMING_SLACK_S + 0.5 * max_accel * dt * dt
-        if math.sqrt(ex * ex + ey * ey + ez * ez) > allowed:
-            return f"jump of {d:.2f} m"
-    return ""
 
 
 @dataclass
@@ -389,7 +343,15 @@ class GroundStation:
             from .link.mavlink import load_signing_key
 
             key = load_signing_key(signing_key)
-        self.vehicles = {n: MavlinkVehicle(n, links[n], dialect, signing_key=key) for n in self.names}
+        self.signing_secret = key
+        self.vehicles = {
+            n: MavlinkVehicle(n, links[n], dialect, signing_key=key, command=command) for n in self.names
+        }
+        #: ArduCopter GUIDED (position, acceleration): the autopilot flies its own take-off
+        #: (MAV_CMD_NAV_TAKEOFF) and the station sends targets from the join on
+        self.autopilot_takeoff = dialect == "ardupilot" and command != "attitude"
+        self.takeoff_sent = dict.fromkeys(self.names, -math.inf)  # when it was last sent [s]
+        self.takeoff_accepted: set[str] = set()
         self.mocap_url = mocap
         self.mocap = None
         if mocap != "mavlink":
@@ -403,6 +365,12 @@ class GroundStation:
         self.ev = np.zeros((4096, 4))
         self.evn = np.zeros(1, dtype=np.int64)
         self.fmax_total = 4.0 * self.st.vp[:, VP_FMAX]
+        self.weight = self.st.cp[:, CP_MASS] * self.st.cp[:, CP_G]
+        #: the autopilots' hover thrust (fraction 0..1), read in pre-flight (MOT_THST_HOVER,
+        #: MPC_THR_HOVER; :mod:`formflight.link.tuning`): thrust fraction = hover x force / m g.
+        #: Until read, the scenario's (weight over maximum thrust).
+        self.hover = self.weight / self.fmax_total
+        self.gain_advice: list[str] = []  # attitude gains unlike the scenario's (meta.json)
         self.frame_dt = 1.0 / (sc.mocap.rate_hz or sc.rates.mocap_hz) if mocap != "mavlink" else 0.02
         self.frame_clock: dict[str, float] = {}
         self.live = live and console.is_terminal
@@ -479,10 +447,9 @@ class GroundStation:
         self.frame_clock[name] = t
         return t
 
-    def _offboard(self, v: MavlinkVehicle) -> bool:
-        if v.dialect == "px4":
-            return (v.tm.custom_mode >> 16) & 0xFF == 6
-        return v.tm.custom_mode in (4, 20)
+    @staticmethod
+    def _offboard(v: MavlinkVehicle) -> bool:
+        return v.in_command_mode()
 
     def warm_up(self) -> None:
         """Call the compiled controller once on scratch arrays so that compiling (or loading
@@ -536,8 +503,18 @@ class GroundStation:
                     f"VISION_POSITION_ESTIMATE) needs {need:.0f} B/s "
                     f"({100 * need / cap:.0f} % of it, limit 90 %)"
                 )
+        relay_told: set[str] = set()  # udpin links whose vehicle's address the relay knows
         if self.mocap is not None:
-            self.mocap.start()
+            # the reader process forwards vision itself, so that it outlives the station
+            # (a vehicle whose station died then lands on its own failsafe, not blind)
+            relay = None
+            if self.vision_hz > 0:
+                links = [self.vehicles[n].relay_endpoint() for n in self.names]
+                relay = {"rate_hz": self.vision_hz, "links": links}
+                relay_told = {
+                    n for n, ln in zip(self.names, links, strict=True) if ln["dest"] or ln["kind"] != "udp"
+                }
+            self.mocap.start(relay=relay, key=self.signing_secret)
         t0 = time.monotonic()
         seen: dict[str, list[float]] = {n: [] for n in self.names}  # plausible poses only
         where: dict[str, np.ndarray] = {}  # the newest plausible position of each body
@@ -550,6 +527,7 @@ class GroundStation:
 
         last_hb = -math.inf
         asked = dict.fromkeys(self.names, 0)  # telemetry requests sent, per vehicle
+        vision_sent: dict[str, float] = {}  # host time of the last vision estimate sent
         while time.monotonic() - t0 < timeout_s:
             beat = time.monotonic() - last_hb >= 1.0  # a ground station's heartbeat: 1 Hz
             for name, v in self.vehicles.items():
@@ -560,10 +538,11 @@ class GroundStation:
                     if missing:  # ask (again) for what does not arrive
                         v.request_streams(missing, fallback=v.dialect == "ardupilot" and asked[name] > 0)
                         asked[name] += 1
-                    unread = [n for n in failsafe.PARAMS[v.dialect] if n not in v.tm.params]
+                    unread = [n for n in self._params_needed(v) if n not in v.tm.params]
                     if unread:
                         v.request_params(unread)
-                v.send_attitude((1.0, 0.0, 0.0, 0.0), 0.0)  # stream before OFFBOARD (PX4 needs it)
+                if v.dialect == "px4":
+                    v.send_attitude((1.0, 0.0, 0.0, 0.0), 0.0)  # stream before OFFBOARD (PX4 needs it)
             if beat:
                 last_hb = time.monotonic()
             for name, th, p, q in self._samples():
@@ -573,14 +552,33 @@ class GroundStation:
                 else:
                     seen[name].append(th)
                     where[name] = np.asarray(p, dtype=float)
+                    # vision from the first pose on: an estimator that fuses only vision has
+                    # no position (and refuses to arm) until it has converged on it
+                    # (sent by the reader's relay; here only with telemetry as mocap, never)
+                    relayed = self.mocap is not None and self.mocap.relaying
+                    due = (
+                        th - vision_sent.get(name, -math.inf) >= 1.0 / self.vision_hz
+                        if self.vision_hz
+                        else False
+                    )
+                    if due and not relayed:
+                        self.vehicles[name].send_vision(p, q, th)
+                        vision_sent[name] = th
+            if self.mocap is not None and self.mocap.relaying:
+                for name in self.names:
+                    dest = self.vehicles[name].heard_from() if name not in relay_told else None
+                    if dest:
+                        self.mocap.relay_dest(name, dest[0], dest[1])
+                        relay_told.add(name)
             now = time.monotonic()
             links_ok = all(now - v.tm.t_heartbeat < 2.0 for v in self.vehicles.values())
             telemetry_ok = not any(self._slow_telemetry(v, now) for v in self.vehicles.values())
             params_ok = all(
-                all(n in v.tm.params for n in failsafe.PARAMS[v.dialect]) for v in self.vehicles.values()
+                all(n in v.tm.params for n in self._params_needed(v)) for v in self.vehicles.values()
             )
             if links_ok and telemetry_ok and params_ok and not slow_bodies(now) and now - t0 >= 1.5:
                 self._check_failsafes()
+                self._check_tuning()
                 self._check_start(where)
                 return
             time.sleep(0.02)
@@ -596,7 +594,7 @@ class GroundStation:
                 continue
             for typ, hz in self._slow_telemetry(v, now).items():
                 problems.append(self._telemetry_problem(v, typ, hz, now))
-            unread = [n for n in failsafe.PARAMS[v.dialect] if n not in v.tm.params]
+            unread = [n for n in self._params_needed(v) if n not in v.tm.params]
             if unread:
                 problems.append(f"{name}: parameters {', '.join(unread)} not read (no PARAM_VALUE)")
         for name, why in rejected.items():
@@ -653,6 +651,35 @@ class GroundStation:
             "refused before take-off: unsafe failsafe parameters (in a "
             f"{ceiling:g} m lab every failsafe must land in place; docs/lab-guide.md): " + "; ".join(found)
         )
+
+    @staticmethod
+    def _params_needed(v: MavlinkVehicle) -> tuple[str, ...]:
+        """The parameters read from ``v`` before take-off: failsafes, thrust semantics, hover
+        thrust and attitude gains (:mod:`formflight.link.failsafe`, :mod:`formflight.link.tuning`)."""
+        return failsafe.PARAMS[v.dialect] + tuning.PARAMS[v.dialect]
+
+    def _check_tuning(self) -> None:
+        """Refuse a command mode the autopilot would misread (ArduCopter attitude thrust as a
+        climb rate, a hover thrust that is not one), take each vehicle's hover thrust, and warn
+        when the onboard attitude gains differ from the scenario's ``autopilot.att_rp``
+        (:mod:`formflight.link.tuning`)."""
+        found = [
+            f"{name}: {p}"
+            for name, v in self.vehicles.items()
+            for p in tuning.problems(v.dialect, v.tm.params, self.command)
+        ]
+        if found:
+            raise UserError(
+                f"refused before take-off: {self.command} commands would be misread "
+                "(docs/lab-guide.md): " + "; ".join(found)
+            )
+        for i, (name, v) in enumerate(self.vehicles.items()):
+            self.hover[i] = tuning.hover_thrust(v.dialect, v.tm.params)
+            if self.command != "position":  # in position mode the autopilot's own loops fly
+                advice = tuning.advice(v.dialect, v.tm.params, self.sc.autopilot.att_rp)
+                if advice:
+                    self.gain_advice.append(f"{name}: {advice}")
+                    console.print(f"[bold yellow]warning:[/] {escape(name)}: {escape(advice)}")
 
     def _estimate_problem(self, name: str, mocap_p: np.ndarray, bound_m: float) -> str:
         """With real mocap: how far the vehicle's own position estimate (LOCAL_POSITION_NED,
@@ -758,7 +785,12 @@ class GroundStation:
                 f"({self.safety.min_separation_m:.2f} m)"
             )
         t_pre = time.monotonic()
-        self.preflight()
+        try:
+            self.preflight()
+        except BaseException:
+            if self.mocap is not None:
+                self.mocap.close()
+            raise
         self.preflight_s = time.monotonic() - t_pre
         self.writer = writer = FlightLogWriter(self.log_dir, meta)
         old = signal.signal(signal.SIGINT, self.on_sigint)
@@ -774,6 +806,7 @@ class GroundStation:
         gc.freeze()  # start-up objects out of the cyclic collector's scans: no long pauses in flight
         link_every = max(1, round(sc.rates.control_hz / sc.link.rate_hz))
         vision_every = max(1, round(sc.rates.control_hz / self.vision_hz)) if self.vision_hz > 0 else 0
+        relaying = self.mocap is not None and self.mocap.relaying  # the reader sends vision
         self.t0 = time.monotonic()
         k = 0
         phases = [int(p) for p in self.cs[:, CS_PHASE]]
@@ -881,6 +914,14 @@ class GroundStation:
                     in_mode = v.tm.armed and self._offboard(v)
                     if in_mode:
                         self.confirmed.add(name)
+                    if (
+                        self.autopilot_takeoff
+                        and ph == PH_TAKEOFF
+                        and in_mode
+                        and name not in self.takeoff_accepted
+                        and t - self.takeoff_sent[name] >= TAKEOFF_RETRY_S
+                    ):
+                        self._autopilot_takeoff(i, name, t)
                     if t - last_cmd[i] < 0.5:
                         continue
                     if ph == PH_LANDED and v.tm.armed:
@@ -909,7 +950,7 @@ class GroundStation:
                 self.last_poll = time.monotonic()
                 for i, name in enumerate(self.names):
                     self._refusals(i, name, t)
-                if vision_every and k % vision_every == 0:
+                if vision_every and k % vision_every == 0 and not relaying:
                     for name in self.names:
                         last = self.last_pos[name]
                         if last is not None:
@@ -957,6 +998,9 @@ class GroundStation:
             if self.live_view is not None:
                 self.live_view.stop()
             signal.signal(signal.SIGINT, old)
+            if self.mocap is not None and self.mocap.relaying:  # the relay's own counts
+                for name, count in self.mocap.stop_relay().items():
+                    self.vehicles[name].sent_by_kind["vision"] = count
             writer.close(
                 {
                     "link_stats": self.link_stats(),
@@ -969,6 +1013,10 @@ class GroundStation:
                     "hold_for_arming_s": self.hold_s,
                     "failsafe_params": {n: dict(v.tm.params) for n, v in self.vehicles.items()},
                     "unsafe_failsafes": self.unsafe_failsafes,
+                    "hover_thrust": dict(zip(self.names, self.hover.tolist(), strict=True)),
+                    "attitude_gain_advice": self.gain_advice,
+                    "command_mode": {n: v.mode_name for n, v in self.vehicles.items()},
+                    "vision_relayed": relaying,
                     "refusals": {
                         n: [list(r) for r in v.tm.refusals] for n, v in self.vehicles.items() if v.tm.refusals
                     },
@@ -1042,16 +1090,33 @@ class GroundStation:
             for n, v in self.vehicles.items()
         }
 
+    def _autopilot_takeoff(self, i: int, name: str, t: float) -> None:
+        """ArduCopter GUIDED: MAV_CMD_NAV_TAKEOFF to the take-off height (a landed copter
+        ignores position and acceleration targets until it; ``mode_guided.cpp``), repeated
+        every :data:`TAKEOFF_RETRY_S` until its COMMAND_ACK accepts it (a refusal is logged
+        with the autopilot's reason by :meth:`_refusals`)."""
+        v = self.vehicles[name]
+        if any(cmd == MAV_CMD_TAKEOFF and res == 0 for cmd, res in v.tm.acks):
+            self.takeoff_accepted.add(name)
+            self._event(t, name, "autopilot_takeoff", "accepted")
+            return
+        v.takeoff(float(self.st.cp[i, CP_HEIGHT]))
+        self.takeoff_sent[name] = t
+
     def _send_command(self, i: int, name: str) -> None:
-        """The command of the selected mode: attitude + thrust (the paper's split), the
-        commanded acceleration, or the reference with velocity/acceleration feed-forward. On
-        the ground and while landed the attitude form carries idle or zero thrust."""
+        """The command of the selected mode: attitude + thrust (the paper's split; thrust
+        as a fraction, scaled by the autopilot's hover thrust), the commanded acceleration, or
+        the reference with velocity/acceleration feed-forward. On the ground and while landed
+        the attitude form carries idle or zero thrust; in ArduCopter's GUIDED nothing is sent
+        until the autopilot's own take-off is over (a target would abandon it)."""
         v = self.vehicles[name]
         cs = self.cs
         ph = int(cs[i, CS_PHASE])
+        if self.autopilot_takeoff and ph in (0, 1, PH_TAKEOFF, PH_LANDED):
+            return
         if self.command == "attitude" or ph in (0, 1, PH_LANDED):
             c = cs[i, CS_CMD : CS_CMD + 6]
-            v.send_attitude(c[:4], c[4] / self.fmax_total[i])
+            v.send_attitude(c[:4], self.hover[i] * c[4] / self.weight[i])
         elif self.command == "acceleration":
             v.send_acceleration(cs[i, CS_ACC : CS_ACC + 3])
         else:

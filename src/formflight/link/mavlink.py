@@ -39,9 +39,11 @@ os.environ.setdefault("MAVLINK20", "1")
 MAV_CMD_ARM, MAV_CMD_SET_MODE, MAV_CMD_LAND, MAV_CMD_TERMINATE = 400, 176, 21, 185
 MAV_CMD_TAKEOFF = 22  # MAV_CMD_NAV_TAKEOFF
 PX4_AUTO_TAKEOFF = (4 << 16) | (2 << 24)  # PX4 custom mode: main AUTO, sub TAKEOFF
+PX4_AUTO_LAND = (4 << 16) | (6 << 24)  # main AUTO, sub LAND (px4_custom_mode.h)
+PX4_AUTO_RTL = (4 << 16) | (5 << 24)  # main AUTO, sub RTL
 FORCE_DISARM = 21196
 PX4_OFFBOARD = 6  # PX4 custom main mode
-APM_GUIDED, APM_GUIDED_NOGPS, APM_LAND = 4, 20, 9
+APM_GUIDED, APM_GUIDED_NOGPS, APM_LAND, APM_RTL = 4, 20, 9, 6
 MASK_POSITION_YAW = 2552
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 #: ArduPilot's stream group (MAV_DATA_STREAM) for each message the station needs, and the
@@ -189,9 +191,18 @@ class Telemetry:
 class MavlinkVehicle:
     """One vehicle on one link (one radio per vehicle: mocap messages carry no target)."""
 
-    def __init__(self, name: str, url: str, dialect: str = "px4", signing_key: bytes | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        url: str,
+        dialect: str = "px4",
+        signing_key: bytes | None = None,
+        command: str = "attitude",
+    ) -> None:
         if dialect not in ("px4", "ardupilot"):
             raise UserError(f"autopilot = {dialect!r}: allowed px4, ardupilot")
+        #: what the station sends: "attitude", "acceleration" or "position" targets
+        self.command = command
         mu = mavutil()
         self.name, self.url, self.dialect = name, url, dialect
         device, baud, self.kind = parse_link(url)
@@ -326,8 +337,9 @@ class MavlinkVehicle:
         )
 
     def takeoff(self, height_m: float) -> None:
-        """MAV_CMD_NAV_TAKEOFF to ``height_m`` above the take-off point (the autopilot's own
-        take-off; ``fly`` takes off through its own controller and does not use it)."""
+        """MAV_CMD_NAV_TAKEOFF to ``height_m`` above the take-off point: the autopilot's own
+        take-off (``fly`` uses it for ArduCopter in GUIDED, where a landed copter ignores
+        position and acceleration targets; elsewhere it takes off through its own controller)."""
         self._command(
             MAV_CMD_TAKEOFF, 0.0, 0.0, 0.0, math.nan, math.nan, math.nan, float(height_m), what="take-off"
         )
@@ -376,14 +388,31 @@ class MavlinkVehicle:
     def arm(self, on: bool = True) -> None:
         self._command(MAV_CMD_ARM, 1.0 if on else 0.0, what="arm" if on else "disarm")
 
+    @property
+    def command_mode(self) -> int:
+        """The custom mode that honours :attr:`command`: PX4 OFFBOARD for every command
+        (as its main mode, ``custom_mode >> 16``); ArduCopter GUIDED_NOGPS for attitude
+        targets (it ignores the others, ``mode_guided_nogps.cpp``) and GUIDED for position
+        and acceleration targets (which need a take-off command first, :meth:`takeoff`)."""
+        if self.dialect == "px4":
+            return PX4_OFFBOARD
+        return APM_GUIDED_NOGPS if self.command == "attitude" else APM_GUIDED
+
+    @property
+    def mode_name(self) -> str:
+        return {PX4_OFFBOARD: "OFFBOARD", APM_GUIDED_NOGPS: "GUIDED_NOGPS", APM_GUIDED: "GUIDED"}[
+            self.command_mode
+        ]
+
+    def in_command_mode(self) -> bool:
+        """Whether the last HEARTBEAT says the vehicle is in :attr:`command_mode`."""
+        if self.dialect == "px4":
+            return (self.tm.custom_mode >> 16) & 0xFF == PX4_OFFBOARD
+        return self.tm.custom_mode == self.command_mode
+
     def set_offboard(self) -> None:
-        """PX4: OFFBOARD; ArduPilot: GUIDED_NOGPS (attitude targets)."""
-        self._command(
-            MAV_CMD_SET_MODE,
-            1.0,
-            float(PX4_OFFBOARD if self.dialect == "px4" else APM_GUIDED_NOGPS),
-            what="mode OFFBOARD" if self.dialect == "px4" else "mode GUIDED_NOGPS",
-        )
+        """Switch to :attr:`command_mode` (MAV_CMD_DO_SET_MODE)."""
+        self._command(MAV_CMD_SET_MODE, 1.0, float(self.command_mode), what=f"mode {self.mode_name}")
 
     def land(self) -> None:
         """The autopilot's own landing (no position control from the station needed)."""
@@ -443,6 +472,26 @@ class MavlinkVehicle:
             self._ms(), self.target, 1, 1, 2111, 0, 0, 0, 0, 0, 0, ax, ay, az, yaw_enu_to_ned(yaw_enu), 0
         )
         self._count("setpoint")
+
+    def relay_endpoint(self) -> dict:
+        """This link as the vision relay (:mod:`formflight.mocap.relay`) uses it: its file
+        descriptor (inherited by the mocap reader process), ``"udp"`` (datagrams) or
+        ``"stream"`` (serial, TCP), and for UDP where it sends: a ``udpout:`` link's
+        destination, a ``udpin:`` link's vehicle once heard (None before: see
+        :meth:`heard_from`)."""
+        fd = int(self.conn.port.fileno())
+        if self.kind != "udp":
+            return {"fd": fd, "kind": "stream", "dest": None}
+        return {"fd": fd, "kind": "udp", "dest": self.heard_from()}
+
+    def heard_from(self) -> list | None:
+        """UDP: the address this link sends to ([host, port]; a ``udpin:`` link's is the
+        first sender heard), or None."""
+        if getattr(self.conn, "udp_server", False):
+            clients = sorted(getattr(self.conn, "clients", ()))
+            return list(clients[0]) if clients else None
+        dest = getattr(self.conn, "destination_addr", None)
+        return list(dest) if dest else None
 
     def send_vision(self, p_enu: Vector, q_enu: Vector, t_host: float) -> None:
         """VISION_POSITION_ESTIMATE (mocap into the autopilot's estimator; covariance unknown)."""

@@ -13,7 +13,16 @@ wherever it is blocked; the child also dies with its parent (Linux: PR_SET_PDEAT
 
 Pipe records: ``C`` connected; ``E`` + u16 length + UTF-8 text: an error (the child then
 exits); ``F`` + f64 host time + u16 count + count x (u16 body index, 7 x f64 position [m],
-quaternion w, x, y, z), already in the lab's z-up frame.
+quaternion w, x, y, z), already in the lab's z-up frame; ``V`` + u16 count + count x u32:
+vision estimates the relay has sent per body (about once a second).
+
+With a vision relay (:mod:`formflight.mocap.relay`) the child also forwards the poses to
+the vehicles itself, and then outlives its parent by a bounded time instead of dying with
+it: it reads JSON lines on its stdin (the first: ``{"key": HEX or null}``, the signing
+secret, never on the command line; then ``{"dest": [INDEX, HOST, PORT]}`` as the station
+learns where a ``udpin:`` link sends), and every frame re-arms a
+:data:`ALARM_S` alarm with the default action, so a child blocked in the library with no
+frames (and no parent to kill it) still ends.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import json
 import math
 import os
 import select
+import signal
 import struct
 import subprocess
 import sys
@@ -40,6 +50,8 @@ from ..errors import UserError
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
+
+    from .relay import VisionRelay
 
 SYSTEMS = {"vicon": "vicon", "optitrack": "optitrack", "qualisys": "qualisys", "vrpn": "vrpn", "mock": "mock"}
 _R_YUP = (math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0)  # +90 deg about x: y-up -> z-up
@@ -137,23 +149,38 @@ class MotionCaptureSource:
         self._buf = bytearray()
         self._proc: subprocess.Popen | None = None
         self._fd = -1
+        self.relaying = False  # the reader forwards vision itself (start(relay=...))
+        #: vision estimates the reader's relay has sent, per body (its ``V`` records)
+        self.relayed: dict[str, int] = dict.fromkeys(self.names, 0)
+        self._count_records = 0
 
-    def start(self) -> MotionCaptureSource:
+    def start(self, relay: dict | None = None, key: bytes | None = None) -> MotionCaptureSource:
+        """Start the reader process. ``relay``: the vision relay's spec (``rate_hz``,
+        ``links``: per body ``{"fd", "kind", "dest"}`` or None; the link file descriptors
+        are inherited), ``key``: the links' signing secret."""
         try:
             import motioncapture  # noqa: F401
         except ImportError:
             raise UserError(
                 "reading a mocap system needs the lab extra: pip install 'formflight[lab]'"
             ) from None
-        spec = {"system": self.system, "options": self.options, "axes": self.axes, "names": self.names}
+        spec: dict = {"system": self.system, "options": self.options, "axes": self.axes, "names": self.names}
+        fds: tuple[int, ...] = ()
+        if relay is not None:
+            spec["relay"] = relay
+            fds = tuple(ln["fd"] for ln in relay["links"] if ln is not None)
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "formflight.mocap.lab", json.dumps(spec)],
-            stdin=subprocess.DEVNULL,
+            stdin=subprocess.PIPE if relay is not None else subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL,
             bufsize=0,
+            pass_fds=fds,
         )
         assert self._proc.stdout is not None
+        if relay is not None:
+            self.relaying = True
+            self._control({"key": key.hex() if key is not None else None})
         self._fd = self._proc.stdout.fileno()
         os.set_blocking(self._fd, False)
         self.started = True
@@ -185,6 +212,17 @@ class MotionCaptureSource:
                 self.error = f"{self.system} reader exited (code {code})"
         return n_new
 
+    def _control(self, line: dict) -> None:
+        """One JSON line to the reader's relay (see the module docstring)."""
+        if self._proc is None or self._proc.stdin is None:
+            return
+        with contextlib.suppress(OSError, ValueError):
+            self._proc.stdin.write((json.dumps(line) + "\n").encode())
+
+    def relay_dest(self, name: str, host: str, port: int) -> None:
+        """Tell the relay where ``name``'s UDP link sends (learned by a ``udpin:`` link)."""
+        self._control({"dest": [self.names.index(name), host, int(port)]})
+
     def _parse(self) -> int:
         buf, pos, n_new = self._buf, 0, 0
         while pos < len(buf):
@@ -200,6 +238,17 @@ class MotionCaptureSource:
                     break
                 self.error = bytes(buf[pos + 3 : pos + 3 + n]).decode(errors="replace")
                 pos += 3 + n
+            elif kind == b"V":
+                if len(buf) < pos + 3:
+                    break
+                (n,) = struct.unpack_from("<H", buf, pos + 1)
+                if len(buf) < pos + 3 + 4 * n:
+                    break
+                counts = struct.unpack_from(f"<{n}I", buf, pos + 3)
+                for name, c in zip(self.names, counts, strict=False):
+                    self.relayed[name] = int(c)
+                self._count_records += 1
+                pos += 3 + 4 * n
             elif kind == b"F":
                 if len(buf) < pos + 11:
                     break
@@ -249,8 +298,26 @@ class MotionCaptureSource:
         """Host time [s] a body was last seen (-inf if never)."""
         return self._last_seen.get(name, -math.inf)
 
+    def stop_relay(self, timeout: float = 1.0) -> dict[str, int]:
+        """Stop the relay (the flight is over) and return its final counts per body (waits up
+        to ``timeout`` [s] for them; the last reported counts if they do not come)."""
+        if not self.relaying:
+            return dict(self.relayed)
+        self.relaying = False
+        seen = self._count_records
+        self._control({"stop": True})
+        deadline = time.monotonic() + timeout
+        while self._count_records == seen and self._fd >= 0 and time.monotonic() < deadline:
+            self.wait(0.05)
+            self._queue.clear()
+        return dict(self.relayed)
+
     def close(self) -> None:
-        """Stop the reader process, wherever it is blocked."""
+        """Stop the reader process (and its relay), wherever it is blocked."""
+        self.stop_relay()
+        if self._proc is not None and self._proc.stdin is not None:
+            with contextlib.suppress(OSError):
+                self._proc.stdin.close()
         if self._proc is not None and self._proc.poll() is None:
             self._proc.terminate()
             try:
@@ -271,23 +338,50 @@ def _die_with_parent() -> None:
     if not sys.platform.startswith("linux"):
         return
     import ctypes
-    import signal
 
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
 
 
+ALARM_S = 30  # with a relay: a child that has seen no frame for this long ends [s]
+
+
+def _read_control(relay: VisionRelay | None, blocking_s: float = 0.0) -> dict | None:
+    """One pending JSON line from the station on stdin (None if none, or stdin is closed)."""
+    if relay is None:
+        return None
+    with contextlib.suppress(OSError, ValueError):
+        ready, _, _ = select.select([sys.stdin], [], [], blocking_s)
+        if ready:
+            line = sys.stdin.readline()
+            if line:
+                return json.loads(line)
+    return None
+
+
 def reader_main(spec: dict) -> int:
-    """The child: connect, then write every frame's wanted bodies to stdout (see module doc)."""
-    _die_with_parent()
+    """The child: connect, then write every frame's wanted bodies to stdout (see module
+    doc); with a relay, also forward them to the vehicles, and outlive the station."""
+    relay = None
+    if spec.get("relay"):
+        from .relay import relay_from_spec
+
+        first = _read_control(relay=True, blocking_s=10.0) or {}  # type: ignore[arg-type]
+        key = bytes.fromhex(first["key"]) if first.get("key") else None
+        relay = relay_from_spec(spec["relay"], key)
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.alarm(ALARM_S)
+    else:
+        _die_with_parent()
     out = sys.stdout.buffer
     names = list(spec["names"])
     index = {n: k for k, n in enumerate(names)}
 
     def fail(text: str) -> int:
         b = text.encode()[:65000]
-        out.write(b"E" + struct.pack("<H", len(b)) + b)
-        out.flush()
+        with contextlib.suppress(OSError):
+            out.write(b"E" + struct.pack("<H", len(b)) + b)
+            out.flush()
         return 1
 
     try:
@@ -301,6 +395,7 @@ def reader_main(spec: dict) -> int:
     gc.collect()
     gc.freeze()
     axes = spec["axes"]
+    next_count = 0.0
     while True:
         try:
             mc.waitForNextFrame()
@@ -316,15 +411,38 @@ def reader_main(spec: dict) -> int:
             r = rb.rotation
             if axes == "z-up":  # plain floats: half the time of the general path, per body
                 x, y, z = rb.position.tolist()
-                rec.append(_BODY.pack(k, x, y, z, r.w, r.x, r.y, r.z))
+                q = (r.w, r.x, r.y, r.z)
             else:
-                p, q = to_z_up(rb.position, (r.w, r.x, r.y, r.z), axes)
-                rec.append(_BODY.pack(k, *p, *q))
+                pz, qz = to_z_up(rb.position, (r.w, r.x, r.y, r.z), axes)
+                x, y, z = pz.tolist()
+                q = tuple(qz.tolist())
+            rec.append(_BODY.pack(k, x, y, z, *q))
+            if relay is not None:
+                relay.frame(t, k, (float(x), float(y), float(z)), tuple(float(c) for c in q))
+        if relay is not None:
+            signal.alarm(ALARM_S)
+            if relay.orphaned_at is not None:
+                relay.poll_links()
+                if relay.finished():
+                    return 0
+                continue
+            line = _read_control(relay)
+            if line and line.get("dest"):
+                relay.set_dest(*line["dest"])
+            if line and line.get("stop"):
+                relay.stop()
+                next_count = 0.0  # the final counts, now
         try:
             out.write(b"F" + struct.pack("<dH", t, len(rec)) + b"".join(rec))
+            if relay is not None and t >= next_count:
+                counts = relay.counts()
+                out.write(b"V" + struct.pack(f"<H{len(counts)}I", len(counts), *counts))
+                next_count = t + 1.0
             out.flush()
         except (BrokenPipeError, OSError):
-            return 0  # the station is gone
+            if relay is None:
+                return 0  # the station is gone
+            relay.orphan()  # the station is gone: go on until its vehicles are disarmed
 
 
 if __name__ == "__main__":
