@@ -252,3 +252,31 @@ def touchdowns(lab_out: str, name: str) -> list[float]:
     import re
 
     return [float(x) for x in re.findall(rf"{name}: touched down at ([\d.]+) m/s", lab_out)]
+
+
+def free_udp_base(n: int, offsets: tuple[int, ...] = (0, 40)) -> int:
+    """A UDP port B such that B + offset + k is free for every offset and k < n (bound and
+    released here: the system picks B): for a lab with PX4's fixed port layout."""
+    import socket
+
+    for _ in range(50):
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        base = probe.getsockname()[1]
+        probe.close()
+        if base + max(offsets) + n >= 65535:
+            continue
+        held = []
+        try:
+            for off in offsets:
+                for k in range(n):
+                    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                    held.append(s)
+                    s.bind(("127.0.0.1", base + off + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in held:
+                s.close()
+    raise AssertionError("no free UDP port range found")

@@ -125,6 +125,12 @@ def test_lab_command_errors(capsys):
     assert "--fault = 'wobble:leader:3'" in error_of(capsys, "sitl", "--fault", "wobble:leader:3")
     assert "--radio = 'fast'" in error_of(capsys, "sitl", "--radio", "fast", "--mavlink-base-port", "0")
     assert "--host = '10.0.0.1'" in error_of(capsys, "sitl", "--host", "10.0.0.1")
+    err = error_of(capsys, "sitl", "--px4-ports", "--autopilot", "ardupilot", "--mavlink-base-port", "0")
+    assert "--px4-ports: PX4's UDP layout needs --autopilot px4, a --mavlink-base-port" in err
+    err = error_of(
+        capsys, "sitl", "--hover-throttle", "0.95", "--mavlink-base-port", "0", "--mocap-port", "0"
+    )
+    assert "--hover-throttle = 0.95: allowed 0.1 to 0.9" in err
 
 
 def _links():

@@ -26,6 +26,7 @@ from lab import (
     Lab,
     events,
     fly_in_lab,
+    free_udp_base,
     phases,
     simulated,
     takeoff_heights,
@@ -71,6 +72,8 @@ def clean_flight(tmp_path, rc: int, out: str, err: str, lab_out: str, height: fl
     assert rc == 0, out + err
     assert "flight completed" in out
     assert "failsafe" not in lab_out
+    # no heartbeat said a vehicle left the command mode, not even once
+    assert not [e for e in events(tmp_path) if e[2] in ("taken_by_autopilot", "mode_report")]
     for name, (top, at_formation) in takeoff_heights(tmp_path).items():
         assert top <= height + 0.1 and abs(at_formation - height) <= 0.1, (name, top, at_formation)
         speeds = touchdowns(lab_out, name)
@@ -231,11 +234,16 @@ def test_flight_through_radios_with_latency_and_loss(tmp_path, sim_faults):
 
 
 @group_c
-def test_px4_acceleration_commands_without_vision_forwarding(tmp_path, sim_faults):
-    # no vision: the vehicles have a position estimate of their own (--estimator onboard)
-    rc, out, err, lab_out = fly_in_lab(
-        tmp_path, ("--estimator", "onboard"), ("--command", "acceleration", "--vision-rate", "0"), scen=FAULTS
-    )
+def test_px4_ports_and_acceleration_commands_without_vision_forwarding(tmp_path, sim_faults):
+    # PX4 SITL's layout: each vehicle listens on 14580+N and sends to 14540+N, where the
+    # station listens (udpin:); no vision: the vehicles have a position estimate of their own
+    base = free_udp_base(2)
+    with Lab("--px4-ports", "--mavlink-base-port", str(base), "--estimator", "onboard", scen=FAULTS) as lab:
+        assert lab.link("leader") == f"udpin:127.0.0.1:{base}"
+        assert lab.link("follower1") == f"udpin:127.0.0.1:{base + 1}"
+        fl = Flight(lab, tmp_path / "log", "--command", "acceleration", "--vision-rate", "0", scen=FAULTS)
+        rc, out, err = fl.finish()
+        lab_out = lab.stop()
     clean_flight(tmp_path, rc, out, err, lab_out)
     assert meta(tmp_path)["messages_sent"]["leader"]["vision"] == 0
     assert meta(tmp_path)["vision_relayed"] is False

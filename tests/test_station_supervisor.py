@@ -493,3 +493,26 @@ def test_attitude_gains_unlike_the_scenarios_are_named(tmp_path):
     gs.preflight(timeout_s=30.0)  # a warning, not a refusal: simulate predicts either
     assert len(gs.gain_advice) == 1 and gs.gain_advice[0].startswith("leader: MC_ROLL_P = 4, MC_PITCH_P = 4")
     assert "autopilot.att_rp = 12 1/s" in gs.gain_advice[0]
+
+
+def test_a_vehicle_its_autopilot_took_is_left_to_it_once_every_heartbeat_says_so(tmp_path):
+    from formflight.station import TAKEN_CONFIRM_S
+
+    gs = station(tmp_path)
+    gs.confirmed = set(NAMES)
+    gs._check_taken(1, "follower1", T, in_mode=False)  # one report: not acted on
+    gs._check_taken(1, "follower1", T + 1.0, in_mode=True)  # back in the mode
+    assert gs.lost == set() and acts(gs)["follower1"] == [
+        ("mode_report", "out of the command mode for 1.00 s, then back")
+    ]
+    gs.vehicles["follower1"].tm.armed = True
+    gs.vehicles["follower1"].tm.custom_mode = 3 << 16  # PX4 POSCTL: its pilot switched it
+    for k in range(4):
+        gs._check_taken(1, "follower1", T + 2.0 + 0.5 * k, in_mode=False)
+    assert gs.lost == {"follower1"} and gs.taken == {"follower1"}
+    what, why = acts(gs)["follower1"][1]
+    assert what == "taken_by_autopilot" and why.startswith(
+        "left the command mode (custom mode 196608) for 1.50 s"
+    )
+    assert TAKEN_CONFIRM_S == 1.5 and acts(gs)["leader"] == [("land", "follower1 taken by its autopilot")]
+    assert len(acts(gs)["follower1"]) == 2  # decided once

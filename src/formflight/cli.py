@@ -302,6 +302,12 @@ def build_parser() -> argparse.ArgumentParser:
         "ArduPilot reports it as its learned MOT_THST_HOVER, PX4's MPC_THR_HOVER stays a parameter",
     )
     s.add_argument(
+        "--px4-ports",
+        action="store_true",
+        help="PX4 SITL's UDP layout: vehicle N listens on BASE+40+N (14580+N) and sends to BASE+N "
+        "(14540+N); the printed links are udpin:HOST:BASE+N (fly listens there)",
+    )
+    s.add_argument(
         "--estimator",
         choices=["vision", "onboard"],
         default="vision",

@@ -240,6 +240,7 @@ class SitlVehicle:
     last_vz: float = 0.0  # vertical speed at the previous loop pass [m/s]
     touchdowns: list = field(default_factory=list)  # vertical speed at each touchdown [m/s]
     peer: tuple | None = None  # UDP: the address of the last sender of valid MAVLink
+    remote: int = 0  # PX4 port layout: the port it sends to until a station speaks (14540 + N)
     rates: dict[str, float] = field(default_factory=dict)  # telemetry streams [Hz] (0: off)
     params: dict[str, float] = field(default_factory=dict)  # parameters (PARAM_REQUEST_READ)
     next_send: dict[str, float] = field(default_factory=dict)  # when each stream is next due [s]
@@ -274,6 +275,10 @@ class SitlLab:
         hover_throttle: the airframe's true hover thrust, fraction 0..1 of full throttle
             (default: m g over the scenario's maximum thrust). ArduPilot reports it as its
             learned MOT_THST_HOVER; PX4's MPC_THR_HOVER stays at its parameter value.
+        px4_ports: PX4 SITL's port layout for its offboard MAVLink instance
+            (``px4-rc.mavlink``: ``-u 14580+N -o 14540+N``): vehicle N listens on
+            ``base_port + 40 + N`` and sends to ``base_port + N`` until a ground station
+            speaks to it (then to that station); ``fly`` listens with ``udpin:``.
         estimator: "vision" (the vehicle's position comes only from VISION_POSITION_ESTIMATE,
             a mocap lab's setup: without vision for 1 s it has none) or "onboard" (it has
             its own, e.g. GPS: ``fly --mocap mavlink``, ``--vision-rate 0``).
@@ -293,6 +298,7 @@ class SitlLab:
         params: dict[str, float] | None = None,
         hover_throttle: float | None = None,
         estimator: str = "vision",
+        px4_ports: bool = False,
     ) -> None:
         mu = mavutil()
         self.mu = mu
@@ -332,8 +338,15 @@ class SitlLab:
             raise UserError(f"--estimator = {estimator!r}: allowed vision, onboard")
         self.estimator = estimator
         self.vehicles: list[SitlVehicle] = []
+        if px4_ports and (dialect != "px4" or not base_port or serial):
+            raise UserError(
+                "--px4-ports: PX4's UDP layout needs --autopilot px4, a --mavlink-base-port and no --serial"
+            )
+        self.px4_ports = px4_ports
         for i, name in enumerate(self.st.names):
             port = base_port + i if base_port else 0  # 0: a free port chosen by the system
+            if px4_ports:
+                port = base_port + 40 + i  # PX4 listens on 14580 + N
             try:
                 if serial:
                     conn = _pty_link_class()(i + 1)
@@ -347,6 +360,9 @@ class SitlLab:
             if signing_key is not None:  # require signed commands: unsigned ones are rejected
                 conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=lambda *_: False)
             v = SitlVehicle(name, i, port, conn)
+            if px4_ports:  # PX4 sends to 14540 + N before any ground station has spoken
+                v.peer = (host, base_port + i)
+                v.remote = base_port + i
             quiet = any(f.kind == "no-streams" and f.vehicle == name for f in faults or [])
             v.rates = {} if quiet else dict(DEFAULT_STREAMS[dialect])
             v.next_send = dict.fromkeys(["HEARTBEAT", *v.rates], 0.0)
@@ -1059,6 +1075,8 @@ class SitlLab:
         """Each vehicle as ``NAME=LINK`` for ``fly --vehicle``."""
         if self.serial:
             return [f"{v.name}=serial:{v.conn.device}:57600" for v in self.vehicles]
+        if self.px4_ports:  # the station listens where PX4 sends
+            return [f"{v.name}=udpin:{self.host}:{v.remote}" for v in self.vehicles]
         if getattr(self, "relays", None):
             return [
                 f"{v.name}=udp:{self.host}:{r.outer.getsockname()[1]}?baud={self.radio.baud}"
@@ -1182,9 +1200,12 @@ def cmd_sitl(args: argparse.Namespace) -> int:
         serial=args.serial,
         hover_throttle=args.hover_throttle,
         estimator=args.estimator,
+        px4_ports=args.px4_ports,
     )
     if args.radio and args.serial:
         raise UserError("--radio and --serial: the radio relay is a UDP relay; choose one")
+    if args.radio and args.px4_ports:
+        raise UserError("--radio and --px4-ports: the radio relay fronts a listening vehicle; choose one")
     if args.radio:
         from .link.radio import parse_radio
 

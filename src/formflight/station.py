@@ -130,6 +130,9 @@ MAX_REFUSALS = 6
 ARM_TIMEOUT_S = 5.0
 #: when the formation begins every vehicle must be within this of its take-off height [m]
 TAKEOFF_TOLERANCE_M = 0.10
+#: a vehicle reported out of the command mode (or disarmed) in flight for this long is left
+#: to its autopilot: every heartbeat in it said so (two, at 1 Hz)
+TAKEN_CONFIRM_S = 1.5
 TAKEOFF_RETRY_S = 0.5  # ArduPilot GUIDED: MAV_CMD_NAV_TAKEOFF repeated until accepted
 
 
@@ -389,6 +392,7 @@ class GroundStation:
         self.last_refusal: dict[str, str] = {}  # the last refusal logged, per vehicle
         self.confirmed: set[str] = set()  # seen armed and in the command mode by telemetry
         self.taken: set[str] = set()  # confirmed, then reported out of the mode in flight
+        self.taken_since: dict[str, float] = {}  # first report of being out of the mode [s]
         self.aborted = ""  # why the flight was aborted ("" if it was not)
         self.bad_estimate_since: dict[str, float] = {}  # host time an estimate began to disagree
         self.hold_s = 0.0  # how long the schedule waited for arming confirmations [s]
@@ -929,16 +933,8 @@ class GroundStation:
                         last_cmd[i] = t
                     elif ph == PH_LAND and not v.tm.armed and self.cs[i, CS_OWN + 2] < 0.2:
                         pass  # touched down and disarmed by its own land detector: landed
-                    elif ph not in (0, PH_LANDED) and not in_mode and name in self.confirmed:
-                        # it was armed and in the command mode, and its heartbeat now says it
-                        # is not: the autopilot (a failsafe, its land detector) or its pilot
-                        # took it. It is never re-armed or switched back in the air; the event
-                        # is logged once. (Acting on it, as on a lost vehicle, is left until a
-                        # false report seen once in the suite's loopback flights is explained.)
-                        why = "disarmed" if not v.tm.armed else "left the command mode"
-                        if name not in self.taken:
-                            self.taken.add(name)
-                            self._event(t, name, "taken_by_autopilot", f"{why} by the autopilot or its pilot")
+                    elif ph not in (0, PH_LANDED) and name in self.confirmed:
+                        self._check_taken(i, name, t, in_mode)
                     elif ph not in (0, PH_LANDED) and not in_mode:
                         v.arm(True)
                         v.set_offboard()
@@ -1089,6 +1085,31 @@ class GroundStation:
             n: {"messages": v.tm.rx_messages, "malformed": v.tm.bad_data, "foreign": v.tm.foreign}
             for n, v in self.vehicles.items()
         }
+
+    def _check_taken(self, i: int, name: str, t: float, in_mode: bool) -> None:
+        """A vehicle that was armed in the command mode and whose heartbeats now say it is not:
+        its autopilot (a failsafe, its land detector) or its pilot took it. It is never
+        re-armed or switched back in the air. Once every heartbeat for
+        :data:`TAKEN_CONFIRM_S` has said so (two at 1 Hz: one report is not acted on), the
+        station stops commanding it, as a lost vehicle, and the others follow the loss rule;
+        a report that does not last is logged as ``mode_report``."""
+        v = self.vehicles[name]
+        if in_mode:
+            since = self.taken_since.pop(name, None)
+            if since is not None:
+                self._event(
+                    t, name, "mode_report", f"out of the command mode for {t - since:.2f} s, then back"
+                )
+            return
+        since = self.taken_since.setdefault(name, t)
+        if t - since >= TAKEN_CONFIRM_S and name not in self.taken:
+            why = "disarmed" if not v.tm.armed else f"left the command mode (custom mode {v.tm.custom_mode})"
+            self.taken.add(name)
+            self.lost.add(name)
+            self._event(
+                t, name, "taken_by_autopilot", f"{why} for {t - since:.2f} s: its autopilot or pilot has it"
+            )
+            self._others(i, t, f"{name} taken by its autopilot")
 
     def _autopilot_takeoff(self, i: int, name: str, t: float) -> None:
         """ArduCopter GUIDED: MAV_CMD_NAV_TAKEOFF to the take-off height (a landed copter
