@@ -379,15 +379,17 @@ def test_a_vehicle_stuck_on_its_pad_aborts_the_flight(tmp_path):
         assert phases(ev, name)[-1] == "landed" and f"{name}: disarmed" in lab_out
 
 
-@group_a
-def test_station_killed_vehicles_failsafe(tmp_path):
-    with Lab(scen=FAULTS) as lab:
-        fl = Flight(lab, tmp_path / "log", scen=FAULTS)
+@group_c
+@pytest.mark.parametrize("dialect", ["px4", "ardupilot"])
+def test_station_killed_vehicles_land_in_place(tmp_path, dialect):
+    with Lab("--autopilot", dialect, scen=FAULTS) as lab:
+        fl = Flight(lab, tmp_path / "log", "--autopilot", dialect, scen=FAULTS)
         t_form = fl.wait_event("leader", "phase", "formation")[0]
         fl.signal(signal.SIGKILL)
         fl.finish()
-        # no station: each vehicle's setpoint-loss failsafe lands it and disarms it, in place:
-        # the mocap reader's relay goes on sending vision (a blind landing says so)
+        # no station: each vehicle's own failsafe lands it and disarms it (PX4: setpoints
+        # lost, COM_OBL_RC_ACT = Land; ArduPilot: GUID_TIMEOUT levels it, then FS_GCS_ENABLE =
+        # Land), in place: the mocap reader's relay goes on sending vision (else: "blind")
         for name in ("leader", "follower1"):
             lab.wait_for(f"{name}: failsafe land")
             lab.wait_for(f"{name}: landed, disarmed")
@@ -397,6 +399,15 @@ def test_station_killed_vehicles_failsafe(tmp_path):
         wait_until(lambda: not relay_processes(port), 120.0, "the vision relay to end")
     log = read_log(tmp_path / "log")  # readable up to the last flush
     assert log.t[-1] >= t_form - 1.0 and np.all(np.isfinite(log.data))
+    xy = r"at \(([-\d.]+), ([-\d.]+)\) m"
+    for name in ("leader", "follower1"):
+        last = log.position(name)[-1, :2]  # the station's last record (flushed each second)
+        began = re.search(rf"{name}: failsafe land \([^)]*\) {xy}", lab.output)
+        down = re.search(rf"{name}: landed, disarmed {xy}", lab.output)
+        start, end = np.array([float(began[1]), float(began[2])]), np.array([float(down[1]), float(down[2])])
+        assert np.hypot(*(end - start)) < 0.2, (name, start, end)  # the landing itself: in place
+        # before it, the failsafe's delay at formation speed (0.5 m/s) from the last record
+        assert np.hypot(*(end - last)) < 1.5, (name, last, end)
 
 
 def relay_processes(mocap_port: str) -> list[int]:

@@ -1,22 +1,28 @@
 """The software-in-the-loop lab: simulated vehicles in real time that speak MAVLink 2 on
-loopback like an autopilot in offboard control, and a NatNet mocap server that serves their
-poses with the simulated Vicon's noise, latency and occlusions.
+loopback as PX4 or ArduCopter does, and a NatNet mocap server that serves their poses with
+the simulated Vicon's noise, latency and occlusions.
 
-Each vehicle is one UDP endpoint (``udp:127.0.0.1:PORT`` for ``formflight fly``), or with
-``--serial`` one serial pseudo-terminal (``serial:/dev/pts/N:57600``):
-HEARTBEAT (1 Hz), COMMAND_LONG arm/disarm (400, force-disarm with 21196), set mode (176:
-PX4 OFFBOARD = 6, ArduPilot GUIDED = 4 / GUIDED_NOGPS = 20), land (21), terminate (185),
-take-off (22: climb at 1 m/s to param7 metres and hold; PX4 from any armed state, ArduPilot
-only in GUIDED), with COMMAND_ACK; SET_ATTITUDE_TARGET (quaternion + thrust 0..1) and
-SET_POSITION_TARGET_LOCAL_NED (position; velocity/acceleration fields fed forward);
-telemetry as each firmware streams it (:data:`DEFAULT_STREAMS`: PX4's onboard-mode defaults,
-ArduPilot nothing but HEARTBEAT until asked), changed by MAV_CMD_SET_MESSAGE_INTERVAL (511)
-and, on ArduPilot, REQUEST_DATA_STREAM. A refused arm or disarm is answered as each firmware
-answers it (STATUSTEXT + COMMAND_ACK, :meth:`SitlLab._refuse_arming`). On UDP a vehicle
-answers the last sender of valid MAVLink.
-OFFBOARD is refused unless setpoints have streamed at > 2 Hz for the last second (as PX4).
-If setpoints stop for ``failsafe_s`` in OFFBOARD the vehicle lands itself (PX4's
-COM_OBL_RC_ACT = Land) and disarms on the floor.
+Each vehicle is one UDP endpoint (``udp:127.0.0.1:PORT`` for ``formflight fly``; with
+``px4_ports`` PX4 SITL's layout, the station listening with ``udpin:``), or with ``--serial``
+one serial pseudo-terminal (``serial:/dev/pts/N:57600``): HEARTBEAT (1 Hz), COMMAND_LONG
+arm/disarm (400, force-disarm with 21196), set mode (176: PX4 OFFBOARD = 6, ArduPilot
+GUIDED = 4 / GUIDED_NOGPS = 20), land (21), terminate (185), take-off (22), with
+COMMAND_ACK and STATUSTEXT reasons; SET_ATTITUDE_TARGET (quaternion + thrust) and
+SET_POSITION_TARGET_LOCAL_NED (position; velocity/acceleration fed forward);
+VISION_POSITION_ESTIMATE; PARAM_REQUEST_READ; telemetry as each firmware streams it
+(:data:`DEFAULT_STREAMS`), changed by MAV_CMD_SET_MESSAGE_INTERVAL (511) and, on ArduPilot,
+REQUEST_DATA_STREAM. On UDP a vehicle answers the last sender of valid MAVLink.
+
+What each firmware does, and the source file it is taken from, is in the methods that do it
+(:meth:`SitlLab._handle`, :meth:`SitlLab._failsafes`, :meth:`SitlLab._attitude_thrust`,
+:meth:`SitlLab._refuse_arming`, :meth:`SitlLab._start_land`) and tabled in
+docs/lab-guide.md ("What formflight sitl takes from each firmware"): OFFBOARD refused without
+a setpoint stream; GUIDED_NOGPS ignoring position targets; GUIDED ignoring them on the floor
+until a take-off command; thrust as a climb rate unless GUID_OPTIONS bit 3; the firmware's
+default attitude gain (MC_ROLL_P, ATC_ANG_RLL_P) in the onboard loop; arming refused on a
+vision-only estimator without vision; disarm refused until landed; ArduPilot's auto-disarm;
+setpoint-loss and GCS failsafes as their parameters say (RTL climbing to its altitude); a
+blind landing without vision.
 
 Physics and the onboard attitude loop are formflight's (``sim.advance_vehicles``), locked to
 the wall clock.
@@ -689,7 +695,10 @@ class SitlLab:
         position), drifting with the speed it had."""
         if v.mode != MODE_LAND:
             v.blind = self._no_position(v, t)
-            self._say(v, why + (" (blind: no position estimate)" if v.blind else ""))
+            x, y = self.x[v.index, X_PX], self.x[v.index, X_PX + 1]
+            self._say(
+                v, f"{why} at ({x:.2f}, {y:.2f}) m" + (" (blind: no position estimate)" if v.blind else "")
+            )
             v.mode = MODE_LAND
             v.target = self._here(v)
             v.events.append(("land", time.monotonic()))
@@ -729,9 +738,9 @@ class SitlLab:
         PX4: setpoints lost in OFFBOARD for COM_OF_LOSS_T (the scenario's
         ``autopilot.failsafe_s``) -> COM_OBL_RC_ACT: 4 Land, 3 Return (climb to
         RTL_RETURN_ALT), else hold where it is (``commander_params.yaml``).
-        ArduCopter: attitude and acceleration targets time out after GUID_TIMEOUT (3 s):
-        level and hold height, or stop (``mode_guided.cpp``); no station HEARTBEAT for
-        FS_GCS_TIMEOUT (5 s) in flight -> FS_GCS_ENABLE: 1/2/3/6 RTL (climb to RTL_ALT
+        ArduCopter: attitude and acceleration targets time out after GUID_TIMEOUT (default
+        3 s): level and hold height, or stop (``mode_guided.cpp``); no station HEARTBEAT for
+        FS_GCS_TIMEOUT (default 5 s) in flight -> FS_GCS_ENABLE: 1/2/3/6 RTL (climb to RTL_ALT
         first), 4/5/7 Land, 0 nothing (``events.cpp``, ``Parameters.cpp``); on the floor
         armed and idle for DISARM_DELAY (10 s) it disarms itself (``motors.cpp``,
         auto_disarm_check)."""
@@ -753,13 +762,22 @@ class SitlLab:
                     v.climb_to = float(v.target[2])
                     self._say(v, "failsafe hold (setpoints lost)")
             return
-        if v.armed and v.mode == MODE_OFFBOARD and t - v.last_setpoint > 3.0 and v.last_setpoint > -math.inf:
+        guid_timeout = v.params.get("GUID_TIMEOUT", 3.0)
+        stale = v.last_setpoint > -math.inf and t - v.last_setpoint > guid_timeout
+        if v.armed and v.mode == MODE_OFFBOARD and stale:
             if v.accel_only:  # GUID_TIMEOUT: stop
                 v.target, v.accel_only = self._here(v), False
                 v.vel, v.accel = np.zeros(3), np.zeros(3)
             elif v.target is None and v.att != (1.0, 0.0, 0.0, 0.0):  # level, hold height
                 v.att, v.thrust_frac = (1.0, 0.0, 0.0, 0.0), -1.0  # -1: climb rate 0 (see _onboard)
-        if v.armed and airborne and not v.gcs_failsafe and t - v.last_gcs > 5.0 and v.last_gcs > -math.inf:
+        gcs_timeout = v.params.get("FS_GCS_TIMEOUT", 5.0)
+        if (
+            v.armed
+            and airborne
+            and not v.gcs_failsafe
+            and t - v.last_gcs > gcs_timeout
+            and v.last_gcs > -math.inf
+        ):
             v.gcs_failsafe = True
             act = int(v.params.get("FS_GCS_ENABLE", 0))
             if act in (1, 2, 3, 6):
@@ -813,7 +831,7 @@ class SitlLab:
             speed = v.params.get("MPC_LAND_SPEED", v.params.get("LAND_SPEED", 50.0) / 100.0)
             if self.x[i, X_GROUND] > 0.5 and v.target is not None and v.target[2] < 0.0:
                 v.armed, v.mode = False, MODE_MANUAL  # landed: disarm
-                self._say(v, "landed, disarmed")
+                self._say(v, f"landed, disarmed at ({self.x[i, X_PX]:.2f}, {self.x[i, X_PX + 1]:.2f}) m")
                 push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
                 return
             v.blind = v.blind or self._no_position(v, t)

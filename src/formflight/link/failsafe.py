@@ -25,7 +25,15 @@ PARAMS = {
 
 #: the firmwares' defaults (what a vehicle has before the lab guide's settings)
 DEFAULTS = {
-    "ardupilot": {"FS_GCS_ENABLE": 0.0, "RTL_ALT": 1500.0, "FENCE_ENABLE": 0.0, "FENCE_ACTION": 1.0},
+    "ardupilot": {
+        "FS_GCS_ENABLE": 0.0,
+        "RTL_ALT": 1500.0,
+        "FENCE_ENABLE": 0.0,
+        "FENCE_ACTION": 1.0,
+        # not read by the station (the guide sets them): how long each failsafe waits [s]
+        "FS_GCS_TIMEOUT": 5.0,
+        "GUID_TIMEOUT": 3.0,
+    },
     "px4": {
         "COM_OBL_RC_ACT": 0.0,
         "NAV_DLL_ACT": 0.0,
@@ -37,7 +45,9 @@ DEFAULTS = {
 
 #: the values the lab guide tells a low-ceiling mocap lab to set (each lands in place)
 LAB_VALUES = {
-    "ardupilot": {"FS_GCS_ENABLE": 5.0, "FENCE_ACTION": 2.0},
+    # FS_GCS_TIMEOUT 2 s (its minimum) and GUID_TIMEOUT 1 s: a vehicle whose station died
+    # flies its last attitude for 1 s (not 3), and lands after 2 s (not 5)
+    "ardupilot": {"FS_GCS_ENABLE": 5.0, "FENCE_ACTION": 2.0, "FS_GCS_TIMEOUT": 2.0, "GUID_TIMEOUT": 1.0},
     "px4": {"COM_OBL_RC_ACT": 4.0, "NAV_DLL_ACT": 3.0, "NAV_RCL_ACT": 3.0},
 }
 
