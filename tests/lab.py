@@ -54,12 +54,26 @@ class Lab:
     """``formflight sitl`` in a child process; its output is collected line by line."""
 
     def __init__(
-        self, *extra: str, scen: str = SHORT, vehicles: int | None = None, lab_params: bool = True
+        self,
+        *extra: str,
+        scen: str = SHORT,
+        vehicles: int | None = None,
+        lab_params: bool = True,
+        matched_gains: bool = True,
     ) -> None:
         cmd = [sys.executable, "-m", "formflight.cli", "sitl", scen, "--mavlink-base-port", "0"]
         cmd += ["--mocap-port", "0", "--duration", "600", *extra]
-        if lab_params:  # the failsafe parameters the lab guide tells a lab to set
+        if lab_params:  # the parameters the lab guide tells a lab to set
             cmd.append("--guide-params")
+        if matched_gains:
+            # the onboard attitude gains set to the scenario's autopilot.att_rp (one of the two
+            # ways the lab guide gives), so that the flight is what `simulate` predicts; the
+            # firmware defaults (slower, more sensitive to a busy machine) are flown where a
+            # test says matched_gains=False
+            gain = load_scenario(scen).autopilot.att_rp
+            apm = "ardupilot" in extra
+            for name in ("ATC_ANG_RLL_P", "ATC_ANG_PIT_P") if apm else ("MC_ROLL_P", "MC_PITCH_P"):
+                cmd += ["--param", f"{name}={gain:g}"]
         if vehicles:
             cmd += ["--vehicles", str(vehicles)]
         self.proc = subprocess.Popen(
@@ -191,10 +205,15 @@ class Flight:
 
 
 def fly_in_lab(
-    tmp_path: Path, sitl_args=(), fly_args=(), scen: str = SHORT, vehicles: int | None = None
+    tmp_path: Path,
+    sitl_args=(),
+    fly_args=(),
+    scen: str = SHORT,
+    vehicles: int | None = None,
+    matched_gains: bool = True,
 ) -> tuple[int, str, str, str]:
     """Start a lab, fly it once, stop the lab: (fly's exit code, stdout, stderr, the lab's output)."""
-    with Lab(*sitl_args, scen=scen, vehicles=vehicles) as lab:
+    with Lab(*sitl_args, scen=scen, vehicles=vehicles, matched_gains=matched_gains) as lab:
         rc, out, err = Flight(lab, tmp_path / "log", *fly_args, scen=scen).finish()
         lab_out = lab.stop()
     return rc, out, err, lab_out
@@ -218,17 +237,19 @@ def write_scenario(tmp_path: Path, overrides: dict, name: str, base: str = SHORT
     return str(path)
 
 
-def simulated(scen: str, dialect: str = "px4", overrides: dict | None = None) -> dict:
-    """Metrics of ``scen`` in the simulator, its onboard attitude loop flown with the
-    dialect's default angle gain, as ``sitl --autopilot DIALECT`` flies it
-    (``formflight simulate --firmware``): the prediction a loopback flight is held to."""
+def simulated(scen: str, firmware: str | None = None) -> dict:
+    """Metrics of ``scen`` in the simulator: the prediction a loopback flight is held to.
+    ``firmware``: its onboard attitude loop flown with that dialect's default angle gain, as
+    ``sitl --autopilot DIALECT`` flies it without matched gains (``formflight simulate
+    --firmware``); None: the scenario's own ``autopilot.att_rp`` (a lab with matched gains)."""
     from formflight.link import tuning
     from formflight.metrics import compute_metrics
     from formflight.sim import simulate
 
-    sc = with_overrides(load_scenario(scen), overrides or {})
-    gain = min(tuning.attitude_gain(dialect, tuning.DEFAULTS[dialect]))
-    sc = with_overrides(sc, {"autopilot": {**sc.autopilot.model_dump(), "att_rp": gain}}, source="test")
+    sc = load_scenario(scen)
+    if firmware is not None:
+        gain = min(tuning.attitude_gain(firmware, tuning.DEFAULTS[firmware]))
+        sc = with_overrides(sc, {"autopilot": {**sc.autopilot.model_dump(), "att_rp": gain}}, source="test")
     return compute_metrics(simulate(sc).log)
 
 

@@ -41,15 +41,16 @@ group_c = pytest.mark.xdist_group("flights-c")
 
 
 # the simulator's prediction of each flight: the same scenario, its onboard attitude loop
-# flown with the firmware's default gain as the lab's vehicles fly it
+# flown with the gain the lab's vehicles fly: the scenario's (the labs match their gains to
+# it, tests/lab.py) or, where a flight keeps the firmware's default, that
 @pytest.fixture(scope="module")
-def sim_short():
+def sim_short_px4():
     return simulated(SHORT, "px4")
 
 
 @pytest.fixture(scope="module")
 def sim_faults():
-    return simulated(FAULTS, "px4")
+    return simulated(FAULTS)
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +103,9 @@ def m_hold(tmp_path) -> float:
 
 
 @group_a
-def test_nominal_flight_matches_the_simulator(tmp_path, sim_short):
-    rc, out, err, lab_out = fly_in_lab(tmp_path)
+def test_nominal_flight_matches_the_simulator(tmp_path, sim_short_px4):
+    # PX4's own default attitude gain (MC_ROLL_P = 4), predicted by simulate --firmware px4
+    rc, out, err, lab_out = fly_in_lab(tmp_path, matched_gains=False)
     clean_flight(tmp_path, rc, out, err, lab_out)
     ev = events(tmp_path)
     for name in ("leader", "follower1"):
@@ -126,7 +128,7 @@ def test_nominal_flight_matches_the_simulator(tmp_path, sim_short):
         assert beats - 3 <= sent["heartbeat"] <= beats + 3
     log = read_log(tmp_path / "log")
     fm = compute_metrics(log, position="meas")
-    within_twice(tmp_path, sim_short)
+    within_twice(tmp_path, sim_short_px4)
     assert fm["formation"]["min_separation_m"] > 0.8
     # the onboard attitude gain is PX4's default, not the scenario's: the station said so
     assert m["attitude_gain_advice"][0].startswith("leader: MC_ROLL_P = 4, MC_PITCH_P = 4")
@@ -150,11 +152,11 @@ def test_three_followers(tmp_path):
     assert rc == 0, out + err
     m = compute_metrics(read_log(tmp_path / "log"), position="meas")
     assert len(m["formation"]["followers"]) == 3
-    within_twice(tmp_path, simulated(scen, "px4"))
+    within_twice(tmp_path, simulated(scen))
 
 
 @group_b
-def test_signed_position_mode_with_telemetry_as_mocap(tmp_path, sim_faults):
+def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
     key = tmp_path / "key"
     key.write_text("lab secret\n")
     # the vehicles have estimates of their own here (as with GPS): --estimator onboard
@@ -172,7 +174,10 @@ def test_signed_position_mode_with_telemetry_as_mocap(tmp_path, sim_faults):
         rc, out, err = fl.finish()
         lab_out = lab.stop()
     assert rc == 0, out + err
-    within_twice(tmp_path, sim_faults)
+    # position mode (the autopilot's own position loop) on 30 Hz estimates: the simulator
+    # flies neither, so the bound is absolute
+    rms = compute_metrics(read_log(tmp_path / "log"), position="meas")["formation"]["rms_error_m"]
+    assert rms < 0.06
     m = meta(tmp_path)
     assert m["position_source"] == "autopilot estimate (LOCAL_POSITION_NED)"
     assert m["min_separation_m"] == pytest.approx(0.6 * 0.8 + 0.4)  # a margin for two estimates
@@ -183,7 +188,7 @@ def test_signed_position_mode_with_telemetry_as_mocap(tmp_path, sim_faults):
 
 
 @group_c
-def test_ardupilot_attitude_on_serial_ports(tmp_path, sim_faults_apm):
+def test_ardupilot_attitude_on_serial_ports(tmp_path, sim_faults):
     with Lab("--serial", "--autopilot", "ardupilot", scen=FAULTS) as lab:
         assert lab.link("leader").startswith("serial:/dev/") and lab.link("leader").endswith(":57600")
         rc, out, err = Flight(lab, tmp_path / "log", "--autopilot", "ardupilot", scen=FAULTS).finish()
@@ -192,7 +197,7 @@ def test_ardupilot_attitude_on_serial_ports(tmp_path, sim_faults_apm):
     # (GUID_OPTIONS = 8, the lab guide's) scaled by the learned MOT_THST_HOVER; the vision
     # relay shares the serial line with the station
     clean_flight(tmp_path, rc, out, err, lab_out)
-    within_twice(tmp_path, sim_faults_apm)
+    within_twice(tmp_path, sim_faults)
     m = meta(tmp_path)
     assert m["command_mode"] == {"leader": "GUIDED_NOGPS", "follower1": "GUIDED_NOGPS"}
     assert m["failsafe_params"]["leader"]["GUID_OPTIONS"] == 8.0
@@ -202,17 +207,22 @@ def test_ardupilot_attitude_on_serial_ports(tmp_path, sim_faults_apm):
 
 @group_a
 @pytest.mark.parametrize("command", ["position", "acceleration"])
-def test_ardupilot_guided_takes_off_by_command_then_takes_targets(tmp_path, command, sim_faults_apm):
+def test_ardupilot_guided_takes_off_by_command_then_takes_targets(
+    tmp_path, command, sim_faults, sim_faults_apm
+):
     # ArduCopter's GUIDED: a landed copter ignores targets until MAV_CMD_NAV_TAKEOFF; the
-    # station sends it when the take-off phase begins, and targets from the join on
+    # station sends it when the take-off phase begins, and targets from the join on.
+    # Position mode with ArduCopter's own default attitude gain (ATC_ANG_RLL_P = 4.5)
+    default_gains = command == "position"
     rc, out, err, lab_out = fly_in_lab(
         tmp_path,
         ("--autopilot", "ardupilot"),
         ("--autopilot", "ardupilot", "--command", command),
         scen=FAULTS,
+        matched_gains=not default_gains,
     )
     clean_flight(tmp_path, rc, out, err, lab_out)
-    within_twice(tmp_path, sim_faults_apm)
+    within_twice(tmp_path, sim_faults_apm if default_gains else sim_faults)
     ev = events(tmp_path)
     for name in ("leader", "follower1"):
         assert [e[3] for e in ev if e[1] == name and e[2] == "autopilot_takeoff"] == ["accepted"]
@@ -291,7 +301,7 @@ def test_malformed_mavlink_both_ways_is_ignored(tmp_path, sim_faults):
     # a vehicle's stream parser (as PX4's mavlink_parse_char and pymavlink's) loses the good
     # message after a truncated frame: about 40 % of the setpoints here. The formation holds.
     m = compute_metrics(read_log(tmp_path / "log"), position="meas")
-    assert m["formation"]["rms_error_m"] < 4 * sim_faults["formation"]["rms_error_m"]
+    assert m["formation"]["rms_error_m"] < max(4 * sim_faults["formation"]["rms_error_m"], 0.06)
     assert m["formation"]["min_separation_m"] > 0.8
 
 

@@ -401,6 +401,7 @@ class SitlLab:
         self._garbage_n = 0
         self._stop = False
         self.max_gap_s = 0.0  # longest pass of the real-time loop after the first arm [s]
+        self.stale_frames = 0  # mocap frames dropped as stale after a stall of this process
 
     def _touchdowns(self) -> None:
         """Report each touchdown with the vertical speed the vehicle had just before it
@@ -1071,9 +1072,17 @@ class SitlLab:
 
     def _release_frames(self, t: float) -> None:
         """Send every captured frame whose latency has passed (checked every loop pass, so
-        frames leave one period apart, as a real system's do, not in bursts)."""
+        frames leave one period apart, as a real system's do, not in bursts). A frame due
+        more than 1.5 periods ago while a newer capture is queued (this process was not
+        scheduled, and skipped the captures in between) is dropped: sent now, a moment
+        before the fresh one, it would put 0.1 s of motion between two frames 5 ms apart,
+        which no mocap system does (it would have sent every frame, or none)."""
+        late = 1.5 / (self.sc.mocap.rate_hz or self.sc.rates.mocap_hz)
         while self.mocap_queue and self.mocap_queue[0][0] <= t:
             ts, ps = self.mocap_queue.popleft()
+            if t - ts > late and self.mocap_queue:
+                self.stale_frames += 1
+                continue
             self.natnet.send_frame(ps, ts)
 
     # ---- loop -------------------------------------------------------------------------
@@ -1249,5 +1258,8 @@ def cmd_sitl(args: argparse.Namespace) -> int:
             + (f", {v.refused} disarms refused" if v.refused else "")
             + (f", {v.ignored} targets ignored" if v.ignored else "")
         )
-    console.print(f"sitl stopped (longest loop pass in flight: {1000 * lab.max_gap_s:.0f} ms)")
+    console.print(
+        f"sitl stopped (longest loop pass in flight: {1000 * lab.max_gap_s:.0f} ms; "
+        f"{lab.stale_frames} stale mocap frames dropped)"
+    )
     return 0
