@@ -12,7 +12,13 @@ folder), then a second fresh process on the same (now warm) cache:
   ``simulate`` separately (the helper process starts when the first world is built).
 
 Both with the default two-process compile (``formflight.precompile``) and with
-``FORMFLIGHT_PRECOMPILE=0`` (one process). Writes benchmarks/results/startup.json.
+``FORMFLIGHT_PRECOMPILE=0`` (one process).
+
+First, what a person waits for on a warm cache (:data:`PERSON`): ``--help``, a usage error,
+``simulate --no-plots`` and ``simulate`` (the paper scenario with its figures), each as a
+ratio to ``python -c "import numba"`` timed in the same run, interleaved, so that the ratios
+hold on any machine. Writes benchmarks/results/startup.json (``--skip-cold``:
+startup_person.json).
 """
 
 from __future__ import annotations
@@ -62,11 +68,61 @@ def run_api(cache: str, precompile: bool) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+#: what a person waits for, each as a whole process, against ``python -c "import numba"``
+#: measured in the same run (interleaved): issue 13's targets
+PERSON = {
+    "help": (["--help"], 0.5),
+    "usage_error": (["fly", "--bogus"], 0.5),
+    "simulate_no_plots": (["simulate", "--no-plots"], 2.0),
+    "simulate": (["simulate"], 3.0),
+}
+
+
+def _wall(cmd: list[str], cwd: str) -> float:
+    t0 = time.perf_counter()
+    subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=False)
+    return time.perf_counter() - t0
+
+
+def person(repeats: int) -> dict:
+    """Median wall times of :data:`PERSON` and of importing numba, interleaved, on a warm
+    cache (one ``formflight simulate`` first), and their ratios."""
+    with tempfile.TemporaryDirectory() as cwd:
+        cli = [sys.executable, "-m", "formflight.cli"]
+        subprocess.run([*cli, "simulate", "--no-plots"], cwd=cwd, capture_output=True, check=True)
+        times: dict[str, list[float]] = {"import_numba": [], **{k: [] for k in PERSON}}
+        for _ in range(repeats):
+            times["import_numba"].append(_wall([sys.executable, "-c", "import numba"], cwd))
+            for k, (argv, _) in PERSON.items():
+                times[k].append(_wall([*cli, *argv], cwd))
+    base = statistics.median(times["import_numba"])
+    out = {"repeats": repeats, "import_numba_s": base, "times_s": times, "ratios": {}, "targets": {}}
+    print(f"python -c 'import numba': {base:.2f} s (median of {repeats})")
+    for k, (argv, target) in PERSON.items():
+        med = statistics.median(times[k])
+        out["ratios"][k] = round(med / base, 2)
+        out["targets"][k] = target
+        ok = "ok" if med / base <= target else "OVER"
+        print(
+            f"  formflight {' '.join(argv):<22} {med:5.2f} s = {med / base:4.2f}x "
+            f"(target <= {target:g}x) {ok}"
+        )
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3, help="cold starts per mode (median reported)")
+    ap.add_argument("--person-repeats", type=int, default=5, help="warm runs of each command (median)")
+    ap.add_argument(
+        "--skip-cold", action="store_true", help="only the warm-cache commands a person waits for"
+    )
     args = ap.parse_args()
-    results: dict = {}
+    results: dict = {"person": person(args.person_repeats)}
+    if args.skip_cold:
+        p = write_json("startup_person", results)
+        print(f"wrote {p}")
+        return
     for mode, pre in (("two_processes", True), ("one_process", False)):
         cli_cold, cli_warm, api_cold, api_warm = [], [], [], []
         for _ in range(args.repeats):

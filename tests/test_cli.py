@@ -12,6 +12,7 @@ import sys
 import pytest
 
 from formflight.cli import main
+from lab import FAULTS
 
 
 def run(*args, cwd=None):
@@ -193,3 +194,28 @@ def test_help(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 0 and "usage: formflight" in capsys.readouterr().out
+
+
+def test_help_and_usage_errors_import_nothing_heavy():
+    # `--help` and argparse's usage errors build the parser only: no numba, scipy, pydantic,
+    # matplotlib or pymavlink (their imports are what a person waits for)
+    code = (
+        "import sys\n"
+        "from formflight.cli import main\n"
+        "for argv in (['--help'], ['simulate', '--help'], ['fly', '--bogus'], ['sweep']):\n"
+        "    try:\n"
+        "        main(argv)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "heavy = [m for m in ('numba', 'scipy', 'pydantic', 'matplotlib', 'pymavlink') if m in sys.modules]\n"
+        "print(heavy)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
+
+
+def test_warm_compiles_or_loads_every_kernel(capsys):
+    assert main(["warm", FAULTS]) == 0
+    out = capsys.readouterr().out
+    assert "simulator, ground station, simulated lab:" in out
+    assert "compiled in" in out or "already cached (loaded) in" in out

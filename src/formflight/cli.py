@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -383,13 +384,69 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.set_defaults(func=_cmd_fly)
 
-    try:
-        from .study import add_study_commands
-    except ImportError:  # pragma: no cover - study module absent in a stripped install
-        pass
-    else:
-        add_study_commands(sub)
+    w = sub.add_parser(
+        "warm",
+        help="compile everything ahead of time (simulator, ground station, simulated lab) into the "
+        "cache, so that no later command compiles: before a lab session, or after installing",
+    )
+    w.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
+    w.set_defaults(func=_cmd_warm)
+    c = sub.add_parser("compare", help="what each of the paper's ideas buys: variants x seeds")
+    c.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
+    c.add_argument("--out", default="out/compare", help="output folder (default: out/compare)")
+    c.add_argument("--seeds", type=int, default=8, help="seeds per variant (default: 8)")
+    c.add_argument("--duration", type=float, help="formation-phase duration [s]")
+    c.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="threads (default: 2)")
+    c.set_defaults(func=_cmd_compare)
+    s = sub.add_parser("sweep", help="Monte Carlo / grid sweep from a spec file, local or on Dask")
+    s.add_argument("spec", help="sweep spec (TOML)")
+    s.add_argument("--out", default="out/sweep", help="output folder (default: out/sweep); reruns resume")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, help="local processes (default: all cores)")
+    g.add_argument("--scheduler", help="address of a running dask.distributed scheduler")
+    s.set_defaults(func=_cmd_sweep)
     return p
+
+
+def _cmd_warm(args: argparse.Namespace) -> int:
+    """``formflight warm``: compile (or find cached) every kernel simulate, fly and sitl use."""
+    from .precompile import begin, cache_is_warm
+
+    t0 = time.perf_counter()
+    cold = not cache_is_warm()
+    begin()
+    from .scenario import load_scenario, with_overrides
+    from .sim import setup, simulate
+    from .station import warm_kernels
+
+    sc = load_scenario(args.scenario)
+    simulate(with_overrides(sc, {"duration_s": 5.0, "settle_s": 1.0}, source="warm"))
+    warm_kernels(setup(sc))
+    done = ["simulator", "ground station"]
+    try:
+        from .sitl import SitlLab
+
+        SitlLab(sc, base_port=0, mocap_port=0).close()  # builds and warms its loop, binds loopback only
+        done.append("simulated lab")
+    except UserError as exc:  # no lab extra: nothing of the lab to compile
+        console.print(f"simulated lab skipped: {escape(str(exc))}")
+    state = "compiled" if cold else "already cached (loaded)"
+    console.print(f"{', '.join(done)}: {state} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+# the commands' modules are imported when a command runs, never to build the parser: `--help`
+# and usage errors import no numba, scipy, pydantic or matplotlib (benchmarks/bench_startup.py)
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from .study import cmd_compare
+
+    return cmd_compare(args)
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .study import cmd_sweep
+
+    return cmd_sweep(args)
 
 
 def _cancel_compile() -> None:

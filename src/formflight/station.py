@@ -39,7 +39,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from rich.markup import escape
@@ -284,6 +284,18 @@ class FlightLogWriter:
             os.replace(tmp, path)
 
 
+def warm_kernels(st: Any) -> None:
+    """Call the station's compiled controller once on scratch arrays of the scenario setup
+    ``st`` (``sim.setup``): a first call compiles, later ones load from the disk cache
+    (``formflight warm`` does this ahead of a flight)."""
+    cs = np.zeros((len(st.names), CS_SIZE))
+    init_controller(cs, st.cp, st.mp)
+    ev = np.zeros((16, 4))
+    evn = np.zeros(1, dtype=np.int64)
+    consume_sample(cs, st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
+    control_tick(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
+
+
 class GroundStation:
     """Flies a scenario with the real-time loop (see the module docstring)."""
 
@@ -400,6 +412,7 @@ class GroundStation:
         self.missed_ticks = 0
         self.writer: FlightLogWriter | None = None
         self.preflight_s = 0.0  # how long the pre-flight checks took [s]
+        self.warm_s = 0.0  # compiling or loading the controller, before any contact [s]
         self.niceness = os.nice(0)  # the process's scheduling niceness in flight
         self.last_poll = -math.inf  # when the links were last read [s, monotonic]
 
@@ -456,13 +469,9 @@ class GroundStation:
         return v.in_command_mode()
 
     def warm_up(self) -> None:
-        """Call the compiled controller once on scratch arrays so that compiling (or loading
-        it from the cache) never stalls the real-time loop."""
-        cs = self.cs.copy()
-        ev = np.zeros_like(self.ev)
-        evn = np.zeros_like(self.evn)
-        consume_sample(cs, self.st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
-        control_tick(cs, self.st.cp, self.st.tp, self.st.mp, 0.0, 0.005, ev, evn)
+        """Compile (or load from the cache) the controller before any vehicle is contacted,
+        so that compiling never stalls the real-time loop nor eats the pre-flight timers."""
+        warm_kernels(self.st)
 
     def on_sigint(self, *_a: object) -> None:
         self.estops += 1
@@ -780,7 +789,18 @@ class GroundStation:
             }
         )
         self.writer = None
+        from .precompile import cache_is_warm
+
+        if not cache_is_warm():
+            console.print(
+                "compiling the controller before any vehicle is contacted (a first run on this "
+                "version; `formflight warm` does it ahead of time)"
+            )
+        t_warm = time.monotonic()
         self.warm_up()
+        self.warm_s = time.monotonic() - t_warm
+        if self.warm_s > 1.0:
+            console.print(f"controller compiled in {self.warm_s:.1f} s; pre-flight checks begin now")
         self.niceness = raise_priority()  # start-up done: the loop (and the mocap reader) first
         if self.mocap is None:
             console.print(
@@ -1005,6 +1025,7 @@ class GroundStation:
                     "missed_ticks": self.missed_ticks,
                     "flight_s": self.tick_times[-1] if self.tick_times else 0.0,
                     "preflight_s": self.preflight_s,
+                    "compile_s": self.warm_s,
                     "niceness": self.niceness,
                     "hold_for_arming_s": self.hold_s,
                     "failsafe_params": {n: dict(v.tm.params) for n, v in self.vehicles.items()},

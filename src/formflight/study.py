@@ -707,21 +707,3 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         f"wrote {', '.join(p.name for p in res.paths)} to {out}/"
     )
     return 0
-
-
-def add_study_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Register ``compare`` and ``sweep`` on the formflight parser."""
-    c = sub.add_parser("compare", help="what each of the paper's ideas buys: variants x seeds")
-    c.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
-    c.add_argument("--out", default="out/compare", help="output folder (default: out/compare)")
-    c.add_argument("--seeds", type=int, default=8, help="seeds per variant (default: 8)")
-    c.add_argument("--duration", type=float, help="formation-phase duration [s]")
-    c.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="threads (default: 2)")
-    c.set_defaults(func=cmd_compare)
-    s = sub.add_parser("sweep", help="Monte Carlo / grid sweep from a spec file, local or on Dask")
-    s.add_argument("spec", help="sweep spec (TOML)")
-    s.add_argument("--out", default="out/sweep", help="output folder (default: out/sweep); reruns resume")
-    g = s.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=int, help="local processes (default: all cores)")
-    g.add_argument("--scheduler", help="address of a running dask.distributed scheduler")
-    s.set_defaults(func=cmd_sweep)
