@@ -135,6 +135,15 @@ def test_stale_caches_are_pruned_and_live_ones_kept(tmp_path):
     assert here.exists() and fresh.exists() and other.exists() and not stale.exists()
 
 
+def test_importing_formflight_configures_nothing():
+    # the package itself has no side effect: the compile cache is configured by the modules
+    # that compile, so --help and the mocap reader process never hash the sources
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    code = "import os, formflight, formflight.cli; print(os.environ.get('NUMBA_CACHE_DIR'))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "None", r.stderr
+
+
 def test_importing_formflight_deletes_nothing(tmp_path):
     base = tmp_path / "numba"
     someone_elses = base / "0123456789abcdef"  # another version's cache, maybe mid-run
@@ -143,7 +152,7 @@ def test_importing_formflight_deletes_nothing(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env["FORMFLIGHT_CACHE_DIR"] = str(base)
     r = subprocess.run(
-        [sys.executable, "-c", "import os, formflight; print(os.environ['NUMBA_CACHE_DIR'])"],
+        [sys.executable, "-c", "import os, formflight._jit; print(os.environ['NUMBA_CACHE_DIR'])"],
         capture_output=True,
         text=True,
         env=env,

@@ -1,53 +1,6 @@
-"""formflight: leader-follower formation flight of quadrotors in motion-capture labs."""
+"""formflight: leader-follower formation flight of quadrotors in motion-capture labs.
 
-from __future__ import annotations
-
-import hashlib
-import os
-import sys
-from pathlib import Path
+Importing the package does nothing else: the compile cache is configured by the modules
+that compile (:mod:`formflight.cache`)."""
 
 __version__ = "0.1.0"
-
-
-def cache_base() -> Path:
-    """The folder that holds one compile cache per formflight version:
-    ``$FORMFLIGHT_CACHE_DIR`` if set (the test suite sets its own), else
-    ``$XDG_CACHE_HOME/formflight/numba`` (``~/.cache/formflight/numba``)."""
-    own = os.environ.get("FORMFLIGHT_CACHE_DIR")
-    if own:
-        return Path(own)
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "formflight" / "numba"
-
-
-def _configure_numba_cache() -> None:
-    """Point numba's on-disk cache at a folder keyed by a hash of formflight's sources.
-
-    numba invalidates a cached function only when *its own* file changes, not when a
-    function it calls (and inlines) changes in another module, so a stale kernel could
-    survive an edit or an upgrade. Keying the folder by the whole package's source makes
-    every version compile once and never mix. ``NUMBA_CACHE_DIR`` set by the user wins.
-
-    Nothing is deleted here: two checkouts (a developer's and CI's) share the base folder
-    and must not remove each other's cache mid-run. Versions unused for
-    :data:`formflight.precompile.PRUNE_AFTER_DAYS` are pruned after a cold compile
-    (``formflight.precompile.prune_stale_caches``).
-    """
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return
-    src = Path(__file__).resolve().parent
-    h = hashlib.sha1(__version__.encode())
-    for p in sorted(src.rglob("*.py")):
-        h.update(p.relative_to(src).as_posix().encode())
-        h.update(p.read_bytes())
-    target = cache_base() / h.hexdigest()[:16]
-    try:
-        target.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return  # read-only home: numba falls back to its own default locations
-    os.environ["NUMBA_CACHE_DIR"] = str(target)
-    if "numba" in sys.modules:
-        sys.modules["numba"].config.CACHE_DIR = str(target)
-
-
-_configure_numba_cache()

@@ -1,6 +1,6 @@
 """The decorators every compiled function uses.
 
-``cache=True``: compiled code is kept on disk (see ``formflight._configure_numba_cache``).
+``cache=True``: compiled code is kept on disk (the folder: :mod:`formflight.cache`).
 ``nogil=True``: batches run on threads in parallel. ``error_model="numpy"``: float division
 follows IEEE (no Python ZeroDivisionError check before every division), which removes a
 branch per division from the hot loops; valid states never divide by zero, and the pure
@@ -14,7 +14,11 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Literal, TypedDict
 
-from numba import njit
+from . import cache
+
+cache.configure()  # before numba compiles or loads anything
+
+from numba import njit  # noqa: E402
 
 if TYPE_CHECKING:
     from numba.core.decorators import _JITWrapper

@@ -3,7 +3,7 @@ acceleration to attitude and thrust (eqs 7-8, corrected) and the onboard attitud
 
 The same compiled functions run in the simulator and in the ground station.
 
-Per horizontal axis, per control tick (CONTROL.md)::
+Per horizontal axis, per control tick (docs/control.md)::
 
     e_p = p - r, e_v = v - r'                                   (eqs 9-10)
     sigma = e_v + c e_p                                         (sliding surface)

@@ -1,7 +1,7 @@
 """Velocity from discrete mocap positions: differencing and the eq-12 weighted filter.
 
 The paper's eq 12, ``v_r(k) = l1 v(k-2) + l2 v(k-1) + l3 v(k)``, is read two ways (see
-CONTROL.md):
+docs/control.md):
 
 - ``FILTER_FIR`` ("paper"): a weighted moving average of the last three differenced
   velocities. Best case (0.3, 0.4, 0.3) cuts white position noise about 3x.

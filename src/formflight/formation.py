@@ -166,7 +166,7 @@ def follower_reference_derivatives(
 def formation_errors(
     p_leader: np.ndarray, p_follower: np.ndarray, alpha: float, d_lf: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Formation-space errors for reporting (CONTROL.md), vectorised over time.
+    """Formation-space errors for reporting (docs/control.md), vectorised over time.
 
     Args:
         p_leader, p_follower: positions (T, 2 or 3) [m; world].

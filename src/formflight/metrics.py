@@ -1,4 +1,4 @@
-"""Formation and chattering metrics (names as in CONTROL.md), and a circle fit.
+"""Formation and chattering metrics (names as in docs/control.md), and a circle fit.
 
 All metrics are computed from a :class:`~formflight.log.FlightLog` over the *settled window*
 ``[t_form + settle_s, t_land - ramp_s]``: after the formation has settled and before the

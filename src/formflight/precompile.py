@@ -12,7 +12,7 @@ is only a way to get there sooner, and if it fails for any reason this process c
 whatever is missing itself.
 
 A stamp file in the cache folder (which is keyed by a hash of formflight's source, see
-``formflight._configure_numba_cache``) records that the cache is complete; a file lock
+``formflight.cache``) records that the cache is complete; a file lock
 makes concurrent first runs (the processes of a sweep) wait for one compile instead of
 each doing all of it. Set ``FORMFLIGHT_PRECOMPILE=0`` to compile serially in-process.
 """
@@ -32,8 +32,13 @@ from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numba import config as _numba_config
-from numba import typeof, types
+
+from . import cache as _cache
+
+_cache.configure()  # before numba reads its settings
+
+from numba import config as _numba_config  # noqa: E402
+from numba import typeof, types  # noqa: E402
 
 try:
     import fcntl
@@ -300,7 +305,7 @@ def ensure_compiled(w: World) -> float | None:
     compile_part(w, HELPER_PART)  # loads the helper's stages (compiles any it did not deliver)
     dt = time.perf_counter() - t0
     (cache / STAMP).write_text(f"advance and its stages compiled; last step {dt:.2f} s\n")
-    from . import cache_base
+    from .cache import cache_base
 
     if cache.parent == cache_base():  # one of formflight's version folders (not a user's own)
         prune_stale_caches(cache)

@@ -129,7 +129,7 @@ class Formation(_Section):
 
 
 class Control(_Section):
-    """Ground-station control law (CONTROL.md defaults)."""
+    """Ground-station control law (defaults and reasons: docs/control.md)."""
 
     kp: float = Field(6.25, ge=0, le=400)
     ki: float = Field(0.5, ge=0, le=100)

@@ -1,11 +1,11 @@
 """Simulated Vicon: sample-and-hold at its rate, Gaussian noise, latency, occlusion bursts.
 
 Default noise: 1 mm standard deviation per axis. The paper quotes "positioning accuracy
-within 1 mm"; we read that as a 1-sigma figure, the conservative reading that CONTROL.md's
-noise numbers (sqrt(2) sigma / T = 0.28 m/s for differencing at 200 Hz) also use. Typical
-Vicon jitter on a well-calibrated small volume is 0.1-0.5 mm, so this over- rather than
-under-states the velocity noise that the eq-12 filter has to deal with. Orientation noise
-0.1 deg per axis. Latency 5 ms (Vicon Tracker reports 3-8 ms frame-to-network).
+within 1 mm"; we read that as a 1-sigma figure, the conservative reading that the
+control law's noise numbers (docs/control.md: sqrt(2) sigma / T = 0.28 m/s for differencing
+at 200 Hz) also use. Typical Vicon jitter on a well-calibrated small volume is 0.1-0.5 mm,
+so this over- rather than under-states the velocity noise that the eq-12 filter has to deal
+with. Orientation noise 0.1 deg per axis. Latency 5 ms (Vicon Tracker reports 3-8 ms frame-to-network).
 
 Occlusions: each body independently starts a burst with rate ``dropout_rate_per_s``; burst
 lengths are exponential with mean ``dropout_mean_s``, rounded up to whole frames. An occluded
