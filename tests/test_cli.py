@@ -219,3 +219,13 @@ def test_warm_compiles_or_loads_every_kernel(capsys):
     out = capsys.readouterr().out
     assert "simulator, ground station, simulated lab:" in out
     assert "compiled in" in out or "already cached (loaded) in" in out
+
+
+def test_simulate_with_a_firmwares_attitude_gain(tmp_path, capsys):
+    from lab import simulated
+
+    assert main(["simulate", FAULTS, "--no-plots", "--firmware", "px4", "--out", str(tmp_path)]) == 0
+    assert "onboard attitude loop: px4's default angle gain, 4 1/s" in capsys.readouterr().out
+    got = json.loads((tmp_path / "metrics.json").read_text())["formation"]["rms_error_m"]
+    assert got == simulated(FAULTS, "px4")["formation"]["rms_error_m"]  # what sitl's vehicles fly
+    assert got > 2 * simulated(FAULTS)["formation"]["rms_error_m"]  # slower than the scenario's 12 1/s

@@ -258,6 +258,16 @@ def link(lb, i=0, dialect="px4", command="attitude"):
     return v
 
 
+def armed_in_mode(lb, dialect="ardupilot", command="attitude"):
+    """A ground-station link to vehicle 0, its position streaming, armed in the command mode."""
+    v = link(lb, dialect=dialect, command=command)
+    ask_position(v)
+    v.arm(True)
+    v.set_offboard()
+    assert wait(lambda: (v.poll(), v.tm.armed and v.in_command_mode())[1])
+    return v
+
+
 def test_px4_refuses_to_arm_on_vision_only_until_vision_arrives():
     lb, th = lab(estimator="vision")
     try:
@@ -281,11 +291,7 @@ def test_px4_refuses_to_arm_on_vision_only_until_vision_arrives():
 def test_ardupilot_guided_ignores_targets_on_the_floor_until_a_takeoff_command():
     lb, th = lab(dialect="ardupilot")
     try:
-        v = link(lb, dialect="ardupilot", command="position")
-        ask_position(v)
-        v.arm(True)
-        v.set_offboard()  # GUIDED
-        assert wait(lambda: (v.poll(), v.tm.armed and v.in_command_mode())[1])
+        v = armed_in_mode(lb, command="position")  # GUIDED
         pad = lb.st.pads[0]
         above = (pad[0], pad[1], 1.0)
         assert stream_until(v, lambda: v.send_position(above), lambda: lb.vehicles[0].ignored > 50)
@@ -297,7 +303,7 @@ def test_ardupilot_guided_ignores_targets_on_the_floor_until_a_takeoff_command()
         def there() -> bool:
             v.poll()
             top[0] = max(top[0], v.tm.position[2])
-            return "take-off complete" in str(lb.vehicles[0].mode) or abs(v.tm.position[2] - 1.0) < 0.02
+            return abs(v.tm.position[2] - 1.0) < 0.02
 
         assert wait(there)
         n = v.tm.rx_messages
@@ -317,11 +323,8 @@ def test_ardupilot_guided_ignores_targets_on_the_floor_until_a_takeoff_command()
 def test_ardupilot_guided_nogps_ignores_position_targets():
     lb, th = lab(dialect="ardupilot")
     try:
-        v = link(lb, dialect="ardupilot", command="attitude")
-        ask_position(v)
-        v.arm(True)
-        v.set_offboard()  # GUIDED_NOGPS
-        assert wait(lambda: (v.poll(), v.tm.armed and v.tm.custom_mode == 20)[1])
+        v = armed_in_mode(lb)
+        assert v.tm.custom_mode == 20  # GUIDED_NOGPS
         pad = lb.st.pads[0]
         assert stream_until(
             v, lambda: v.send_position((pad[0], pad[1], 1.0)), lambda: lb.vehicles[0].ignored > 50
@@ -338,12 +341,9 @@ def test_ardupilot_attitude_thrust_is_a_climb_rate_unless_guid_options_bit_3(thr
     params = {"GUID_OPTIONS": 8.0} if thrust_as_thrust else {}
     lb, th = lab(dialect="ardupilot", params=params, hover_throttle=0.4)
     try:
-        v = link(lb, dialect="ardupilot")
-        ask_position(v)
+        v = armed_in_mode(lb)
         v.request_params(["MOT_THST_HOVER"])
-        v.arm(True)
-        v.set_offboard()
-        assert wait(lambda: (v.poll(), v.tm.armed and v.in_command_mode())[1])
+        assert wait(lambda: (v.poll(), "MOT_THST_HOVER" in v.tm.params)[1])
         assert v.tm.params["MOT_THST_HOVER"] == pytest.approx(0.4)  # learned: the airframe's own
         level = (1.0, 0.0, 0.0, 0.0)
         if not thrust_as_thrust:
@@ -383,11 +383,7 @@ def test_ardupilot_disarms_itself_after_disarm_delay_on_the_floor():
 def test_ardupilot_gcs_failsafe_lands_or_climbs_to_rtl_alt(fs_gcs_enable):
     lb, th = lab(dialect="ardupilot", params={"FS_GCS_ENABLE": fs_gcs_enable})
     try:
-        v = link(lb, dialect="ardupilot", command="position")  # one heartbeat, then none
-        ask_position(v)
-        v.arm(True)
-        v.set_offboard()
-        assert wait(lambda: (v.poll(), v.tm.armed and v.in_command_mode())[1])
+        v = armed_in_mode(lb, command="position")  # one heartbeat, then none
         v.takeoff(1.0)
         assert wait(lambda: (v.poll(), v.tm.position[2] > 0.5)[1])
         if fs_gcs_enable == 5.0:  # Land, in place
