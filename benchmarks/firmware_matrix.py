@@ -3,7 +3,8 @@
 Usage: python benchmarks/firmware_matrix.py [--scenario paper] [--jobs 2]
 
 For each of PX4 and ArduPilot (as ``formflight sitl --autopilot`` models them, with only the
-parameters docs/lab-guide.md tells a lab to set: ``--guide-params``) and each of
+parameters docs/lab-guide.md tells a lab to set: ``--guide-params``; the onboard attitude
+gains at the firmware's defaults, or with ``--matched-gains`` at the scenario's) and each of
 ``fly --command attitude|acceleration|position``: one whole flight through real MAVLink 2
 and the NatNet mocap path. Reported: exit code and "flight completed", the take-off (highest
 point before the landing above the take-off height, and the height error when the formation
@@ -40,19 +41,25 @@ COMMANDS = ("attitude", "acceleration", "position")
 DIALECTS = ("px4", "ardupilot")
 
 
-def sim_rms(scenario: str, dialect: str) -> float:
-    """Formation RMS [m] of the simulator with the firmware's default attitude gain."""
+def sim_rms(scenario: str, dialect: str, matched: bool) -> float:
+    """Formation RMS [m] of the simulator with the attitude gain the lab flies: the
+    firmware's default, or (``matched``) the scenario's own."""
     sc = load_scenario(scenario)
-    gain = min(tuning.attitude_gain(dialect, tuning.DEFAULTS[dialect]))
-    sc = with_overrides(sc, {"autopilot": {**sc.autopilot.model_dump(), "att_rp": gain}}, source="matrix")
+    if not matched:
+        gain = min(tuning.attitude_gain(dialect, tuning.DEFAULTS[dialect]))
+        sc = with_overrides(sc, {"autopilot": {**sc.autopilot.model_dump(), "att_rp": gain}}, source="matrix")
     return float(compute_metrics(simulate(sc).log)["formation"]["rms_error_m"])
 
 
-def flight(scenario: str, dialect: str, command: str) -> dict:
+def flight(scenario: str, dialect: str, command: str, matched: bool) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         tmp_path = Path(tmp)
         rc, out, err, lab_out = fly_in_lab(
-            tmp_path, ("--autopilot", dialect), ("--autopilot", dialect, "--command", command), scen=scenario
+            tmp_path,
+            ("--autopilot", dialect),
+            ("--autopilot", dialect, "--command", command),
+            scen=scenario,
+            matched_gains=matched,
         )
         row: dict = {
             "dialect": dialect,
@@ -93,11 +100,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--jobs", type=int, default=2, help="flights side by side (each is two processes)")
+    ap.add_argument(
+        "--matched-gains",
+        action="store_true",
+        help="set the onboard attitude gains to the scenario's autopilot.att_rp (the lab guide's "
+        "first way) instead of flying the firmware defaults",
+    )
     args = ap.parse_args()
-    sims = {d: round(sim_rms(args.scenario, d), 4) for d in DIALECTS}
+    matched = args.matched_gains
+    sims = {d: round(sim_rms(args.scenario, d, matched), 4) for d in DIALECTS}
     combos = [(d, c) for d in DIALECTS for c in COMMANDS]
     with ThreadPoolExecutor(args.jobs) as pool:
-        rows = list(pool.map(lambda dc: flight(args.scenario, *dc), combos))
+        rows = list(pool.map(lambda dc: flight(args.scenario, *dc, matched), combos))
     for r in rows:
         r["sim_rms_m"] = sims[r["dialect"]]
         if "rms_m" in r:
@@ -117,7 +131,8 @@ def main() -> None:
         "landed_disarmed",
     ]
     print(table([{c: r.get(c, "-") for c in cols} for r in rows], cols))
-    path = write_json("firmware_matrix", {"scenario": args.scenario, "rows": rows})
+    name = "firmware_matrix_matched" if matched else "firmware_matrix"
+    path = write_json(name, {"scenario": args.scenario, "matched_gains": matched, "rows": rows})
     print(f"wrote {path}")
 
 
