@@ -46,8 +46,7 @@ def sim_rms(scenario: str, dialect: str, matched: bool) -> float:
     firmware's default, or (``matched``) the scenario's own."""
     sc = load_scenario(scenario)
     if not matched:
-        gain = min(tuning.attitude_gain(dialect, tuning.DEFAULTS[dialect]))
-        sc = with_overrides(sc, {"autopilot": {**sc.autopilot.model_dump(), "att_rp": gain}}, source="matrix")
+        sc = with_overrides(sc, {"autopilot.att_rp": tuning.default_attitude_gain(dialect)}, source="matrix")
     return float(compute_metrics(simulate(sc).log)["formation"]["rms_error_m"])
 
 

@@ -248,8 +248,7 @@ def simulated(scen: str, firmware: str | None = None) -> dict:
 
     sc = load_scenario(scen)
     if firmware is not None:
-        gain = min(tuning.attitude_gain(firmware, tuning.DEFAULTS[firmware]))
-        sc = with_overrides(sc, {"autopilot": {**sc.autopilot.model_dump(), "att_rp": gain}}, source="test")
+        sc = with_overrides(sc, {"autopilot.att_rp": tuning.default_attitude_gain(firmware)}, source="test")
     return compute_metrics(simulate(sc).log)
 
 

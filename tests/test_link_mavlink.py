@@ -66,11 +66,18 @@ def poll_until(v: MavlinkVehicle, cond, timeout: float = 60.0) -> bool:
     return False
 
 
-def test_a_truncated_datagram_does_not_swallow_the_next_one():
+def linked() -> tuple[FakeAutopilot, MavlinkVehicle]:
+    """A fake autopilot and a station link to it that has spoken first (UDP: the autopilot
+    learns where to answer)."""
     ap = FakeAutopilot()
     v = MavlinkVehicle("leader", ap.url)
     v.heartbeat()
     ap.learn_peer()
+    return ap, v
+
+
+def test_a_truncated_datagram_does_not_swallow_the_next_one():
+    ap, v = linked()
     good = ap.frame(heartbeat())
     ap.send(good[:5])  # a frame header promising bytes that never come in this datagram
     ap.send(bytes([0xFE, 200, 0, 1, 1, 0]) + b"\0" * 9)  # a MAVLink 1 frame whose length lies
@@ -80,10 +87,7 @@ def test_a_truncated_datagram_does_not_swallow_the_next_one():
 
 
 def test_the_link_follows_the_first_autopilot_and_ignores_other_systems():
-    ap = FakeAutopilot()
-    v = MavlinkVehicle("leader", ap.url)
-    v.heartbeat()
-    ap.learn_peer()
+    ap, v = linked()
     mu = mavutil().mavlink
     gcs = mu.MAVLink_heartbeat_message(mu.MAV_TYPE_GCS, mu.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
     ap.send(ap.frame(gcs, sysid=250))  # another ground station: never taken for the vehicle
@@ -151,10 +155,7 @@ def test_udpin_link_listens_and_answers_the_vehicle():
 
 
 def test_a_refused_command_is_recorded_with_the_autopilots_reason():
-    ap = FakeAutopilot()
-    v = MavlinkVehicle("leader", ap.url)
-    v.heartbeat()
-    ap.learn_peer()
+    ap, v = linked()
     mu = mavutil().mavlink
     ap.send(ap.frame(heartbeat()))
     assert poll_until(v, lambda: v.autopilot is not None)

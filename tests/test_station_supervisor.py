@@ -368,8 +368,7 @@ class FakeMocap:
         ]
 
     def wait(self, timeout: float) -> bool:
-        time.sleep(min(timeout, 0.005))
-        return True
+        return True  # frames are always pending (each drain returns five)
 
     def close(self) -> None:
         pass

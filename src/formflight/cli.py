@@ -104,8 +104,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.firmware is not None:  # the firmware's default attitude loop (link/tuning.py)
         from .link import tuning
 
-        gain = min(tuning.attitude_gain(args.firmware, tuning.DEFAULTS[args.firmware]))
-        overrides["autopilot"] = {**sc.autopilot.model_dump(), "att_rp": gain}
+        gain = tuning.default_attitude_gain(args.firmware)
+        overrides["autopilot.att_rp"] = gain
         console.print(f"onboard attitude loop: {args.firmware}'s default angle gain, {gain:g} 1/s")
     if overrides:
         sc = with_overrides(sc, overrides, source="command line")

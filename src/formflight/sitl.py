@@ -91,6 +91,7 @@ if TYPE_CHECKING:
 
 MODE_MANUAL, MODE_OFFBOARD, MODE_LAND, MODE_TAKEOFF = "manual", "offboard", "land", "takeoff"
 MODE_RTL = "rtl"
+_ZERO3 = np.zeros(3)  # no feed-forward (read only)
 
 #: the telemetry each dialect streams unasked [Hz], of the messages the station reads.
 #: PX4: its MAVLink instance on the offboard port runs in onboard mode (``mavlink_main.cpp``,
@@ -261,7 +262,7 @@ class SitlVehicle:
     ground_since: float = math.inf  # armed on the floor since [s] (ArduPilot's auto-disarm)
     gcs_failsafe: bool = False  # ArduPilot: its GCS failsafe has fired in this flight
     blind: bool = False  # landing without a position estimate (no vision): no horizontal hold
-    rtl: bool = False  # ArduPilot RTL: climbing to RTL_ALT before returning
+    level_hold: bool = False  # ArduCopter's GUID_TIMEOUT passed: level, hold height
     mode_since: float = 0.0  # when the current offboard/guided mode was entered [s]
     events: list = field(default_factory=list)
 
@@ -481,19 +482,28 @@ class SitlLab:
         ``handle_command_component_arm_disarm``): MAV_RESULT_FAILED, the reason (if any) in
         its own STATUSTEXT ("PreArm: ..." for arming). ``why``: the text (default: the
         fault's)."""
-        mu = self.mu.mavlink
         v.refused += 1
+        if self.dialect == "px4":
+            text = why or ("Disarming denied: not landed" if not arm else "Arming denied: not landed")
+        else:
+            text = why or ("PreArm: refused (fault)" if arm else "")
+        self._refuse(v, cmd, text)
+
+    def _refuse(self, v: SitlVehicle, cmd: int, text: str = "", severity: int | None = None) -> None:
+        """Refuse command ``cmd`` as the firmware does: its reason first, as a STATUSTEXT
+        (when it gives one; critical unless ``severity``), then the COMMAND_ACK result it
+        uses: PX4 TEMPORARILY_REJECTED (``Commander.cpp``), ArduPilot FAILED
+        (``GCS_Mavlink.cpp``)."""
+        mu = self.mu.mavlink
         with contextlib.suppress(OSError):
-            if self.dialect == "px4":
-                text = why or ("Disarming denied: not landed" if not arm else "Arming denied: not landed")
-                v.conn.mav.statustext_send(mu.MAV_SEVERITY_CRITICAL, text.encode())
-                v.conn.mav.command_ack_send(cmd, mu.MAV_RESULT_TEMPORARILY_REJECTED)
-            else:
-                if arm or why:
-                    v.conn.mav.statustext_send(
-                        mu.MAV_SEVERITY_CRITICAL, (why or "PreArm: refused (fault)").encode()
-                    )
-                v.conn.mav.command_ack_send(cmd, mu.MAV_RESULT_FAILED)
+            if text:
+                v.conn.mav.statustext_send(
+                    mu.MAV_SEVERITY_CRITICAL if severity is None else severity, text.encode()
+                )
+            px4 = self.dialect == "px4"
+            v.conn.mav.command_ack_send(
+                cmd, mu.MAV_RESULT_TEMPORARILY_REJECTED if px4 else mu.MAV_RESULT_FAILED
+            )
 
     def _no_position(self, v: SitlVehicle, t: float) -> bool:
         """Whether the vehicle has no position estimate at lab time ``t`` [s]: its only
@@ -534,7 +544,7 @@ class SitlLab:
                         return
                     if ok and not v.armed:
                         self._say(v, "armed")
-                        v.took_off, v.gcs_failsafe, v.blind, v.rtl = False, False, False, False
+                        v.took_off, v.gcs_failsafe, v.blind = False, False, False
                         v.ground_since = t
                     v.armed = v.armed or ok
                     if ok and self.t_first_arm is None:
@@ -564,12 +574,8 @@ class SitlLab:
                     and self._no_position(v, t)
                 ):
                     # GUIDED needs a position estimate (mode.cpp, Mode::requires_position)
-                    with contextlib.suppress(OSError):
-                        v.conn.mav.statustext_send(
-                            self.mu.mavlink.MAV_SEVERITY_WARNING,
-                            b"Mode change failed: GUIDED requires position",
-                        )
-                    v.conn.mav.command_ack_send(cmd, self.mu.mavlink.MAV_RESULT_FAILED)
+                    warning = self.mu.mavlink.MAV_SEVERITY_WARNING
+                    self._refuse(v, cmd, "Mode change failed: GUIDED requires position", warning)
                     return
                 if offboard:
                     v.nogps = self.dialect == "ardupilot" and want == APM_GUIDED_NOGPS
@@ -631,6 +637,7 @@ class SitlLab:
             v.last_setpoint = t
             v.att = quat_ned_to_enu(m.q)
             v.thrust_frac = float(m.thrust)
+            v.level_hold = False
             if v.mode not in (MODE_LAND, MODE_TAKEOFF):  # autonomous modes keep their own target
                 v.target = None
                 v.accel_only = False  # an attitude target switches offboard to attitude control
@@ -641,13 +648,7 @@ class SitlLab:
             # ArduCopter's GUIDED_NOGPS takes attitude targets only (mode_guided_nogps.cpp),
             # and in GUIDED a landed copter ignores them until a take-off command
             # (mode_guided.cpp: is_disarmed_or_landed() -> make_safe_ground_handling())
-            guided_landed = (
-                self.dialect == "ardupilot"
-                and not v.nogps
-                and not v.took_off
-                and self.x[v.index, X_GROUND] > 0.5
-            )
-            if v.mode == MODE_OFFBOARD and (v.nogps or guided_landed):
+            if v.mode == MODE_OFFBOARD and (v.nogps or self._guided_landed(v)):
                 v.ignored += 1
             elif v.mode not in (MODE_LAND, MODE_TAKEOFF):
                 mask = int(m.type_mask)
@@ -703,6 +704,23 @@ class SitlLab:
             v.mode = MODE_LAND
             v.target = self._here(v)
             v.events.append(("land", time.monotonic()))
+
+    def _guided_landed(self, v: SitlVehicle) -> bool:
+        """ArduCopter in GUIDED (not GUIDED_NOGPS), on the floor, without a take-off command
+        since arming: position and acceleration targets are ignored (``mode_guided.cpp``:
+        ``is_disarmed_or_landed()`` -> ``make_safe_ground_handling()``)."""
+        return (
+            self.dialect == "ardupilot"
+            and not v.nogps
+            and not v.took_off
+            and bool(self.x[v.index, X_GROUND] > 0.5)
+        )
+
+    def _land_speed(self, v: SitlVehicle) -> float:
+        """The firmware's LAND descent speed [m/s]: PX4 MPC_LAND_SPEED, ArduCopter LAND_SPEED."""
+        if self.dialect == "px4":
+            return float(v.params["MPC_LAND_SPEED"])
+        return float(v.params.get("LAND_SPEED", 50.0)) / 100.0
 
     def _climb_force(self, i: int, climb_m_s: float, q: tuple) -> float:
         """Total thrust [N] that flies vertical speed ``climb_m_s`` [m/s, up] at attitude
@@ -770,7 +788,7 @@ class SitlLab:
                 v.target, v.accel_only = self._here(v), False
                 v.vel, v.accel = np.zeros(3), np.zeros(3)
             elif v.target is None and v.att != (1.0, 0.0, 0.0, 0.0):  # level, hold height
-                v.att, v.thrust_frac = (1.0, 0.0, 0.0, 0.0), -1.0  # -1: climb rate 0 (see _onboard)
+                v.att, v.level_hold = (1.0, 0.0, 0.0, 0.0), True
         gcs_timeout = v.params.get("FS_GCS_TIMEOUT", 5.0)
         if (
             v.armed
@@ -797,7 +815,7 @@ class SitlLab:
         """Return to launch: climb to ``alt_m`` [m] over where it is first (both firmwares),
         then fly over its pad and land there."""
         self._say(v, f"{why}, climbing to {alt_m:g} m")
-        v.mode, v.target, v.rtl = MODE_RTL, self._here(v), True
+        v.mode, v.target = MODE_RTL, self._here(v)
         v.climb_to, v.climb_v = max(alt_m, float(self.x[v.index, X_PX + 2])), 0.0
 
     # ---- onboard behaviour ------------------------------------------------------------
@@ -810,15 +828,8 @@ class SitlLab:
             push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
             return
         idle = 0.1 * mass * g
-        guided_landed = (
-            self.dialect == "ardupilot"
-            and v.mode == MODE_OFFBOARD
-            and not v.nogps
-            and not v.took_off
-            and self.x[i, X_GROUND] > 0.5
-            and (v.target is not None or v.accel_only)
-        )
-        if guided_landed:  # GUIDED, landed, no take-off command: make_safe_ground_handling()
+        position_type = v.target is not None or v.accel_only  # (attitude targets may take off)
+        if v.mode == MODE_OFFBOARD and position_type and self._guided_landed(v):
             push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), idle, True)
             return
         if v.mode == MODE_OFFBOARD and v.accel_only:  # acceleration target: onboard mapping only
@@ -829,7 +840,7 @@ class SitlLab:
             push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
             return
         if v.mode == MODE_LAND:
-            speed = v.params.get("MPC_LAND_SPEED", v.params.get("LAND_SPEED", 50.0) / 100.0)
+            speed = self._land_speed(v)
             if self.x[i, X_GROUND] > 0.5 and v.target is not None and v.target[2] < 0.0:
                 v.armed, v.mode = False, MODE_MANUAL  # landed: disarm
                 self._say(v, f"landed, disarmed at ({self.x[i, X_PX]:.2f}, {self.x[i, X_PX + 1]:.2f}) m")
@@ -844,8 +855,8 @@ class SitlLab:
                 return
         target = v.target  # always set in LAND, TAKEOFF and RTL (on entry)
         if target is not None and v.mode in (MODE_LAND, MODE_TAKEOFF, MODE_OFFBOARD, MODE_RTL):
-            fv = v.vel.copy() if v.mode == MODE_OFFBOARD else np.zeros(3)
-            fa = v.accel.copy() if v.mode == MODE_OFFBOARD else np.zeros(3)
+            fv = v.vel if v.mode == MODE_OFFBOARD else _ZERO3
+            fa = v.accel if v.mode == MODE_OFFBOARD else _ZERO3
             if v.mode in (MODE_TAKEOFF, MODE_RTL) and target[2] < v.climb_to:
                 # a jerk-free climb: up to the climb speed, braking so as to stop at the height
                 # (ArduCopter WPNAV_SPEED_UP / WPNAV_ACCEL_Z; PX4 1 m/s, 1 m/s^2)
@@ -854,10 +865,10 @@ class SitlLab:
                 amax = v.params["WPNAV_ACCEL_Z"] / 100.0 if apm else 1.0
                 brake = math.sqrt(2.0 * amax * max(0.0, v.climb_to - target[2]))
                 v_new = min(vmax, brake, v.climb_v + amax * dt)
-                fa[2] = (v_new - v.climb_v) / dt  # the climb profile's own acceleration, fed forward
+                # the climb profile's own velocity and acceleration, fed forward
+                fv, fa = np.array((0.0, 0.0, v_new)), np.array((0.0, 0.0, (v_new - v.climb_v) / dt))
                 v.climb_v = v_new
                 target[2] = min(v.climb_to, target[2] + v.climb_v * dt)
-                fv[2] = v.climb_v
                 if target[2] >= v.climb_to and v.mode == MODE_TAKEOFF and apm:
                     v.mode = MODE_OFFBOARD  # GUIDED's take-off is done: hold there, take targets
                     v.vel, v.accel, v.accel_only = np.zeros(3), np.zeros(3), False
@@ -870,8 +881,7 @@ class SitlLab:
                     self._say(v, "RTL over its pad: landing")
             tgt = target.copy()
             if v.mode == MODE_LAND:
-                speed = v.params.get("MPC_LAND_SPEED", v.params.get("LAND_SPEED", 50.0) / 100.0)
-                target[2] = max(-0.3, target[2] - speed * dt)
+                target[2] = max(-0.3, target[2] - self._land_speed(v) * dt)
                 tgt = target
             p = self.x[i, X_PX : X_PX + 3]
             vel = self.x[i, X_VX : X_VX + 3]
@@ -902,7 +912,7 @@ class SitlLab:
             qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(ax, ay, az, 0.0, mass, g, tilt, -5.0, 5.0)
             push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
         elif v.mode == MODE_OFFBOARD:
-            if v.thrust_frac < 0.0:  # ArduCopter's GUID_TIMEOUT: level, hold height
+            if v.level_hold:  # ArduCopter's GUID_TIMEOUT: level, hold height
                 force = self._climb_force(i, 0.0, v.att)
             else:
                 force = self._attitude_thrust(v)

@@ -464,10 +464,6 @@ class GroundStation:
         self.frame_clock[name] = t
         return t
 
-    @staticmethod
-    def _offboard(v: MavlinkVehicle) -> bool:
-        return v.in_command_mode()
-
     def warm_up(self) -> None:
         """Compile (or load from the cache) the controller before any vehicle is contacted,
         so that compiling never stalls the real-time loop nor eats the pre-flight timers."""
@@ -523,7 +519,12 @@ class GroundStation:
             relay = None
             if self.vision_hz > 0:
                 links = [self.vehicles[n].relay_endpoint() for n in self.names]
-                relay = {"rate_hz": self.vision_hz, "links": links}
+                relay = {
+                    "rate_hz": self.vision_hz,
+                    "links": links,
+                    "max_speed_m_s": self.safety.max_speed_m_s,  # the one plausibility rule, as here
+                    "frame_dt": self.frame_dt,
+                }
                 relay_told = {
                     n for n, ln in zip(self.names, links, strict=True) if ln["dest"] or ln["kind"] != "udp"
                 }
@@ -540,7 +541,6 @@ class GroundStation:
 
         last_hb = -math.inf
         asked = dict.fromkeys(self.names, 0)  # telemetry requests sent, per vehicle
-        vision_sent: dict[str, float] = {}  # host time of the last vision estimate sent
         while time.monotonic() - t0 < timeout_s:
             beat = time.monotonic() - last_hb >= 1.0  # a ground station's heartbeat: 1 Hz
             for name, v in self.vehicles.items():
@@ -565,18 +565,6 @@ class GroundStation:
                 else:
                     seen[name].append(th)
                     where[name] = np.asarray(p, dtype=float)
-                    # vision from the first pose on: an estimator that fuses only vision has
-                    # no position (and refuses to arm) until it has converged on it
-                    # (sent by the reader's relay; here only with telemetry as mocap, never)
-                    relayed = self.mocap is not None and self.mocap.relaying
-                    due = (
-                        th - vision_sent.get(name, -math.inf) >= 1.0 / self.vision_hz
-                        if self.vision_hz
-                        else False
-                    )
-                    if due and not relayed:
-                        self.vehicles[name].send_vision(p, q, th)
-                        vision_sent[name] = th
             if self.mocap is not None and self.mocap.relaying:
                 for name in self.names:
                     dest = self.vehicles[name].heard_from() if name not in relay_told else None
@@ -829,7 +817,6 @@ class GroundStation:
         gc.collect()
         gc.freeze()  # start-up objects out of the cyclic collector's scans: no long pauses in flight
         link_every = max(1, round(sc.rates.control_hz / sc.link.rate_hz))
-        vision_every = max(1, round(sc.rates.control_hz / self.vision_hz)) if self.vision_hz > 0 else 0
         relaying = self.mocap is not None and self.mocap.relaying  # the reader sends vision
         self.t0 = time.monotonic()
         k = 0
@@ -935,7 +922,7 @@ class GroundStation:
                     v = self.vehicles[name]
                     if name in self.lost or name in self.killed:
                         continue
-                    in_mode = v.tm.armed and self._offboard(v)
+                    in_mode = v.tm.armed and v.in_command_mode()
                     if in_mode:
                         self.confirmed.add(name)
                     if (
@@ -966,12 +953,6 @@ class GroundStation:
                 self.last_poll = time.monotonic()
                 for i, name in enumerate(self.names):
                     self._refusals(i, name, t)
-                if vision_every and k % vision_every == 0 and not relaying:
-                    for name in self.names:
-                        last = self.last_pos[name]
-                        if last is not None:
-                            _, pv, qv = last
-                            self.vehicles[name].send_vision(pv, qv, self.t0 + t)
                 if t - last_hb >= 1.0:
                     for v in self.vehicles.values():
                         v.heartbeat()
@@ -1014,7 +995,7 @@ class GroundStation:
             if self.live_view is not None:
                 self.live_view.stop()
             signal.signal(signal.SIGINT, old)
-            if self.mocap is not None and self.mocap.relaying:  # the relay's own counts
+            if relaying and self.mocap is not None:  # the relay's own counts
                 for name, count in self.mocap.stop_relay().items():
                     self.vehicles[name].sent_by_kind["vision"] = count
             writer.close(

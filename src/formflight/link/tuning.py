@@ -75,6 +75,12 @@ def attitude_gain(dialect: str, params: Mapping[str, float]) -> tuple[float, flo
     return tuple(float(params.get(n, DEFAULTS[dialect][n])) for n in names)  # type: ignore[return-value]
 
 
+def default_attitude_gain(dialect: str) -> float:
+    """The firmware's default onboard angle gain [1/s], as the emulator flies it (one gain
+    for roll and pitch: the lower), and ``simulate --firmware``."""
+    return min(attitude_gain(dialect, DEFAULTS[dialect]))
+
+
 def problems(dialect: str, params: Mapping[str, float], command: str) -> list[str]:
     """What makes the ``command`` mode ("attitude", "acceleration", "position") unflyable
     with these parameters, as "NAME = value: why; set NAME = value" (empty: flyable).

@@ -51,8 +51,6 @@ from ..errors import UserError
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
-    from .relay import VisionRelay
-
 SYSTEMS = {"vicon": "vicon", "optitrack": "optitrack", "qualisys": "qualisys", "vrpn": "vrpn", "mock": "mock"}
 _R_YUP = (math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0)  # +90 deg about x: y-up -> z-up
 
@@ -346,10 +344,9 @@ def _die_with_parent() -> None:
 ALARM_S = 30  # with a relay: a child that has seen no frame for this long ends [s]
 
 
-def _read_control(relay: VisionRelay | None, blocking_s: float = 0.0) -> dict | None:
-    """One pending JSON line from the station on stdin (None if none, or stdin is closed)."""
-    if relay is None:
-        return None
+def _read_control(blocking_s: float = 0.0) -> dict | None:
+    """One pending JSON line from the station on stdin, waiting up to ``blocking_s`` [s]
+    (None if none, or stdin is closed). Only a relaying reader has a control stdin."""
     with contextlib.suppress(OSError, ValueError):
         ready, _, _ = select.select([sys.stdin], [], [], blocking_s)
         if ready:
@@ -366,7 +363,7 @@ def reader_main(spec: dict) -> int:
     if spec.get("relay"):
         from .relay import relay_from_spec
 
-        first = _read_control(relay=True, blocking_s=10.0) or {}  # type: ignore[arg-type]
+        first = _read_control(blocking_s=10.0) or {}
         key = bytes.fromhex(first["key"]) if first.get("key") else None
         relay = relay_from_spec(spec["relay"], key)
         signal.signal(signal.SIGALRM, signal.SIG_DFL)
@@ -426,7 +423,7 @@ def reader_main(spec: dict) -> int:
                 if relay.finished():
                     return 0
                 continue
-            line = _read_control(relay)
+            line = _read_control()
             if line and line.get("dest"):
                 relay.set_dest(*line["dest"])
             if line and line.get("stop"):

@@ -36,7 +36,6 @@ from ..link.frames import enu_to_ned, quat_enu_to_ned, quat_to_euler_frd
 from .plausibility import implausible
 
 LINGER_S = 60.0  # the longest the relay outlives the station [s]
-MAX_SPEED_M_S = 12.0  # Table I, as the station's SafetyConfig.max_speed_m_s
 
 
 @dataclass
@@ -64,12 +63,16 @@ class VisionRelay:
         links: per body index, its link (None: that body has none).
         key: MAVLink 2 signing secret (32 bytes), or None.
         linger_s: how long to go on after the station died [s].
+        max_speed_m_s, frame_dt: the station's plausibility limits (its
+            ``SafetyConfig.max_speed_m_s`` and mocap frame period [s]), passed in the spec.
     """
 
     rate_hz: float
     links: list[RelayLink | None]
     key: bytes | None = None
     linger_s: float = LINGER_S
+    max_speed_m_s: float = 12.0
+    frame_dt: float = 0.005
     orphaned_at: float | None = None
     _mu: Any = field(default=None, repr=False)
 
@@ -102,7 +105,7 @@ class VisionRelay:
         ln = self.links[index]
         if ln is None or ln.done or (ln.kind == "udp" and ln.dest is None):
             return
-        if implausible(ln.prev, t, p, q, MAX_SPEED_M_S, 1.0 / 200.0, ln.vel):
+        if implausible(ln.prev, t, p, q, self.max_speed_m_s, self.frame_dt, ln.vel):
             return
         if ln.prev is not None and t > ln.prev[0]:
             dt = t - ln.prev[0]
@@ -187,4 +190,11 @@ def relay_from_spec(spec: dict, key: bytes | None) -> VisionRelay:
             continue
         dest = item.get("dest")
         links.append(RelayLink(int(item["fd"]), item["kind"], (str(dest[0]), int(dest[1])) if dest else None))
-    return VisionRelay(float(spec["rate_hz"]), links, key, float(spec.get("linger_s", LINGER_S)))
+    return VisionRelay(
+        float(spec["rate_hz"]),
+        links,
+        key,
+        float(spec.get("linger_s", LINGER_S)),
+        float(spec["max_speed_m_s"]),
+        float(spec["frame_dt"]),
+    )
