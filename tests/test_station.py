@@ -264,6 +264,24 @@ def test_px4_ports_and_acceleration_commands_without_vision_forwarding(tmp_path,
     within_twice(tmp_path, sim_faults)
 
 
+@group_b
+def test_px4_ports_with_vision_relayed_to_a_listening_station(tmp_path):
+    # the station listens (udpin:) and learns each vehicle's address from its first
+    # datagram; the mocap reader's relay is told it, and the vehicles, whose only position
+    # source is vision, arm on what it sends
+    base = free_udp_base(2)
+    with Lab("--px4-ports", "--mavlink-base-port", str(base), scen=FAULTS) as lab:
+        fl = Flight(lab, tmp_path / "log", "--command", "position", scen=FAULTS)
+        rc, out, err = fl.finish()
+        lab_out = lab.stop()
+    clean_flight(tmp_path, rc, out, err, lab_out)
+    m = meta(tmp_path)
+    assert m["vision_relayed"] is True
+    for name in ("leader", "follower1"):
+        sent = m["messages_sent"][name]["vision"]
+        assert received(lab_out, name)[1] == sent and sent > 0.9 * 30 * (m["preflight_s"] + m["flight_s"])
+
+
 @group_c
 def test_malformed_mavlink_both_ways_is_ignored(tmp_path, sim_faults):
     # the lab's leader sends 3 s of malformed MAVLink to the station in formation, and
@@ -384,7 +402,7 @@ def test_a_vehicle_stuck_on_its_pad_aborts_the_flight(tmp_path):
     rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "stuck:follower1:0"), scen=FAULTS)
     assert rc == 1, out + err
     assert "flight completed" not in out
-    got = re.search(r"aborted: follower1 did not leave the pad: at ([\d.]+) m", out)
+    got = re.search(r"aborted: follower1 did not leave the pad: at (-?[\d.]+) m", out)
     assert got and float(got[1]) < 0.5, out  # held near the floor (a strap of 5 cm, and bounces)
     ev = events(tmp_path)
     assert [(e[1], e[2]) for e in ev if e[2] == "no_progress"] == [("follower1", "no_progress")]

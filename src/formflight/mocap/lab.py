@@ -344,16 +344,33 @@ def _die_with_parent() -> None:
 ALARM_S = 30  # with a relay: a child that has seen no frame for this long ends [s]
 
 
-def _read_control(blocking_s: float = 0.0) -> dict | None:
-    """One pending JSON line from the station on stdin, waiting up to ``blocking_s`` [s]
-    (None if none, or stdin is closed). Only a relaying reader has a control stdin."""
+_control_buf = bytearray()
+
+
+def _read_control(blocking_s: float = 0.0) -> list[dict]:
+    """Every complete JSON line the station has written on stdin, waiting up to
+    ``blocking_s`` [s] for the first (empty if none, or stdin is closed). Read from the file
+    descriptor, not through Python's buffered reader: lines that arrive together must not
+    wait in its buffer where ``select`` cannot see them. Only a relaying reader has a
+    control stdin."""
+    fd = sys.stdin.fileno()
     with contextlib.suppress(OSError, ValueError):
-        ready, _, _ = select.select([sys.stdin], [], [], blocking_s)
-        if ready:
-            line = sys.stdin.readline()
-            if line:
-                return json.loads(line)
-    return None
+        while b"\n" not in _control_buf:
+            ready, _, _ = select.select([fd], [], [], blocking_s)
+            if not ready:
+                break
+            chunk = os.read(fd, 65536)
+            if not chunk:
+                break
+            _control_buf.extend(chunk)
+            blocking_s = 0.0
+    *lines, rest = _control_buf.split(b"\n")
+    _control_buf[:] = rest
+    out = []
+    for line in lines:
+        with contextlib.suppress(ValueError):
+            out.append(json.loads(line))
+    return out
 
 
 def reader_main(spec: dict) -> int:
@@ -363,12 +380,14 @@ def reader_main(spec: dict) -> int:
     if spec.get("relay"):
         from .relay import relay_from_spec
 
-        first = _read_control(blocking_s=10.0) or {}
+        pending = _read_control(blocking_s=10.0)  # the key first; more may have come with it
+        first = pending.pop(0) if pending else {}
         key = bytes.fromhex(first["key"]) if first.get("key") else None
         relay = relay_from_spec(spec["relay"], key)
         signal.signal(signal.SIGALRM, signal.SIG_DFL)
         signal.alarm(ALARM_S)
     else:
+        pending = []
         _die_with_parent()
     out = sys.stdout.buffer
     names = list(spec["names"])
@@ -423,12 +442,13 @@ def reader_main(spec: dict) -> int:
                 if relay.finished():
                     return 0
                 continue
-            line = _read_control()
-            if line and line.get("dest"):
-                relay.set_dest(*line["dest"])
-            if line and line.get("stop"):
-                relay.stop()
-                next_count = 0.0  # the final counts, now
+            lines, pending = pending + _read_control(), []
+            for line in lines:
+                if line.get("dest"):
+                    relay.set_dest(*line["dest"])
+                if line.get("stop"):
+                    relay.stop()
+                    next_count = 0.0  # the final counts, now
         try:
             out.write(b"F" + struct.pack("<dH", t, len(rec)) + b"".join(rec))
             if relay is not None and t >= next_count:

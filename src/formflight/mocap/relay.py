@@ -49,7 +49,8 @@ class RelayLink:
     sock: socket.socket | None = None
     next_t: float = -math.inf  # host time the next estimate is due [s]
     prev: tuple | None = None  # the last relayed pose (t, p, q)
-    vel: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    vel: tuple[float, float, float] = (0.0, 0.0, 0.0)  # estimated from vref [m/s]
+    vref: tuple | None = None  # (t, p): the pose the velocity is differenced from
     sent: int = 0
     done: bool = False  # disarmed after the station died: nothing more is sent
 
@@ -107,9 +108,15 @@ class VisionRelay:
             return
         if implausible(ln.prev, t, p, q, self.max_speed_m_s, self.frame_dt, ln.vel):
             return
-        if ln.prev is not None and t > ln.prev[0]:
-            dt = t - ln.prev[0]
-            ln.vel = ((p[0] - ln.prev[1][0]) / dt, (p[1] - ln.prev[1][1]) / dt, (p[2] - ln.prev[1][2]) / dt)
+        # the velocity for the next prediction, over at least four frame periods: frames read
+        # in a burst carry host stamps microseconds apart, and differencing those would give
+        # noise over nothing (a velocity that then rejects every pose after)
+        if ln.vref is None:
+            ln.vref = (t, p)
+        elif t - ln.vref[0] >= 4.0 * self.frame_dt:
+            dt, pr = t - ln.vref[0], ln.vref[1]
+            ln.vel = ((p[0] - pr[0]) / dt, (p[1] - pr[1]) / dt, (p[2] - pr[2]) / dt)
+            ln.vref = (t, p)
         ln.prev = (t, p, q)
         if t < ln.next_t:
             return
