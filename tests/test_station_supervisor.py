@@ -515,3 +515,18 @@ def test_a_vehicle_its_autopilot_took_is_left_to_it_once_every_heartbeat_says_so
     )
     assert TAKEN_CONFIRM_S == 1.5 and acts(gs)["leader"] == [("land", "follower1 taken by its autopilot")]
     assert len(acts(gs)["follower1"]) == 2  # decided once
+
+
+def test_every_parameter_problem_is_named_at_once(tmp_path):
+    # ArduCopter as it comes: its GCS failsafe off and its attitude thrust a climb rate; one
+    # refusal names both, so a lab fixes them in one go
+    gs = station(tmp_path)
+    gs.vehicles = {n: FakeVehicle((*gs.st.pads[i], 0.0), n, "ardupilot") for i, n in enumerate(NAMES)}
+    for v in gs.vehicles.values():
+        v.tm.params.update(FS_GCS_ENABLE=0.0, GUID_OPTIONS=0.0)
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=30.0)
+    msg = str(exc.value)
+    assert msg.startswith("refused before take-off: unsafe failsafe parameters")
+    assert "set FS_GCS_ENABLE = 5 (Land)" in msg and "; attitude commands would be misread" in msg
+    assert "set GUID_OPTIONS = 8" in msg

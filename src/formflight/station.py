@@ -578,8 +578,9 @@ class GroundStation:
                 all(n in v.tm.params for n in self._params_needed(v)) for v in self.vehicles.values()
             )
             if links_ok and telemetry_ok and params_ok and not slow_bodies(now) and now - t0 >= 1.5:
-                self._check_failsafes()
-                self._check_tuning()
+                refused = self._check_failsafes() + self._check_tuning()  # every parameter at once
+                if refused:
+                    raise UserError("refused before take-off: " + "; ".join(refused))
                 self._check_start(where)
                 return
             time.sleep(0.02)
@@ -632,9 +633,10 @@ class GroundStation:
             f"{MIN_TELEMETRY_HZ[key]:g} Hz needed (asked {hz:g} Hz with {how}; {hint})"
         )
 
-    def _check_failsafes(self) -> None:
-        """Refuse (or, with ``allow_unsafe_failsafe``, warn about) failsafe parameters that
-        would climb out of the arena or leave a vehicle flying (:mod:`formflight.link.failsafe`)."""
+    def _check_failsafes(self) -> list[str]:
+        """The refusal for failsafe parameters that would climb out of the arena or leave a
+        vehicle flying (:mod:`formflight.link.failsafe`), or nothing (none, or with
+        ``allow_unsafe_failsafe`` a warning)."""
         ceiling = self.sc.arena.z_m[1]
         found = [
             f"{name}: {p}"
@@ -642,16 +644,16 @@ class GroundStation:
             for p in failsafe.problems(v.dialect, v.tm.params, ceiling)
         ]
         if not found:
-            return
+            return []
         if self.allow_unsafe_failsafe:
             for p in found:
                 console.print(f"[bold yellow]warning:[/] unsafe failsafe (--allow-unsafe-failsafe): {p}")
             self.unsafe_failsafes = found
-            return
-        raise UserError(
-            "refused before take-off: unsafe failsafe parameters (in a "
-            f"{ceiling:g} m lab every failsafe must land in place; docs/lab-guide.md): " + "; ".join(found)
-        )
+            return []
+        return [
+            f"unsafe failsafe parameters (in a {ceiling:g} m lab every failsafe must land in place; "
+            "docs/lab-guide.md): " + "; ".join(found)
+        ]
 
     @staticmethod
     def _params_needed(v: MavlinkVehicle) -> tuple[str, ...]:
@@ -659,21 +661,18 @@ class GroundStation:
         thrust and attitude gains (:mod:`formflight.link.failsafe`, :mod:`formflight.link.tuning`)."""
         return failsafe.PARAMS[v.dialect] + tuning.PARAMS[v.dialect]
 
-    def _check_tuning(self) -> None:
-        """Refuse a command mode the autopilot would misread (ArduCopter attitude thrust as a
-        climb rate, a hover thrust that is not one), take each vehicle's hover thrust, and warn
-        when the onboard attitude gains differ from the scenario's ``autopilot.att_rp``
-        (:mod:`formflight.link.tuning`)."""
+    def _check_tuning(self) -> list[str]:
+        """The refusal for a command mode the autopilot would misread (ArduCopter attitude
+        thrust as a climb rate, a hover thrust that is not one), or nothing; otherwise take
+        each vehicle's hover thrust, and warn when the onboard attitude gains differ from the
+        scenario's ``autopilot.att_rp`` (:mod:`formflight.link.tuning`)."""
         found = [
             f"{name}: {p}"
             for name, v in self.vehicles.items()
             for p in tuning.problems(v.dialect, v.tm.params, self.command)
         ]
         if found:
-            raise UserError(
-                f"refused before take-off: {self.command} commands would be misread "
-                "(docs/lab-guide.md): " + "; ".join(found)
-            )
+            return [f"{self.command} commands would be misread (docs/lab-guide.md): " + "; ".join(found)]
         for i, (name, v) in enumerate(self.vehicles.items()):
             self.hover[i] = tuning.hover_thrust(v.dialect, v.tm.params)
             if self.command != "position":  # in position mode the autopilot's own loops fly
@@ -681,6 +680,7 @@ class GroundStation:
                 if advice:
                     self.gain_advice.append(f"{name}: {advice}")
                     console.print(f"[bold yellow]warning:[/] {escape(name)}: {escape(advice)}")
+        return []
 
     def _estimate_problem(self, name: str, mocap_p: np.ndarray, bound_m: float) -> str:
         """With real mocap: how far the vehicle's own position estimate (LOCAL_POSITION_NED,
