@@ -84,3 +84,32 @@ def test_metrics_from_measured_positions(paper_run):
     mm = compute_metrics(res.log, position="meas")
     # mocap noise is 1 mm: measured and true formation errors agree to a few mm
     assert abs(mm["formation"]["rms_error_m"] - m["formation"]["rms_error_m"]) < 0.005
+
+
+def test_chattering_metrics_equal_scipy_signal_bit_for_bit(paper_run, monkeypatch):
+    """The metrics' filters and spectra (formflight.spectral) give the numbers that
+    scipy.signal gave them before the port, on a simulated paper run."""
+    from scipy import signal
+
+    import formflight.metrics as metrics
+
+    log = paper_run[0].log
+    mask = metrics.settled_window(log)
+    ours = [chattering(log, k, mask) for k in range(2)]
+
+    def welch_pair(a, fs, nper):
+        sos = signal.butter(4, metrics.SPECTRUM_HP_HZ, btype="highpass", fs=fs, output="sos")
+        a = signal.sosfiltfilt(sos, a, axis=0)
+        f, p = signal.welch(a.T, fs=fs, nperseg=nper, detrend=False, axis=-1)
+        return f, p.sum(axis=0)
+
+    monkeypatch.setattr(metrics, "_welch_pair", welch_pair)
+    monkeypatch.setattr(
+        metrics,
+        "_highpass",
+        lambda fc, fs: signal.butter(4, fc, btype="highpass", fs=fs, output="sos"),
+    )
+    monkeypatch.setattr(metrics, "sosfiltfilt", lambda sos, x: signal.sosfiltfilt(sos, x, axis=0))
+    theirs = [chattering(log, k, mask) for k in range(2)]
+    assert ours == theirs
+    assert all(math.isfinite(v) for c in ours for v in c.values())

@@ -27,11 +27,15 @@ from formflight.sim import simulate
 sc = with_overrides(load_scenario("paper"), json.loads(sys.argv[1]))
 warm_before = precompile.cache_is_warm()
 res = simulate(sc, seed=5)
+from formflight import spectral
+from formflight.metrics import compute_metrics
+compute_metrics(res.log)  # runs the metrics' filter kernel, which the helper compiled
 np.save(sys.argv[2], res.log.data)
 out = {}
 stages = {name: fn for name, (fn, _) in precompile.signatures(res.world).items()}
 from formflight.sim import advance
 stages["advance"] = advance
+stages["sosfiltfilt"] = spectral._sosfiltfilt_kernel
 for name, fn in stages.items():
     out[name] = {"n_signatures": len(fn.signatures), "hits": sum(fn.stats.cache_hits.values()),
                  "misses": sum(fn.stats.cache_misses.values())}
@@ -54,7 +58,7 @@ def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert (tmp_path / "cache" / precompile.STAMP).exists()
     assert out["warm_before"] is False and out["warm_after"] is True
-    for name in precompile.HELPER_PART:
+    for name in (*precompile.HELPER_PART, "sosfiltfilt"):
         # compiled by the helper process, loaded here from the disk cache, never recompiled
         assert out[name] == {"n_signatures": 1, "hits": 1, "misses": 0}, name
     for name in precompile.MAIN_PART:

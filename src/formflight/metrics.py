@@ -16,6 +16,7 @@ import numpy as np
 from .formation import FollowerSpec, formation_errors, reference_path
 from .log import LF, FlightLog
 from .mission import PH_LANDED
+from .spectral import butter_highpass_sos, sosfiltfilt, welch
 
 BAND_HZ = (1.0, 20.0)
 PEAK_MIN_HZ = 0.5
@@ -44,18 +45,14 @@ def settled_window(log: FlightLog) -> np.ndarray:
 
 @lru_cache(maxsize=16)
 def _highpass(fc_hz: float, fs_hz: float) -> np.ndarray:
-    from scipy import signal  # imported on use: it costs 0.7 s, and every command loads this module
-
-    return signal.butter(4, fc_hz, btype="highpass", fs=fs_hz, output="sos")
+    return butter_highpass_sos(4, fc_hz, fs_hz)
 
 
 def _welch_pair(a: np.ndarray, fs: float, nper: int) -> tuple[np.ndarray, np.ndarray]:
     """PSD of x plus PSD of y of a (T, 2) command, after a zero-phase 0.25 Hz high-pass that
     removes the path's own (sub-hertz) acceleration so it cannot leak into the band."""
-    from scipy import signal
-
-    a = signal.sosfiltfilt(_highpass(SPECTRUM_HP_HZ, fs), a, axis=0)
-    f, p = signal.welch(a.T, fs=fs, nperseg=nper, detrend=False, axis=-1)
+    a = sosfiltfilt(_highpass(SPECTRUM_HP_HZ, fs), a)
+    f, p = welch(a.T, fs, nper)
     return f, p.sum(axis=0)
 
 
@@ -89,10 +86,10 @@ def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, floa
     above = f >= PEAK_MIN_HZ
     peak = float(f[above][np.argmax(p[above])]) if above.any() else math.nan
     if fs > 2.5 * TILT_HP_HZ:
-        from scipy import signal
-
         cols = [LF["roll"], LF["pitch"], LF["p"], LF["q"]]
-        hf = signal.sosfiltfilt(_highpass(TILT_HP_HZ, fs), log.data[mask, vehicle][:, cols], axis=0)
+        # the four columns first, then the window: the same values as taking the window of
+        # all the fields first, without copying the other 40 fields
+        hf = sosfiltfilt(_highpass(TILT_HP_HZ, fs), log.data[:, vehicle, cols][mask])
         tilt = float(math.degrees(math.sqrt(np.mean(hf[:, 0] ** 2 + hf[:, 1] ** 2))))
         rate = float(math.sqrt(np.mean(hf[:, 2] ** 2 + hf[:, 3] ** 2)))
     else:

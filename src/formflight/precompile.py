@@ -322,6 +322,9 @@ def _helper_main() -> int:
     """The helper process: compile :data:`HELPER_PART` (without building a world, so it
     starts compiling them at once)."""
     compile_part(type_world(), HELPER_PART)  # type: ignore[arg-type]
+    from .spectral import compile_kernel
+
+    compile_kernel()  # the metrics' filter, needed once the run is over
     return 0
 
 
