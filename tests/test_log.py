@@ -1,4 +1,6 @@
 import csv
+import subprocess
+import sys
 
 import numpy as np
 
@@ -26,3 +28,50 @@ def test_round_trip_and_csv_readable(paper_run, tmp_path):
     with (tmp_path / "events.csv").open() as fh:
         ev = list(csv.DictReader(fh))
     assert any(e["event"] == "phase" and e["value"] == "landed" for e in ev)
+
+
+# in a process of its own: a test worker runs threads of its own, and the log is written in
+# forked processes only when no other thread could be copied mid-operation
+BACKGROUND = r"""
+import sys, threading
+from pathlib import Path
+from formflight.log import read_log, start_write_log
+log = read_log(Path(sys.argv[1]))
+out = Path(sys.argv[2])
+assert threading.active_count() == 1
+w = start_write_log(log, out)
+print(len(w.pids))
+try:
+    print(",".join(p.name for p in w.wait()))
+except OSError as exc:
+    print("error:", exc)
+"""
+
+
+def _background(src, out):
+    r = subprocess.run(
+        [sys.executable, "-c", BACKGROUND, str(src), str(out)], capture_output=True, text=True, timeout=300
+    )
+    assert r.returncode == 0, r.stderr
+    return r.stdout.splitlines(), r.stderr
+
+
+def test_background_writers_write_the_same_files(paper_run, tmp_path):
+    res, _ = paper_run
+    write_log(res.log, tmp_path / "here")
+    (pids, names), _ = _background(tmp_path / "here" / "log.npz", tmp_path / "forked")
+    assert int(pids) == len(res.log.names)  # one writer process per vehicle's CSV
+    assert set(names.split(",")) == {p.name for p in (tmp_path / "here").iterdir()}
+    for p in (tmp_path / "here").iterdir():
+        assert (tmp_path / "forked" / p.name).read_bytes() == p.read_bytes(), p.name
+
+
+def test_a_failed_background_writer_is_reported_by_file(paper_run, tmp_path):
+    res, _ = paper_run
+    write_log(res.log, tmp_path / "here")
+    (tmp_path / "forked" / "log_follower1.csv").mkdir(parents=True)  # cannot be written as a file
+    (_, msg), stderr = _background(tmp_path / "here" / "log.npz", tmp_path / "forked")
+    assert msg == "error: writing log_follower1.csv failed (see the error above)"
+    assert "IsADirectoryError" in stderr
+    leader = "log_leader.csv"
+    assert (tmp_path / "forked" / leader).read_bytes() == (tmp_path / "here" / leader).read_bytes()

@@ -90,7 +90,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         console.print("first run: compiling the simulator (a few seconds; cached for later runs)")
     begin()  # on a cold cache a helper compiles while this process imports, loads and checks
 
-    from .log import write_log
+    from .log import start_write_log
     from .metrics import compute_metrics
     from .scenario import load_scenario, with_overrides
     from .sim import simulate
@@ -119,11 +119,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     metrics["timing"]["physics_steps"] = res.physics_steps
     metrics["timing"]["compile_or_load_s"] = res.prepare_s
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    files = write_log(res.log, out)
+    writing = start_write_log(res.log, out)  # the CSVs are written while the figures are drawn
+    figures = []
     if not args.no_plots:
         from .plots import paper_figures  # matplotlib: imported only when plotting
 
-        files += paper_figures(res.log, out)
+        figures = paper_figures(res.log, out)
+    files = writing.wait() + figures
     for table in summary_tables(metrics):
         console.print(table)
     fl = metrics["flight"]

@@ -13,6 +13,10 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import sys
+import threading
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -106,25 +110,71 @@ class FlightLog:
 
 def write_log(log: FlightLog, out_dir: Path) -> list[Path]:
     """Write ``log_<vehicle>.csv`` (one per vehicle), ``events.csv`` and ``log.npz`` into
-    ``out_dir``; return the paths."""
+    ``out_dir``; return the paths.
+
+    ``log.npz`` is stored uncompressed: the log's floats compress by only about a quarter
+    (a paper run: 10.4 MB raw, 7.7 MB deflated), and deflating them cost 0.3 s, half of the
+    writing, where storing costs about 0.02 s."""
+    return start_write_log(log, out_dir, background=False).wait()
+
+
+@dataclass
+class LogWrite:
+    """A log being written (:func:`start_write_log`): :meth:`wait` for its files."""
+
+    paths: list[Path]
+    pids: dict[int, Path] = field(default_factory=dict)  # writer process -> the file it writes
+
+    def wait(self) -> list[Path]:
+        """Wait until every file is written; return the paths. Raises OSError naming the
+        files whose writer failed (its traceback went to stderr)."""
+        failed = []
+        for pid, path in self.pids.items():
+            _, status = os.waitpid(pid, 0)
+            if os.waitstatus_to_exitcode(status) != 0:
+                failed.append(path.name)
+        self.pids = {}
+        if failed:
+            raise OSError(f"writing {', '.join(failed)} failed (see the error above)")
+        return self.paths
+
+
+def start_write_log(log: FlightLog, out_dir: Path, background: bool = True) -> LogWrite:
+    """Start writing the files of :func:`write_log`; the caller goes on (metrics, figures)
+    and calls :meth:`LogWrite.wait` before it reports them.
+
+    The CSV rows are formatted at about 0.15 s per vehicle of a paper run (numpy formats
+    each value with ``%.7g`` under the interpreter lock), so with ``background`` on Linux
+    each vehicle's CSV is written by a forked child process, in parallel with each other
+    and with the caller. Elsewhere (no ``fork``, or other threads running, which a fork
+    could copy mid-operation) everything is written here before this returns."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    header = "t," + ",".join(LOG_FIELDS)
-    fmt = ["%.4f", "%d"] + ["%.7g"] * (LOG_SIZE - 1)
-    for k, name in enumerate(log.names):
-        p = out_dir / f"log_{name}.csv"
-        table = np.column_stack([log.t, log.data[:, k, :]])
-        np.savetxt(p, table, delimiter=",", header=header, comments="", fmt=fmt)
-        paths.append(p)
+    csv_paths = [out_dir / f"log_{name}.csv" for name in log.names]
+    pids: dict[int, Path] = {}
+    forking = background and sys.platform == "linux" and threading.active_count() == 1
+    for k, path in enumerate(csv_paths):
+        pid = os.fork() if forking else -1
+        if pid == 0:  # the child: write one file, exit without running the parent's atexit
+            code = 1
+            try:
+                _write_vehicle_csv(log, k, path)
+                code = 0
+            except BaseException:
+                traceback.print_exc()
+            finally:
+                os._exit(code)
+        if pid > 0:
+            pids[pid] = path
+        else:
+            _write_vehicle_csv(log, k, path)
     ev_path = out_dir / "events.csv"
     with ev_path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["t", "vehicle", "event", "value"])
         for t, v, e, val in log.events:
             w.writerow([f"{t:.4f}", v, e, val])
-    paths.append(ev_path)
     npz_path = out_dir / "log.npz"
-    np.savez_compressed(
+    np.savez(
         npz_path,
         t=log.t,
         data=log.data,
@@ -133,8 +183,14 @@ def write_log(log: FlightLog, out_dir: Path) -> list[Path]:
         meta=json.dumps(log.meta),
         events=json.dumps(log.events),
     )
-    paths.append(npz_path)
-    return paths
+    return LogWrite([*csv_paths, ev_path, npz_path], pids)
+
+
+def _write_vehicle_csv(log: FlightLog, k: int, path: Path) -> None:
+    header = "t," + ",".join(LOG_FIELDS)
+    fmt = ["%.4f", "%d"] + ["%.7g"] * (LOG_SIZE - 1)
+    table = np.column_stack([log.t, log.data[:, k, :]])
+    np.savetxt(path, table, delimiter=",", header=header, comments="", fmt=fmt)
 
 
 def read_flight_log(folder: Path) -> FlightLog:
