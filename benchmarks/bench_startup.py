@@ -78,9 +78,19 @@ PERSON = {
 }
 
 
-def _wall(cmd: list[str], cwd: str) -> float:
+#: what any command that runs a cached numba kernel or draws a figure pays before its own
+#: work, timed like :data:`PERSON` (reference points for the ratios, not targets)
+FLOORS = {
+    "one_cached_kernel": (
+        "import numba, numpy as np\n@numba.njit(cache=True)\ndef f(x):\n    return x.sum()\nf(np.zeros(3))\n"
+    ),
+    "import_matplotlib": "import matplotlib\nmatplotlib.use('Agg')\nimport matplotlib.pyplot\n",
+}
+
+
+def _wall(cmd: list[str], cwd: str, env: dict | None = None) -> float:
     t0 = time.perf_counter()
-    subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=False)
+    subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=False, env=env)
     return time.perf_counter() - t0
 
 
@@ -90,14 +100,39 @@ def person(repeats: int) -> dict:
     with tempfile.TemporaryDirectory() as cwd:
         cli = [sys.executable, "-m", "formflight.cli"]
         subprocess.run([*cli, "simulate", "--no-plots"], cwd=cwd, capture_output=True, check=True)
-        times: dict[str, list[float]] = {"import_numba": [], **{k: [] for k in PERSON}}
+        floor_env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(cwd) / "floor_cache"))
+        # a user's install (`pip install .`, no test extras) has no scipy, and numba then skips
+        # importing scipy.linalg for its BLAS check: the same commands with scipy unimportable
+        (Path(cwd) / "no_scipy").mkdir()
+        (Path(cwd) / "no_scipy" / "sitecustomize.py").write_text("import sys\nsys.modules['scipy'] = None\n")
+        user_env = dict(os.environ, PYTHONPATH=str(Path(cwd) / "no_scipy"))
+        for k, code in FLOORS.items():
+            (Path(cwd) / f"{k}.py").write_text(code)
+            _wall([sys.executable, f"{k}.py"], cwd, floor_env)  # fills its cache
+        user = {f"{k} (user install)": argv for k, (argv, _) in PERSON.items() if k.startswith("simulate")}
+        times: dict[str, list[float]] = {"import_numba": [], **{k: [] for k in (*PERSON, *FLOORS, *user)}}
         for _ in range(repeats):
             times["import_numba"].append(_wall([sys.executable, "-c", "import numba"], cwd))
             for k, (argv, _) in PERSON.items():
                 times[k].append(_wall([*cli, *argv], cwd))
+            for k in FLOORS:
+                times[k].append(_wall([sys.executable, f"{k}.py"], cwd, floor_env))
+            for k, argv in user.items():
+                times[k].append(_wall([*cli, *argv], cwd, user_env))
     base = statistics.median(times["import_numba"])
-    out = {"repeats": repeats, "import_numba_s": base, "times_s": times, "ratios": {}, "targets": {}}
+    out = {
+        "repeats": repeats,
+        "import_numba_s": base,
+        "times_s": times,
+        "ratios": {},
+        "targets": {},
+        "floors": {k: round(statistics.median(times[k]) / base, 2) for k in FLOORS},
+        "user_install": {k: round(statistics.median(times[k]) / base, 2) for k in user},
+    }
     print(f"python -c 'import numba': {base:.2f} s (median of {repeats})")
+    for k in FLOORS:
+        med = statistics.median(times[k])
+        print(f"  reference: {k.replace('_', ' '):<21} {med:5.2f} s = {out['floors'][k]:4.2f}x")
     for k, (argv, target) in PERSON.items():
         med = statistics.median(times[k])
         out["ratios"][k] = round(med / base, 2)
@@ -107,6 +142,9 @@ def person(repeats: int) -> dict:
             f"  formflight {' '.join(argv):<22} {med:5.2f} s = {med / base:4.2f}x "
             f"(target <= {target:g}x) {ok}"
         )
+    for k, argv in user.items():
+        med = statistics.median(times[k])
+        print(f"  formflight {' '.join(argv):<22} {med:5.2f} s = {med / base:4.2f}x (user install: no scipy)")
     return out
 
 
