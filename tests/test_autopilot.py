@@ -7,15 +7,16 @@ import numpy as np
 import pytest
 
 from formflight.autopilot import (
+    OP_FAILSAFE_S,
+    OP_FAILSAFE_THRUST,
     SP_ARMED,
     SP_FAILSAFE,
     SP_SIZE,
     autopilot_tick,
     init_autopilot,
 )
-from formflight.control import OP_FAILSAFE_S, OP_FAILSAFE_THRUST
 from formflight.dynamics import X_GROUND, X_QW, X_SIZE, euler_to_quat
-from formflight.mission import EV_FAILSAFE, EV_VEHICLE_DISARMED
+from formflight.events import EV_FAILSAFE, EV_VEHICLE_DISARMED
 from formflight.sim import push_setpoint, setup
 from formflight.vehicle import VP_G, VP_MASS
 

@@ -8,6 +8,7 @@ import pytest
 
 from formflight.control import CP_ALPHA, CP_DLF, CP_G, CP_GEOM, CP_MASS, CP_RHOMAX, CP_RHOMIN
 from formflight.estimation import CH_P
+from formflight.events import EV_PHASE, log_event
 from formflight.formation import follower_reference
 from formflight.mission import (
     CS_BEARING,
@@ -20,7 +21,6 @@ from formflight.mission import (
     CS_QMEAS,
     CS_REF,
     CS_SIZE,
-    EV_PHASE,
     LANDED_Z_M,
     MP_IDLE_FRAC,
     MP_T_ARM,
@@ -38,7 +38,6 @@ from formflight.mission import (
     consume_sample,
     control_tick,
     init_controller,
-    log_event,
     phase_at,
 )
 from formflight.sim import setup

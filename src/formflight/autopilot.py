@@ -14,23 +14,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._jit import kernel, stage_kernel
-from .control import (
-    OP_FAILSAFE_S,
-    OP_FAILSAFE_THRUST,
-    OP_KATT_RP,
-    OP_KATT_Y,
-    OP_KIRATE,
-    OP_KRATE_RP,
-    OP_KRATE_Y,
-    OP_RATE_MAX,
-    OP_SIZE,
-    attitude_control,
-)
-from .dynamics import X_GROUND, X_QW, X_WX, euler_to_quat, quat_to_euler
+from ._jit import inline_kernel, kernel, stage_kernel
+from .dynamics import X_GROUND, X_QW, X_WX, euler_to_quat, quat_mul, quat_to_euler
+from .events import EV_FAILSAFE, EV_VEHICLE_DISARMED, log_event
 from .link.simulated import LR_ARMED, LR_Q, LR_THRUST, receive
-from .mission import EV_FAILSAFE, EV_VEHICLE_DISARMED, log_event
 from .vehicle import VP_FMAX, VP_FMIN, VP_G, VP_JXX, VP_JYY, VP_JZZ, VP_KM, VP_L, VP_MASS, allocate
+
+# ---- onboard (autopilot) attitude-loop parameters: row of (N, OP_SIZE) ----
+OP_KATT_RP, OP_KATT_Y, OP_KRATE_RP, OP_KRATE_Y, OP_KIRATE, OP_RATE_MAX = 0, 1, 2, 3, 4, 5
+OP_FAILSAFE_S, OP_FAILSAFE_THRUST = 6, 7
+OP_SIZE = 8
 
 SP_Q = 0  # active attitude setpoint (4)
 SP_THRUST = 4
@@ -64,6 +57,63 @@ class AutopilotParams:
     rate_max_rad_s: float = 6.0
     failsafe_s: float = 1.0
     failsafe_thrust_frac: float = 0.9
+
+
+@inline_kernel
+def attitude_control(
+    op: np.ndarray,
+    i: int,
+    qw: float,
+    qx: float,
+    qy: float,
+    qz: float,
+    wx: float,
+    wy: float,
+    wz: float,
+    sw: float,
+    sx: float,
+    sy: float,
+    sz: float,
+    jxx: float,
+    jyy: float,
+    jzz: float,
+    st: np.ndarray,
+    off: int,
+    dt: float,
+) -> tuple[float, float, float]:
+    """Onboard attitude loop (the Pixhawk's role): attitude setpoint -> body torques [N m].
+
+    Quaternion error ``q_e = q^-1 q_sp`` (body frame) -> rate setpoint
+    ``w_sp = 2 K_att sign(q_e,w) q_e,xyz`` (limited), then a PI rate loop
+    ``tau = J (K_rate (w_sp - w) + I) + w x J w``. ``st[i, off:off+3]`` holds the rate
+    integral [rad/s^2] and is updated in place.
+
+    Args:
+        op: onboard parameters (N, OP_SIZE).
+        q: current attitude (body -> world); w: body rates [rad/s]; s*: setpoint quaternion.
+        dt: loop period [s].
+
+    Returns:
+        (tau_x, tau_y, tau_z) [N m; body].
+    """
+    ew, ex, ey, ez = quat_mul(qw, -qx, -qy, -qz, sw, sx, sy, sz)
+    if ew < 0.0:
+        ex, ey, ez = -ex, -ey, -ez
+    rmax = op[i, OP_RATE_MAX]
+    rx = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_RP] * ex))
+    ry = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_RP] * ey))
+    rz = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_Y] * ez))
+    ki = op[i, OP_KIRATE]
+    st[i, off + 0] = min(20.0, max(-20.0, st[i, off + 0] + ki * (rx - wx) * dt))
+    st[i, off + 1] = min(20.0, max(-20.0, st[i, off + 1] + ki * (ry - wy) * dt))
+    st[i, off + 2] = min(20.0, max(-20.0, st[i, off + 2] + ki * (rz - wz) * dt))
+    dwx = op[i, OP_KRATE_RP] * (rx - wx) + st[i, off + 0]
+    dwy = op[i, OP_KRATE_RP] * (ry - wy) + st[i, off + 1]
+    dwz = op[i, OP_KRATE_Y] * (rz - wz) + st[i, off + 2]
+    tx = jxx * dwx + (wy * jzz * wz - wz * jyy * wy)
+    ty = jyy * dwy + (wz * jxx * wx - wx * jzz * wz)
+    tz = jzz * dwz + (wx * jyy * wy - wy * jxx * wx)
+    return tx, ty, tz
 
 
 def pack_autopilot(params: list[AutopilotParams]) -> np.ndarray:

@@ -1,5 +1,6 @@
-"""Position control (eqs 9-11), sliding-mode formation term (eqs 16-17), the mapping from
-acceleration to attitude and thrust (eqs 7-8, corrected) and the onboard attitude loop.
+"""Position control (eqs 9-11), sliding-mode formation term (eqs 16-17) and the mapping from
+acceleration to attitude and thrust (eqs 7-8, corrected). The onboard attitude loop that
+flies the attitude this computes is the vehicle's (:mod:`formflight.autopilot`).
 
 The same compiled functions run in the simulator and in the ground station.
 
@@ -26,7 +27,6 @@ import math
 from typing import TYPE_CHECKING
 
 from ._jit import inline_kernel, kernel
-from .dynamics import quat_mul
 
 if TYPE_CHECKING:
     import numpy as np
@@ -58,11 +58,6 @@ PL_EP = 3  # previous e_p (3)
 PL_EV = 6  # previous e_v (3)
 PL_OK = 9  # previous errors valid
 PL_SIZE = 10
-
-# ---- onboard (autopilot) attitude-loop parameters: row of (N, OP_SIZE) ----
-OP_KATT_RP, OP_KATT_Y, OP_KRATE_RP, OP_KRATE_Y, OP_KIRATE, OP_RATE_MAX = 0, 1, 2, 3, 4, 5
-OP_FAILSAFE_S, OP_FAILSAFE_THRUST = 6, 7
-OP_SIZE = 8
 
 
 @inline_kernel
@@ -256,60 +251,3 @@ def acceleration_to_attitude(
     if qw < 0.0:
         qw, qx, qy, qz = -qw, -qx, -qy, -qz
     return qw, qx, qy, qz, mass * n, ax, ay, az
-
-
-@inline_kernel
-def attitude_control(
-    op: np.ndarray,
-    i: int,
-    qw: float,
-    qx: float,
-    qy: float,
-    qz: float,
-    wx: float,
-    wy: float,
-    wz: float,
-    sw: float,
-    sx: float,
-    sy: float,
-    sz: float,
-    jxx: float,
-    jyy: float,
-    jzz: float,
-    st: np.ndarray,
-    off: int,
-    dt: float,
-) -> tuple[float, float, float]:
-    """Onboard attitude loop (the Pixhawk's role): attitude setpoint -> body torques [N m].
-
-    Quaternion error ``q_e = q^-1 q_sp`` (body frame) -> rate setpoint
-    ``w_sp = 2 K_att sign(q_e,w) q_e,xyz`` (limited), then a PI rate loop
-    ``tau = J (K_rate (w_sp - w) + I) + w x J w``. ``st[i, off:off+3]`` holds the rate
-    integral [rad/s^2] and is updated in place.
-
-    Args:
-        op: onboard parameters (N, OP_SIZE).
-        q: current attitude (body -> world); w: body rates [rad/s]; s*: setpoint quaternion.
-        dt: loop period [s].
-
-    Returns:
-        (tau_x, tau_y, tau_z) [N m; body].
-    """
-    ew, ex, ey, ez = quat_mul(qw, -qx, -qy, -qz, sw, sx, sy, sz)
-    if ew < 0.0:
-        ex, ey, ez = -ex, -ey, -ez
-    rmax = op[i, OP_RATE_MAX]
-    rx = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_RP] * ex))
-    ry = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_RP] * ey))
-    rz = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_Y] * ez))
-    ki = op[i, OP_KIRATE]
-    st[i, off + 0] = min(20.0, max(-20.0, st[i, off + 0] + ki * (rx - wx) * dt))
-    st[i, off + 1] = min(20.0, max(-20.0, st[i, off + 1] + ki * (ry - wy) * dt))
-    st[i, off + 2] = min(20.0, max(-20.0, st[i, off + 2] + ki * (rz - wz) * dt))
-    dwx = op[i, OP_KRATE_RP] * (rx - wx) + st[i, off + 0]
-    dwy = op[i, OP_KRATE_RP] * (ry - wy) + st[i, off + 1]
-    dwz = op[i, OP_KRATE_Y] * (rz - wz) + st[i, off + 2]
-    tx = jxx * dwx + (wy * jzz * wz - wz * jyy * wy)
-    ty = jyy * dwy + (wz * jxx * wx - wx * jzz * wz)
-    tz = jzz * dwz + (wx * jyy * wy - wy * jxx * wx)
-    return tx, ty, tz

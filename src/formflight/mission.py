@@ -48,6 +48,7 @@ from .control import (
     reset_position_memory,
 )
 from .estimation import CH_OUT1, CH_P, CH_SIZE, CH_T, FILTER_NONE, channel_push
+from .events import EV_FORMATION_FLAG, EV_PHASE, log_event
 from .formation import follower_reference, follower_reference_derivatives
 from .trajectory import min_jerk, plan
 
@@ -95,34 +96,12 @@ PH_PREFLIGHT, PH_ARMED, PH_TAKEOFF, PH_JOIN, PH_FORMATION, PH_LAND, PH_LANDED, P
 )
 PHASE_NAMES = ("preflight", "armed", "takeoff", "join", "formation", "land", "landed", "hold")
 
-#: event codes are floats so that :func:`log_event` compiles once, not once per literal code
-EV_PHASE, EV_ARENA_EXIT, EV_FORMATION_FLAG, EV_FAILSAFE, EV_VEHICLE_DISARMED = 1.0, 2.0, 3.0, 4.0, 5.0
-EVENT_NAMES = {
-    EV_PHASE: "phase",
-    EV_ARENA_EXIT: "arena_exit",
-    EV_FORMATION_FLAG: "formation_guard",
-    EV_FAILSAFE: "link_failsafe",
-    EV_VEHICLE_DISARMED: "vehicle_disarmed",
-}
-
 LANDED_Z_M = 0.03
 #: the landing's final part: from this height [m] the reference descends at a constant
 #: :data:`LAND_FINAL_SPEED_M_S` to the landing depth, so the vehicle touches down slowly
 #: (the autopilots' own landings do the same: PX4 MPC_LAND_SPEED, ArduPilot LAND_SPEED)
 LAND_FINAL_Z_M = 0.3
 LAND_FINAL_SPEED_M_S = 0.15
-
-
-@kernel
-def log_event(ev: np.ndarray, evn: np.ndarray, t: float, vehicle: int, code: float, value: float) -> None:
-    """Append (t, vehicle, code, value) to the event table; counts overflow but never fails."""
-    k = evn[0]
-    if k < ev.shape[0]:
-        ev[k, 0] = t
-        ev[k, 1] = vehicle
-        ev[k, 2] = code
-        ev[k, 3] = value
-    evn[0] = k + 1
 
 
 @kernel

@@ -89,6 +89,7 @@ from .dynamics import (
     step_vehicle,
 )
 from .estimation import CH_OUT1, FILTER_NAMES
+from .events import EV_ARENA_EXIT, EV_PHASE, EVENT_NAMES, log_event
 from .formation import GEOMETRY_NAMES
 from .link.simulated import LinkConfig, generate_loss, send
 from .link.simulated import ring_size as link_ring
@@ -126,9 +127,6 @@ from .mission import (
     CS_RV,
     CS_SIGMA,
     CS_SIZE,
-    EV_ARENA_EXIT,
-    EV_PHASE,
-    EVENT_NAMES,
     LAND_FINAL_SPEED_M_S,
     LAND_FINAL_Z_M,
     MP_FORM_DUR,
@@ -148,7 +146,6 @@ from .mission import (
     consume_sample,
     control_tick,
     init_controller,
-    log_event,
 )
 from .mocap.simulated import MR_P, MR_Q, MR_T, MR_VALID, MocapConfig, capture_frame, generate_noise
 from .mocap.simulated import ring_size as mocap_ring

@@ -46,16 +46,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .autopilot import SP_SIZE, init_autopilot
-from .control import (
-    CP_G,
-    CP_MASS,
-    CP_TILT,
-    OP_KATT_RP,
-    PL_SIZE,
-    acceleration_to_attitude,
-    position_control,
-)
+from .autopilot import OP_KATT_RP, SP_SIZE, init_autopilot
+from .control import CP_G, CP_MASS, CP_TILT, PL_SIZE, acceleration_to_attitude, position_control
 from .dynamics import X_GROUND, X_PX, X_QW, X_SIZE, X_VX, X_WX
 from .errors import UserError
 from .link import failsafe, tuning

@@ -1,0 +1,38 @@
+"""The event table of a run: what happened, when, to which vehicle.
+
+Rows of an (E, 4) float64 array ``ev`` = (t [s], vehicle index, code, value), with the count
+in ``evn`` (1,) int64. Written by the compiled loop on both sides (the ground station's
+mission logic and the vehicles' autopilots), read into a log by
+:func:`formflight.sim.events_of` (names: :data:`EVENT_NAMES`).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from ._jit import kernel
+
+if TYPE_CHECKING:
+    import numpy as np
+
+#: event codes are floats so that :func:`log_event` compiles once, not once per literal code
+EV_PHASE, EV_ARENA_EXIT, EV_FORMATION_FLAG, EV_FAILSAFE, EV_VEHICLE_DISARMED = 1.0, 2.0, 3.0, 4.0, 5.0
+EVENT_NAMES = {
+    EV_PHASE: "phase",
+    EV_ARENA_EXIT: "arena_exit",
+    EV_FORMATION_FLAG: "formation_guard",
+    EV_FAILSAFE: "link_failsafe",
+    EV_VEHICLE_DISARMED: "vehicle_disarmed",
+}
+
+
+@kernel
+def log_event(ev: np.ndarray, evn: np.ndarray, t: float, vehicle: int, code: float, value: float) -> None:
+    """Append (t, vehicle, code, value) to the event table; counts overflow but never fails."""
+    k = evn[0]
+    if k < ev.shape[0]:
+        ev[k, 0] = t
+        ev[k, 1] = vehicle
+        ev[k, 2] = code
+        ev[k, 3] = value
+    evn[0] = k + 1
