@@ -17,7 +17,8 @@ from formflight.autopilot import (
 )
 from formflight.dynamics import X_GROUND, X_QW, X_SIZE, euler_to_quat
 from formflight.events import EV_FAILSAFE, EV_VEHICLE_DISARMED
-from formflight.sim import push_setpoint, setup
+from formflight.loop import push_setpoint
+from formflight.packing import setup
 from formflight.vehicle import VP_G, VP_MASS
 
 DT = 0.002

@@ -40,7 +40,7 @@ from formflight.mission import (
     init_controller,
     phase_at,
 )
-from formflight.sim import setup
+from formflight.packing import setup
 
 PHASES_IN_ORDER = [PH_PREFLIGHT, PH_ARMED, PH_TAKEOFF, PH_JOIN, PH_FORMATION, PH_LAND]
 

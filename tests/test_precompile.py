@@ -12,7 +12,7 @@ import numba
 import numpy as np
 import pytest
 
-from formflight import precompile
+from formflight import loop, precompile
 from formflight.scenario import load_scenario, with_overrides
 from formflight.sim import simulate
 
@@ -21,7 +21,7 @@ OVERRIDES = {"duration_s": 6.0, "settle_s": 1.0, "mission.takeoff_s": 2.0, "miss
 SCRIPT = r"""
 import json, sys
 import numpy as np
-from formflight import precompile
+from formflight import loop, precompile
 from formflight.scenario import load_scenario, with_overrides
 from formflight.sim import simulate
 sc = with_overrides(load_scenario("paper"), json.loads(sys.argv[1]))
@@ -32,9 +32,8 @@ from formflight.metrics import compute_metrics
 compute_metrics(res.log)  # runs the metrics' filter kernel, which the helper compiled
 np.save(sys.argv[2], res.log.data)
 out = {}
-stages = {name: fn for name, (fn, _) in precompile.signatures(res.world).items()}
-from formflight.sim import advance
-stages["advance"] = advance
+stages = {name: fn for name, (fn, _) in loop.signatures(res.world).items()}
+stages["advance"] = loop.advance
 stages["sosfiltfilt"] = spectral._sosfiltfilt_kernel
 for name, fn in stages.items():
     out[name] = {"n_signatures": len(fn.signatures), "hits": sum(fn.stats.cache_hits.values()),
@@ -58,10 +57,10 @@ def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert (tmp_path / "cache" / precompile.STAMP).exists()
     assert out["warm_before"] is False and out["warm_after"] is True
-    for name in (*precompile.HELPER_PART, "sosfiltfilt"):
+    for name in (*loop.HELPER_PART, "sosfiltfilt"):
         # compiled by the helper process, loaded here from the disk cache, never recompiled
         assert out[name] == {"n_signatures": 1, "hits": 1, "misses": 0}, name
-    for name in precompile.MAIN_PART:
+    for name in loop.MAIN_PART:
         # each compiled here once, for the one signature advance calls it through
         assert out[name]["n_signatures"] == 1, name
     # the same numbers as this process's ordinary compile
@@ -71,17 +70,17 @@ def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
 
 def test_signatures_cover_every_kernel_split_between_the_processes():
     w = simulate(with_overrides(load_scenario("paper"), OVERRIDES), seed=1).world
-    names = set(precompile.signatures(w)) | {"advance"}
-    assert names == set(precompile.HELPER_PART) | set(precompile.MAIN_PART)
-    assert not set(precompile.HELPER_PART) & set(precompile.MAIN_PART)
+    names = set(loop.signatures(w)) | {"advance"}
+    assert names == set(loop.HELPER_PART) | set(loop.MAIN_PART)
+    assert not set(loop.HELPER_PART) & set(loop.MAIN_PART)
     # advance takes every stage as a function pointer of exactly the signature compiled
-    sig = precompile.advance_signature(w)
-    assert len(sig) == 1 + len(precompile.signatures(w)) + len(type(w).__dataclass_fields__)
-    for (fn, stage_sig), ptr in zip(precompile.signatures(w).values(), sig[1:], strict=False):
+    sig = loop.advance_signature(w)
+    assert len(sig) == 1 + len(loop.signatures(w)) + len(type(w).__dataclass_fields__)
+    for (fn, stage_sig), ptr in zip(loop.signatures(w).values(), sig[1:], strict=False):
         assert ptr.signature == stage_sig
         assert fn.overloads[stage_sig.args].signature == stage_sig, fn.__name__
     # the helper's stand-in world has exactly the types of real worlds (any scenario)
-    stand_in = precompile.type_world()
+    stand_in = loop.type_world()
     for sc in (load_scenario("paper"), load_scenario("three_followers")):
         real = simulate(with_overrides(sc, OVERRIDES), seed=1).world
         assert set(vars(stand_in)) == set(type(real).__dataclass_fields__)

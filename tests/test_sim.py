@@ -103,7 +103,6 @@ def test_link_loss_failsafe_lands_the_vehicles(paper):
     # every packet after take-off is lost: the autopilot's own failsafe must bring it down
     sc = short(paper, **{"link.loss": 0.0})
     from formflight import sim as simmod
-    from formflight.sim import World  # noqa: F401
 
     world, info = simmod.build_world(sc, 1)
     k_cut = int(6.0 * sc.link.rate_hz)

@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .log import FlightLog
+from .loop import C_NPHYS
 from .metrics import compute_metrics
 from .scenario import Scenario
-from .sim import C_NPHYS, build_world, log_of
+from .sim import build_world, log_of
 
 
 @dataclass

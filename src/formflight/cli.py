@@ -417,8 +417,9 @@ def _cmd_warm(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     cold = not cache_is_warm()
     begin()
+    from .packing import setup
     from .scenario import load_scenario, with_overrides
-    from .sim import setup, simulate
+    from .sim import simulate
     from .station import warm_kernels
 
     sc = load_scenario(args.scenario)

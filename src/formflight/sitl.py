@@ -24,7 +24,7 @@ vision-only estimator without vision; disarm refused until landed; ArduPilot's a
 setpoint-loss and GCS failsafes as their parameters say (RTL climbing to its altitude); a
 blind landing without vision.
 
-Physics and the onboard attitude loop are formflight's (``sim.advance_vehicles``), locked to
+Physics and the onboard attitude loop are formflight's (``loop.advance_vehicles``), locked to
 the wall clock.
 """
 
@@ -71,9 +71,10 @@ from .link.mavlink import (
     load_signing_key,
     mavutil,
 )
+from .loop import C_SIZE, GP_DT, GP_FA, GP_MODEL, GP_SIZE, advance_vehicles, push_setpoint
 from .mocap.natnet import NatNetServer
+from .packing import setup
 from .realtime import raise_priority
-from .sim import C_SIZE, GP_DT, GP_FA, GP_MODEL, GP_SIZE, advance_vehicles, push_setpoint, setup
 from .ui import console
 from .vehicle import VP_FDX, VP_FMAX
 

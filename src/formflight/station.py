@@ -95,8 +95,8 @@ from .mission import (
     init_controller,
 )
 from .mocap.plausibility import implausible
+from .packing import run_info, run_meta, setup
 from .realtime import raise_priority
-from .sim import run_info, run_meta, setup
 from .ui import console
 from .vehicle import VP_FMAX
 
@@ -286,7 +286,7 @@ class FlightLogWriter:
 
 def warm_kernels(st: Any) -> None:
     """Call the station's compiled controller once on scratch arrays of the scenario setup
-    ``st`` (``sim.setup``): a first call compiles, later ones load from the disk cache
+    ``st`` (``packing.setup``): a first call compiles, later ones load from the disk cache
     (``formflight warm`` does this ahead of a flight)."""
     cs = np.zeros((len(st.names), CS_SIZE))
     init_controller(cs, st.cp, st.mp)

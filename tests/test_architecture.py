@@ -1,0 +1,99 @@
+"""The import rules of docs/architecture.md, checked on the source: imports run one way.
+
+Every import counts (top level, inside functions, under TYPE_CHECKING): a function-level
+import is still a dependency, only a later one."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "formflight"
+
+#: the layers, lowest first (docs/architecture.md); a module may import only from its own
+#: layer or below
+VEHICLE = {"vehicle", "dynamics", "autopilot"}
+GROUND_LAW = {"estimation", "formation", "trajectory", "control", "mission"}
+WORLDS = {"loop", "sim", "batch", "sitl", "station"}
+STUDIES = {"metrics", "spectral", "plots", "study"}
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(SRC.parent).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports(path: Path) -> set[str]:
+    """The formflight modules ``path`` imports (names relative to the package)."""
+    name = _module_name(path)
+    package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package[: len(package) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            if not mod.startswith("formflight"):
+                continue
+            for alias in node.names:  # `from . import cache` imports a module
+                sub = f"{mod}.{alias.name}"
+                out.add(sub if (SRC.parent / Path(*sub.split("."))).with_suffix(".py").exists() else mod)
+        elif isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("formflight")}
+    return {m.removeprefix("formflight.").removeprefix("formflight") or "__init__" for m in out} - {
+        name.removeprefix("formflight.")
+    }
+
+
+GRAPH = {
+    _module_name(p).removeprefix("formflight.").removeprefix("formflight") or "__init__": _imports(p)
+    for p in sorted(SRC.rglob("*.py"))
+}
+
+
+def _reachable(start: str) -> set[str]:
+    seen, todo = set(), [start]
+    while todo:
+        for dep in GRAPH.get(todo.pop(), ()):
+            if dep not in seen:
+                seen.add(dep)
+                todo.append(dep)
+    return seen
+
+
+def test_the_graph_sees_the_package():
+    assert {"sim", "loop", "station", "mission", "link.mavlink", "mocap.relay"} <= set(GRAPH)
+    assert "packing" in GRAPH["station"] and "loop" in GRAPH["sim"]
+
+
+def test_no_import_circle():
+    for mod in GRAPH:
+        assert mod not in _reachable(mod), f"{mod} imports itself through {sorted(_reachable(mod))}"
+
+
+@pytest.mark.parametrize("mod", sorted(VEHICLE))
+def test_the_vehicle_side_does_not_import_the_ground_side(mod):
+    assert not _reachable(mod) & (GROUND_LAW | WORLDS | STUDIES), sorted(_reachable(mod))
+
+
+@pytest.mark.parametrize("mod", sorted(GROUND_LAW))
+def test_the_ground_law_imports_no_world_and_no_study(mod):
+    assert not _reachable(mod) & (WORLDS | STUDIES), sorted(_reachable(mod))
+
+
+def test_the_station_does_not_load_the_simulator():
+    assert not _reachable("station") & (WORLDS | STUDIES), sorted(_reachable("station"))
+
+
+def test_interfaces_import_no_world_and_no_control_law():
+    for mod in GRAPH:
+        if mod.startswith(("link", "mocap")):
+            assert not _reachable(mod) & (WORLDS | GROUND_LAW | STUDIES), (mod, sorted(_reachable(mod)))
+
+
+def test_the_compile_machinery_imports_nothing_it_compiles():
+    assert _reachable("precompile") <= {"cache", "__init__"}
