@@ -13,7 +13,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "formflight"
 #: the layers, lowest first (docs/architecture.md); a module may import only from its own
 #: layer or below
 VEHICLE = {"vehicle", "dynamics", "autopilot"}
-GROUND_LAW = {"estimation", "formation", "trajectory", "control", "mission"}
+GROUND_LAW = {"estimation", "formation", "trajectory", "control", "mission", "safety"}
 WORLDS = {"loop", "sim", "batch", "sitl", "station"}
 STUDIES = {"metrics", "spectral", "plots", "study"}
 

@@ -179,12 +179,12 @@ def _cmd_fly(args: argparse.Namespace) -> int:
             raise UserError(f"--vehicle = {item!r}: expected NAME=LINK, e.g. leader=udp:127.0.0.1:14540")
         name, link = item.split("=", 1)
         links[name] = link
-    if not 0.0 <= args.geofence_margin < 2.0:
+    if args.geofence_margin is not None and not 0.0 <= args.geofence_margin < 2.0:
         raise UserError(f"--geofence-margin = {args.geofence_margin}: allowed 0 to 2 m")
-    if not 0.02 <= args.mocap_timeout <= 1.0:
+    if args.mocap_timeout is not None and not 0.02 <= args.mocap_timeout <= 1.0:
         raise UserError(f"--mocap-timeout = {args.mocap_timeout}: allowed 0.02 to 1 s")
-    safety = SafetyConfig(
-        min_separation_m=0.6 * sc.formation.min_separation_m,
+    safety = SafetyConfig.from_scenario(  # the scenario's [safety], these options override it
+        sc,
         others_on_loss=args.on_loss,
         geofence_margin_m=args.geofence_margin,
         mocap_timeout_s=args.mocap_timeout,
@@ -341,8 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--geofence-margin",
         type=float,
-        default=0.15,
-        help="software geofence: the arena shrunk by this much [m] (default 0.15)",
+        help="software geofence: the arena shrunk by this much [m] (default: the scenario's "
+        "safety.geofence_margin_m, 0.15)",
     )
     s.add_argument("--signing-key", help="sign every MAVLink 2 message with this key file")
     s.add_argument(
@@ -369,8 +369,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--mocap-timeout",
         type=float,
-        default=0.1,
-        help="a body without a plausible pose for this long is lost [s] (default 0.1: 20 frames at 200 Hz)",
+        help="a body without a plausible pose for this long is lost [s] (default: the scenario's "
+        "safety.mocap_timeout_s, 0.1: 20 frames at 200 Hz)",
     )
     s.add_argument(
         "--allow-unsafe-failsafe",
@@ -381,8 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--on-loss",
         choices=["land", "hold", "continue"],
-        default="land",
-        help="what the other vehicles do when one loses mocap or its link (default: land)",
+        help="what the other vehicles do when one loses mocap or its link (default: the "
+        "scenario's safety.on_loss, land)",
     )
     s.set_defaults(func=_cmd_fly)
 

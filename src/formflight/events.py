@@ -17,12 +17,14 @@ if TYPE_CHECKING:
 
 #: event codes are floats so that :func:`log_event` compiles once, not once per literal code
 EV_PHASE, EV_ARENA_EXIT, EV_FORMATION_FLAG, EV_FAILSAFE, EV_VEHICLE_DISARMED = 1.0, 2.0, 3.0, 4.0, 5.0
+EV_SAFETY = 6.0  # a safety rule began to hold (value: its code, formflight.safety.RULE_NAMES)
 EVENT_NAMES = {
     EV_PHASE: "phase",
     EV_ARENA_EXIT: "arena_exit",
     EV_FORMATION_FLAG: "formation_guard",
     EV_FAILSAFE: "link_failsafe",
     EV_VEHICLE_DISARMED: "vehicle_disarmed",
+    EV_SAFETY: "safety",
 }
 
 

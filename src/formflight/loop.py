@@ -90,6 +90,7 @@ from .mission import (
     init_controller,
 )
 from .mocap.simulated import MR_P, MR_Q, MR_T, MR_VALID, capture_frame
+from .safety import safety_tick
 from .vehicle import VP_TAU, motor_lag_factor
 
 if TYPE_CHECKING:
@@ -126,7 +127,8 @@ class World:
     ``mnoise`` (K_m, N, 6); ``mmiss`` (K_m, N) uint8; ``lloss`` (K_l, N) uint8;
     ``gusts`` (N, G, 5) = (t0, duration, fx, fy, fz); ``log_t`` (L,), ``log`` (L, N, LOG_SIZE);
     ``ev`` (E, 4), ``evn`` (1,) int64; ``clock`` (C_SIZE,) int64; ``tnow`` (1,) [s];
-    ``gp`` world parameters, ``mp`` schedule, ``tp`` leader path.
+    ``gp`` world parameters, ``mp`` schedule, ``tp`` leader path; ``sf`` (SF_SIZE,) the
+    safety rules' thresholds and ``sscratch`` (N, 2) their scratch (:mod:`formflight.safety`).
     """
 
     x: np.ndarray
@@ -152,6 +154,8 @@ class World:
     gp: np.ndarray
     mp: np.ndarray
     tp: np.ndarray
+    sf: np.ndarray
+    sscratch: np.ndarray
 
     def advance(self, t_stop: float) -> None:
         """Run the compiled loop until simulated time ``t_stop`` [s]."""
@@ -172,6 +176,7 @@ def new_world(
     gp: np.ndarray,
     mp: np.ndarray,
     tp: np.ndarray,
+    sf: np.ndarray,
     mnoise: np.ndarray,
     mmiss: np.ndarray,
     lloss: np.ndarray,
@@ -210,6 +215,8 @@ def new_world(
         gp=gp,
         mp=mp,
         tp=tp,
+        sf=sf,
+        sscratch=np.zeros((n, 2)),
     )
 
 
@@ -371,6 +378,8 @@ def advance(
     gp: np.ndarray,
     mp: np.ndarray,
     tp: np.ndarray,
+    sf: np.ndarray,
+    sscratch: np.ndarray,
 ) -> None:
     """Advance the world to ``t_stop`` [s] (see :class:`World` for the arrays).
 
@@ -405,6 +414,7 @@ def advance(
         if t >= t_c - eps:
             for i in range(n):
                 consume(cs, cp, mring, i, t, mlat, clock[C_KM], ev, evn)
+            safety_tick(cs, sf, sscratch, t, ev, evn)  # before control, as in the station
             control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
             for i in range(n):
                 out = (
@@ -520,9 +530,9 @@ MAIN_PART = ("_consume_mocap", "autopilot_tick", "advance")
 #: dtype and number of dimensions of every :class:`World` array: all the
 #: helper needs to know to compile for any scenario (tests check it against built worlds)
 WORLD_TYPES = {
-    **dict.fromkeys(("x", "vp", "cp", "cs", "op", "sp", "fcmd", "ev"), ("f8", 2)),
+    **dict.fromkeys(("x", "vp", "cp", "cs", "op", "sp", "fcmd", "ev", "sscratch"), ("f8", 2)),
     **dict.fromkeys(("mring", "lring", "mnoise", "gusts", "log"), ("f8", 3)),
-    **dict.fromkeys(("log_t", "tnow", "gp", "mp", "tp"), ("f8", 1)),
+    **dict.fromkeys(("log_t", "tnow", "gp", "mp", "tp", "sf"), ("f8", 1)),
     **dict.fromkeys(("evn", "clock"), ("i8", 1)),
     "lcount": ("i8", 2),
     "mmiss": ("u1", 2),

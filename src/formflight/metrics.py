@@ -16,6 +16,7 @@ import numpy as np
 from .formation import FollowerSpec, formation_errors, reference_path
 from .log import LF, FlightLog
 from .mission import PH_LANDED
+from .safety import RULE_NAMES
 from .spectral import butter_highpass_sos, sosfiltfilt, welch
 
 BAND_HZ = (1.0, 20.0)
@@ -119,10 +120,30 @@ def _specs(meta: dict) -> list[FollowerSpec]:
     return [FollowerSpec(f["name"], f["angle_deg"], f["distance_m"]) for f in meta["followers"]]
 
 
+def safety_counts(log: FlightLog) -> dict:
+    """How often each safety rule began to hold in a simulation (its ``safety`` events,
+    :mod:`formflight.safety`): per rule, ``onsets`` (vehicle-onsets over the run),
+    ``vehicles`` (which) and ``first_s`` (the first onset [s], NaN if none); ``onsets`` at
+    the top sums the rules; ``acted`` says whether the run acted on them
+    (``safety.in_simulation = "act"``) or only counted them."""
+    out: dict = {"acted": log.meta.get("safety_in_simulation") == "act"}
+    for rule in RULE_NAMES:
+        hits = [(t, who) for t, who, what, value in log.events if what == "safety" and value == rule]
+        out[rule] = {
+            "onsets": len(hits),
+            "vehicles": sorted({who for _, who in hits}),
+            "first_s": float(hits[0][0]) if hits else math.nan,
+        }
+    out["onsets"] = sum(out[rule]["onsets"] for rule in RULE_NAMES)
+    return out
+
+
 def compute_metrics(
     log: FlightLog, wall_s: float | None = None, sim_s: float | None = None, position: str = "true"
 ) -> dict:
-    """The ``metrics.json`` dictionary for a log (schema in the README).
+    """The ``metrics.json`` dictionary for a log: ``formation`` (per follower and worst),
+    ``circles``, ``chattering``, ``flight``; ``safety`` for a simulation (:func:`safety_counts`);
+    ``timing`` when ``wall_s`` is given.
 
     Args:
         log: a simulation or flight log.
@@ -220,6 +241,8 @@ def compute_metrics(
         "chattering": chat,
         "flight": flight,
     }
+    if "safety_in_simulation" in meta:
+        out["safety"] = safety_counts(log)
     if wall_s is not None:
         out["timing"] = {
             "wall_s": float(wall_s),

@@ -76,7 +76,8 @@ CS_QMEAS = CS_SIGMA + 2  # last measured quaternion (4)
 CS_NSAMP = CS_QMEAS + 4  # valid own samples consumed
 CS_FORCE = CS_NSAMP + 1  # phase forced by the safety supervisor (-1: follow the schedule)
 CS_PHASE_T0 = CS_FORCE + 1  # time the current phase began [s]
-CS_SIZE = CS_PHASE_T0 + 1
+CS_SAFETY = CS_PHASE_T0 + 1  # bits of the safety rules that held at the last tick (formflight.safety)
+CS_SIZE = CS_SAFETY + 1
 
 # ---- schedule ----
 MP_T_ARM, MP_T_TAKEOFF, MP_TO_DUR, MP_T_JOIN, MP_JOIN_DUR = 0, 1, 2, 3, 4

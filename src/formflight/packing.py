@@ -81,6 +81,7 @@ from .mission import (
     MP_T_TAKEOFF,
     MP_TO_DUR,
 )
+from .safety import pack_safety
 from .vehicle import VehicleParams, pack_vehicles
 
 if TYPE_CHECKING:
@@ -130,7 +131,7 @@ class Setup:
     schedule, path and pads. Shared by the simulator, the SITL lab and the ground station.
 
     Shapes: ``vp`` (N, VP_SIZE), ``cp`` (N, CP_SIZE), ``op`` (N, OP_SIZE), ``mp`` (MP_SIZE,),
-    ``tp`` path array, ``pads`` (N, 2) [m].
+    ``tp`` path array, ``pads`` (N, 2) [m], ``sf`` (SF_SIZE,) the safety rules' thresholds.
     """
 
     names: list[str]
@@ -142,6 +143,7 @@ class Setup:
     mp: np.ndarray
     tp: np.ndarray
     pads: np.ndarray
+    sf: np.ndarray
 
     @property
     def t_end(self) -> float:
@@ -228,7 +230,16 @@ def setup(sc: Scenario) -> Setup:
     op = pack_autopilot([AutopilotParams(**ap) for _ in range(n)])
 
     return Setup(
-        names=names, params=params, model=model, vp=vp, cp=cp, op=op, mp=mp, tp=sc.pack_path(), pads=pads
+        names=names,
+        params=params,
+        model=model,
+        vp=vp,
+        cp=cp,
+        op=op,
+        mp=mp,
+        tp=sc.pack_path(),
+        pads=pads,
+        sf=pack_safety(sc),
     )
 
 

@@ -201,6 +201,26 @@ class Arena(_Section):
     exit_action: Literal["land", "kill"] = "land"
 
 
+class Safety(_Section):
+    """The safety rules (:mod:`formflight.safety`); ``fly``'s options override them."""
+
+    #: the geofence: the arena shrunk by this on every side and at the ceiling [m]; less
+    #: than ``arena.margin_m``, the plans' clearance, so that a vehicle on its plan never
+    #: reaches it (``fly --geofence-margin``)
+    geofence_margin_m: float = Field(0.15, ge=0, lt=2)
+    #: the separation rule's threshold as a fraction of ``formation.min_separation_m`` (the
+    #: plans' clearance): below it every vehicle lands
+    separation_fraction: float = Field(0.6, gt=0, le=1)
+    #: the mocap watchdog: a vehicle without a valid pose this long lands [s]
+    #: (``fly --mocap-timeout``)
+    mocap_timeout_s: float = Field(0.1, gt=0, le=10)
+    #: what the others do when one vehicle is lost (``fly --on-loss``)
+    on_loss: Literal["land", "hold", "continue"] = "land"
+    #: in ``simulate``/``compare``/``sweep``: ``count`` each rule's onsets (the run stays
+    #: unsupervised) or ``act`` on them as ``fly`` does
+    in_simulation: Literal["count", "act"] = "count"
+
+
 class Variant(_Section):
     """A named set of overrides (dotted keys, e.g. ``"control.kp" = 4.0``) for ``compare``."""
 
@@ -232,6 +252,7 @@ class Scenario(_Section):
     autopilot: Autopilot = Autopilot()
     mission: Mission = Mission()
     arena: Arena = Arena()
+    safety: Safety = Safety()
     variants: list[Variant] = Field(default_factory=list)
 
     # ---- derived values used by the simulator and the station ----
@@ -453,6 +474,14 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
     ):
         if not lo < hi:
             raise ScenarioError(key, [lo, hi], "must be [low, high] with low < high", source)
+    if not sc.safety.geofence_margin_m < sc.arena.margin_m:
+        raise ScenarioError(
+            "safety.geofence_margin_m",
+            sc.safety.geofence_margin_m,
+            f"must be less than arena.margin_m = {sc.arena.margin_m} (the plans' clearance from the "
+            "arena's walls): a vehicle on its plan would otherwise be at the geofence",
+            source,
+        )
     # the formation inside the arena (with margin)
     leader_xyz = sc.sample_leader_path(720)
     ar = sc.arena

@@ -20,7 +20,7 @@ from .dynamics import (
     X_QW,
     X_SIZE,
 )
-from .events import EV_PHASE, EVENT_NAMES
+from .events import EV_PHASE, EV_SAFETY, EVENT_NAMES
 from .link.simulated import LinkConfig, generate_loss
 from .link.simulated import ring_size as link_ring
 from .log import (
@@ -51,6 +51,7 @@ from .mocap.simulated import MocapConfig, generate_noise
 from .mocap.simulated import ring_size as mocap_ring
 from .packing import RunInfo, run_info, run_meta, setup
 from .precompile import begin
+from .safety import RULE_NAMES
 
 if TYPE_CHECKING:
     from .scenario import Disturbance, Scenario
@@ -148,6 +149,7 @@ def build_world(sc: Scenario, seed: int | None = None, log_hz: float | None = No
         gp=gp,
         mp=mp,
         tp=sc.pack_path(),
+        sf=st.sf,
         mnoise=mnoise,
         mmiss=mmiss,
         lloss=lloss,
@@ -191,6 +193,8 @@ def events_of(world: World, names: list[str]) -> list[tuple[float, str, str, flo
         value: float | str = val
         if code == EV_PHASE:
             value = PHASE_NAMES[int(val)]
+        elif code == EV_SAFETY:
+            value = RULE_NAMES[int(val)]
         out.append((float(t), names[int(v)], name, value))
     return out
 
@@ -247,5 +251,6 @@ def log_of(world: World, info: RunInfo, sc: Scenario) -> FlightLog:
         t=world.log_t[:n],
         data=world.log[:n],
         events=events_of(world, info.names),
-        meta=run_meta(sc, info),
+        # a simulation's own: the safety rules' onsets are in the events (formflight.safety)
+        meta={**run_meta(sc, info), "safety_in_simulation": sc.safety.in_simulation},
     )

@@ -97,6 +97,17 @@ from .mission import (
 from .mocap.plausibility import implausible
 from .packing import run_info, run_meta, setup
 from .realtime import raise_priority
+from .safety import (
+    ACT_KILL,
+    RULE_ARENA,
+    RULE_GEOFENCE,
+    SF_FENCE,
+    airborne,
+    fence_rule,
+    mocap_lost,
+    pack_safety,
+    separation_rule,
+)
 from .ui import console
 from .vehicle import VP_FMAX
 
@@ -136,14 +147,30 @@ TAKEN_CONFIRM_S = 1.5
 TAKEOFF_RETRY_S = 0.5  # ArduPilot GUIDED: MAV_CMD_NAV_TAKEOFF repeated until accepted
 
 
-@dataclass
+@dataclass(frozen=True)
 class SafetyConfig:
+    """The station's safety settings: the scenario's ``[safety]`` values
+    (:meth:`from_scenario`), which ``fly``'s options override, plus the link watchdog and
+    the plausibility limit, which only a flight has."""
+
     geofence_margin_m: float = 0.15
     min_separation_m: float = 0.5
     mocap_timeout_s: float = 0.1
     link_timeout_s: float = 1.5
     max_speed_m_s: float = 12.0  # Table I: faster mocap jumps are implausible
     others_on_loss: str = "land"  # "land" | "hold" | "continue"
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario, **overrides: Any) -> SafetyConfig:
+        """The scenario's rules (``overrides`` that are None keep the scenario's value)."""
+        s = sc.safety
+        own = {
+            "geofence_margin_m": s.geofence_margin_m,
+            "min_separation_m": s.separation_fraction * sc.formation.min_separation_m,
+            "mocap_timeout_s": s.mocap_timeout_s,
+            "others_on_loss": s.on_loss,
+        }
+        return cls(**{**own, **{k: v for k, v in overrides.items() if v is not None}})
 
 
 @dataclass
@@ -294,6 +321,11 @@ def warm_kernels(st: Any) -> None:
     evn = np.zeros(1, dtype=np.int64)
     consume_sample(cs, st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
     control_tick(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
+    # the supervisor's rules (formflight.safety), with the argument types the station uses
+    airborne(0)
+    mocap_lost(st.sf, 0.0, 0.0)
+    fence_rule(st.sf, 0.0, 0.0, 0.0)
+    separation_rule(cs[:, CS_OWN : CS_OWN + 3], np.zeros(len(st.names)), st.sf)
 
 
 class GroundStation:
@@ -348,7 +380,9 @@ class GroundStation:
                 f"--vehicle: scenario vehicles are {', '.join(self.names)}; "
                 f"missing {missing or '-'}, unknown {extra or '-'}"
             )
-        self.safety = safety or SafetyConfig(min_separation_m=0.6 * sc.formation.min_separation_m)
+        self.safety = safety or SafetyConfig.from_scenario(sc)
+        self._sf_of: SafetyConfig | None = None  # the settings self._sf was packed for
+        self._sf = np.zeros(0)
         if mocap == "mavlink":  # positions are estimates: the separation rule keeps a margin
             self.safety = dataclasses.replace(
                 self.safety, min_separation_m=self.safety.min_separation_m + 2.0 * ESTIMATE_ERROR_M
@@ -476,8 +510,8 @@ class GroundStation:
     def preflight(self, timeout_s: float | None = None) -> None:
         timeout_s = self.preflight_timeout_s if timeout_s is None else timeout_s
         sc = self.sc
-        ar, m = sc.arena, self.safety.geofence_margin_m
-        fence = (ar.x_m[0] + m, ar.x_m[1] - m, ar.y_m[0] + m, ar.y_m[1] - m, ar.z_m[1] - m)
+        # the flight's geofence (the one fence test's box, safety.py): xmin, xmax, ymin, ymax, zmax
+        fence = tuple(float(v) for v in self._safety_row()[SF_FENCE : SF_FENCE + 5])
         path = sc.sample_leader_path(720)
         from .formation import reference_path
 
@@ -1148,25 +1182,23 @@ class GroundStation:
             )
 
     def _supervise(self, t: float) -> None:
-        sc, s = self.sc, self.safety
+        s, sf = self.safety, self._safety_row()
         now_host = self.t0 + t
-        airborne = int(self.cs[0, CS_PHASE]) not in (0, 1, PH_LANDED)
         if self.estops >= 1:
             for i in range(len(self.names)):
                 self._land(i, t, "operator e-stop")
         if self.estops >= 2:
             for i in range(len(self.names)):
                 self._kill(i, t, "operator e-stop (second)")
-        if not airborne:
+        if not airborne(int(self.cs[0, CS_PHASE])):
             return
-        ar, m = sc.arena, s.geofence_margin_m
         for i, name in enumerate(self.names):
             if name in self.killed or int(self.cs[i, CS_PHASE]) == PH_LANDED:
                 continue
             # mocap loss: this vehicle cannot be position-controlled; its autopilot lands it.
             # Only plausible poses count: a body streamed as NaN or jumping is as good as lost.
             seen = self.accepted[name]
-            if name not in self.lost and now_host - seen > s.mocap_timeout_s and t > sc.mission.arm_s:
+            if name not in self.lost and mocap_lost(sf, t, now_host - seen):
                 self.lost.add(name)
                 self.vehicles[name].land()
                 why = f"{now_host - seen:.2f} s without a plausible pose"
@@ -1191,31 +1223,35 @@ class GroundStation:
                 self.bad_estimate_since.pop(name, None)
             elif now_host - self.bad_estimate_since.setdefault(name, now_host) > ESTIMATE_GRACE_S:
                 self._land(i, t, bad)
-            inside_arena = (
-                ar.x_m[0] <= p[0] <= ar.x_m[1] and ar.y_m[0] <= p[1] <= ar.y_m[1] and p[2] <= ar.z_m[1]
-            )
-            inside_fence = (
-                ar.x_m[0] + m <= p[0] <= ar.x_m[1] - m
-                and ar.y_m[0] + m <= p[1] <= ar.y_m[1] - m
-                and p[2] <= ar.z_m[1] - m
-            )
-            if not inside_arena and sc.arena.exit_action == "kill":
-                self._kill(i, t, f"outside the arena at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
-            elif not inside_arena:
-                self._land(i, t, f"outside the arena at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
-            elif not inside_fence:
-                self._land(i, t, f"geofence at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
-        # separation, all pairs at once (vehicles with a stale pose left out)
-        p = self.cs[:, CS_OWN : CS_OWN + 3]
-        ok = np.array([n not in self.lost for n in self.names]) & (p[:, 2] > 0.2)
-        d = np.sqrt(((p[:, None, :] - p[None, :, :]) ** 2).sum(axis=2))
-        close = (d < s.min_separation_m) & ok[:, None] & ok[None, :]
-        np.fill_diagonal(close, False)
-        if close.any():
-            a, b = (int(k) for k in np.argwhere(close)[0])
-            why = f"separation {self.names[a]}-{self.names[b]} {d[a, b]:.2f} m < {s.min_separation_m:.2f} m"
+            rule, action = fence_rule(sf, p[0], p[1], p[2])  # the one fence test (safety.py)
+            where = f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m"
+            if rule == RULE_ARENA and action == ACT_KILL:
+                self._kill(i, t, f"outside the arena at {where}")
+            elif rule == RULE_ARENA:
+                self._land(i, t, f"outside the arena at {where}")
+            elif rule == RULE_GEOFENCE:
+                self._land(i, t, f"geofence at {where}")
+        # separation, all pairs (vehicles with a stale pose left out)
+        judged = np.array([0.0 if n in self.lost else 1.0 for n in self.names])
+        a, b, d = separation_rule(self.cs[:, CS_OWN : CS_OWN + 3], judged, sf)
+        if a >= 0:
+            why = f"separation {self.names[a]}-{self.names[b]} {d:.2f} m < {s.min_separation_m:.2f} m"
             for i in range(len(self.names)):
                 self._land(i, t, why)
+
+    def _safety_row(self) -> np.ndarray:
+        """The packed rules of :mod:`formflight.safety` for the current settings."""
+        s = self.safety
+        if self._sf_of is not s:
+            self._sf = pack_safety(
+                self.sc,
+                geofence_margin_m=s.geofence_margin_m,
+                min_separation_m=s.min_separation_m,
+                mocap_timeout_s=s.mocap_timeout_s,
+                on_loss=s.others_on_loss,
+            )
+            self._sf_of = s
+        return self._sf
 
     def _others(self, i: int, t: float, cause: str) -> None:
         act = self.safety.others_on_loss

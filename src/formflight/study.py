@@ -97,6 +97,8 @@ COMPARE_COLUMNS: list[tuple[str, str, str]] = [
     ("1-20 Hz RMS [m/s²]", "@accel_band_rms", "min"),
     ("peak [Hz]", "@spectral_peak_hz", ""),
     ("tilt >2 Hz [°]", "@tilt_hf_rms_deg", "min"),
+    # how often fly's supervisor would have acted (formflight.safety; counted, not acted on)
+    ("safety onsets", "safety.onsets", "min"),
 ]
 
 
@@ -187,7 +189,10 @@ def compare_markdown(cr: CompareResult, scenario: str) -> str:
     lines += [
         "",
         "Formation errors use true positions over the settled window; chattering columns are the "
-        "worst follower's. Best value per column in bold (largest for min separation).",
+        "worst follower's. Safety onsets: how often a rule of fly's supervisor (geofence, arena, "
+        "separation, mocap loss) began to hold, over all vehicles (counted; the run is not "
+        'supervised unless safety.in_simulation = "act"). Best value per column in bold '
+        "(largest for min separation).",
         "",
     ]
     lines += [f"- **{e['name']}**: {e['description']}" for e in cr.summary]

@@ -1,0 +1,228 @@
+"""The safety rules: one geofence test, the separation rule, the mocap watchdog and what the
+others do when one vehicle is lost, as pure compiled functions of state. The simulator runs
+them every control tick (:func:`safety_tick`, called by :func:`formflight.loop.advance`) and
+the ground station acts on the same functions every tick (``GroundStation._supervise``), so
+a rule fires in a simulation exactly where it would fire in flight.
+
+The rules (thresholds packed from the scenario's ``[safety]`` and ``[arena]`` tables,
+:func:`pack_safety`):
+
+- **geofence**: the arena shrunk by ``safety.geofence_margin_m`` on every side and at the
+  ceiling: outside it a vehicle lands. The scenario's plans must clear the arena by
+  ``arena.margin_m``, which must be larger (checked on load): a vehicle on its plan never
+  reaches the fence, and the difference is what tracking may use.
+- **arena**: outside the arena itself a vehicle lands, or is killed (motors off) when
+  ``arena.exit_action = "kill"``.
+- **separation**: two airborne vehicles (above :data:`SEPARATION_MIN_Z_M`) closer than
+  ``safety.separation_fraction * formation.min_separation_m``: every vehicle lands.
+- **mocap_lost**: no valid own mocap sample for ``safety.mocap_timeout_s``: that vehicle
+  lands (in flight its autopilot lands it), and the others do ``safety.on_loss``.
+- a landing leader lands the followers (their references come from it).
+
+Rules apply once the leader is airborne (past arming) and to vehicles not yet landed; a
+vehicle whose mocap is lost is not judged on the fence or on separation (its pose is stale).
+In a simulation, ``safety.in_simulation = "count"`` (default) only records each rule's
+onsets as ``safety`` events (so that results stay those of an unsupervised run and a sweep
+can count how often each rule would have fired); ``"act"`` also applies the decisions, as
+``fly`` does. Link loss and an autopilot's estimate drifting from mocap are judged by the
+station alone: the simulator has no telemetry link and no onboard estimator.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ._jit import inline_kernel, kernel
+from .estimation import CH_P
+from .events import EV_SAFETY, log_event
+from .mission import (
+    CS_FORCE,
+    CS_MTIME,
+    CS_OWN,
+    CS_PHASE,
+    CS_SAFETY,
+    PH_ARMED,
+    PH_HOLD,
+    PH_LAND,
+    PH_LANDED,
+    PH_PREFLIGHT,
+)
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
+
+# ---- safety parameters: (SF_SIZE,) float64 ----
+SF_FENCE = 0  # geofence: xmin, xmax, ymin, ymax, zmax [m] (5)
+SF_ARENA = 5  # arena: xmin, xmax, ymin, ymax, zmax [m] (5)
+SF_MINSEP = 10  # separation threshold [m]
+SF_KILL = 11  # 1: outside the arena -> kill; 0: land
+SF_MOCAP_S = 12  # mocap watchdog [s]
+SF_ON_LOSS = 13  # what the others do when one is lost (ON_LOSS_*)
+SF_ACT = 14  # simulation: 1 = act on the decisions; 0 = count their onsets only
+SF_T_ARM = 15  # the schedule's arming time [s]: the watchdog waits for it
+SF_SIZE = 16
+
+#: rule codes (bit k of a vehicle's ``CS_SAFETY`` while rule k holds; event values)
+RULE_GEOFENCE, RULE_ARENA, RULE_SEPARATION, RULE_MOCAP_LOST = 0, 1, 2, 3
+RULE_NAMES = ("geofence", "arena", "separation", "mocap_lost")
+ACT_NONE, ACT_LAND, ACT_KILL = 0, 1, 2
+ON_LOSS_LAND, ON_LOSS_HOLD, ON_LOSS_CONTINUE = 0, 1, 2
+ON_LOSS_NAMES = {"land": ON_LOSS_LAND, "hold": ON_LOSS_HOLD, "continue": ON_LOSS_CONTINUE}
+#: separation is judged only between vehicles above this height [m]: on the floor they sit
+#: on their pads, which the scenario checks apart
+SEPARATION_MIN_Z_M = 0.2
+
+
+def pack_safety(
+    sc: Scenario,
+    *,
+    geofence_margin_m: float | None = None,
+    min_separation_m: float | None = None,
+    mocap_timeout_s: float | None = None,
+    on_loss: str | None = None,
+) -> np.ndarray:
+    """The (SF_SIZE,) safety row of scenario ``sc``; ``fly``'s options override its values."""
+    s = sc.safety
+    ar = sc.arena
+    m = s.geofence_margin_m if geofence_margin_m is None else geofence_margin_m
+    sf = np.zeros(SF_SIZE)
+    sf[SF_FENCE : SF_FENCE + 5] = (ar.x_m[0] + m, ar.x_m[1] - m, ar.y_m[0] + m, ar.y_m[1] - m, ar.z_m[1] - m)
+    sf[SF_ARENA : SF_ARENA + 5] = (ar.x_m[0], ar.x_m[1], ar.y_m[0], ar.y_m[1], ar.z_m[1])
+    sf[SF_MINSEP] = (
+        s.separation_fraction * sc.formation.min_separation_m
+        if min_separation_m is None
+        else min_separation_m
+    )
+    sf[SF_KILL] = 1.0 if ar.exit_action == "kill" else 0.0
+    sf[SF_MOCAP_S] = s.mocap_timeout_s if mocap_timeout_s is None else mocap_timeout_s
+    sf[SF_ON_LOSS] = ON_LOSS_NAMES[s.on_loss if on_loss is None else on_loss]
+    sf[SF_ACT] = 1.0 if s.in_simulation == "act" else 0.0
+    sf[SF_T_ARM] = sc.mission.arm_s
+    return sf
+
+
+@inline_kernel
+def fence_rule(sf: np.ndarray, px: float, py: float, pz: float) -> tuple[int, int]:
+    """The one fence test: (rule, action) for a position [m; mocap frame]: outside the arena
+    ``(RULE_ARENA, ACT_KILL or ACT_LAND)``, outside the geofence ``(RULE_GEOFENCE,
+    ACT_LAND)``, else ``(-1, ACT_NONE)``. Walls and ceiling; the floor is where vehicles land."""
+    if (
+        px < sf[SF_ARENA]
+        or px > sf[SF_ARENA + 1]
+        or py < sf[SF_ARENA + 2]
+        or py > sf[SF_ARENA + 3]
+        or pz > sf[SF_ARENA + 4]
+    ):
+        return RULE_ARENA, ACT_KILL if sf[SF_KILL] > 0.5 else ACT_LAND
+    if (
+        px < sf[SF_FENCE]
+        or px > sf[SF_FENCE + 1]
+        or py < sf[SF_FENCE + 2]
+        or py > sf[SF_FENCE + 3]
+        or pz > sf[SF_FENCE + 4]
+    ):
+        return RULE_GEOFENCE, ACT_LAND
+    return -1, ACT_NONE
+
+
+@kernel
+def separation_rule(p: np.ndarray, judged: np.ndarray, sf: np.ndarray) -> tuple[int, int, float]:
+    """The separation rule over all pairs of positions ``p`` (N, 3) [m] whose ``judged``
+    (N,) flag is set and that are above :data:`SEPARATION_MIN_Z_M`: the first pair (a < b,
+    in order) closer than the threshold, as (a, b, distance [m]), or (-1, -1, inf)."""
+    n = p.shape[0]
+    for a in range(n):
+        if judged[a] < 0.5 or p[a, 2] <= SEPARATION_MIN_Z_M:
+            continue
+        for b in range(a + 1, n):
+            if judged[b] < 0.5 or p[b, 2] <= SEPARATION_MIN_Z_M:
+                continue
+            dx, dy, dz = p[a, 0] - p[b, 0], p[a, 1] - p[b, 1], p[a, 2] - p[b, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if d < sf[SF_MINSEP]:
+                return a, b, d
+    return -1, -1, math.inf
+
+
+@inline_kernel
+def mocap_lost(sf: np.ndarray, t: float, age_s: float) -> bool:
+    """The mocap watchdog: no valid own sample for longer than the timeout, once armed."""
+    return t > sf[SF_T_ARM] and age_s > sf[SF_MOCAP_S]
+
+
+@inline_kernel
+def airborne(leader_phase: int) -> bool:
+    """Whether the rules apply: the leader has left the floor's phases."""
+    return leader_phase != PH_PREFLIGHT and leader_phase != PH_ARMED and leader_phase != PH_LANDED
+
+
+@inline_kernel
+def _force_land(cs: np.ndarray, i: int, phase: int) -> None:
+    """Land vehicle ``i`` (``phase`` PH_LAND), or kill it (PH_LANDED: motors off); a
+    leader's landing lands the followers."""
+    if int(cs[i, CS_PHASE]) == PH_LANDED or int(cs[i, CS_FORCE]) == PH_LANDED:
+        return
+    cs[i, CS_FORCE] = phase
+    if i == 0:
+        for j in range(1, cs.shape[0]):
+            if int(cs[j, CS_FORCE]) < 0 or int(cs[j, CS_FORCE]) == PH_HOLD:
+                cs[j, CS_FORCE] = PH_LAND
+
+
+@kernel
+def safety_tick(
+    cs: np.ndarray, sf: np.ndarray, scratch: np.ndarray, t: float, ev: np.ndarray, evn: np.ndarray
+) -> None:
+    """The rules on the controller's state ``cs`` (N, CS_SIZE) at time t [s], in the
+    simulator. ``cs[i, CS_SAFETY]`` holds the bits of the rules that held for vehicle i at
+    the last tick; each rule's onset is logged (event ``safety``, value = rule code) and,
+    with ``sf[SF_ACT]``, the decisions are applied while a rule holds, as ``fly`` applies
+    them. ``scratch`` (N, 2): per vehicle, judged on fence and separation (its pose is
+    fresh) and this tick's bits."""
+    n = cs.shape[0]
+    if not airborne(int(cs[0, CS_PHASE])):
+        return
+    for i in range(n):
+        scratch[i, 0] = 0.0
+        scratch[i, 1] = 0.0
+        if int(cs[i, CS_PHASE]) == PH_LANDED:
+            continue
+        if mocap_lost(sf, t, t - cs[i, CS_MTIME]):
+            scratch[i, 1] = float(1 << RULE_MOCAP_LOST)
+            continue
+        scratch[i, 0] = 1.0
+        rule, _ = fence_rule(sf, cs[i, CS_OWN + CH_P], cs[i, CS_OWN + CH_P + 1], cs[i, CS_OWN + CH_P + 2])
+        if rule >= 0:
+            scratch[i, 1] = float(1 << rule)
+    a, b, _ = separation_rule(cs[:, CS_OWN + CH_P : CS_OWN + CH_P + 3], scratch[:, 0], sf)
+    if a >= 0:
+        scratch[a, 1] = float(int(scratch[a, 1]) | 1 << RULE_SEPARATION)
+        scratch[b, 1] = float(int(scratch[b, 1]) | 1 << RULE_SEPARATION)
+    act = sf[SF_ACT] > 0.5
+    for i in range(n):
+        now = int(scratch[i, 1])
+        was = int(cs[i, CS_SAFETY])
+        for r in range(len(RULE_NAMES)):
+            if now & (1 << r) and not was & (1 << r):
+                log_event(ev, evn, t, i, EV_SAFETY, float(r))
+        cs[i, CS_SAFETY] = float(now)
+        if not act or now == 0:
+            continue
+        if now & (1 << RULE_MOCAP_LOST):
+            _force_land(cs, i, PH_LAND)
+            policy = int(sf[SF_ON_LOSS])
+            for j in range(n):
+                if j != i and policy == ON_LOSS_LAND:
+                    _force_land(cs, j, PH_LAND)
+                elif j != i and policy == ON_LOSS_HOLD and int(cs[j, CS_FORCE]) < 0:
+                    cs[j, CS_FORCE] = PH_HOLD
+        if now & (1 << RULE_ARENA):
+            _force_land(cs, i, PH_LANDED if sf[SF_KILL] > 0.5 else PH_LAND)
+        if now & (1 << RULE_GEOFENCE):
+            _force_land(cs, i, PH_LAND)
+        if now & (1 << RULE_SEPARATION):
+            for j in range(n):
+                _force_land(cs, j, PH_LAND)
