@@ -90,7 +90,7 @@ from .mission import (
     init_controller,
 )
 from .mocap.simulated import MR_P, MR_Q, MR_T, MR_VALID, capture_frame
-from .safety import safety_tick
+from .safety import safety_params, safety_tick
 from .vehicle import VP_TAU, motor_lag_factor
 
 if TYPE_CHECKING:
@@ -128,7 +128,7 @@ class World:
     ``gusts`` (N, G, 5) = (t0, duration, fx, fy, fz); ``log_t`` (L,), ``log`` (L, N, LOG_SIZE);
     ``ev`` (E, 4), ``evn`` (1,) int64; ``clock`` (C_SIZE,) int64; ``tnow`` (1,) [s];
     ``gp`` world parameters, ``mp`` schedule, ``tp`` leader path; ``sf`` (SF_SIZE,) the
-    safety rules' thresholds and ``sscratch`` (N, 2) their scratch (:mod:`formflight.safety`).
+    safety rules' thresholds (:mod:`formflight.safety`).
     """
 
     x: np.ndarray
@@ -155,7 +155,6 @@ class World:
     mp: np.ndarray
     tp: np.ndarray
     sf: np.ndarray
-    sscratch: np.ndarray
 
     def advance(self, t_stop: float) -> None:
         """Run the compiled loop until simulated time ``t_stop`` [s]."""
@@ -216,7 +215,6 @@ def new_world(
         mp=mp,
         tp=tp,
         sf=sf,
-        sscratch=np.zeros((n, 2)),
     )
 
 
@@ -379,7 +377,6 @@ def advance(
     mp: np.ndarray,
     tp: np.ndarray,
     sf: np.ndarray,
-    sscratch: np.ndarray,
 ) -> None:
     """Advance the world to ``t_stop`` [s] (see :class:`World` for the arrays).
 
@@ -389,6 +386,7 @@ def advance(
     The indirect calls cost 4-7 % of the loop at two vehicles, less with more (each call
     serves every vehicle); ``docs/performance.md`` has the measurements."""
     n = x.shape[0]
+    sft = safety_params(sf)  # by value into the safety tick (no array to count references of)
     dt = gp[GP_DT]
     fm, fc, fl, fa, flog = gp[GP_FM], gp[GP_FC], gp[GP_FL], gp[GP_FA], gp[GP_FLOG]
     mlat, llat = gp[GP_MLAT], gp[GP_LLAT]
@@ -414,7 +412,7 @@ def advance(
         if t >= t_c - eps:
             for i in range(n):
                 consume(cs, cp, mring, i, t, mlat, clock[C_KM], ev, evn)
-            safety_tick(cs, sf, sscratch, t, ev, evn)  # before control, as in the station
+            safety_tick(cs, sft, t, ev, evn)  # before control, as in the station
             control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
             for i in range(n):
                 out = (
@@ -530,7 +528,7 @@ MAIN_PART = ("_consume_mocap", "autopilot_tick", "advance")
 #: dtype and number of dimensions of every :class:`World` array: all the
 #: helper needs to know to compile for any scenario (tests check it against built worlds)
 WORLD_TYPES = {
-    **dict.fromkeys(("x", "vp", "cp", "cs", "op", "sp", "fcmd", "ev", "sscratch"), ("f8", 2)),
+    **dict.fromkeys(("x", "vp", "cp", "cs", "op", "sp", "fcmd", "ev"), ("f8", 2)),
     **dict.fromkeys(("mring", "lring", "mnoise", "gusts", "log"), ("f8", 3)),
     **dict.fromkeys(("log_t", "tnow", "gp", "mp", "tp", "sf"), ("f8", 1)),
     **dict.fromkeys(("evn", "clock"), ("i8", 1)),

@@ -77,7 +77,9 @@ CS_NSAMP = CS_QMEAS + 4  # valid own samples consumed
 CS_FORCE = CS_NSAMP + 1  # phase forced by the safety supervisor (-1: follow the schedule)
 CS_PHASE_T0 = CS_FORCE + 1  # time the current phase began [s]
 CS_SAFETY = CS_PHASE_T0 + 1  # bits of the safety rules that held at the last tick (formflight.safety)
-CS_SIZE = CS_SAFETY + 1
+CS_SAFETY_NOW = CS_SAFETY + 1  # the safety tick's scratch: this tick's bits
+CS_SAFETY_JUDGED = CS_SAFETY_NOW + 1  # ... and whether the pose is judged (fresh, not landed)
+CS_SIZE = CS_SAFETY_JUDGED + 1
 
 # ---- schedule ----
 MP_T_ARM, MP_T_TAKEOFF, MP_TO_DUR, MP_T_JOIN, MP_JOIN_DUR = 0, 1, 2, 3, 4

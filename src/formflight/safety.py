@@ -44,6 +44,8 @@ from .mission import (
     CS_OWN,
     CS_PHASE,
     CS_SAFETY,
+    CS_SAFETY_JUDGED,
+    CS_SAFETY_NOW,
     PH_ARMED,
     PH_HOLD,
     PH_LAND,
@@ -68,6 +70,7 @@ SF_SIZE = 16
 #: rule codes (bit k of a vehicle's ``CS_SAFETY`` while rule k holds; event values)
 RULE_GEOFENCE, RULE_ARENA, RULE_SEPARATION, RULE_MOCAP_LOST = 0, 1, 2, 3
 RULE_NAMES = ("geofence", "arena", "separation", "mocap_lost")
+N_RULES = 4  # len(RULE_NAMES), as a number: a compiled loop must not build the tuple of names
 ACT_NONE, ACT_LAND, ACT_KILL = 0, 1, 2
 ON_LOSS_LAND, ON_LOSS_HOLD, ON_LOSS_CONTINUE = 0, 1, 2
 ON_LOSS_NAMES = {"land": ON_LOSS_LAND, "hold": ON_LOSS_HOLD, "continue": ON_LOSS_CONTINUE}
@@ -105,52 +108,61 @@ def pack_safety(
 
 
 @inline_kernel
-def fence_rule(sf: np.ndarray, px: float, py: float, pz: float) -> tuple[int, int]:
-    """The one fence test: (rule, action) for a position [m; mocap frame]: outside the arena
-    ``(RULE_ARENA, ACT_KILL or ACT_LAND)``, outside the geofence ``(RULE_GEOFENCE,
-    ACT_LAND)``, else ``(-1, ACT_NONE)``. Walls and ceiling; the floor is where vehicles land."""
-    if (
-        px < sf[SF_ARENA]
-        or px > sf[SF_ARENA + 1]
-        or py < sf[SF_ARENA + 2]
-        or py > sf[SF_ARENA + 3]
-        or pz > sf[SF_ARENA + 4]
-    ):
-        return RULE_ARENA, ACT_KILL if sf[SF_KILL] > 0.5 else ACT_LAND
-    if (
-        px < sf[SF_FENCE]
-        or px > sf[SF_FENCE + 1]
-        or py < sf[SF_FENCE + 2]
-        or py > sf[SF_FENCE + 3]
-        or pz > sf[SF_FENCE + 4]
-    ):
+def safety_params(sf: np.ndarray) -> tuple[float, ...]:
+    """The row ``sf`` as a tuple (read once per call of the loop): the compiled rules take
+    it by value, since an array argument costs a reference count at every call (about
+    10 ns per array, which the simulator's tick would pay 200 times a simulated second)."""
+    return (
+        sf[0], sf[1], sf[2], sf[3], sf[4], sf[5], sf[6], sf[7],
+        sf[8], sf[9], sf[10], sf[11], sf[12], sf[13], sf[14], sf[15],
+    )  # fmt: skip
+
+
+@inline_kernel
+def fence_rule(sft: tuple[float, ...], px: float, py: float, pz: float) -> tuple[int, int]:
+    """The one fence test (``sft``: :func:`safety_params`): (rule, action) for a position
+    [m; mocap frame]: outside the arena ``(RULE_ARENA, ACT_KILL or ACT_LAND)``, outside the
+    geofence ``(RULE_GEOFENCE, ACT_LAND)``, else ``(-1, ACT_NONE)``. Walls and ceiling; the
+    floor is where vehicles land."""
+    a, f = SF_ARENA, SF_FENCE
+    if px < sft[a] or px > sft[a + 1] or py < sft[a + 2] or py > sft[a + 3] or pz > sft[a + 4]:
+        return RULE_ARENA, ACT_KILL if sft[SF_KILL] > 0.5 else ACT_LAND
+    if px < sft[f] or px > sft[f + 1] or py < sft[f + 2] or py > sft[f + 3] or pz > sft[f + 4]:
         return RULE_GEOFENCE, ACT_LAND
     return -1, ACT_NONE
 
 
+@inline_kernel
+def too_close(min_m: float, a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
+    """The separation rule for one pair of positions [m]: their distance if both are above
+    :data:`SEPARATION_MIN_Z_M` and they are closer than ``min_m``, else -1."""
+    if a[2] <= SEPARATION_MIN_Z_M or b[2] <= SEPARATION_MIN_Z_M:
+        return -1.0
+    dx, dy, dz = a[0] - b[0], a[1] - b[1], a[2] - b[2]
+    d2 = dx * dx + dy * dy + dz * dz
+    return math.sqrt(d2) if d2 < min_m * min_m else -1.0  # no root for the pairs far apart
+
+
 @kernel
-def separation_rule(p: np.ndarray, judged: np.ndarray, sf: np.ndarray) -> tuple[int, int, float]:
+def separation_rule(p: np.ndarray, judged: np.ndarray, min_m: float) -> tuple[int, int, float]:
     """The separation rule over all pairs of positions ``p`` (N, 3) [m] whose ``judged``
-    (N,) flag is set and that are above :data:`SEPARATION_MIN_Z_M`: the first pair (a < b,
-    in order) closer than the threshold, as (a, b, distance [m]), or (-1, -1, inf)."""
+    (N,) flag is set: the first pair (a < b, in order) :func:`too_close`, as (a, b, distance
+    [m]), or (-1, -1, inf). The simulator's tick walks the pairs in the same order."""
     n = p.shape[0]
     for a in range(n):
-        if judged[a] < 0.5 or p[a, 2] <= SEPARATION_MIN_Z_M:
-            continue
         for b in range(a + 1, n):
-            if judged[b] < 0.5 or p[b, 2] <= SEPARATION_MIN_Z_M:
-                continue
-            dx, dy, dz = p[a, 0] - p[b, 0], p[a, 1] - p[b, 1], p[a, 2] - p[b, 2]
-            d = math.sqrt(dx * dx + dy * dy + dz * dz)
-            if d < sf[SF_MINSEP]:
-                return a, b, d
+            if judged[a] > 0.5 and judged[b] > 0.5:
+                d = too_close(min_m, (p[a, 0], p[a, 1], p[a, 2]), (p[b, 0], p[b, 1], p[b, 2]))
+                if d >= 0.0:
+                    return a, b, d
     return -1, -1, math.inf
 
 
 @inline_kernel
-def mocap_lost(sf: np.ndarray, t: float, age_s: float) -> bool:
-    """The mocap watchdog: no valid own sample for longer than the timeout, once armed."""
-    return t > sf[SF_T_ARM] and age_s > sf[SF_MOCAP_S]
+def mocap_lost(t_arm: float, timeout_s: float, t: float, age_s: float) -> bool:
+    """The mocap watchdog: no valid own sample for longer than ``timeout_s``
+    (``sf[SF_MOCAP_S]``) once the schedule has armed (``t_arm``: ``sf[SF_T_ARM]``) [s]."""
+    return t > t_arm and age_s > timeout_s
 
 
 @inline_kernel
@@ -173,39 +185,51 @@ def _force_land(cs: np.ndarray, i: int, phase: int) -> None:
 
 
 @kernel
-def safety_tick(
-    cs: np.ndarray, sf: np.ndarray, scratch: np.ndarray, t: float, ev: np.ndarray, evn: np.ndarray
-) -> None:
+def safety_tick(cs: np.ndarray, sft: tuple[float, ...], t: float, ev: np.ndarray, evn: np.ndarray) -> None:
     """The rules on the controller's state ``cs`` (N, CS_SIZE) at time t [s], in the
-    simulator. ``cs[i, CS_SAFETY]`` holds the bits of the rules that held for vehicle i at
-    the last tick; each rule's onset is logged (event ``safety``, value = rule code) and,
-    with ``sf[SF_ACT]``, the decisions are applied while a rule holds, as ``fly`` applies
-    them. ``scratch`` (N, 2): per vehicle, judged on fence and separation (its pose is
-    fresh) and this tick's bits."""
+    simulator (``sft``: :func:`safety_params`). ``cs[i, CS_SAFETY]`` holds the bits of the
+    rules that held for vehicle i at the last tick; each rule's onset is logged (event
+    ``safety``, value = rule code) and, with ``SF_ACT``, the decisions are applied while a
+    rule holds, as ``fly`` applies them. About 50 ns a tick at two vehicles, most of it the
+    call itself (measured on the early-return path: 40 ns), 3-5 % of the loop."""
     n = cs.shape[0]
     if not airborne(int(cs[0, CS_PHASE])):
         return
+    o = CS_OWN + CH_P
+    changed = False  # any rule holding now or at the last tick
     for i in range(n):
-        scratch[i, 0] = 0.0
-        scratch[i, 1] = 0.0
-        if int(cs[i, CS_PHASE]) == PH_LANDED:
-            continue
-        if mocap_lost(sf, t, t - cs[i, CS_MTIME]):
-            scratch[i, 1] = float(1 << RULE_MOCAP_LOST)
-            continue
-        scratch[i, 0] = 1.0
-        rule, _ = fence_rule(sf, cs[i, CS_OWN + CH_P], cs[i, CS_OWN + CH_P + 1], cs[i, CS_OWN + CH_P + 2])
-        if rule >= 0:
-            scratch[i, 1] = float(1 << rule)
-    a, b, _ = separation_rule(cs[:, CS_OWN + CH_P : CS_OWN + CH_P + 3], scratch[:, 0], sf)
-    if a >= 0:
-        scratch[a, 1] = float(int(scratch[a, 1]) | 1 << RULE_SEPARATION)
-        scratch[b, 1] = float(int(scratch[b, 1]) | 1 << RULE_SEPARATION)
-    act = sf[SF_ACT] > 0.5
+        judged = 0.0
+        bits = 0
+        if int(cs[i, CS_PHASE]) != PH_LANDED:
+            if mocap_lost(sft[SF_T_ARM], sft[SF_MOCAP_S], t, t - cs[i, CS_MTIME]):
+                bits = 1 << RULE_MOCAP_LOST
+            else:
+                judged = 1.0
+                rule, _ = fence_rule(sft, cs[i, o], cs[i, o + 1], cs[i, o + 2])
+                if rule >= 0:
+                    bits = 1 << rule
+        cs[i, CS_SAFETY_JUDGED] = judged
+        cs[i, CS_SAFETY_NOW] = bits
+        changed = changed or bits != 0 or cs[i, CS_SAFETY] != 0.0
+    # separation: the first close pair in the order of separation_rule
+    first = -1
+    second = -1
+    for a in range(n):
+        for b in range(a + 1, n):
+            if first < 0 and cs[a, CS_SAFETY_JUDGED] > 0.5 and cs[b, CS_SAFETY_JUDGED] > 0.5:
+                pa = (cs[a, o], cs[a, o + 1], cs[a, o + 2])
+                if too_close(sft[SF_MINSEP], pa, (cs[b, o], cs[b, o + 1], cs[b, o + 2])) >= 0.0:
+                    first, second = a, b
+    if first < 0 and not changed:
+        return  # nothing holds and nothing held: the common case
+    if first >= 0:
+        cs[first, CS_SAFETY_NOW] = float(int(cs[first, CS_SAFETY_NOW]) | 1 << RULE_SEPARATION)
+        cs[second, CS_SAFETY_NOW] = float(int(cs[second, CS_SAFETY_NOW]) | 1 << RULE_SEPARATION)
+    act = sft[SF_ACT] > 0.5
     for i in range(n):
-        now = int(scratch[i, 1])
+        now = int(cs[i, CS_SAFETY_NOW])
         was = int(cs[i, CS_SAFETY])
-        for r in range(len(RULE_NAMES)):
+        for r in range(N_RULES):
             if now & (1 << r) and not was & (1 << r):
                 log_event(ev, evn, t, i, EV_SAFETY, float(r))
         cs[i, CS_SAFETY] = float(now)
@@ -213,14 +237,14 @@ def safety_tick(
             continue
         if now & (1 << RULE_MOCAP_LOST):
             _force_land(cs, i, PH_LAND)
-            policy = int(sf[SF_ON_LOSS])
+            policy = int(sft[SF_ON_LOSS])
             for j in range(n):
                 if j != i and policy == ON_LOSS_LAND:
                     _force_land(cs, j, PH_LAND)
                 elif j != i and policy == ON_LOSS_HOLD and int(cs[j, CS_FORCE]) < 0:
                     cs[j, CS_FORCE] = PH_HOLD
         if now & (1 << RULE_ARENA):
-            _force_land(cs, i, PH_LANDED if sf[SF_KILL] > 0.5 else PH_LAND)
+            _force_land(cs, i, PH_LANDED if sft[SF_KILL] > 0.5 else PH_LAND)
         if now & (1 << RULE_GEOFENCE):
             _force_land(cs, i, PH_LAND)
         if now & (1 << RULE_SEPARATION):

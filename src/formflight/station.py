@@ -102,6 +102,9 @@ from .safety import (
     RULE_ARENA,
     RULE_GEOFENCE,
     SF_FENCE,
+    SF_MINSEP,
+    SF_MOCAP_S,
+    SF_T_ARM,
     airborne,
     fence_rule,
     mocap_lost,
@@ -323,9 +326,9 @@ def warm_kernels(st: Any) -> None:
     control_tick(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
     # the supervisor's rules (formflight.safety), with the argument types the station uses
     airborne(0)
-    mocap_lost(st.sf, 0.0, 0.0)
-    fence_rule(st.sf, 0.0, 0.0, 0.0)
-    separation_rule(cs[:, CS_OWN : CS_OWN + 3], np.zeros(len(st.names)), st.sf)
+    mocap_lost(st.sf[SF_T_ARM], st.sf[SF_MOCAP_S], 0.0, 0.0)
+    fence_rule(tuple(float(v) for v in st.sf), 0.0, 0.0, 0.0)
+    separation_rule(cs[:, CS_OWN : CS_OWN + 3], np.zeros(len(st.names)), st.sf[SF_MINSEP])
 
 
 class GroundStation:
@@ -383,6 +386,7 @@ class GroundStation:
         self.safety = safety or SafetyConfig.from_scenario(sc)
         self._sf_of: SafetyConfig | None = None  # the settings self._sf was packed for
         self._sf = np.zeros(0)
+        self._fence: tuple[float, ...] = ()
         if mocap == "mavlink":  # positions are estimates: the separation rule keeps a margin
             self.safety = dataclasses.replace(
                 self.safety, min_separation_m=self.safety.min_separation_m + 2.0 * ESTIMATE_ERROR_M
@@ -1198,7 +1202,7 @@ class GroundStation:
             # mocap loss: this vehicle cannot be position-controlled; its autopilot lands it.
             # Only plausible poses count: a body streamed as NaN or jumping is as good as lost.
             seen = self.accepted[name]
-            if name not in self.lost and mocap_lost(sf, t, now_host - seen):
+            if name not in self.lost and mocap_lost(sf[SF_T_ARM], sf[SF_MOCAP_S], t, now_host - seen):
                 self.lost.add(name)
                 self.vehicles[name].land()
                 why = f"{now_host - seen:.2f} s without a plausible pose"
@@ -1223,7 +1227,7 @@ class GroundStation:
                 self.bad_estimate_since.pop(name, None)
             elif now_host - self.bad_estimate_since.setdefault(name, now_host) > ESTIMATE_GRACE_S:
                 self._land(i, t, bad)
-            rule, action = fence_rule(sf, p[0], p[1], p[2])  # the one fence test (safety.py)
+            rule, action = fence_rule(self._fence, p[0], p[1], p[2])  # the one fence test (safety.py)
             where = f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m"
             if rule == RULE_ARENA and action == ACT_KILL:
                 self._kill(i, t, f"outside the arena at {where}")
@@ -1233,7 +1237,7 @@ class GroundStation:
                 self._land(i, t, f"geofence at {where}")
         # separation, all pairs (vehicles with a stale pose left out)
         judged = np.array([0.0 if n in self.lost else 1.0 for n in self.names])
-        a, b, d = separation_rule(self.cs[:, CS_OWN : CS_OWN + 3], judged, sf)
+        a, b, d = separation_rule(self.cs[:, CS_OWN : CS_OWN + 3], judged, sf[SF_MINSEP])
         if a >= 0:
             why = f"separation {self.names[a]}-{self.names[b]} {d:.2f} m < {s.min_separation_m:.2f} m"
             for i in range(len(self.names)):
@@ -1250,6 +1254,7 @@ class GroundStation:
                 mocap_timeout_s=s.mocap_timeout_s,
                 on_loss=s.others_on_loss,
             )
+            self._fence = tuple(float(v) for v in self._sf)  # by value, as the rules take it
             self._sf_of = s
         return self._sf
 
