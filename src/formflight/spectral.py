@@ -27,7 +27,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ._jit import kernel
+from ._jit import inline_kernel, kernel
 
 __all__ = ["butter_highpass_sos", "sosfiltfilt", "welch"]
 
@@ -274,6 +274,27 @@ def _sosfilt_zi(sos: np.ndarray) -> np.ndarray:
     return zi
 
 
+@inline_kernel
+def _cascade(
+    sos: np.ndarray, zi: np.ndarray, st: np.ndarray, buf: np.ndarray, start: int, stop: int, step: int
+) -> None:
+    """One pass of the cascade ``sos`` over ``buf[start:stop:step]`` in place, from the
+    states ``zi`` scaled by the pass's first sample (``st`` (ns, 2): the states). Per sample
+    and section the operations and their order are those of scipy's ``_sosfilt``."""
+    v = buf[start]
+    for s in range(sos.shape[0]):
+        st[s, 0] = zi[s, 0] * v
+        st[s, 1] = zi[s, 1] * v
+    for i in range(start, stop, step):
+        x_cur = buf[i]
+        for s in range(sos.shape[0]):
+            x_new = sos[s, 0] * x_cur + st[s, 0]
+            st[s, 0] = sos[s, 1] * x_cur - sos[s, 4] * x_new + st[s, 1]
+            st[s, 1] = sos[s, 2] * x_cur - sos[s, 5] * x_new
+            x_cur = x_new
+        buf[i] = x_cur
+
+
 @kernel
 def _sosfiltfilt_kernel(
     sos: np.ndarray, zi: np.ndarray, x: np.ndarray, edge: int, extended: bool
@@ -304,32 +325,8 @@ def _sosfiltfilt_kernel(
                 buf[edge + i] = x[i, c]
             for i in range(edge):
                 buf[edge + n_t + i] = 2.0 * x1 - x[n_t - 2 - i, c]
-        # forward pass from zi * (first sample)
-        v = buf[0]
-        for s in range(n_s):
-            st[s, 0] = zi[s, 0] * v
-            st[s, 1] = zi[s, 1] * v
-        for i in range(n):
-            x_cur = buf[i]
-            for s in range(n_s):
-                x_new = sos[s, 0] * x_cur + st[s, 0]
-                st[s, 0] = sos[s, 1] * x_cur - sos[s, 4] * x_new + st[s, 1]
-                st[s, 1] = sos[s, 2] * x_cur - sos[s, 5] * x_new
-                x_cur = x_new
-            buf[i] = x_cur
-        # backward pass over the reversed output, from zi * (its first sample)
-        v = buf[n - 1]
-        for s in range(n_s):
-            st[s, 0] = zi[s, 0] * v
-            st[s, 1] = zi[s, 1] * v
-        for i in range(n - 1, -1, -1):
-            x_cur = buf[i]
-            for s in range(n_s):
-                x_new = sos[s, 0] * x_cur + st[s, 0]
-                st[s, 0] = sos[s, 1] * x_cur - sos[s, 4] * x_new + st[s, 1]
-                st[s, 1] = sos[s, 2] * x_cur - sos[s, 5] * x_new
-                x_cur = x_new
-            buf[i] = x_cur
+        _cascade(sos, zi, st, buf, 0, n, 1)  # forward, from zi * (first sample)
+        _cascade(sos, zi, st, buf, n - 1, -1, -1)  # backward over the output, the same way
         for i in range(n_t):
             y[i, c] = buf[edge + i]
     return y
