@@ -72,7 +72,7 @@ def clean_flight(tmp_path, rc: int, out: str, err: str, lab_out: str, height: fl
     """Every phase flown: exit 0, "flight completed", take-off within 10 cm (no overshoot
     beyond it, at the height when the formation begins), a touchdown below 0.3 m/s, and every
     vehicle landed and disarmed by the station (not by its own failsafe)."""
-    assert rc == 0, out + err
+    assert rc == 0, out + err + "\n--- the lab (what each vehicle did, in full):\n" + lab_out
     assert "flight completed" in out
     assert "failsafe" not in lab_out
     # no heartbeat said a vehicle left the command mode, not even once
