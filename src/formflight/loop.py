@@ -90,7 +90,7 @@ from .mission import (
     init_controller,
 )
 from .mocap.simulated import MR_P, MR_Q, MR_T, MR_VALID, capture_frame
-from .safety import safety_params, safety_tick
+from .safety import judge, log_onsets, safety_params
 from .vehicle import VP_TAU, motor_lag_factor
 
 if TYPE_CHECKING:
@@ -412,7 +412,8 @@ def advance(
         if t >= t_c - eps:
             for i in range(n):
                 consume(cs, cp, mring, i, t, mlat, clock[C_KM], ev, evn)
-            safety_tick(cs, sft, t, ev, evn)  # before control, as in the station
+            if judge(cs, sft, t):  # the safety rules, before control as in the station
+                log_onsets(cs, t, ev, evn)
             control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
             for i in range(n):
                 out = (

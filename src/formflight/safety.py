@@ -1,8 +1,9 @@
 """The safety rules: one geofence test, the separation rule, the mocap watchdog and what the
 others do when one vehicle is lost, as pure compiled functions of state. The simulator runs
-them every control tick (:func:`safety_tick`, called by :func:`formflight.loop.advance`) and
-the ground station acts on the same functions every tick (``GroundStation._supervise``), so
-a rule fires in a simulation exactly where it would fire in flight.
+them every control tick (:func:`judge` and :func:`log_onsets`, inlined into
+:func:`formflight.loop.advance`) and the ground station acts on the same functions every
+tick (``GroundStation._supervise``), so a rule fires in a simulation exactly where it would
+fire in flight.
 
 The rules (thresholds packed from the scenario's ``[safety]`` and ``[arena]`` tables,
 :func:`pack_safety`):
@@ -184,17 +185,18 @@ def _force_land(cs: np.ndarray, i: int, phase: int) -> None:
                 cs[j, CS_FORCE] = PH_LAND
 
 
-@kernel
-def safety_tick(cs: np.ndarray, sft: tuple[float, ...], t: float, ev: np.ndarray, evn: np.ndarray) -> None:
-    """The rules on the controller's state ``cs`` (N, CS_SIZE) at time t [s], in the
-    simulator (``sft``: :func:`safety_params`). ``cs[i, CS_SAFETY]`` holds the bits of the
-    rules that held for vehicle i at the last tick; each rule's onset is logged (event
-    ``safety``, value = rule code) and, with ``SF_ACT``, the decisions are applied while a
-    rule holds, as ``fly`` applies them. About 50 ns a tick at two vehicles, most of it the
-    call itself (measured on the early-return path: 40 ns), 3-5 % of the loop."""
+@inline_kernel
+def judge(cs: np.ndarray, sft: tuple[float, ...], t: float) -> bool:
+    """The rules on the controller's state ``cs`` (N, CS_SIZE) at time t [s] (``sft``:
+    :func:`safety_params`): this tick's bits per vehicle go to ``cs[i, CS_SAFETY_NOW]``
+    and, with ``SF_ACT``, the decisions are applied while a rule holds, as ``fly`` applies
+    them. Returns whether any vehicle's bits differ from the last tick's
+    (``cs[i, CS_SAFETY]``): then :func:`log_onsets` must run. No call with array arguments
+    in here: a compiled function containing one pays reference counts at every call, even
+    when the call is not taken (about 24 ns), and this runs at every control tick."""
     n = cs.shape[0]
     if not airborne(int(cs[0, CS_PHASE])):
-        return
+        return False
     o = CS_OWN + CH_P
     changed = False  # any rule holding now or at the last tick
     for i in range(n):
@@ -221,18 +223,15 @@ def safety_tick(cs: np.ndarray, sft: tuple[float, ...], t: float, ev: np.ndarray
                 if too_close(sft[SF_MINSEP], pa, (cs[b, o], cs[b, o + 1], cs[b, o + 2])) >= 0.0:
                     first, second = a, b
     if first < 0 and not changed:
-        return  # nothing holds and nothing held: the common case
+        return False  # nothing holds and nothing held: the common case
     if first >= 0:
         cs[first, CS_SAFETY_NOW] = float(int(cs[first, CS_SAFETY_NOW]) | 1 << RULE_SEPARATION)
         cs[second, CS_SAFETY_NOW] = float(int(cs[second, CS_SAFETY_NOW]) | 1 << RULE_SEPARATION)
     act = sft[SF_ACT] > 0.5
+    differs = False
     for i in range(n):
         now = int(cs[i, CS_SAFETY_NOW])
-        was = int(cs[i, CS_SAFETY])
-        for r in range(N_RULES):
-            if now & (1 << r) and not was & (1 << r):
-                log_event(ev, evn, t, i, EV_SAFETY, float(r))
-        cs[i, CS_SAFETY] = float(now)
+        differs = differs or now != int(cs[i, CS_SAFETY])
         if not act or now == 0:
             continue
         if now & (1 << RULE_MOCAP_LOST):
@@ -250,3 +249,25 @@ def safety_tick(cs: np.ndarray, sft: tuple[float, ...], t: float, ev: np.ndarray
         if now & (1 << RULE_SEPARATION):
             for j in range(n):
                 _force_land(cs, j, PH_LAND)
+    return differs
+
+
+@inline_kernel
+def log_onsets(cs: np.ndarray, t: float, ev: np.ndarray, evn: np.ndarray) -> None:
+    """After :func:`judge` said so: each rule's onset per vehicle as an event ``safety``
+    (value = rule code), and this tick's bits kept for the next."""
+    for i in range(cs.shape[0]):
+        now = int(cs[i, CS_SAFETY_NOW])
+        was = int(cs[i, CS_SAFETY])
+        for r in range(N_RULES):
+            if now & (1 << r) and not was & (1 << r):
+                log_event(ev, evn, t, i, EV_SAFETY, float(r))
+        cs[i, CS_SAFETY] = float(now)
+
+
+@kernel
+def safety_tick(cs: np.ndarray, sft: tuple[float, ...], t: float, ev: np.ndarray, evn: np.ndarray) -> None:
+    """:func:`judge`, then :func:`log_onsets` when needed: one control tick's safety work,
+    as :func:`formflight.loop.advance` does it (inlined there)."""
+    if judge(cs, sft, t):
+        log_onsets(cs, t, ev, evn)
