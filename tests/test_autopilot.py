@@ -12,6 +12,7 @@ from formflight.autopilot import (
     SP_ARMED,
     SP_FAILSAFE,
     SP_SIZE,
+    autopilot_events,
     autopilot_tick,
     init_autopilot,
 )
@@ -50,9 +51,9 @@ def rig(st, on_ground=False, yaw=0.0):
 
 
 def tick(st, r, t):
-    autopilot_tick(
-        r["x"], st.vp, st.op, r["sp"], r["fcmd"], r["lring"], r["lcount"], t, DT, r["ev"], r["evn"]
-    )
+    """One onboard tick, then its events logged, as the loop does."""
+    if autopilot_tick(r["x"], st.vp, st.op, r["sp"], r["fcmd"], r["lring"], r["lcount"], t, DT):
+        autopilot_events(r["sp"], t, r["ev"], r["evn"])
 
 
 def events(r):

@@ -33,7 +33,11 @@ SP_RINT = 7  # rate-loop integral (3)
 SP_FAILSAFE = 10
 SP_GUST = 11  # simulator bookkeeping: index of the next gust event
 SP_OUTSIDE = 12  # simulator bookkeeping: vehicle outside the arena
-SP_SIZE = 13
+SP_EVENTS = 13  # events of this tick not yet logged (bits: AP_EV_*; autopilot_events logs them)
+SP_SIZE = 14
+
+#: the autopilot's events, as bits of ``SP_EVENTS`` in the order they are logged
+AP_EV_DISARMED_BY_COMMAND, AP_EV_FAILSAFE, AP_EV_DISARMED_BY_FAILSAFE = 1, 2, 4
 
 
 @dataclass(frozen=True)
@@ -147,13 +151,18 @@ def autopilot_tick(
     lcount: np.ndarray,
     t: float,
     dt: float,
-    ev: np.ndarray,
-    evn: np.ndarray,
-) -> None:
+) -> int:
     """One onboard tick at time t [s] for every vehicle: receive, failsafe, attitude loop,
-    allocation. Writes motor thrust commands (N, 4) [N] into ``fcmd``."""
+    allocation. Writes motor thrust commands (N, 4) [N] into ``fcmd``.
+
+    Returns how many vehicles have events of this tick (disarmed, failsafe), kept in
+    ``sp[i, SP_EVENTS]`` for :func:`autopilot_events` to log: the tick itself makes no
+    event-table call, because a compiled function that contains one pays reference counts
+    on its arrays at every call, even when it is not taken (docs/performance.md)."""
     n = x.shape[0]
+    pending = 0
     for i in range(n):
+        sp[i, SP_EVENTS] = 0.0
         slot = receive(lring, lcount, i, t)
         if slot >= 0:
             for a in range(4):
@@ -163,24 +172,26 @@ def autopilot_tick(
             sp[i, SP_ARMED] = lring[i, slot, LR_ARMED]
             sp[i, SP_LASTRX] = t
             if was > 0.5 and sp[i, SP_ARMED] < 0.5:
-                log_event(ev, evn, t, i, EV_VEHICLE_DISARMED, 0.0)
+                sp[i, SP_EVENTS] += AP_EV_DISARMED_BY_COMMAND
             if sp[i, SP_FAILSAFE] > 0.5 and sp[i, SP_ARMED] > 0.5:
                 sp[i, SP_ARMED] = 1.0  # keep the failsafe until the ground station disarms
         armed = sp[i, SP_ARMED] > 0.5
         if armed and sp[i, SP_FAILSAFE] < 0.5 and t - sp[i, SP_LASTRX] > op[i, OP_FAILSAFE_S]:
             sp[i, SP_FAILSAFE] = 1.0
-            log_event(ev, evn, t, i, EV_FAILSAFE, 1.0)
+            sp[i, SP_EVENTS] += AP_EV_FAILSAFE
         qw, qx, qy, qz = sp[i, SP_Q], sp[i, SP_Q + 1], sp[i, SP_Q + 2], sp[i, SP_Q + 3]
         thrust = sp[i, SP_THRUST]
         if armed and sp[i, SP_FAILSAFE] > 0.5:
             if x[i, X_GROUND] > 0.5:
                 sp[i, SP_ARMED] = 0.0
                 armed = False
-                log_event(ev, evn, t, i, EV_VEHICLE_DISARMED, 1.0)
+                sp[i, SP_EVENTS] += AP_EV_DISARMED_BY_FAILSAFE
             else:
                 _, _, psi = quat_to_euler(x[i, X_QW], x[i, X_QW + 1], x[i, X_QW + 2], x[i, X_QW + 3])
                 qw, qx, qy, qz = euler_to_quat(0.0, 0.0, psi)
                 thrust = op[i, OP_FAILSAFE_THRUST] * vp[i, VP_MASS] * vp[i, VP_G]
+        if sp[i, SP_EVENTS] != 0.0:
+            pending += 1
         if not armed:
             for a in range(4):
                 fcmd[i, a] = 0.0
@@ -218,3 +229,19 @@ def autopilot_tick(
         fcmd[i, 1] = f2
         fcmd[i, 2] = f3
         fcmd[i, 3] = f4
+    return pending
+
+
+@inline_kernel
+def autopilot_events(sp: np.ndarray, t: float, ev: np.ndarray, evn: np.ndarray) -> None:
+    """Log the events :func:`autopilot_tick` kept at time t [s], vehicle by vehicle in the
+    order it found them, and clear them."""
+    for i in range(sp.shape[0]):
+        bits = int(sp[i, SP_EVENTS])
+        if bits & AP_EV_DISARMED_BY_COMMAND:
+            log_event(ev, evn, t, i, EV_VEHICLE_DISARMED, 0.0)
+        if bits & AP_EV_FAILSAFE:
+            log_event(ev, evn, t, i, EV_FAILSAFE, 1.0)
+        if bits & AP_EV_DISARMED_BY_FAILSAFE:
+            log_event(ev, evn, t, i, EV_VEHICLE_DISARMED, 1.0)
+        sp[i, SP_EVENTS] = 0.0

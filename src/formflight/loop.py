@@ -36,6 +36,7 @@ from .autopilot import (
     SP_GUST,
     SP_OUTSIDE,
     SP_SIZE,
+    autopilot_events,
     autopilot_tick,
     init_autopilot,
 )
@@ -101,7 +102,7 @@ if TYPE_CHECKING:
     ConsumeFn = Callable[[_A, _A, _A, int, float, float, int, _A, _A], None]
     ControlFn = Callable[[_A, _A, _A, _A, float, float, _A, _A], None]
     SendFn = Callable[[_A, int, _A, _A, int, float, float, _A], None]
-    AutopilotFn = Callable[[_A, _A, _A, _A, _A, _A, _A, float, float, _A, _A], None]
+    AutopilotFn = Callable[[_A, _A, _A, _A, _A, _A, _A, float, float], int]
     WriteLogFn = Callable[[_A, _A, _A, _A, _A, int, float], None]
 
 # ---- clock (int64) ----
@@ -433,7 +434,8 @@ def advance(
             clock[C_KL] += 1
             t_l = clock[C_KL] / fl
         if t >= t_a - eps:
-            autopilot(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa, ev, evn)
+            if autopilot(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa):
+                autopilot_events(sp, t, ev, evn)
             clock[C_KA] += 1
             t_a = clock[C_KA] / fa
         if t >= t_g - eps:
@@ -491,7 +493,8 @@ def advance_vehicles(
             clock[C_NPHYS] += _integrate(x, vp, fcmd, sp, gusts, t, t_ev, 1.0 / dt, model)
         t = t_ev
         if t >= t_a - eps:
-            autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa, ev, evn)
+            if autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa):
+                autopilot_events(sp, t, ev, evn)
             clock[C_KA] += 1
             t_a = clock[C_KA] / fa
     tnow[0] = t
@@ -552,20 +555,8 @@ def signatures(w: World) -> dict[str, tuple]:
         "control_tick": (none, (t(w.cs), t(w.cp), t(w.tp), t(w.mp), f8, f8, t(w.ev), t(w.evn))),
         "send": (none, (t(w.cs), i8, t(w.lring), t(w.lcount), i8, f8, f8, t(w.lloss))),
         "autopilot_tick": (
-            none,
-            (
-                t(w.x),
-                t(w.vp),
-                t(w.op),
-                t(w.sp),
-                t(w.fcmd),
-                t(w.lring),
-                t(w.lcount),
-                f8,
-                f8,
-                t(w.ev),
-                t(w.evn),
-            ),
+            i8,
+            (t(w.x), t(w.vp), t(w.op), t(w.sp), t(w.fcmd), t(w.lring), t(w.lcount), f8, f8),
         ),
         "_write_log": (none, (t(w.x), t(w.cs), t(w.sp), t(w.log_t), t(w.log), i8, f8)),
     }
