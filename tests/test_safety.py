@@ -35,9 +35,10 @@ from formflight.safety import (
     SF_MOCAP_S,
     SF_T_ARM,
     fence_rule,
+    judge,
+    log_onsets,
     mocap_lost,
     pack_safety,
-    safety_tick,
     separation_rule,
 )
 from formflight.scenario import ScenarioError, load_scenario, with_overrides
@@ -50,6 +51,12 @@ PAPER = load_scenario("paper")  # arena +-2.5 m x +-2.5 m x 2.7 m; geofence 0.15
 def _t(sf):
     """The row as the compiled rules take it (safety_params)."""
     return tuple(float(v) for v in sf)
+
+
+def safety_tick(cs, sft, t, ev, evn):
+    """One control tick's safety work, as formflight.loop.advance does it."""
+    if judge(cs, sft, t):
+        log_onsets(cs, t, ev, evn)
 
 
 def test_the_fence_box_and_the_arena_box():

@@ -263,11 +263,3 @@ def log_onsets(cs: np.ndarray, t: float, ev: np.ndarray, evn: np.ndarray) -> Non
             if now & (1 << r) and not was & (1 << r):
                 log_event(ev, evn, t, i, EV_SAFETY, float(r))
         cs[i, CS_SAFETY] = float(now)
-
-
-@kernel
-def safety_tick(cs: np.ndarray, sft: tuple[float, ...], t: float, ev: np.ndarray, evn: np.ndarray) -> None:
-    """:func:`judge`, then :func:`log_onsets` when needed: one control tick's safety work,
-    as :func:`formflight.loop.advance` does it (inlined there)."""
-    if judge(cs, sft, t):
-        log_onsets(cs, t, ev, evn)
