@@ -142,3 +142,29 @@ def test_event_table_counts_overflow_without_failing():
         log_event(ev, evn, float(k), 1, EV_PHASE, 3.0)
     assert evn[0] == 5
     assert ev.tolist() == [[0.0, 1.0, EV_PHASE, 3.0], [1.0, 1.0, EV_PHASE, 3.0]]
+
+
+def test_one_log_row_for_the_controllers_fields():
+    """controller_log_row fills the fields both worlds' logs share from the controller state
+    (the simulator's row adds its truth, the station's its measured attitude): the same
+    values as the simulator's log of a run, and nothing else of the row."""
+    from formflight.log import LF, LOG_SIZE
+    from formflight.loop import C_NLOG
+    from formflight.mission import controller_log_row
+    from formflight.scenario import load_scenario, with_overrides
+    from formflight.sim import build_world
+
+    sc = with_overrides(load_scenario("paper"), {"duration_s": 10.0, "settle_s": 1.0})
+    world, info = build_world(sc, 3)
+    world.advance(8.0)  # in formation
+    k = int(world.clock[C_NLOG]) - 1  # the last row written
+    t = float(world.log_t[k])
+    shared = ("phase", "x_meas", "vx_est", "x_ref", "vx_ref", "ax_ff", "ax_cmd", "roll_cmd", "pitch_cmd")
+    shared += ("thrust_cmd", "mocap_age", "sigma_x", "sigma_y")
+    for i in range(len(info.names)):
+        row = np.full(LOG_SIZE, np.nan)
+        controller_log_row(world.cs, i, t, row)
+        written = {f for f in LF if not np.isnan(row[LF[f]])}
+        assert set(shared) <= written and not written & {"x", "vx", "roll", "armed", "ground"}
+        for f in written:
+            assert row[LF[f]] == world.log[k, i, LF[f]], f

@@ -50,44 +50,25 @@ from .dynamics import (
     quat_to_euler,
     step_vehicle,
 )
-from .estimation import CH_OUT1
 from .events import EV_ARENA_EXIT, log_event
 from .link.simulated import send
 from .log import (
     L_ARMED,
-    L_AXCMD,
-    L_AXFF,
     L_F1,
     L_GROUND,
-    L_MAGE,
     L_P,
-    L_PHASE,
     L_ROLL,
-    L_ROLLCMD,
-    L_SIGX,
-    L_THRUST,
     L_VX,
-    L_VXEST,
-    L_VXREF,
     L_X,
-    L_XMEAS,
-    L_XREF,
     LOG_SIZE,
 )
 from .mission import (
-    CS_ACC,
     CS_CMD,
     CS_MNEXT,
-    CS_MTIME,
-    CS_OWN,
-    CS_PHASE,
-    CS_R,
-    CS_RA,
-    CS_RV,
-    CS_SIGMA,
     CS_SIZE,
     consume_sample,
     control_tick,
+    controller_log_row,
     init_controller,
 )
 from .mocap.simulated import MR_P, MR_Q, MR_T, MR_VALID, capture_frame
@@ -316,29 +297,16 @@ def _write_log(
     n = x.shape[0]
     for i in range(n):
         row = log[k, i]
-        row[L_PHASE] = cs[i, CS_PHASE]
+        controller_log_row(cs, i, t, row)  # what the ground station knows; then the truth
         for a in range(3):
             row[L_X + a] = x[i, X_PX + a]
             row[L_VX + a] = x[i, X_VX + a]
             row[L_P + a] = x[i, X_WX + a]
-            row[L_XMEAS + a] = cs[i, CS_OWN + a]
-            row[L_VXEST + a] = cs[i, CS_OWN + CH_OUT1 + a]
-            row[L_XREF + a] = cs[i, CS_R + a]
-            row[L_VXREF + a] = cs[i, CS_RV + a]
-            row[L_AXFF + a] = cs[i, CS_RA + a]
-            row[L_AXCMD + a] = cs[i, CS_ACC + a]
         phi, theta, psi = quat_to_euler(x[i, X_QW], x[i, X_QW + 1], x[i, X_QW + 2], x[i, X_QW + 3])
         row[L_ROLL] = phi
         row[L_ROLL + 1] = theta
         row[L_ROLL + 2] = psi
-        cphi, cth, _ = quat_to_euler(cs[i, CS_CMD], cs[i, CS_CMD + 1], cs[i, CS_CMD + 2], cs[i, CS_CMD + 3])
-        row[L_ROLLCMD] = cphi
-        row[L_ROLLCMD + 1] = cth
-        row[L_THRUST] = cs[i, CS_CMD + 4]
         row[L_ARMED] = sp[i, SP_ARMED]
-        row[L_MAGE] = t - cs[i, CS_MTIME]
-        row[L_SIGX] = cs[i, CS_SIGMA]
-        row[L_SIGX + 1] = cs[i, CS_SIGMA + 1]
         row[L_GROUND] = x[i, X_GROUND]
         for a in range(4):
             row[L_F1 + a] = x[i, X_F1 + a]

@@ -47,9 +47,23 @@ from .control import (
     position_control,
     reset_position_memory,
 )
+from .dynamics import quat_to_euler
 from .estimation import CH_OUT1, CH_P, CH_SIZE, CH_T, FILTER_NONE, channel_push
 from .events import EV_FORMATION_FLAG, EV_PHASE, log_event
 from .formation import follower_reference, follower_reference_derivatives
+from .log import (
+    L_AXCMD,
+    L_AXFF,
+    L_MAGE,
+    L_PHASE,
+    L_ROLLCMD,
+    L_SIGX,
+    L_THRUST,
+    L_VXEST,
+    L_VXREF,
+    L_XMEAS,
+    L_XREF,
+)
 from .trajectory import min_jerk, plan
 
 if TYPE_CHECKING:
@@ -105,6 +119,31 @@ LANDED_Z_M = 0.03
 #: (the autopilots' own landings do the same: PX4 MPC_LAND_SPEED, ArduPilot LAND_SPEED)
 LAND_FINAL_Z_M = 0.3
 LAND_FINAL_SPEED_M_S = 0.15
+
+
+@inline_kernel
+def controller_log_row(cs: np.ndarray, i: int, t: float, row: np.ndarray) -> None:
+    """The fields of vehicle i's log row (``log.LOG_FIELDS``) that come from the ground
+    station's state at time t [s]: phase, measured position, estimated velocity, the
+    reference and its derivatives, the feed-forward and commanded accelerations, the
+    commanded attitude and thrust, the mocap age and the sliding variables. Both worlds'
+    rows start from it: the simulator adds its truth (``loop._write_log``), the ground
+    station the measured attitude and the autopilot's armed state (``GroundStation._log``)."""
+    row[L_PHASE] = cs[i, CS_PHASE]
+    for a in range(3):
+        row[L_XMEAS + a] = cs[i, CS_OWN + a]
+        row[L_VXEST + a] = cs[i, CS_OWN + CH_OUT1 + a]
+        row[L_XREF + a] = cs[i, CS_R + a]
+        row[L_VXREF + a] = cs[i, CS_RV + a]
+        row[L_AXFF + a] = cs[i, CS_RA + a]
+        row[L_AXCMD + a] = cs[i, CS_ACC + a]
+    cphi, cth, _ = quat_to_euler(cs[i, CS_CMD], cs[i, CS_CMD + 1], cs[i, CS_CMD + 2], cs[i, CS_CMD + 3])
+    row[L_ROLLCMD] = cphi
+    row[L_ROLLCMD + 1] = cth
+    row[L_THRUST] = cs[i, CS_CMD + 4]
+    row[L_MAGE] = t - cs[i, CS_MTIME]
+    row[L_SIGX] = cs[i, CS_SIGMA]
+    row[L_SIGX + 1] = cs[i, CS_SIGMA + 1]
 
 
 @kernel

@@ -52,27 +52,17 @@ from .link import failsafe, tuning
 from .link.mavlink import APM_STREAMS, MAV_CMD_TAKEOFF, MavlinkVehicle, link_budget
 from .log import (
     L_ARMED,
-    L_AXCMD,
-    L_AXFF,
-    L_MAGE,
-    L_PHASE,
     L_ROLL,
-    L_ROLLCMD,
-    L_SIGX,
-    L_THRUST,
     L_VX,
     L_VXEST,
-    L_VXREF,
     L_X,
     L_XMEAS,
-    L_XREF,
     LOG_FIELDS,
 )
 from .mission import (
     CS_ACC,
     CS_CMD,
     CS_FORCE,
-    CS_MTIME,
     CS_NSAMP,
     CS_OWN,
     CS_PHASE,
@@ -80,7 +70,6 @@ from .mission import (
     CS_R,
     CS_RA,
     CS_RV,
-    CS_SIGMA,
     CS_SIZE,
     MP_T_TAKEOFF,
     PH_FORMATION,
@@ -92,6 +81,7 @@ from .mission import (
     PHASE_NAMES,
     consume_sample,
     control_tick,
+    controller_log_row,
     init_controller,
 )
 from .mocap.plausibility import implausible
@@ -324,6 +314,7 @@ def warm_kernels(st: Any) -> None:
     evn = np.zeros(1, dtype=np.int64)
     consume_sample(cs, st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
     control_tick(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
+    controller_log_row(cs, 0, 0.0, np.zeros(len(LOG_FIELDS)))  # the flight log's row
     # the supervisor's rules (formflight.safety), with the argument types the station uses
     airborne(0)
     mocap_lost(st.sf[SF_T_ARM], st.sf[SF_MOCAP_S], 0.0, 0.0)
@@ -1273,20 +1264,12 @@ class GroundStation:
         """One flight-log row per vehicle (the columns of ``log.LOG_FIELDS``; the true state
         is unknown here, so x/v are the measured position and the estimated velocity)."""
         cs, L = self.cs, self.log_rows
-        L[:, L_PHASE] = cs[:, CS_PHASE]
-        L[:, L_X : L_X + 3] = L[:, L_XMEAS : L_XMEAS + 3] = cs[:, CS_OWN : CS_OWN + 3]
-        L[:, L_VX : L_VX + 3] = L[:, L_VXEST : L_VXEST + 3] = cs[:, CS_OWN + CH_OUT1 : CS_OWN + CH_OUT1 + 3]
-        L[:, L_XREF : L_XREF + 3] = cs[:, CS_R : CS_R + 3]
-        L[:, L_VXREF : L_VXREF + 3] = cs[:, CS_RV : CS_RV + 3]
-        L[:, L_AXFF : L_AXFF + 3] = cs[:, CS_RA : CS_RA + 3]
-        L[:, L_AXCMD : L_AXCMD + 3] = cs[:, CS_ACC : CS_ACC + 3]
-        L[:, L_THRUST] = cs[:, CS_CMD + 4]
-        L[:, L_MAGE] = t - cs[:, CS_MTIME]
-        L[:, L_SIGX : L_SIGX + 2] = cs[:, CS_SIGMA : CS_SIGMA + 2]
         for i, name in enumerate(self.names):
+            controller_log_row(cs, i, t, L[i])  # the same fields as in a simulation's log
             L[i, L_ROLL : L_ROLL + 3] = quat_to_euler(*cs[i, CS_QMEAS : CS_QMEAS + 4])
-            L[i, L_ROLLCMD : L_ROLLCMD + 2] = quat_to_euler(*cs[i, CS_CMD : CS_CMD + 4])[:2]
             L[i, L_ARMED] = 1.0 if self.vehicles[name].tm.armed else 0.0
+        L[:, L_X : L_X + 3] = L[:, L_XMEAS : L_XMEAS + 3]
+        L[:, L_VX : L_VX + 3] = L[:, L_VXEST : L_VXEST + 3]
         if self.writer is not None:
             self.writer.rows(t, self.names, L)
 
