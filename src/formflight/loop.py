@@ -72,7 +72,7 @@ from .mission import (
     init_controller,
 )
 from .mocap.simulated import MR_P, MR_Q, MR_T, MR_VALID, capture_frame
-from .safety import judge, log_onsets, safety_params
+from .safety import RULE_ARENA, fence_rule, judge, log_onsets, safety_params
 from .vehicle import VP_TAU, motor_lag_factor
 
 if TYPE_CHECKING:
@@ -94,9 +94,7 @@ C_SIZE = 7
 # ---- world parameters (float64) ----
 GP_DT, GP_FM, GP_FC, GP_FL, GP_FA, GP_FLOG, GP_MLAT, GP_LLAT, GP_MODEL = 0, 1, 2, 3, 4, 5, 6, 7, 8
 
-GP_ARENA = 9  # xmin, xmax, ymin, ymax, zmin, zmax
-
-GP_SIZE = 15
+GP_SIZE = 9
 
 
 @dataclass
@@ -384,14 +382,9 @@ def advance(
             if judge(cs, sft, t):  # the safety rules, before control as in the station
                 log_onsets(cs, t, ev, evn)
             control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
-            for i in range(n):
-                out = (
-                    x[i, X_PX] < gp[GP_ARENA]
-                    or x[i, X_PX] > gp[GP_ARENA + 1]
-                    or x[i, X_PX + 1] < gp[GP_ARENA + 2]
-                    or x[i, X_PX + 1] > gp[GP_ARENA + 3]
-                    or x[i, X_PX + 2] > gp[GP_ARENA + 5]
-                )
+            for i in range(n):  # the truth leaving the arena: the one fence test, on the true state
+                rule, _ = fence_rule(sft, x[i, X_PX], x[i, X_PX + 1], x[i, X_PX + 2])
+                out = rule == RULE_ARENA
                 if out and sp[i, SP_OUTSIDE] < 0.5:
                     log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X_PX + 2])
                 sp[i, SP_OUTSIDE] = 1.0 if out else 0.0

@@ -144,19 +144,32 @@ def too_close(min_m: float, a: tuple[float, float, float], b: tuple[float, float
     return math.sqrt(d2) if d2 < min_m * min_m else -1.0  # no root for the pairs far apart
 
 
+@inline_kernel
+def _first_close_pair(
+    p: np.ndarray, pcol: int, judged: np.ndarray, jcol: int, min_m: float
+) -> tuple[int, int, float]:
+    """The first pair (a < b, in order) of rows of ``p`` whose flags ``judged[:, jcol]`` are
+    set and whose positions ``p[:, pcol : pcol + 3]`` [m] are :func:`too_close`, as (a, b,
+    distance [m]), or (-1, -1, inf). Columns, not slices: the simulator's tick passes the
+    controller state itself."""
+    n = p.shape[0]
+    for a in range(n):
+        for b in range(a + 1, n):
+            if judged[a, jcol] > 0.5 and judged[b, jcol] > 0.5:
+                pa = (p[a, pcol], p[a, pcol + 1], p[a, pcol + 2])
+                d = too_close(min_m, pa, (p[b, pcol], p[b, pcol + 1], p[b, pcol + 2]))
+                if d >= 0.0:
+                    return a, b, d
+    return -1, -1, math.inf
+
+
 @kernel
 def separation_rule(p: np.ndarray, judged: np.ndarray, min_m: float) -> tuple[int, int, float]:
     """The separation rule over all pairs of positions ``p`` (N, 3) [m] whose ``judged``
     (N,) flag is set: the first pair (a < b, in order) :func:`too_close`, as (a, b, distance
-    [m]), or (-1, -1, inf). The simulator's tick walks the pairs in the same order."""
-    n = p.shape[0]
-    for a in range(n):
-        for b in range(a + 1, n):
-            if judged[a] > 0.5 and judged[b] > 0.5:
-                d = too_close(min_m, (p[a, 0], p[a, 1], p[a, 2]), (p[b, 0], p[b, 1], p[b, 2]))
-                if d >= 0.0:
-                    return a, b, d
-    return -1, -1, math.inf
+    [m]), or (-1, -1, inf). The station calls it; the simulator's tick calls the same pair
+    walk on its controller state."""
+    return _first_close_pair(p, 0, judged.reshape(judged.shape[0], 1), 0, min_m)
 
 
 @inline_kernel
@@ -213,15 +226,7 @@ def judge(cs: np.ndarray, sft: tuple[float, ...], t: float) -> bool:
         cs[i, CS_SAFETY_JUDGED] = judged
         cs[i, CS_SAFETY_NOW] = bits
         changed = changed or bits != 0 or cs[i, CS_SAFETY] != 0.0
-    # separation: the first close pair in the order of separation_rule
-    first = -1
-    second = -1
-    for a in range(n):
-        for b in range(a + 1, n):
-            if first < 0 and cs[a, CS_SAFETY_JUDGED] > 0.5 and cs[b, CS_SAFETY_JUDGED] > 0.5:
-                pa = (cs[a, o], cs[a, o + 1], cs[a, o + 2])
-                if too_close(sft[SF_MINSEP], pa, (cs[b, o], cs[b, o + 1], cs[b, o + 2])) >= 0.0:
-                    first, second = a, b
+    first, second, _ = _first_close_pair(cs, o, cs, CS_SAFETY_JUDGED, sft[SF_MINSEP])
     if first < 0 and not changed:
         return False  # nothing holds and nothing held: the common case
     if first >= 0:

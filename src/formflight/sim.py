@@ -29,7 +29,6 @@ from .log import (
 from .loop import (
     C_NLOG,
     C_NPHYS,
-    GP_ARENA,
     GP_DT,
     GP_FA,
     GP_FC,
@@ -130,8 +129,6 @@ def build_world(sc: Scenario, seed: int | None = None, log_hz: float | None = No
     )
     gp[GP_FLOG] = log_hz or sc.rates.log_hz
     gp[GP_MLAT], gp[GP_LLAT], gp[GP_MODEL] = mcfg.latency_s, lcfg.latency_s, model
-    a = sc.arena
-    gp[GP_ARENA : GP_ARENA + 6] = (*a.x_m, *a.y_m, *a.z_m)
 
     x0 = np.zeros((n, X_SIZE))
     yaw = math.radians(c.yaw_deg)
