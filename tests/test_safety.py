@@ -39,6 +39,7 @@ from formflight.safety import (
     log_onsets,
     mocap_lost,
     pack_safety,
+    safety_params,
     separation_rule,
 )
 from formflight.scenario import ScenarioError, load_scenario, with_overrides
@@ -49,8 +50,8 @@ PAPER = load_scenario("paper")  # arena +-2.5 m x +-2.5 m x 2.7 m; geofence 0.15
 
 
 def _t(sf):
-    """The row as the compiled rules take it (safety_params)."""
-    return tuple(float(v) for v in sf)
+    """The row as the compiled rules take it."""
+    return safety_params(sf)
 
 
 def safety_tick(cs, sft, t, ev, evn):

@@ -99,6 +99,7 @@ from .safety import (
     fence_rule,
     mocap_lost,
     pack_safety,
+    safety_params,
     separation_rule,
 )
 from .ui import console
@@ -318,7 +319,7 @@ def warm_kernels(st: Any) -> None:
     # the supervisor's rules (formflight.safety), with the argument types the station uses
     airborne(0)
     mocap_lost(st.sf[SF_T_ARM], st.sf[SF_MOCAP_S], 0.0, 0.0)
-    fence_rule(tuple(float(v) for v in st.sf), 0.0, 0.0, 0.0)
+    fence_rule(safety_params(st.sf), 0.0, 0.0, 0.0)
     separation_rule(cs[:, CS_OWN : CS_OWN + 3], np.zeros(len(st.names)), st.sf[SF_MINSEP])
 
 
@@ -377,7 +378,7 @@ class GroundStation:
         self.safety = safety or SafetyConfig.from_scenario(sc)
         self._sf_of: SafetyConfig | None = None  # the settings self._sf was packed for
         self._sf = np.zeros(0)
-        self._fence: tuple[float, ...] = ()
+        self._sft: tuple[float, ...] = ()
         if mocap == "mavlink":  # positions are estimates: the separation rule keeps a margin
             self.safety = dataclasses.replace(
                 self.safety, min_separation_m=self.safety.min_separation_m + 2.0 * ESTIMATE_ERROR_M
@@ -1218,7 +1219,7 @@ class GroundStation:
                 self.bad_estimate_since.pop(name, None)
             elif now_host - self.bad_estimate_since.setdefault(name, now_host) > ESTIMATE_GRACE_S:
                 self._land(i, t, bad)
-            rule, action = fence_rule(self._fence, p[0], p[1], p[2])  # the one fence test (safety.py)
+            rule, action = fence_rule(self._sft, p[0], p[1], p[2])  # the one fence test (safety.py)
             where = f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m"
             if rule == RULE_ARENA and action == ACT_KILL:
                 self._kill(i, t, f"outside the arena at {where}")
@@ -1245,7 +1246,7 @@ class GroundStation:
                 mocap_timeout_s=s.mocap_timeout_s,
                 on_loss=s.others_on_loss,
             )
-            self._fence = tuple(float(v) for v in self._sf)  # by value, as the rules take it
+            self._sft = safety_params(self._sf)  # by value, as the compiled rules take it
             self._sf_of = s
         return self._sf
 
