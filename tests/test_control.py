@@ -5,18 +5,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from formflight.control import (
-    CP_C,
-    CP_DELTA,
-    CP_G,
-    CP_ILIM,
-    CP_K,
-    CP_KD,
-    CP_KDP,
-    CP_KI,
-    CP_KP,
-    CP_SIZE,
-    CP_SMC,
-    PL_SIZE,
+    CP,
+    PL,
     SMC_OFF,
     SMC_SAT,
     SMC_SIGN,
@@ -31,10 +21,10 @@ G = 9.794
 
 
 def params(kw=None):
-    cp = np.zeros((1, CP_SIZE))
-    cp[0, CP_KP], cp[0, CP_KD], cp[0, CP_KI], cp[0, CP_ILIM] = 6.25, 5.0, 0.5, 1.0
-    cp[0, CP_C], cp[0, CP_K], cp[0, CP_DELTA], cp[0, CP_SMC] = 2.5, 0.5, 0.3, SMC_SMOOTH
-    cp[0, CP_G] = G
+    cp = np.zeros((1, CP.SIZE))
+    cp[0, CP.KP], cp[0, CP.KD], cp[0, CP.KI], cp[0, CP.ILIM] = 6.25, 5.0, 0.5, 1.0
+    cp[0, CP.C], cp[0, CP.K], cp[0, CP.DELTA], cp[0, CP.SMC] = 2.5, 0.5, 0.3, SMC_SMOOTH
+    cp[0, CP.G] = G
     for k, v in (kw or {}).items():
         cp[0, k] = v
     return cp
@@ -60,8 +50,8 @@ def test_smooth_switching_limits():
 
 
 def test_pd_law_on_a_step_matches_eq11():
-    cp = params({CP_KI: 0.0})
-    mem = np.zeros((1, PL_SIZE))
+    cp = params({CP.KI: 0.0})
+    mem = np.zeros((1, PL.SIZE))
     ax, ay, az, _, _ = position_control(
         mem, 0, 0, cp, 0.005, 0.1, 0, 0, 0.2, 0, 0, 0, 0, 0, 0, 0, 0, 0.3, 0, 0, False, True
     )
@@ -69,8 +59,8 @@ def test_pd_law_on_a_step_matches_eq11():
 
 
 def test_sliding_term_adds_minus_k_f_sigma():
-    cp = params({CP_KI: 0.0})
-    mem = np.zeros((1, PL_SIZE))
+    cp = params({CP.KI: 0.0})
+    mem = np.zeros((1, PL.SIZE))
     base = position_control(mem, 0, 0, cp, 0.005, 0.1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, False, True)
     mem[:] = 0
     smc = position_control(mem, 0, 0, cp, 0.005, 0.1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, True, True)
@@ -81,7 +71,7 @@ def test_sliding_term_adds_minus_k_f_sigma():
 
 def test_integral_is_clamped():
     cp = params()
-    mem = np.zeros((1, PL_SIZE))
+    mem = np.zeros((1, PL.SIZE))
     for _ in range(100000):
         ax = position_control(
             mem, 0, 0, cp, 0.005, 1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, False, True
@@ -90,8 +80,8 @@ def test_integral_is_clamped():
 
 
 def test_damping_term_kdp_differences_the_error():
-    cp = params({CP_KI: 0.0, CP_KDP: 1.0, CP_KP: 0.0, CP_KD: 0.0})
-    mem = np.zeros((1, PL_SIZE))
+    cp = params({CP.KI: 0.0, CP.KDP: 1.0, CP.KP: 0.0, CP.KD: 0.0})
+    mem = np.zeros((1, PL.SIZE))
     position_control(mem, 0, 0, cp, 0.01, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, False, True)
     ax = position_control(mem, 0, 0, cp, 0.01, 0.01, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, False, True)[0]
     assert math.isclose(ax, -1.0)  # -Kdp * (0.01 - 0) / 0.01

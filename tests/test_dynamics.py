@@ -4,31 +4,19 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formflight.dynamics import (
-    MODEL_FULL,
-    MODEL_PAPER,
-    X_F1,
-    X_GROUND,
-    X_PZ,
-    X_QW,
-    X_SIZE,
-    X_VZ,
-    X_WX,
-    euler_to_quat,
-    quat_to_euler,
-    step_vehicle,
-)
-from formflight.vehicle import VehicleParams, motor_lag_factor, pack_vehicles
+from formflight.dynamics import MODEL_FULL, MODEL_PAPER, X, euler_to_quat, quat_to_euler, step_vehicle
+from formflight.scenario import VehicleModel
+from formflight.vehicle import motor_lag_factor, pack_vehicles
 
-P = VehicleParams(drag_xy=0.0, drag_z=0.0)
+P = VehicleModel(drag_xy=0.0, drag_z=0.0).params()
 VP = pack_vehicles([P])
 
 
 def state(z=1.0, thrust_each=0.0):
-    x = np.zeros((1, X_SIZE))
-    x[0, X_PZ] = z
-    x[0, X_QW] = 1.0
-    x[0, X_F1 : X_F1 + 4] = thrust_each
+    x = np.zeros((1, X.SIZE))
+    x[0, X.P + 2] = z
+    x[0, X.Q] = 1.0
+    x[0, X.F : X.F + 4] = thrust_each
     return x
 
 
@@ -42,8 +30,8 @@ def test_hover_thrust_equals_mg():
     hover = P.mass_kg * P.gravity_m_s2
     x = state(1.0, hover / 4)
     run(x, np.full((1, 4), hover / 4), 2000)
-    assert abs(x[0, X_PZ] - 1.0) < 1e-9
-    assert abs(x[0, X_VZ]) < 1e-9
+    assert abs(x[0, X.P + 2] - 1.0) < 1e-9
+    assert abs(x[0, X.V + 2]) < 1e-9
 
 
 @settings(max_examples=20, deadline=None)
@@ -53,8 +41,8 @@ def test_free_fall_matches_g(t):
     n = int(round(t / 0.001))
     run(x, np.zeros((1, 4)), n)
     tt = n * 0.001
-    assert np.isclose(x[0, X_PZ], 100.0 - 0.5 * P.gravity_m_s2 * tt**2, atol=1e-9)
-    assert np.isclose(x[0, X_VZ], -P.gravity_m_s2 * tt, atol=1e-9)
+    assert np.isclose(x[0, X.P + 2], 100.0 - 0.5 * P.gravity_m_s2 * tt**2, atol=1e-9)
+    assert np.isclose(x[0, X.V + 2], -P.gravity_m_s2 * tt, atol=1e-9)
 
 
 def test_roll_torque_gives_u2_over_jxx():
@@ -62,36 +50,36 @@ def test_roll_torque_gives_u2_over_jxx():
     hover = P.mass_kg * P.gravity_m_s2 / 4
     f = np.array([[hover, hover, hover + 0.1, hover - 0.1]])
     x = state(1.0)
-    x[0, X_F1 : X_F1 + 4] = f[0]
+    x[0, X.F : X.F + 4] = f[0]
     h = 1e-4
     run(x, f, 1, h=h)
     u2 = 0.2 * P.arm_m
-    assert np.isclose(x[0, X_WX] / h, u2 / P.jxx, rtol=1e-9)
+    assert np.isclose(x[0, X.W] / h, u2 / P.jxx, rtol=1e-9)
 
 
 def test_paper_model_pitch_matches_eq6():
     hover = P.mass_kg * P.gravity_m_s2 / 4
     f = np.array([[hover - 0.05, hover + 0.05, hover, hover]])
     x = state(1.0)
-    x[0, X_F1 : X_F1 + 4] = f[0]
+    x[0, X.F : X.F + 4] = f[0]
     h = 1e-4
     run(x, f, 1, h=h, model=MODEL_PAPER)
-    assert np.isclose(x[0, X_WX + 1] / h, 0.1 * P.arm_m / P.jyy, rtol=1e-9)
+    assert np.isclose(x[0, X.W + 1] / h, 0.1 * P.arm_m / P.jyy, rtol=1e-9)
 
 
 def test_floor_cannot_be_passed():
     x = state(0.05)
     run(x, np.zeros((1, 4)), 3000)
-    assert x[0, X_PZ] == 0.0
-    assert x[0, X_GROUND] == 1.0
-    assert x[0, X_VZ] == 0.0
+    assert x[0, X.P + 2] == 0.0
+    assert x[0, X.GROUND] == 1.0
+    assert x[0, X.V + 2] == 0.0
 
 
 def test_thrust_lifts_off_the_floor():
     x = state(0.0)
-    x[0, X_GROUND] = 1.0
+    x[0, X.GROUND] = 1.0
     run(x, np.full((1, 4), 0.3 * P.mass_kg * P.gravity_m_s2), 500)
-    assert x[0, X_PZ] > 0.01 and x[0, X_GROUND] == 0.0
+    assert x[0, X.P + 2] > 0.01 and x[0, X.GROUND] == 0.0
 
 
 @settings(max_examples=100, deadline=None)
@@ -105,10 +93,10 @@ def test_euler_quaternion_round_trip(phi, theta, psi):
 
 def test_torque_free_spin_conserves_energy_and_momentum():
     x = state(100.0)
-    x[0, X_WX : X_WX + 3] = (0.3, 2.0, 0.1)  # near the intermediate axis? J is axisymmetric
+    x[0, X.W : X.W + 3] = (0.3, 2.0, 0.1)  # near the intermediate axis? J is axisymmetric
     J = np.array([P.jxx, P.jyy, P.jzz])
-    e0 = 0.5 * np.sum(J * x[0, X_WX : X_WX + 3] ** 2)
+    e0 = 0.5 * np.sum(J * x[0, X.W : X.W + 3] ** 2)
     run(x, np.zeros((1, 4)), 2000, h=1e-4)
-    e1 = 0.5 * np.sum(J * x[0, X_WX : X_WX + 3] ** 2)
+    e1 = 0.5 * np.sum(J * x[0, X.W : X.W + 3] ** 2)
     assert abs(e1 - e0) / e0 < 1e-3
-    assert math.isclose(float(np.linalg.norm(x[0, X_QW : X_QW + 4])), 1.0, rel_tol=1e-12)
+    assert math.isclose(float(np.linalg.norm(x[0, X.Q : X.Q + 4])), 1.0, rel_tol=1e-12)

@@ -2,8 +2,7 @@ import numpy as np
 import pytest
 
 from formflight.estimation import (
-    CH_OUT1,
-    CH_SIZE,
+    CH,
     DEFAULT_WEIGHTS,
     FILTER_FIR,
     FILTER_NAMES,
@@ -19,11 +18,11 @@ T = 0.005
 
 
 def run_channel(mode, weights, positions, dt=T):
-    st = np.zeros((1, CH_SIZE))
+    st = np.zeros((1, CH.SIZE))
     out = np.zeros((len(positions), 3))
     for k, p in enumerate(positions):
         channel_push(st, 0, 0, k * dt, p[0], p[1], p[2], mode, *weights)
-        out[k] = st[0, CH_OUT1 : CH_OUT1 + 3]
+        out[k] = st[0, CH.OUT1 : CH.OUT1 + 3]
     return out
 
 
@@ -62,10 +61,10 @@ def test_recursive_delay_is_about_22_ms():
 
 def test_uneven_sample_spacing_uses_true_dt():
     # a dropout: samples at 0, 5, 15 ms of a 1 m/s ramp; differencing still gives 1 m/s
-    st = np.zeros((1, CH_SIZE))
+    st = np.zeros((1, CH.SIZE))
     for t in (0.0, 0.005, 0.015):
         channel_push(st, 0, 0, t, t, 0.0, 0.0, FILTER_NONE, 0, 0, 1)
-    assert np.isclose(st[0, CH_OUT1], 1.0)
+    assert np.isclose(st[0, CH.OUT1], 1.0)
 
 
 @pytest.mark.parametrize(

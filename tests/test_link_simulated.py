@@ -1,6 +1,7 @@
 import numpy as np
 
-from formflight.link.simulated import LinkConfig, generate_loss, receive, send
+from formflight.link.simulated import generate_loss, receive, send
+from formflight.scenario import Link
 
 
 def test_latency_and_newest_packet_wins():
@@ -29,5 +30,5 @@ def test_lost_packets_never_arrive():
 
 
 def test_loss_rate():
-    loss = generate_loss(LinkConfig(loss=0.1), 100000, 2, np.random.default_rng(0))
+    loss = generate_loss(Link(loss=0.1).config(), 100000, 2, np.random.default_rng(0))
     assert abs(loss.mean() - 0.1) < 0.005

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formflight.log import LF, LOG_SIZE, FlightLog
+from formflight.log import LF, LOG, FlightLog
 from formflight.metrics import chattering, compute_metrics, fit_circle
 
 
@@ -21,7 +21,7 @@ def test_circle_fit_recovers_centre_and_radius(cx, cy, r, span):
 
 def synthetic_log(freq_hz, amp, fs=200.0, seconds=40.0):
     t = np.arange(0, seconds, 1 / fs)
-    data = np.zeros((len(t), 1, LOG_SIZE))
+    data = np.zeros((len(t), 1, LOG.SIZE))
     data[:, 0, LF["ax_cmd"]] = amp * np.sin(2 * np.pi * freq_hz * t)
     data[:, 0, LF["roll"]] = math.radians(1.0) * np.sin(2 * np.pi * freq_hz * t)
     meta = {"t_form": 0.0, "settle_s": 0.0, "t_land": seconds, "ramp_s": 0.0}

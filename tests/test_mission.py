@@ -6,28 +6,15 @@ import math
 import numpy as np
 import pytest
 
-from formflight.control import CP_ALPHA, CP_DLF, CP_G, CP_GEOM, CP_MASS, CP_RHOMAX, CP_RHOMIN
-from formflight.estimation import CH_P
+from formflight.command import CMD
+from formflight.control import CP
+from formflight.estimation import CH
 from formflight.events import EV_PHASE, log_event
 from formflight.formation import follower_reference
 from formflight.mission import (
-    CS_BEARING,
-    CS_CMD,
-    CS_FORCE,
-    CS_MTIME,
-    CS_NSAMP,
-    CS_OWN,
-    CS_PHASE,
-    CS_QMEAS,
-    CS_REF,
-    CS_SIZE,
+    CS,
     LANDED_Z_M,
-    MP_IDLE_FRAC,
-    MP_T_ARM,
-    MP_T_FORM,
-    MP_T_JOIN,
-    MP_T_LAND,
-    MP_T_TAKEOFF,
+    MP,
     PH_ARMED,
     PH_FORMATION,
     PH_JOIN,
@@ -51,14 +38,14 @@ def st(paper):
 
 
 def fresh(st, events=16):
-    cs = np.zeros((len(st.names), CS_SIZE))
+    cs = np.zeros((len(st.names), CS.SIZE))
     init_controller(cs, st.cp, st.mp)
     return cs, np.zeros((events, 4)), np.zeros(1, dtype=np.int64)
 
 
 def test_schedule_phases_in_order_at_their_boundaries(st):
     mp = st.mp
-    starts = [mp[MP_T_ARM], mp[MP_T_TAKEOFF], mp[MP_T_JOIN], mp[MP_T_FORM], mp[MP_T_LAND]]
+    starts = [mp[MP.T_ARM], mp[MP.T_TAKEOFF], mp[MP.T_JOIN], mp[MP.T_FORM], mp[MP.T_LAND]]
     assert starts == sorted(starts) and starts[0] > 0.0
     assert phase_at(mp, 0.0) == PH_PREFLIGHT
     for k, t0 in enumerate(starts):
@@ -72,17 +59,17 @@ def test_a_leader_sample_sets_every_follower_reference_by_eq14(st):
     cp = st.cp
     xl, yl = 0.6, -0.8
     consume_sample(cs, cp, 0, 1.0, xl, yl, 1.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
-    assert cs[0, CS_OWN + CH_P] == xl and cs[0, CS_OWN + CH_P + 1] == yl
-    assert cs[0, CS_MTIME] == 1.0 and cs[0, CS_NSAMP] == 1.0
+    assert cs[0, CS.OWN + CH.P] == xl and cs[0, CS.OWN + CH.P + 1] == yl
+    assert cs[0, CS.MTIME] == 1.0 and cs[0, CS.NSAMP] == 1.0
     xf, yf, bearing, _ = follower_reference(
-        xl, yl, cp[1, CP_ALPHA], cp[1, CP_DLF], int(cp[1, CP_GEOM]), cp[1, CP_RHOMIN], cp[1, CP_RHOMAX], 0.0
+        xl, yl, cp[1, CP.ALPHA], cp[1, CP.DLF], int(cp[1, CP.GEOM]), cp[1, CP.RHOMIN], cp[1, CP.RHOMAX], 0.0
     )
-    assert (cs[1, CS_REF + CH_P], cs[1, CS_REF + CH_P + 1], cs[1, CS_BEARING]) == (xf, yf, bearing)
+    assert (cs[1, CS.REF + CH.P], cs[1, CS.REF + CH.P + 1], cs[1, CS.BEARING]) == (xf, yf, bearing)
     # closed form of eq 14' for the paper's geometry: opposite side, radius D_LF - r_L
     r = math.hypot(xl, yl)
-    assert math.hypot(xf, yf) == pytest.approx(cp[1, CP_DLF] - r, abs=1e-12)
+    assert math.hypot(xf, yf) == pytest.approx(cp[1, CP.DLF] - r, abs=1e-12)
     angle = math.atan2(yl, xl) - math.atan2(yf, xf)
-    assert math.remainder(angle - cp[1, CP_ALPHA], 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+    assert math.remainder(angle - cp[1, CP.ALPHA], 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_a_follower_sample_updates_only_itself(st):
@@ -90,21 +77,21 @@ def test_a_follower_sample_updates_only_itself(st):
     before = cs.copy()
     consume_sample(cs, st.cp, 1, 2.0, 0.1, 0.2, 0.3, 0.0, 1.0, 0.0, 0.0, ev, evn)
     assert np.array_equal(cs[0], before[0])
-    assert cs[1, CS_QMEAS : CS_QMEAS + 4].tolist() == [0.0, 1.0, 0.0, 0.0]
-    assert cs[1, CS_REF + CH_P] == before[1, CS_REF + CH_P]
+    assert cs[1, CS.QMEAS : CS.QMEAS + 4].tolist() == [0.0, 1.0, 0.0, 0.0]
+    assert cs[1, CS.REF + CH.P] == before[1, CS.REF + CH.P]
 
 
 def test_on_the_pad_commands_are_disarmed_then_idle(st):
     cs, ev, evn = fresh(st)
     mp, cp = st.mp, st.cp
-    control_tick(cs, cp, st.tp, mp, 0.5 * mp[MP_T_ARM], 0.005, ev, evn)
-    assert np.all(cs[:, CS_CMD + 4] == 0.0) and np.all(cs[:, CS_CMD + 5] == 0.0)
+    control_tick(cs, cp, st.tp, mp, 0.5 * mp[MP.T_ARM], 0.005, ev, evn)
+    assert np.all(cs[:, CS.CMD + CMD.THRUST] == 0.0) and np.all(cs[:, CS.CMD + CMD.ARMED] == 0.0)
     assert evn[0] == 0
-    control_tick(cs, cp, st.tp, mp, mp[MP_T_ARM], 0.005, ev, evn)
-    assert np.all(cs[:, CS_PHASE] == PH_ARMED)
-    idle = mp[MP_IDLE_FRAC] * cp[:, CP_MASS] * cp[:, CP_G]
-    assert np.array_equal(cs[:, CS_CMD + 4], idle) and np.all(cs[:, CS_CMD + 5] == 1.0)
-    assert np.array_equal(cs[:, CS_CMD : CS_CMD + 4], np.tile([1.0, 0.0, 0.0, 0.0], (2, 1)))
+    control_tick(cs, cp, st.tp, mp, mp[MP.T_ARM], 0.005, ev, evn)
+    assert np.all(cs[:, CS.PHASE] == PH_ARMED)
+    idle = mp[MP.IDLE_FRAC] * cp[:, CP.MASS] * cp[:, CP.G]
+    assert np.array_equal(cs[:, CS.CMD + CMD.THRUST], idle) and np.all(cs[:, CS.CMD + CMD.ARMED] == 1.0)
+    assert np.array_equal(cs[:, CS.CMD + CMD.Q : CS.CMD + CMD.THRUST], np.tile([1.0, 0.0, 0.0, 0.0], (2, 1)))
     # one phase event per vehicle: (t, vehicle, EV_PHASE, new phase)
     assert evn[0] == 2 and ev[:2, 2].tolist() == [EV_PHASE] * 2 and ev[:2, 3].tolist() == [PH_ARMED] * 2
 
@@ -112,28 +99,28 @@ def test_on_the_pad_commands_are_disarmed_then_idle(st):
 def test_landing_ends_disarmed_once_on_the_floor(st):
     cs, ev, evn = fresh(st)
     mp = st.mp
-    t = mp[MP_T_LAND] + 0.5
-    cs[:, CS_PHASE] = PH_LAND
-    cs[:, CS_OWN + CH_P + 2] = 0.5  # still in the air: keeps landing, armed
+    t = mp[MP.T_LAND] + 0.5
+    cs[:, CS.PHASE] = PH_LAND
+    cs[:, CS.OWN + CH.P + 2] = 0.5  # still in the air: keeps landing, armed
     control_tick(cs, st.cp, st.tp, mp, t, 0.005, ev, evn)
-    assert np.all(cs[:, CS_PHASE] == PH_LAND) and np.all(cs[:, CS_CMD + 5] == 1.0)
-    cs[:, CS_OWN + CH_P + 2] = 0.5 * LANDED_Z_M
+    assert np.all(cs[:, CS.PHASE] == PH_LAND) and np.all(cs[:, CS.CMD + CMD.ARMED] == 1.0)
+    cs[:, CS.OWN + CH.P + 2] = 0.5 * LANDED_Z_M
     control_tick(cs, st.cp, st.tp, mp, t + 30.0, 0.005, ev, evn)  # reference below the floor
-    assert np.all(cs[:, CS_PHASE] == PH_LANDED)
-    assert np.all(cs[:, CS_CMD + 4] == 0.0) and np.all(cs[:, CS_CMD + 5] == 0.0)
+    assert np.all(cs[:, CS.PHASE] == PH_LANDED)
+    assert np.all(cs[:, CS.CMD + CMD.THRUST] == 0.0) and np.all(cs[:, CS.CMD + CMD.ARMED] == 0.0)
     n = int(evn[0])
     control_tick(cs, st.cp, st.tp, mp, t + 31.0, 0.005, ev, evn)  # landed stays landed
-    assert np.all(cs[:, CS_PHASE] == PH_LANDED) and evn[0] == n
+    assert np.all(cs[:, CS.PHASE] == PH_LANDED) and evn[0] == n
 
 
 def test_a_forced_land_from_the_pad_stays_on_the_ground(st):
     cs, ev, evn = fresh(st)
     mp = st.mp
-    cs[:, CS_FORCE] = PH_LAND  # the supervisor lands everyone before take-off
-    control_tick(cs, st.cp, st.tp, mp, mp[MP_T_ARM] + 0.1, 0.005, ev, evn)
-    assert np.all(cs[:, CS_PHASE] == PH_LANDED) and np.all(cs[:, CS_CMD + 5] == 0.0)
-    control_tick(cs, st.cp, st.tp, mp, mp[MP_T_FORM] + 1.0, 0.005, ev, evn)
-    assert np.all(cs[:, CS_PHASE] == PH_LANDED)
+    cs[:, CS.FORCE] = PH_LAND  # the supervisor lands everyone before take-off
+    control_tick(cs, st.cp, st.tp, mp, mp[MP.T_ARM] + 0.1, 0.005, ev, evn)
+    assert np.all(cs[:, CS.PHASE] == PH_LANDED) and np.all(cs[:, CS.CMD + CMD.ARMED] == 0.0)
+    control_tick(cs, st.cp, st.tp, mp, mp[MP.T_FORM] + 1.0, 0.005, ev, evn)
+    assert np.all(cs[:, CS.PHASE] == PH_LANDED)
 
 
 def test_event_table_counts_overflow_without_failing():
@@ -148,8 +135,8 @@ def test_one_log_row_for_the_controllers_fields():
     """controller_log_row fills the fields both worlds' logs share from the controller state
     (the simulator's row adds its truth, the station's its measured attitude): the same
     values as the simulator's log of a run, and nothing else of the row."""
-    from formflight.log import LF, LOG_SIZE
-    from formflight.loop import C_NLOG
+    from formflight.log import LF, LOG
+    from formflight.loop import CLK
     from formflight.mission import controller_log_row
     from formflight.scenario import load_scenario, with_overrides
     from formflight.sim import build_world
@@ -157,12 +144,12 @@ def test_one_log_row_for_the_controllers_fields():
     sc = with_overrides(load_scenario("paper"), {"duration_s": 10.0, "settle_s": 1.0})
     world, info = build_world(sc, 3)
     world.advance(8.0)  # in formation
-    k = int(world.clock[C_NLOG]) - 1  # the last row written
+    k = int(world.clock[CLK.NLOG]) - 1  # the last row written
     t = float(world.log_t[k])
     shared = ("phase", "x_meas", "vx_est", "x_ref", "vx_ref", "ax_ff", "ax_cmd", "roll_cmd", "pitch_cmd")
     shared += ("thrust_cmd", "mocap_age", "sigma_x", "sigma_y")
     for i in range(len(info.names)):
-        row = np.full(LOG_SIZE, np.nan)
+        row = np.full(LOG.SIZE, np.nan)
         controller_log_row(world.cs, i, t, row)
         written = {f for f in LF if not np.isnan(row[LF[f]])}
         assert set(shared) <= written and not written & {"x", "vx", "roll", "armed", "ground"}

@@ -8,20 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from formflight.estimation import CH
 from formflight.events import EV_SAFETY
 from formflight.metrics import compute_metrics
-from formflight.mission import (
-    CS_FORCE,
-    CS_MTIME,
-    CS_OWN,
-    CS_PHASE,
-    CS_SAFETY,
-    CS_SIZE,
-    PH_FORMATION,
-    PH_HOLD,
-    PH_LAND,
-    PH_LANDED,
-)
+from formflight.mission import CS, PH_FORMATION, PH_HOLD, PH_LAND, PH_LANDED
 from formflight.safety import (
     ACT_KILL,
     ACT_LAND,
@@ -31,9 +21,7 @@ from formflight.safety import (
     RULE_MOCAP_LOST,
     RULE_NAMES,
     RULE_SEPARATION,
-    SF_MINSEP,
-    SF_MOCAP_S,
-    SF_T_ARM,
+    SF,
     fence_rule,
     judge,
     log_onsets,
@@ -90,13 +78,13 @@ def test_the_fence_is_the_shrunk_box(x, y, z, margin):
 def test_separation_names_the_first_close_pair_of_judged_airborne_vehicles():
     sf = pack_safety(PAPER)  # 0.6 x 0.8 m = 0.48 m
     p = np.array([[0.0, 0.0, 1.0], [3.0, 0.0, 1.0], [0.3, 0.0, 1.0], [3.2, 0.0, 1.0]])
-    a, b, d = separation_rule(p, np.ones(4), sf[SF_MINSEP])
+    a, b, d = separation_rule(p, np.ones(4), sf[SF.MINSEP])
     assert (a, b) == (0, 2) and d == pytest.approx(0.3)
-    a, b, _ = separation_rule(p, np.array([0.0, 1.0, 1.0, 1.0]), sf[SF_MINSEP])  # 0's pose is stale
+    a, b, _ = separation_rule(p, np.array([0.0, 1.0, 1.0, 1.0]), sf[SF.MINSEP])  # 0's pose is stale
     assert (a, b) == (1, 3)
     p[:, 2] = 0.1  # all on the floor: on their pads, not judged
-    assert separation_rule(p, np.ones(4), sf[SF_MINSEP])[:2] == (-1, -1)
-    assert math.isinf(separation_rule(p[:1], np.ones(1), sf[SF_MINSEP])[2])
+    assert separation_rule(p, np.ones(4), sf[SF.MINSEP])[:2] == (-1, -1)
+    assert math.isinf(separation_rule(p[:1], np.ones(1), sf[SF.MINSEP])[2])
 
 
 @settings(max_examples=100, deadline=None, derandomize=True)
@@ -108,29 +96,29 @@ def test_the_simulators_tick_and_the_stations_rule_pick_the_same_pair(points):
     n = len(points)
     cs, ev, evn = _state(n)
     for i, pt in enumerate(points):
-        cs[i, CS_OWN : CS_OWN + 3] = pt
-    cs[:, CS_OWN : CS_OWN + 2] *= 2.0  # spread inside the fence
+        cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 3] = pt
+    cs[:, CS.OWN + CH.P : CS.OWN + CH.P + 2] *= 2.0  # spread inside the fence
     safety_tick(cs, _t(sf), 10.0, ev, evn)
-    a, b, _ = separation_rule(cs[:, CS_OWN : CS_OWN + 3], np.ones(n), sf[SF_MINSEP])
-    flagged = [i for i in range(n) if int(cs[i, CS_SAFETY]) & (1 << RULE_SEPARATION)]
+    a, b, _ = separation_rule(cs[:, CS.OWN + CH.P : CS.OWN + CH.P + 3], np.ones(n), sf[SF.MINSEP])
+    flagged = [i for i in range(n) if int(cs[i, CS.SAFETY]) & (1 << RULE_SEPARATION)]
     assert flagged == ([] if a < 0 else [a, b])
 
 
 def test_the_mocap_watchdog_waits_for_arming():
     sf = pack_safety(PAPER)  # 0.1 s; arming at mission.arm_s
-    arm, timeout = sf[SF_T_ARM], sf[SF_MOCAP_S]
+    arm, timeout = sf[SF.T_ARM], sf[SF.MOCAP_S]
     assert arm == PAPER.mission.arm_s and timeout == 0.1
     assert mocap_lost(arm, timeout, arm + 1.0, 0.11) and not mocap_lost(arm, timeout, arm + 1.0, 0.09)
     assert not mocap_lost(arm, timeout, arm - 0.01, 5.0)
 
 
 def _state(n=3):
-    cs = np.zeros((n, CS_SIZE))
-    cs[:, CS_PHASE] = PH_FORMATION
-    cs[:, CS_FORCE] = -1.0
-    cs[:, CS_MTIME] = 10.0
+    cs = np.zeros((n, CS.SIZE))
+    cs[:, CS.PHASE] = PH_FORMATION
+    cs[:, CS.FORCE] = -1.0
+    cs[:, CS.MTIME] = 10.0
     for i in range(n):
-        cs[i, CS_OWN : CS_OWN + 3] = (i * 1.0, 0.0, 1.0)
+        cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (i * 1.0, 0.0, 1.0)
     return cs, np.zeros((64, 4)), np.zeros(1, dtype=np.int64)
 
 
@@ -141,16 +129,16 @@ def _events(ev, evn):
 def test_counting_logs_each_onset_once_and_changes_nothing():
     sf = pack_safety(PAPER)
     cs, ev, evn = _state()
-    cs[2, CS_OWN] = 2.4  # follower2 beyond the fence
+    cs[2, CS.OWN + CH.P] = 2.4  # follower2 beyond the fence
     before = cs.copy()
     for k in range(3):  # the rule holds for three ticks: one onset
         safety_tick(cs, _t(sf), 10.0 + 0.005 * k, ev, evn)
     assert _events(ev, evn) == [(2, "geofence")]
-    assert np.array_equal(cs[:, CS_FORCE], before[:, CS_FORCE])  # counted, not acted on
-    assert int(cs[2, CS_SAFETY]) == 1 << RULE_GEOFENCE
-    cs[2, CS_OWN] = 2.0  # back inside, then out again: a second onset
+    assert np.array_equal(cs[:, CS.FORCE], before[:, CS.FORCE])  # counted, not acted on
+    assert int(cs[2, CS.SAFETY]) == 1 << RULE_GEOFENCE
+    cs[2, CS.OWN + CH.P] = 2.0  # back inside, then out again: a second onset
     safety_tick(cs, _t(sf), 10.02, ev, evn)
-    cs[2, CS_OWN] = 2.4
+    cs[2, CS.OWN + CH.P] = 2.4
     safety_tick(cs, _t(sf), 10.025, ev, evn)
     assert _events(ev, evn) == [(2, "geofence"), (2, "geofence")]
 
@@ -159,43 +147,43 @@ def test_acting_lands_as_fly_does():
     act = pack_safety(with_overrides(PAPER, {"safety.in_simulation": "act"}))
     # a follower at the fence lands; the others fly on
     cs, ev, evn = _state()
-    cs[2, CS_OWN] = 2.4
+    cs[2, CS.OWN + CH.P] = 2.4
     safety_tick(cs, _t(act), 10.0, ev, evn)
-    assert cs[:, CS_FORCE].tolist() == [-1.0, -1.0, PH_LAND]
+    assert cs[:, CS.FORCE].tolist() == [-1.0, -1.0, PH_LAND]
     # the leader at the fence lands everyone (the followers' references come from it)
     cs, ev, evn = _state()
-    cs[0, CS_OWN] = -2.4
+    cs[0, CS.OWN + CH.P] = -2.4
     safety_tick(cs, _t(act), 10.0, ev, evn)
-    assert cs[:, CS_FORCE].tolist() == [PH_LAND] * 3
+    assert cs[:, CS.FORCE].tolist() == [PH_LAND] * 3
     # separation lands everyone
     cs, ev, evn = _state()
-    cs[2, CS_OWN] = 1.3
+    cs[2, CS.OWN + CH.P] = 1.3
     safety_tick(cs, _t(act), 10.0, ev, evn)
-    assert cs[:, CS_FORCE].tolist() == [PH_LAND] * 3
+    assert cs[:, CS.FORCE].tolist() == [PH_LAND] * 3
     assert _events(ev, evn) == [(1, "separation"), (2, "separation")]
     # outside the arena with exit_action = kill: motors off (forced landed), the others land
     kill = pack_safety(with_overrides(PAPER, {"safety.in_simulation": "act", "arena.exit_action": "kill"}))
     cs, ev, evn = _state()
-    cs[0, CS_OWN + 1] = 2.6
+    cs[0, CS.OWN + CH.P + 1] = 2.6
     safety_tick(cs, _t(kill), 10.0, ev, evn)
-    assert cs[:, CS_FORCE].tolist() == [PH_LANDED, PH_LAND, PH_LAND]
+    assert cs[:, CS.FORCE].tolist() == [PH_LANDED, PH_LAND, PH_LAND]
     # mocap lost: that one lands, the others do safety.on_loss
     hold = pack_safety(with_overrides(PAPER, {"safety.in_simulation": "act", "safety.on_loss": "hold"}))
     cs, ev, evn = _state()
-    cs[1, CS_MTIME] = 9.8  # 0.2 s without a valid sample
+    cs[1, CS.MTIME] = 9.8  # 0.2 s without a valid sample
     safety_tick(cs, _t(hold), 10.0, ev, evn)
-    assert cs[:, CS_FORCE].tolist() == [PH_HOLD, PH_LAND, PH_HOLD]
-    assert int(cs[1, CS_SAFETY]) == 1 << RULE_MOCAP_LOST
+    assert cs[:, CS.FORCE].tolist() == [PH_HOLD, PH_LAND, PH_HOLD]
+    assert int(cs[1, CS.SAFETY]) == 1 << RULE_MOCAP_LOST
 
 
 def test_nothing_is_judged_before_take_off_or_after_landing():
     sf = pack_safety(PAPER)
     cs, ev, evn = _state()
-    cs[2, CS_OWN] = 2.4
-    cs[:, CS_PHASE] = 1  # armed, on the pads
+    cs[2, CS.OWN + CH.P] = 2.4
+    cs[:, CS.PHASE] = 1  # armed, on the pads
     safety_tick(cs, _t(sf), 10.0, ev, evn)
-    cs[:, CS_PHASE] = PH_FORMATION
-    cs[2, CS_PHASE] = PH_LANDED
+    cs[:, CS.PHASE] = PH_FORMATION
+    cs[2, CS.PHASE] = PH_LANDED
     safety_tick(cs, _t(sf), 10.0, ev, evn)
     assert evn[0] == 0
 

@@ -108,7 +108,7 @@ def test_link_loss_failsafe_lands_the_vehicles(paper):
     k_cut = int(6.0 * sc.link.rate_hz)
     world.lloss[k_cut:, :] = 1
     world.advance(info.t_end)
-    n = int(world.clock[simmod.C_NLOG])
+    n = int(world.clock[simmod.CLK.NLOG])
     ev = simmod.events_of(world, info.names)
     assert any(e[2] == "link_failsafe" for e in ev)
     assert np.all(world.log[n - 1, :, LF["armed"]] == 0.0)

@@ -12,11 +12,13 @@ from collections import deque
 import numpy as np
 import pytest
 
+from formflight.command import CMD
 from formflight.errors import UserError
+from formflight.estimation import CH
 from formflight.link import tuning
 from formflight.link.failsafe import DEFAULTS, LAB_VALUES
 from formflight.link.mavlink import Telemetry
-from formflight.mission import CS_FORCE, CS_OWN, CS_PHASE, PH_ARMED, PH_FORMATION, PH_HOLD, PH_LAND
+from formflight.mission import CS, PH_ARMED, PH_FORMATION, PH_HOLD, PH_LAND
 from formflight.scenario import load_scenario, with_overrides
 from formflight.station import ESTIMATE_ERROR_M, MAX_REFUSALS, GroundStation, SafetyConfig, implausible
 from lab import FAULTS
@@ -37,11 +39,11 @@ def station(tmp_path, sc=None, **safety) -> GroundStation:
     gs.t0 = time.monotonic() - T
     now = gs.last_poll = gs.t0 + T  # the links were read this tick
     for i, name in enumerate(NAMES):
-        gs.cs[i, CS_PHASE] = PH_FORMATION
+        gs.cs[i, CS.PHASE] = PH_FORMATION
         gs.accepted[name] = now
         gs.vehicles[name].tm.t_rx = now
-    gs.cs[0, CS_OWN : CS_OWN + 3] = (1.0, 0.0, 1.0)
-    gs.cs[1, CS_OWN : CS_OWN + 3] = (0.0, 1.0, 1.0)
+    gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (1.0, 0.0, 1.0)
+    gs.cs[1, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (0.0, 1.0, 1.0)
     return gs
 
 
@@ -56,7 +58,7 @@ def acts(gs: GroundStation) -> dict[str, list[tuple[str, str]]]:
 def test_a_healthy_formation_is_left_alone(tmp_path):
     gs = station(tmp_path)
     gs._supervise(T)
-    assert gs.events == [] and list(gs.cs[:, CS_FORCE]) == [-1.0, -1.0]
+    assert gs.events == [] and list(gs.cs[:, CS.FORCE]) == [-1.0, -1.0]
 
 
 @pytest.mark.parametrize(
@@ -69,7 +71,7 @@ def test_mocap_loss_and_what_the_others_do(tmp_path, on_loss, leader_force):
     a = acts(gs)
     assert a["follower1"][0][0] == "mocap_lost" and "0.50 s without a plausible pose" in a["follower1"][0][1]
     assert gs.lost == {"follower1"} and gs.vehicles["follower1"].sent_by_kind["command"] == 1  # its LAND
-    assert int(gs.cs[0, CS_FORCE]) == leader_force
+    assert int(gs.cs[0, CS.FORCE]) == leader_force
     expected = {"land": [("land", "follower1 lost mocap")], "hold": [("hold", "follower1 lost mocap")]}
     assert a["leader"] == expected.get(on_loss, [])
     assert len(a["follower1"]) == 1  # the lost vehicle is left to its autopilot's LAND
@@ -110,15 +112,15 @@ def test_a_stalled_station_does_not_blame_the_links(tmp_path):
 
 def test_geofence_lands_and_so_does_the_arena_edge(tmp_path):
     gs = station(tmp_path)
-    gs.cs[0, CS_OWN : CS_OWN + 3] = (2.40, 0.0, 1.0)  # fence at 2.35 m, arena at 2.5 m
+    gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (2.40, 0.0, 1.0)  # fence at 2.35 m, arena at 2.5 m
     gs._supervise(T)
     assert acts(gs)["leader"] == [("land", "geofence at (2.40, 0.00, 1.00) m")]
     assert acts(gs)["follower1"] == [("land", "leader landing (geofence at (2.40, 0.00, 1.00) m)")]
-    gs.cs[0, CS_OWN : CS_OWN + 3] = (2.60, 0.0, 1.0)
+    gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (2.60, 0.0, 1.0)
     gs._supervise(T + 0.005)
-    assert not gs.killed and int(gs.cs[0, CS_FORCE]) == PH_LAND  # still landing: nothing falls
+    assert not gs.killed and int(gs.cs[0, CS.FORCE]) == PH_LAND  # still landing: nothing falls
     gs = station(tmp_path)
-    gs.cs[0, CS_OWN : CS_OWN + 3] = (2.60, 0.0, 1.0)
+    gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (2.60, 0.0, 1.0)
     gs._supervise(T)
     assert acts(gs)["leader"] == [("land", "outside the arena at (2.60, 0.00, 1.00) m")]
 
@@ -126,7 +128,7 @@ def test_geofence_lands_and_so_does_the_arena_edge(tmp_path):
 def test_the_arena_edge_kills_when_the_scenario_says_so(tmp_path):
     sc = with_overrides(load_scenario(FAULTS), {"arena.exit_action": "kill"})
     gs = station(tmp_path, sc=sc)
-    gs.cs[0, CS_OWN : CS_OWN + 3] = (2.60, 0.0, 1.0)
+    gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (2.60, 0.0, 1.0)
     gs._supervise(T)
     assert acts(gs)["leader"][0] == ("kill", "outside the arena at (2.60, 0.00, 1.00) m")
     assert gs.killed == {"leader"} and gs.vehicles["leader"].sent_by_kind["command"] == 1
@@ -134,7 +136,7 @@ def test_the_arena_edge_kills_when_the_scenario_says_so(tmp_path):
 
 def test_ceiling_is_part_of_the_fence(tmp_path):
     gs = station(tmp_path)
-    gs.cs[1, CS_OWN : CS_OWN + 3] = (0.0, 1.0, 2.60)  # ceiling fence 2.55 m, arena 2.7 m
+    gs.cs[1, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (0.0, 1.0, 2.60)  # ceiling fence 2.55 m, arena 2.7 m
     gs._supervise(T)
     assert acts(gs)["follower1"] == [("land", "geofence at (0.00, 1.00, 2.60) m")]
     assert acts(gs)["leader"] == []  # a follower's landing does not land the leader
@@ -142,14 +144,14 @@ def test_ceiling_is_part_of_the_fence(tmp_path):
 
 def test_separation_lands_everyone(tmp_path):
     gs = station(tmp_path)
-    gs.cs[1, CS_OWN : CS_OWN + 3] = (1.3, 0.0, 1.0)  # 0.30 m from the leader < 0.48 m
+    gs.cs[1, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (1.3, 0.0, 1.0)  # 0.30 m from the leader < 0.48 m
     gs._supervise(T)
     for name in NAMES:  # the follower's landing is recorded as the leader's, with its cause
         what, why = acts(gs)[name][0]
         assert what == "land" and "separation leader-follower1 0.30 m < 0.48 m" in why
     # a vehicle on the floor (below 0.2 m) is not judged on separation
     gs = station(tmp_path)
-    gs.cs[1, CS_OWN : CS_OWN + 3] = (1.3, 0.0, 0.1)
+    gs.cs[1, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (1.3, 0.0, 0.1)
     gs._supervise(T)
     assert gs.events == []
 
@@ -169,8 +171,8 @@ def test_estops_land_then_kill(tmp_path):
 
 def test_fence_and_watchdogs_wait_for_take_off(tmp_path):
     gs = station(tmp_path)
-    gs.cs[:, CS_PHASE] = PH_ARMED  # on the pads
-    gs.cs[0, CS_OWN : CS_OWN + 3] = (2.60, 0.0, 0.0)
+    gs.cs[:, CS.PHASE] = PH_ARMED  # on the pads
+    gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (2.60, 0.0, 0.0)
     gs.accepted["leader"] -= 5.0
     gs._supervise(T)
     assert gs.events == []
@@ -260,17 +262,17 @@ def test_implausible_names_each_reason():
 
 def test_refused_arm_is_reported_then_aborts_the_flight(tmp_path):
     gs = station(tmp_path)
-    gs.cs[:, CS_PHASE] = PH_ARMED
+    gs.cs[:, CS.PHASE] = PH_ARMED
     refusals = gs.vehicles["leader"].tm.refusals
     for k in range(MAX_REFUSALS):
         refusals.append((T + 0.5 * k, "arm", "TEMPORARILY_REJECTED", "Arming denied: no vision"))
         gs._refusals(0, "leader", T + 0.5 * k)
         if k < MAX_REFUSALS - 1:
-            assert gs.aborted == "" and list(gs.cs[:, CS_FORCE]) == [-1.0, -1.0]
+            assert gs.aborted == "" and list(gs.cs[:, CS.FORCE]) == [-1.0, -1.0]
     # logged once (the same refusal in a row), then the abort lands everyone
     assert acts(gs)["leader"][0] == ("refused", "arm TEMPORARILY_REJECTED: Arming denied: no vision")
     assert gs.aborted == f"leader's arm TEMPORARILY_REJECTED: Arming denied: no vision ({MAX_REFUSALS} times)"
-    assert [int(f) for f in gs.cs[:, CS_FORCE]] == [PH_LAND, PH_LAND]
+    assert [int(f) for f in gs.cs[:, CS.FORCE]] == [PH_LAND, PH_LAND]
 
 
 def test_a_refused_disarm_is_reported_and_never_aborts(tmp_path):
@@ -438,18 +440,18 @@ def test_take_off_progress_is_verified(tmp_path):
     from formflight.station import TAKEOFF_TOLERANCE_M
 
     gs = station(tmp_path)
-    gs.cs[0, CS_OWN + 2], gs.cs[1, CS_OWN + 2] = 0.9, 0.9  # 1.0 m take-off height
+    gs.cs[0, CS.OWN + CH.P + 2], gs.cs[1, CS.OWN + CH.P + 2] = 0.9, 0.9  # 1.0 m take-off height
     for i, name in enumerate(NAMES):
         gs._check_progress(i, name, PH_JOIN, T)
         gs._check_progress(i, name, PH_FORMATION, T)
     assert gs.aborted == "" and gs.events == []
     gs = station(tmp_path)
-    gs.cs[1, CS_OWN + 2] = 0.04  # still on its pad when the take-off ended
+    gs.cs[1, CS.OWN + CH.P + 2] = 0.04  # still on its pad when the take-off ended
     gs._check_progress(1, "follower1", PH_JOIN, T)
     assert gs.aborted == "follower1 did not leave the pad: at 0.04 m when the take-off to 1.00 m ended"
-    assert [int(f) for f in gs.cs[:, CS_FORCE]] == [PH_LAND, PH_LAND]
+    assert [int(f) for f in gs.cs[:, CS.FORCE]] == [PH_LAND, PH_LAND]
     gs = station(tmp_path)
-    gs.cs[0, CS_OWN + 2] = 1.0 + TAKEOFF_TOLERANCE_M + 0.05  # overshot (thrust read as a climb rate)
+    gs.cs[0, CS.OWN + CH.P + 2] = 1.0 + TAKEOFF_TOLERANCE_M + 0.05  # overshot (thrust read as a climb rate)
     gs._check_progress(0, "leader", PH_FORMATION, T)
     assert gs.aborted.startswith("leader did not reach its take-off height 1.00 m: at 1.15 m")
 
@@ -469,16 +471,16 @@ def test_preflight_refuses_ardupilot_attitude_thrust_read_as_a_climb_rate(tmp_pa
 
 
 def test_the_thrust_fraction_is_scaled_by_the_hover_thrust_read(tmp_path):
-    from formflight.mission import CS_CMD
+    from formflight.mission import CS
 
     gs = station(tmp_path)
     gs.vehicles = on_pads(gs)
     gs.vehicles["leader"].tm.params["MPC_THR_HOVER"] = 0.4
     gs.preflight(timeout_s=30.0)
     assert list(gs.hover) == [0.4, 0.5]  # read, not assumed from the scenario's thrust
-    gs.cs[:, CS_PHASE] = PH_ARMED
-    gs.cs[:, CS_CMD : CS_CMD + 4] = (1.0, 0.0, 0.0, 0.0)
-    gs.cs[:, CS_CMD + 4] = 1.1 * gs.weight  # 1.1 m g
+    gs.cs[:, CS.PHASE] = PH_ARMED
+    gs.cs[:, CS.CMD + CMD.Q : CS.CMD + CMD.THRUST] = (1.0, 0.0, 0.0, 0.0)
+    gs.cs[:, CS.CMD + CMD.THRUST] = 1.1 * gs.weight  # 1.1 m g
     for i, name in enumerate(NAMES):
         gs._send_command(i, name)
     assert gs.vehicles["leader"].attitudes[-1][1] == pytest.approx(0.44)

@@ -2,9 +2,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formflight.vehicle import VP_FMAX, VehicleParams, allocate, mix, motor_lag_factor, pack_vehicles
+from formflight.scenario import VehicleModel
+from formflight.vehicle import VP, allocate, mix, motor_lag_factor, pack_vehicles
 
-P = VehicleParams()
+P = VehicleModel().params()
 L, KM = P.arm_m, P.yaw_moment_m
 FMAX = P.max_motor_thrust_n
 FMIN = P.min_thrust_frac * FMAX
@@ -13,7 +14,7 @@ FMIN = P.min_thrust_frac * FMAX
 def test_table_one_defaults():
     assert (P.mass_kg, P.gravity_m_s2, P.arm_m) == (0.79, 9.794, 0.150)
     assert (P.jxx, P.jyy, P.jzz) == (0.0031, 0.0031, 0.00609)
-    assert np.isclose(pack_vehicles([P])[0, VP_FMAX] * 4, 2.0 * 0.79 * 9.794)
+    assert np.isclose(pack_vehicles([P])[0, VP.FMAX] * 4, 2.0 * 0.79 * 9.794)
 
 
 def test_mix_matches_eq5():

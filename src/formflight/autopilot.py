@@ -15,34 +15,53 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._jit import inline_kernel, kernel, stage_kernel
-from .dynamics import X_GROUND, X_QW, X_WX, euler_to_quat, quat_mul, quat_to_euler
+from .command import CMD
+from .dynamics import X, euler_to_quat, quat_mul, quat_to_euler
 from .events import EV_FAILSAFE, EV_VEHICLE_DISARMED, log_event
-from .link.simulated import LR_ARMED, LR_Q, LR_THRUST, receive
-from .vehicle import VP_FMAX, VP_FMIN, VP_G, VP_JXX, VP_JYY, VP_JZZ, VP_KM, VP_L, VP_MASS, allocate
+from .layout import layout
+from .link.simulated import LR, receive
+from .vehicle import VP, allocate
 
-# ---- onboard (autopilot) attitude-loop parameters: row of (N, OP_SIZE) ----
-OP_KATT_RP, OP_KATT_Y, OP_KRATE_RP, OP_KRATE_Y, OP_KIRATE, OP_RATE_MAX = 0, 1, 2, 3, 4, 5
-OP_FAILSAFE_S, OP_FAILSAFE_THRUST = 6, 7
-OP_SIZE = 8
+#: onboard (autopilot) attitude-loop parameters: row of an (N, OP.SIZE) float64 array
+# fmt: off
+OP = layout(
+    "OPLayout",
+    "autopilot parameters",
+    [
+        ("KATT_RP", 1), ("KATT_Y", 1),  # attitude P gains [1/s]
+        ("KRATE_RP", 1), ("KRATE_Y", 1), ("KIRATE", 1),  # rate P gains [1/s], rate I gain [1/s^2]
+        ("RATE_MAX", 1),  # rate setpoint limit [rad/s]
+        ("FAILSAFE_S", 1), ("FAILSAFE_THRUST", 1),  # link-loss time [s], descent thrust (fraction of m g)
+    ],
+)
+# fmt: on
+#: onboard (autopilot) state: row of an (N, SP.SIZE) float64 array
+# fmt: off
+SP = layout(
+    "SPLayout",
+    "autopilot state",
+    [
+        ("Q", 4),  # active attitude setpoint
+        ("THRUST", 1),  # active thrust setpoint [N]
+        ("ARMED", 1),
+        ("LASTRX", 1),  # time of the last packet [s]
+        ("RINT", 3),  # rate-loop integral [rad/s^2]
+        ("FAILSAFE", 1),
+        ("GUST", 1),  # simulator bookkeeping: index of the next gust event
+        ("OUTSIDE", 1),  # simulator bookkeeping: vehicle outside the arena
+        ("EVENTS", 1),  # events of this tick not yet logged (bits: AP_EV_*; autopilot_events logs them)
+    ],
+)
+# fmt: on
 
-SP_Q = 0  # active attitude setpoint (4)
-SP_THRUST = 4
-SP_ARMED = 5
-SP_LASTRX = 6  # time of the last packet [s]
-SP_RINT = 7  # rate-loop integral (3)
-SP_FAILSAFE = 10
-SP_GUST = 11  # simulator bookkeeping: index of the next gust event
-SP_OUTSIDE = 12  # simulator bookkeeping: vehicle outside the arena
-SP_EVENTS = 13  # events of this tick not yet logged (bits: AP_EV_*; autopilot_events logs them)
-SP_SIZE = 14
-
-#: the autopilot's events, as bits of ``SP_EVENTS`` in the order they are logged
+#: the autopilot's events, as bits of ``SP.EVENTS`` in the order they are logged
 AP_EV_DISARMED_BY_COMMAND, AP_EV_FAILSAFE, AP_EV_DISARMED_BY_FAILSAFE = 1, 2, 4
 
 
 @dataclass(frozen=True)
 class AutopilotParams:
-    """Onboard attitude-loop gains and failsafe (per vehicle).
+    """Onboard attitude-loop gains and failsafe (per vehicle). The values have one source,
+    the scenario's ``[autopilot]`` table (``formflight.scenario.Autopilot().params()``).
 
     Attributes:
         att_rp, att_yaw: attitude P gains [1/s].
@@ -53,14 +72,14 @@ class AutopilotParams:
         failsafe_thrust_frac: thrust during the failsafe descent, fraction of m g.
     """
 
-    att_rp: float = 12.0
-    att_yaw: float = 4.0
-    rate_rp: float = 30.0
-    rate_yaw: float = 10.0
-    rate_i: float = 40.0
-    rate_max_rad_s: float = 6.0
-    failsafe_s: float = 1.0
-    failsafe_thrust_frac: float = 0.9
+    att_rp: float
+    att_yaw: float
+    rate_rp: float
+    rate_yaw: float
+    rate_i: float
+    rate_max_rad_s: float
+    failsafe_s: float
+    failsafe_thrust_frac: float
 
 
 @inline_kernel
@@ -93,7 +112,7 @@ def attitude_control(
     integral [rad/s^2] and is updated in place.
 
     Args:
-        op: onboard parameters (N, OP_SIZE).
+        op: onboard parameters (N, OP.SIZE).
         q: current attitude (body -> world); w: body rates [rad/s]; s*: setpoint quaternion.
         dt: loop period [s].
 
@@ -103,17 +122,17 @@ def attitude_control(
     ew, ex, ey, ez = quat_mul(qw, -qx, -qy, -qz, sw, sx, sy, sz)
     if ew < 0.0:
         ex, ey, ez = -ex, -ey, -ez
-    rmax = op[i, OP_RATE_MAX]
-    rx = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_RP] * ex))
-    ry = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_RP] * ey))
-    rz = min(rmax, max(-rmax, 2.0 * op[i, OP_KATT_Y] * ez))
-    ki = op[i, OP_KIRATE]
+    rmax = op[i, OP.RATE_MAX]
+    rx = min(rmax, max(-rmax, 2.0 * op[i, OP.KATT_RP] * ex))
+    ry = min(rmax, max(-rmax, 2.0 * op[i, OP.KATT_RP] * ey))
+    rz = min(rmax, max(-rmax, 2.0 * op[i, OP.KATT_Y] * ez))
+    ki = op[i, OP.KIRATE]
     st[i, off + 0] = min(20.0, max(-20.0, st[i, off + 0] + ki * (rx - wx) * dt))
     st[i, off + 1] = min(20.0, max(-20.0, st[i, off + 1] + ki * (ry - wy) * dt))
     st[i, off + 2] = min(20.0, max(-20.0, st[i, off + 2] + ki * (rz - wz) * dt))
-    dwx = op[i, OP_KRATE_RP] * (rx - wx) + st[i, off + 0]
-    dwy = op[i, OP_KRATE_RP] * (ry - wy) + st[i, off + 1]
-    dwz = op[i, OP_KRATE_Y] * (rz - wz) + st[i, off + 2]
+    dwx = op[i, OP.KRATE_RP] * (rx - wx) + st[i, off + 0]
+    dwy = op[i, OP.KRATE_RP] * (ry - wy) + st[i, off + 1]
+    dwz = op[i, OP.KRATE_Y] * (rz - wz) + st[i, off + 2]
     tx = jxx * dwx + (wy * jzz * wz - wz * jyy * wy)
     ty = jyy * dwy + (wz * jxx * wx - wx * jzz * wz)
     tz = jzz * dwz + (wx * jyy * wy - wy * jxx * wx)
@@ -121,13 +140,20 @@ def attitude_control(
 
 
 def pack_autopilot(params: list[AutopilotParams]) -> np.ndarray:
-    """Pack into the (N, OP_SIZE) layout."""
-    op = np.zeros((len(params), OP_SIZE))
+    """Pack into the (N, OP.SIZE) layout."""
+    op = np.zeros((len(params), OP.SIZE))
     for i, p in enumerate(params):
-        op[i, OP_KATT_RP], op[i, OP_KATT_Y] = p.att_rp, p.att_yaw
-        op[i, OP_KRATE_RP], op[i, OP_KRATE_Y], op[i, OP_KIRATE] = p.rate_rp, p.rate_yaw, p.rate_i
-        op[i, OP_RATE_MAX] = p.rate_max_rad_s
-        op[i, OP_FAILSAFE_S], op[i, OP_FAILSAFE_THRUST] = p.failsafe_s, p.failsafe_thrust_frac
+        OP.pack(
+            op[i],
+            KATT_RP=p.att_rp,
+            KATT_Y=p.att_yaw,
+            KRATE_RP=p.rate_rp,
+            KRATE_Y=p.rate_yaw,
+            KIRATE=p.rate_i,
+            RATE_MAX=p.rate_max_rad_s,
+            FAILSAFE_S=p.failsafe_s,
+            FAILSAFE_THRUST=p.failsafe_thrust_frac,
+        )
     return op
 
 
@@ -135,9 +161,9 @@ def pack_autopilot(params: list[AutopilotParams]) -> np.ndarray:
 def init_autopilot(sp: np.ndarray) -> None:
     """Disarmed, level setpoint, no packet yet."""
     for i in range(sp.shape[0]):
-        for k in range(SP_SIZE):
+        for k in range(SP.SIZE):
             sp[i, k] = 0.0
-        sp[i, SP_Q] = 1.0
+        sp[i, SP.Q] = 1.0
 
 
 @stage_kernel
@@ -156,74 +182,74 @@ def autopilot_tick(
     allocation. Writes motor thrust commands (N, 4) [N] into ``fcmd``.
 
     Returns how many vehicles have events of this tick (disarmed, failsafe), kept in
-    ``sp[i, SP_EVENTS]`` for :func:`autopilot_events` to log: the tick itself makes no
+    ``sp[i, SP.EVENTS]`` for :func:`autopilot_events` to log: the tick itself makes no
     event-table call, because a compiled function that contains one pays reference counts
     on its arrays at every call, even when it is not taken (docs/performance.md)."""
     n = x.shape[0]
     pending = 0
     for i in range(n):
-        sp[i, SP_EVENTS] = 0.0
+        sp[i, SP.EVENTS] = 0.0
         slot = receive(lring, lcount, i, t)
         if slot >= 0:
             for a in range(4):
-                sp[i, SP_Q + a] = lring[i, slot, LR_Q + a]
-            sp[i, SP_THRUST] = lring[i, slot, LR_THRUST]
-            was = sp[i, SP_ARMED]
-            sp[i, SP_ARMED] = lring[i, slot, LR_ARMED]
-            sp[i, SP_LASTRX] = t
-            if was > 0.5 and sp[i, SP_ARMED] < 0.5:
-                sp[i, SP_EVENTS] += AP_EV_DISARMED_BY_COMMAND
-            if sp[i, SP_FAILSAFE] > 0.5 and sp[i, SP_ARMED] > 0.5:
-                sp[i, SP_ARMED] = 1.0  # keep the failsafe until the ground station disarms
-        armed = sp[i, SP_ARMED] > 0.5
-        if armed and sp[i, SP_FAILSAFE] < 0.5 and t - sp[i, SP_LASTRX] > op[i, OP_FAILSAFE_S]:
-            sp[i, SP_FAILSAFE] = 1.0
-            sp[i, SP_EVENTS] += AP_EV_FAILSAFE
-        qw, qx, qy, qz = sp[i, SP_Q], sp[i, SP_Q + 1], sp[i, SP_Q + 2], sp[i, SP_Q + 3]
-        thrust = sp[i, SP_THRUST]
-        if armed and sp[i, SP_FAILSAFE] > 0.5:
-            if x[i, X_GROUND] > 0.5:
-                sp[i, SP_ARMED] = 0.0
+                sp[i, SP.Q + a] = lring[i, slot, LR.CMD + CMD.Q + a]
+            sp[i, SP.THRUST] = lring[i, slot, LR.CMD + CMD.THRUST]
+            was = sp[i, SP.ARMED]
+            sp[i, SP.ARMED] = lring[i, slot, LR.CMD + CMD.ARMED]
+            sp[i, SP.LASTRX] = t
+            if was > 0.5 and sp[i, SP.ARMED] < 0.5:
+                sp[i, SP.EVENTS] += AP_EV_DISARMED_BY_COMMAND
+            if sp[i, SP.FAILSAFE] > 0.5 and sp[i, SP.ARMED] > 0.5:
+                sp[i, SP.ARMED] = 1.0  # keep the failsafe until the ground station disarms
+        armed = sp[i, SP.ARMED] > 0.5
+        if armed and sp[i, SP.FAILSAFE] < 0.5 and t - sp[i, SP.LASTRX] > op[i, OP.FAILSAFE_S]:
+            sp[i, SP.FAILSAFE] = 1.0
+            sp[i, SP.EVENTS] += AP_EV_FAILSAFE
+        qw, qx, qy, qz = sp[i, SP.Q], sp[i, SP.Q + 1], sp[i, SP.Q + 2], sp[i, SP.Q + 3]
+        thrust = sp[i, SP.THRUST]
+        if armed and sp[i, SP.FAILSAFE] > 0.5:
+            if x[i, X.GROUND] > 0.5:
+                sp[i, SP.ARMED] = 0.0
                 armed = False
-                sp[i, SP_EVENTS] += AP_EV_DISARMED_BY_FAILSAFE
+                sp[i, SP.EVENTS] += AP_EV_DISARMED_BY_FAILSAFE
             else:
-                _, _, psi = quat_to_euler(x[i, X_QW], x[i, X_QW + 1], x[i, X_QW + 2], x[i, X_QW + 3])
+                _, _, psi = quat_to_euler(x[i, X.Q], x[i, X.Q + 1], x[i, X.Q + 2], x[i, X.Q + 3])
                 qw, qx, qy, qz = euler_to_quat(0.0, 0.0, psi)
-                thrust = op[i, OP_FAILSAFE_THRUST] * vp[i, VP_MASS] * vp[i, VP_G]
-        if sp[i, SP_EVENTS] != 0.0:
+                thrust = op[i, OP.FAILSAFE_THRUST] * vp[i, VP.MASS] * vp[i, VP.G]
+        if sp[i, SP.EVENTS] != 0.0:
             pending += 1
         if not armed:
             for a in range(4):
                 fcmd[i, a] = 0.0
             for a in range(3):
-                sp[i, SP_RINT + a] = 0.0
+                sp[i, SP.RINT + a] = 0.0
             continue
-        if x[i, X_GROUND] > 0.5:
+        if x[i, X.GROUND] > 0.5:
             for a in range(3):
-                sp[i, SP_RINT + a] = 0.0
+                sp[i, SP.RINT + a] = 0.0
         tx, ty, tz = attitude_control(
             op,
             i,
-            x[i, X_QW],
-            x[i, X_QW + 1],
-            x[i, X_QW + 2],
-            x[i, X_QW + 3],
-            x[i, X_WX],
-            x[i, X_WX + 1],
-            x[i, X_WX + 2],
+            x[i, X.Q],
+            x[i, X.Q + 1],
+            x[i, X.Q + 2],
+            x[i, X.Q + 3],
+            x[i, X.W],
+            x[i, X.W + 1],
+            x[i, X.W + 2],
             qw,
             qx,
             qy,
             qz,
-            vp[i, VP_JXX],
-            vp[i, VP_JYY],
-            vp[i, VP_JZZ],
+            vp[i, VP.JXX],
+            vp[i, VP.JYY],
+            vp[i, VP.JZZ],
             sp,
-            SP_RINT,
+            SP.RINT,
             dt,
         )
         f1, f2, f3, f4 = allocate(
-            thrust, tx, ty, tz, vp[i, VP_L], vp[i, VP_KM], vp[i, VP_FMIN], vp[i, VP_FMAX]
+            thrust, tx, ty, tz, vp[i, VP.L], vp[i, VP.KM], vp[i, VP.FMIN], vp[i, VP.FMAX]
         )
         fcmd[i, 0] = f1
         fcmd[i, 1] = f2
@@ -237,11 +263,11 @@ def autopilot_events(sp: np.ndarray, t: float, ev: np.ndarray, evn: np.ndarray) 
     """Log the events :func:`autopilot_tick` kept at time t [s], vehicle by vehicle in the
     order it found them, and clear them."""
     for i in range(sp.shape[0]):
-        bits = int(sp[i, SP_EVENTS])
+        bits = int(sp[i, SP.EVENTS])
         if bits & AP_EV_DISARMED_BY_COMMAND:
             log_event(ev, evn, t, i, EV_VEHICLE_DISARMED, 0.0)
         if bits & AP_EV_FAILSAFE:
             log_event(ev, evn, t, i, EV_FAILSAFE, 1.0)
         if bits & AP_EV_DISARMED_BY_FAILSAFE:
             log_event(ev, evn, t, i, EV_VEHICLE_DISARMED, 1.0)
-        sp[i, SP_EVENTS] = 0.0
+        sp[i, SP.EVENTS] = 0.0

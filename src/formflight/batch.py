@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .log import FlightLog
-from .loop import C_NPHYS
+from .loop import CLK
 from .metrics import compute_metrics
 from .scenario import Scenario
 from .sim import build_world, log_of
@@ -80,7 +80,7 @@ def run_one(
             metrics,
             wall,
             time.perf_counter() - t0,
-            int(world.clock[C_NPHYS]),
+            int(world.clock[CLK.NPHYS]),
             len(info.names),
             log if keep_log else None,
         )

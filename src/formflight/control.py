@@ -27,22 +27,32 @@ import math
 from typing import TYPE_CHECKING
 
 from ._jit import inline_kernel, kernel
+from .layout import layout
 
 if TYPE_CHECKING:
     import numpy as np
 
-# ---- per-vehicle controller parameters: row of an (N, CP_SIZE) float64 array ----
-CP_KP, CP_KI, CP_KD, CP_KDP, CP_KDV = 0, 1, 2, 3, 4
-CP_C, CP_K, CP_DELTA, CP_SMC = 5, 6, 7, 8
-CP_ILIM = 9
-CP_KPZ, CP_KIZ, CP_KDZ, CP_ILIMZ = 10, 11, 12, 13
-CP_TILT, CP_AZMIN, CP_AZMAX = 14, 15, 16
-CP_MASS, CP_G, CP_YAW = 17, 18, 19
-CP_VMODE, CP_VTARGET, CP_L1, CP_L2, CP_L3 = 20, 21, 22, 23, 24
-CP_FF = 25
-CP_ROLE, CP_ALPHA, CP_DLF, CP_HEIGHT, CP_GEOM, CP_RHOMIN, CP_RHOMAX = 26, 27, 28, 29, 30, 31, 32
-CP_PADX, CP_PADY = 33, 34  # take-off pad [m; world]
-CP_SIZE = 35
+#: per-vehicle controller parameters: row of an (N, CP.SIZE) float64 array
+# fmt: off
+CP = layout(
+    "CPLayout",
+    "controller parameters",
+    [
+        ("KP", 1), ("KI", 1), ("KD", 1), ("KDP", 1), ("KDV", 1),  # eq 9-11 gains
+        ("C", 1), ("K", 1), ("DELTA", 1), ("SMC", 1),  # eq 16-17: c, k, delta, switching (SMC_*)
+        ("ILIM", 1),  # horizontal integral limit [m/s^2]
+        ("KPZ", 1), ("KIZ", 1), ("KDZ", 1), ("ILIMZ", 1),  # height loop
+        ("TILT", 1), ("AZMIN", 1), ("AZMAX", 1),  # tilt limit [rad], vertical acceleration limits [m/s^2]
+        ("MASS", 1), ("G", 1), ("YAW", 1),  # [kg], [m/s^2], yaw setpoint [rad]
+        ("VMODE", 1), ("VTARGET", 1), ("L", 3),  # velocity filter (FILTER_*), its target, eq-12 weights
+        ("FF", 1),  # feed-forward source (FF_*)
+        ("ROLE", 1), ("ALPHA", 1), ("DLF", 1),  # role (ROLE_*), eq-14 bearing [rad] and distance [m]
+        ("HEIGHT", 1),  # flight height [m]
+        ("GEOM", 1), ("RHOMIN", 1), ("RHOMAX", 1),  # formation geometry (GEOMETRY_*), guard radii [m]
+        ("PAD", 2),  # take-off pad [m; world]
+    ],
+)
+# fmt: on
 
 SMC_OFF, SMC_SMOOTH, SMC_SAT, SMC_SIGN = 0, 1, 2, 3
 SMC_NAMES = {"off": SMC_OFF, "smooth": SMC_SMOOTH, "sat": SMC_SAT, "sign": SMC_SIGN}
@@ -52,12 +62,14 @@ TARGET_BOTH, TARGET_REFERENCE = 0, 1
 TARGET_NAMES = {"both": TARGET_BOTH, "reference": TARGET_REFERENCE}
 ROLE_LEADER, ROLE_FOLLOWER = 0, 1
 
-# ---- position-loop memory (offsets inside a controller-state row, from ``base``) ----
-PL_INT = 0  # integral of e_p (3)
-PL_EP = 3  # previous e_p (3)
-PL_EV = 6  # previous e_v (3)
-PL_OK = 9  # previous errors valid
-PL_SIZE = 10
+#: position-loop memory (a field of the controller-state row, :data:`formflight.mission.CS`)
+# fmt: off
+PL = layout(
+    "PLLayout",
+    "position-loop memory",
+    [("INT", 3), ("EP", 3), ("EV", 3), ("OK", 1)],  # integral of e_p, previous e_p, e_v; valid
+)
+# fmt: on
 
 
 @inline_kernel
@@ -106,9 +118,9 @@ def position_control(
     """Eq 9-11 plus the eq 16-17 sliding term: acceleration command [m/s^2; world].
 
     Args:
-        mem: controller-state array; row ``i``, ``PL_SIZE`` values from ``base`` hold the
+        mem: controller-state array; row ``i``, ``PL.SIZE`` values from ``base`` hold the
             integral and previous errors.
-        cp: controller parameters (N, CP_SIZE).
+        cp: controller parameters (N, CP.SIZE).
         dt: control period [s] (for the integral and the damping-term differences).
         p, v: estimated position [m] and velocity [m/s] (world).
         r, rv, ra: reference position, velocity and feed-forward acceleration.
@@ -121,7 +133,7 @@ def position_control(
     ep = (float(px - rx), float(py - ry), float(pz - rz))
     ev = (float(vx - rvx), float(vy - rvy), float(vz - rvz))
     ra = (float(rax), float(ray), float(raz))
-    ok = mem[i, base + PL_OK] > 0.5
+    ok = mem[i, base + PL.OK] > 0.5
     out0 = 0.0
     out1 = 0.0
     out2 = 0.0
@@ -129,49 +141,49 @@ def position_control(
     sig1 = 0.0
     for a in range(3):
         if a < 2:
-            kp, ki, kd, lim = cp[i, CP_KP], cp[i, CP_KI], cp[i, CP_KD], cp[i, CP_ILIM]
+            kp, ki, kd, lim = cp[i, CP.KP], cp[i, CP.KI], cp[i, CP.KD], cp[i, CP.ILIM]
         else:
-            kp, ki, kd, lim = cp[i, CP_KPZ], cp[i, CP_KIZ], cp[i, CP_KDZ], cp[i, CP_ILIMZ]
+            kp, ki, kd, lim = cp[i, CP.KPZ], cp[i, CP.KIZ], cp[i, CP.KDZ], cp[i, CP.ILIMZ]
         if integrate and ki > 0.0:
-            s = mem[i, base + PL_INT + a] + ep[a] * dt
+            s = mem[i, base + PL.INT + a] + ep[a] * dt
             bound = lim / ki
-            mem[i, base + PL_INT + a] = min(bound, max(-bound, s))
+            mem[i, base + PL.INT + a] = min(bound, max(-bound, s))
         dep = 0.0
         dev = 0.0
         if ok and dt > 0.0:
-            dep = (ep[a] - mem[i, base + PL_EP + a]) / dt
-            dev = (ev[a] - mem[i, base + PL_EV + a]) / dt
+            dep = (ep[a] - mem[i, base + PL.EP + a]) / dt
+            dev = (ev[a] - mem[i, base + PL.EV + a]) / dt
         acc = (
             ra[a]
             - kp * ep[a]
-            - ki * mem[i, base + PL_INT + a]
+            - ki * mem[i, base + PL.INT + a]
             - kd * ev[a]
-            - cp[i, CP_KDP] * dep
-            - cp[i, CP_KDV] * dev
+            - cp[i, CP.KDP] * dep
+            - cp[i, CP.KDV] * dev
         )
         if sliding and a < 2:
-            sigma = ev[a] + cp[i, CP_C] * ep[a]
-            acc -= cp[i, CP_K] * switching(int(cp[i, CP_SMC]), sigma, cp[i, CP_DELTA])
+            sigma = ev[a] + cp[i, CP.C] * ep[a]
+            acc -= cp[i, CP.K] * switching(int(cp[i, CP.SMC]), sigma, cp[i, CP.DELTA])
             if a == 0:
                 sig0 = sigma
             else:
                 sig1 = sigma
-        mem[i, base + PL_EP + a] = ep[a]
-        mem[i, base + PL_EV + a] = ev[a]
+        mem[i, base + PL.EP + a] = ep[a]
+        mem[i, base + PL.EV + a] = ev[a]
         if a == 0:
             out0 = acc
         elif a == 1:
             out1 = acc
         else:
             out2 = acc
-    mem[i, base + PL_OK] = 1.0
+    mem[i, base + PL.OK] = 1.0
     return out0, out1, out2, sig0, sig1
 
 
 @inline_kernel
 def reset_position_memory(mem: np.ndarray, i: int, base: int) -> None:
     """Clear integrals and previous errors (on the ground, before take-off)."""
-    for k in range(PL_SIZE):
+    for k in range(PL.SIZE):
         mem[i, base + k] = 0.0
 
 

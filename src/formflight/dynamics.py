@@ -1,6 +1,6 @@
 """Rigid-body dynamics of a quadrotor (eqs 1-6), with ground contact.
 
-State of one vehicle, a row of an (N, X_SIZE) float64 array (world = mocap frame, z up):
+State of one vehicle, a row of an (N, X.SIZE) float64 array (world = mocap frame, z up):
 
 - position [m; world], velocity [m/s; world]
 - quaternion [qw, qx, qy, qz; body -> world]
@@ -29,35 +29,27 @@ import math
 from typing import TYPE_CHECKING
 
 from ._jit import inline_kernel, kernel
-from .vehicle import (
-    VP_DRAG_XY,
-    VP_DRAG_Z,
-    VP_FDX,
-    VP_FDY,
-    VP_FDZ,
-    VP_G,
-    VP_JXX,
-    VP_JYY,
-    VP_JZZ,
-    VP_KM,
-    VP_L,
-    VP_MASS,
-    VP_TDX,
-    VP_TDY,
-    VP_TDZ,
-    mix,
-)
+from .layout import layout
+from .vehicle import VP, mix
 
 if TYPE_CHECKING:
     import numpy as np
 
-X_PX, X_PY, X_PZ = 0, 1, 2
-X_VX, X_VY, X_VZ = 3, 4, 5
-X_QW, X_QX, X_QY, X_QZ = 6, 7, 8, 9
-X_WX, X_WY, X_WZ = 10, 11, 12
-X_F1 = 13  # F1..F4 at 13..16
-X_GROUND = 17
-X_SIZE = 18
+#: one vehicle's true state: row of an (N, X.SIZE) float64 array (eq 1-6)
+# fmt: off
+X = layout(
+    "XLayout",
+    "vehicle state",
+    [
+        ("P", 3),  # position [m; world]
+        ("V", 3),  # velocity [m/s; world]
+        ("Q", 4),  # attitude quaternion w, x, y, z (body -> world)
+        ("W", 3),  # body rates [rad/s; body]
+        ("F", 4),  # motor thrusts F1..F4 [N]
+        ("GROUND", 1),  # resting on the floor
+    ],
+)
+# fmt: on
 
 MODEL_FULL = 0
 MODEL_PAPER = 1
@@ -135,55 +127,53 @@ def step_vehicle(
     """Advance vehicle ``i`` by ``h`` seconds in place.
 
     Args:
-        x: state array (N, X_SIZE), updated in row ``i``.
-        vp: packed vehicle parameters (N, VP_SIZE).
+        x: state array (N, X.SIZE), updated in row ``i``.
+        vp: packed vehicle parameters (N, VP.SIZE).
         fcmd: commanded motor thrusts (N, 4) [N] (motor-lag inputs).
         h: step [s], > 0.
         alpha: motor-lag factor for this step, ``vehicle.motor_lag_factor(h, tau)``.
         model: MODEL_FULL or MODEL_PAPER.
         fx_ext, fy_ext, fz_ext: extra world-frame force this step [N] (gusts).
     """
-    m = vp[i, VP_MASS]
-    g = vp[i, VP_G]
+    m = vp[i, VP.MASS]
+    g = vp[i, VP.G]
     # motors: first-order lag, exact discretisation
     for k in range(4):
-        x[i, X_F1 + k] += alpha * (fcmd[i, k] - x[i, X_F1 + k])
-    u1, u2, u3, u4 = mix(
-        x[i, X_F1], x[i, X_F1 + 1], x[i, X_F1 + 2], x[i, X_F1 + 3], vp[i, VP_L], vp[i, VP_KM]
-    )
-    qw, qx, qy, qz = x[i, X_QW], x[i, X_QX], x[i, X_QY], x[i, X_QZ]
+        x[i, X.F + k] += alpha * (fcmd[i, k] - x[i, X.F + k])
+    u1, u2, u3, u4 = mix(x[i, X.F], x[i, X.F + 1], x[i, X.F + 2], x[i, X.F + 3], vp[i, VP.L], vp[i, VP.KM])
+    qw, qx, qy, qz = x[i, X.Q], x[i, X.Q + 1], x[i, X.Q + 2], x[i, X.Q + 3]
     bx, by, bz = quat_body_z(qw, qx, qy, qz)
-    vx, vy, vz = x[i, X_VX], x[i, X_VY], x[i, X_VZ]
+    vx, vy, vz = x[i, X.V], x[i, X.V + 1], x[i, X.V + 2]
     # translational (world frame), eq 1 / eq 6 rows 1-3
-    fx = u1 * bx - vp[i, VP_DRAG_XY] * vx + vp[i, VP_FDX] + fx_ext
-    fy = u1 * by - vp[i, VP_DRAG_XY] * vy + vp[i, VP_FDY] + fy_ext
-    fz = u1 * bz - vp[i, VP_DRAG_Z] * vz + vp[i, VP_FDZ] + fz_ext - m * g
+    fx = u1 * bx - vp[i, VP.DRAG_XY] * vx + vp[i, VP.FD] + fx_ext
+    fy = u1 * by - vp[i, VP.DRAG_XY] * vy + vp[i, VP.FD + 1] + fy_ext
+    fz = u1 * bz - vp[i, VP.DRAG_Z] * vz + vp[i, VP.FD + 2] + fz_ext - m * g
     ax, ay, az = fx / m, fy / m, fz / m
 
-    on_ground = x[i, X_GROUND] > 0.5
+    on_ground = x[i, X.GROUND] > 0.5
     if on_ground and az <= 0.0:
         # resting on the floor: the floor carries the vehicle, friction holds it
-        x[i, X_VX] = 0.0
-        x[i, X_VY] = 0.0
-        x[i, X_VZ] = 0.0
-        x[i, X_PZ] = 0.0
-        x[i, X_WX] = 0.0
-        x[i, X_WY] = 0.0
-        x[i, X_WZ] = 0.0
+        x[i, X.V] = 0.0
+        x[i, X.V + 1] = 0.0
+        x[i, X.V + 2] = 0.0
+        x[i, X.P + 2] = 0.0
+        x[i, X.W] = 0.0
+        x[i, X.W + 1] = 0.0
+        x[i, X.W + 2] = 0.0
         return
 
-    x[i, X_PX] += h * vx + 0.5 * h * h * ax
-    x[i, X_PY] += h * vy + 0.5 * h * h * ay
-    x[i, X_PZ] += h * vz + 0.5 * h * h * az
-    x[i, X_VX] = vx + h * ax
-    x[i, X_VY] = vy + h * ay
-    x[i, X_VZ] = vz + h * az
+    x[i, X.P] += h * vx + 0.5 * h * h * ax
+    x[i, X.P + 1] += h * vy + 0.5 * h * h * ay
+    x[i, X.P + 2] += h * vz + 0.5 * h * h * az
+    x[i, X.V] = vx + h * ax
+    x[i, X.V + 1] = vy + h * ay
+    x[i, X.V + 2] = vz + h * az
 
-    jxx, jyy, jzz = vp[i, VP_JXX], vp[i, VP_JYY], vp[i, VP_JZZ]
-    tx = u2 + vp[i, VP_TDX]
-    ty = u3 + vp[i, VP_TDY]
-    tz = u4 + vp[i, VP_TDZ]
-    wx, wy, wz = x[i, X_WX], x[i, X_WY], x[i, X_WZ]
+    jxx, jyy, jzz = vp[i, VP.JXX], vp[i, VP.JYY], vp[i, VP.JZZ]
+    tx = u2 + vp[i, VP.TD]
+    ty = u3 + vp[i, VP.TD + 1]
+    tz = u4 + vp[i, VP.TD + 2]
+    wx, wy, wz = x[i, X.W], x[i, X.W + 1], x[i, X.W + 2]
     if model == MODEL_FULL:
         # J w' = tau - w x (J w)
         dwx = (tx - (wy * jzz * wz - wz * jyy * wy)) / jxx
@@ -209,24 +199,24 @@ def step_vehicle(
         psi += h * wz
         qw, qx, qy, qz = euler_to_quat(phi, theta, psi)
     n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    x[i, X_QW] = qw * n
-    x[i, X_QX] = qx * n
-    x[i, X_QY] = qy * n
-    x[i, X_QZ] = qz * n
-    x[i, X_WX] = wx
-    x[i, X_WY] = wy
-    x[i, X_WZ] = wz
+    x[i, X.Q] = qw * n
+    x[i, X.Q + 1] = qx * n
+    x[i, X.Q + 2] = qy * n
+    x[i, X.Q + 3] = qz * n
+    x[i, X.W] = wx
+    x[i, X.W + 1] = wy
+    x[i, X.W + 2] = wz
 
     # ground contact: the floor at z = 0 cannot be passed
-    if x[i, X_PZ] <= 0.0:
-        x[i, X_PZ] = 0.0
-        if x[i, X_VZ] < 0.0:
-            x[i, X_VZ] = 0.0
+    if x[i, X.P + 2] <= 0.0:
+        x[i, X.P + 2] = 0.0
+        if x[i, X.V + 2] < 0.0:
+            x[i, X.V + 2] = 0.0
         if az <= 0.0:
-            x[i, X_GROUND] = 1.0
+            x[i, X.GROUND] = 1.0
             # touchdown: level the airframe, keep its heading
-            _, _, psi = quat_to_euler(x[i, X_QW], x[i, X_QX], x[i, X_QY], x[i, X_QZ])
+            _, _, psi = quat_to_euler(x[i, X.Q], x[i, X.Q + 1], x[i, X.Q + 2], x[i, X.Q + 3])
             cw, sw, cx_, sx_ = euler_to_quat(0.0, 0.0, psi)
-            x[i, X_QW], x[i, X_QX], x[i, X_QY], x[i, X_QZ] = cw, sw, cx_, sx_
+            x[i, X.Q], x[i, X.Q + 1], x[i, X.Q + 2], x[i, X.Q + 3] = cw, sw, cx_, sx_
     else:
-        x[i, X_GROUND] = 0.0
+        x[i, X.GROUND] = 0.0

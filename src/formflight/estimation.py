@@ -13,7 +13,7 @@ Departure from the print: eq 13 writes ``|l1| + |l2| + |l3| = 1``, which gives u
 only if every weight is non-negative. We require ``l_i >= 0`` and ``sum = 1``; the
 recursive form also needs ``l1 + l2 < 1`` (so that ``l3 > 0``) to be stable and follow at DC.
 
-An estimator *channel* is a slice of a per-vehicle float64 state row (``CH_SIZE`` values at
+An estimator *channel* is a slice of a per-vehicle float64 state row (``CH.SIZE`` values at
 an offset): last position, its time, a valid flag, and the two-sample raw and output
 histories, per axis. Channels are updated by :func:`channel_push` on each new sample.
 """
@@ -26,6 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ._jit import inline_kernel, kernel
+from .layout import layout
 
 FILTER_NONE = 0
 FILTER_FIR = 1
@@ -34,15 +35,21 @@ FILTER_NAMES = {"none": FILTER_NONE, "fir": FILTER_FIR, "recursive": FILTER_RECU
 
 DEFAULT_WEIGHTS = {"fir": (0.3, 0.4, 0.3), "recursive": (0.1, 0.7, 0.2), "none": (0.0, 0.0, 1.0)}
 
-# channel layout (offsets inside the channel)
-CH_P = 0  # last position (3)
-CH_T = 3  # time of last position [s]
-CH_OK = 4  # 1 once a position has been seen
-CH_RAW1 = 5  # raw velocity at k-1 (3)
-CH_RAW2 = 8  # raw velocity at k-2 (3)
-CH_OUT1 = 11  # filtered velocity at k-1 (3) == the current estimate after a push
-CH_OUT2 = 14  # filtered velocity at k-2 (3)
-CH_SIZE = 17
+#: one velocity-estimator channel (a field of the controller-state row)
+# fmt: off
+CH = layout(
+    "CHLayout",
+    "velocity-estimator channel",
+    [
+        ("P", 3),  # last position [m]
+        ("T", 1),  # its time [s]
+        ("OK", 1),  # 1 once a position has been seen
+        ("RAW1", 3), ("RAW2", 3),  # raw velocity at k-1 and k-2 [m/s]
+        ("OUT1", 3),  # filtered velocity at k-1 == the current estimate after a push [m/s]
+        ("OUT2", 3),  # filtered velocity at k-2 [m/s]
+    ],
+)
+# fmt: on
 
 
 def validate_weights(weights: Sequence[float], mode: str = "fir") -> tuple[float, float, float]:
@@ -102,33 +109,33 @@ def channel_push(
 
     Differencing uses the true spacing of the samples (so dropouts and rates that do not
     divide each other are handled), then eq 12 filters per axis. The estimate is left at
-    ``CH_OUT1..CH_OUT1+2`` [m/s]. The first sample only initialises the channel.
+    ``CH.OUT1..CH.OUT1+2`` [m/s]. The first sample only initialises the channel.
     """
-    if st[i, off + CH_OK] < 0.5:
-        st[i, off + CH_P] = px
-        st[i, off + CH_P + 1] = py
-        st[i, off + CH_P + 2] = pz
-        st[i, off + CH_T] = t
-        st[i, off + CH_OK] = 1.0
+    if st[i, off + CH.OK] < 0.5:
+        st[i, off + CH.P] = px
+        st[i, off + CH.P + 1] = py
+        st[i, off + CH.P + 2] = pz
+        st[i, off + CH.T] = t
+        st[i, off + CH.OK] = 1.0
         return
-    dt = t - st[i, off + CH_T]
+    dt = t - st[i, off + CH.T]
     if dt <= 0.0:
         return
     inv = 1.0 / dt
     p0 = (float(px), float(py), float(pz))
     for a in range(3):
-        raw = (p0[a] - st[i, off + CH_P + a]) * inv
-        r1 = st[i, off + CH_RAW1 + a]
-        r2 = st[i, off + CH_RAW2 + a]
-        o1 = st[i, off + CH_OUT1 + a]
-        o2 = st[i, off + CH_OUT2 + a]
+        raw = (p0[a] - st[i, off + CH.P + a]) * inv
+        r1 = st[i, off + CH.RAW1 + a]
+        r2 = st[i, off + CH.RAW2 + a]
+        o1 = st[i, off + CH.OUT1 + a]
+        o2 = st[i, off + CH.OUT2 + a]
         y = filter_step(mode, l1, l2, l3, raw, r1, r2, o1, o2)
-        st[i, off + CH_RAW2 + a] = r1
-        st[i, off + CH_RAW1 + a] = raw
-        st[i, off + CH_OUT2 + a] = o1
-        st[i, off + CH_OUT1 + a] = y
-        st[i, off + CH_P + a] = p0[a]
-    st[i, off + CH_T] = t
+        st[i, off + CH.RAW2 + a] = r1
+        st[i, off + CH.RAW1 + a] = raw
+        st[i, off + CH.OUT2 + a] = o1
+        st[i, off + CH.OUT1 + a] = y
+        st[i, off + CH.P + a] = p0[a]
+    st[i, off + CH.T] = t
 
 
 def filter_impulse_response(mode: str, weights: Sequence[float], n: int = 400) -> np.ndarray:

@@ -1,6 +1,6 @@
 """The event table of a run: what happened, when, to which vehicle.
 
-Rows of an (E, 4) float64 array ``ev`` = (t [s], vehicle index, code, value), with the count
+Rows of an (E, EVR.SIZE) float64 array ``ev`` = (t [s], vehicle index, code, value), with the count
 in ``evn`` (1,) int64. Written by the compiled loop on both sides (the ground station's
 mission logic and the vehicles' autopilots), read into a log by
 :func:`formflight.sim.events_of` (names: :data:`EVENT_NAMES`).
@@ -11,9 +11,15 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from ._jit import kernel
+from .layout import layout
 
 if TYPE_CHECKING:
     import numpy as np
+
+#: one row of the event table ``ev`` (E, EVR.SIZE)
+EVR = layout(
+    "EVRLayout", "event row", [("T", 1), ("VEHICLE", 1), ("CODE", 1), ("VALUE", 1)]
+)  # [s], index, EV_*, value
 
 #: event codes are floats so that :func:`log_event` compiles once, not once per literal code
 EV_PHASE, EV_ARENA_EXIT, EV_FORMATION_FLAG, EV_FAILSAFE, EV_VEHICLE_DISARMED = 1.0, 2.0, 3.0, 4.0, 5.0
@@ -33,8 +39,8 @@ def log_event(ev: np.ndarray, evn: np.ndarray, t: float, vehicle: int, code: flo
     """Append (t, vehicle, code, value) to the event table; counts overflow but never fails."""
     k = evn[0]
     if k < ev.shape[0]:
-        ev[k, 0] = t
-        ev[k, 1] = vehicle
-        ev[k, 2] = code
-        ev[k, 3] = value
+        ev[k, EVR.T] = t
+        ev[k, EVR.VEHICLE] = vehicle
+        ev[k, EVR.CODE] = code
+        ev[k, EVR.VALUE] = value
     evn[0] = k + 1

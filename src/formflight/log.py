@@ -22,58 +22,36 @@ from pathlib import Path
 
 import numpy as np
 
-LOG_FIELDS: tuple[str, ...] = (
-    "phase",
-    "x",
-    "y",
-    "z",
-    "vx",
-    "vy",
-    "vz",  # true state [m, m/s; world]
-    "roll",
-    "pitch",
-    "yaw",
-    "p",
-    "q",
-    "r",  # true attitude [rad] and body rates [rad/s]
-    "x_meas",
-    "y_meas",
-    "z_meas",  # last mocap position used [m]
-    "vx_est",
-    "vy_est",
-    "vz_est",  # estimated velocity [m/s]
-    "x_ref",
-    "y_ref",
-    "z_ref",
-    "vx_ref",
-    "vy_ref",
-    "vz_ref",  # reference in use
-    "ax_ff",
-    "ay_ff",
-    "az_ff",  # reference feed-forward acceleration [m/s^2]
-    "ax_cmd",
-    "ay_cmd",
-    "az_cmd",  # commanded acceleration after limits [m/s^2]
-    "thrust_cmd",  # commanded thrust [N]
-    "roll_cmd",
-    "pitch_cmd",  # commanded attitude [rad]
-    "armed",  # vehicle-side armed flag
-    "mocap_age",  # time since the last valid own mocap sample [s]
-    "sigma_x",
-    "sigma_y",  # sliding variables [m/s]
-    "ground",  # resting on the floor
-    "f1",
-    "f2",
-    "f3",
-    "f4",  # motor thrusts [N]
+from .layout import layout
+
+#: the log row, one group of columns per field: (field, its columns). The one declaration of
+#: both the compiled writers' offsets (:data:`LOG`) and the files' column names
+#: (:data:`LOG_FIELDS`).
+_COLUMNS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("PHASE", ("phase",)),
+    ("X", ("x", "y", "z")),  # true position [m; world]
+    ("V", ("vx", "vy", "vz")),  # true velocity [m/s; world]
+    ("ATT", ("roll", "pitch", "yaw")),  # true attitude [rad]
+    ("RATE", ("p", "q", "r")),  # true body rates [rad/s]
+    ("XMEAS", ("x_meas", "y_meas", "z_meas")),  # last mocap position used [m]
+    ("VEST", ("vx_est", "vy_est", "vz_est")),  # estimated velocity [m/s]
+    ("XREF", ("x_ref", "y_ref", "z_ref")),  # reference in use [m]
+    ("VREF", ("vx_ref", "vy_ref", "vz_ref")),  # its velocity [m/s]
+    ("AFF", ("ax_ff", "ay_ff", "az_ff")),  # reference feed-forward acceleration [m/s^2]
+    ("ACMD", ("ax_cmd", "ay_cmd", "az_cmd")),  # commanded acceleration after limits [m/s^2]
+    ("THRUST", ("thrust_cmd",)),  # commanded thrust [N]
+    ("ATTCMD", ("roll_cmd", "pitch_cmd")),  # commanded attitude [rad]
+    ("ARMED", ("armed",)),  # vehicle-side armed flag
+    ("MOCAP_AGE", ("mocap_age",)),  # time since the last valid own mocap sample [s]
+    ("SIGMA", ("sigma_x", "sigma_y")),  # sliding variables [m/s]
+    ("GROUND", ("ground",)),  # resting on the floor
+    ("F", ("f1", "f2", "f3", "f4")),  # motor thrusts [N]
 )
+#: offsets of the log row for the compiled writers
+LOG = layout("LOGLayout", "log row", [(g, len(cols)) for g, cols in _COLUMNS])
+#: the columns of a log file, in row order
+LOG_FIELDS: tuple[str, ...] = tuple(c for _, cols in _COLUMNS for c in cols)
 LF = {name: k for k, name in enumerate(LOG_FIELDS)}
-LOG_SIZE = len(LOG_FIELDS)
-# integer offsets for the compiled writer (numba cannot read the dict)
-L_PHASE, L_X, L_VX, L_ROLL, L_P = LF["phase"], LF["x"], LF["vx"], LF["roll"], LF["p"]
-L_XMEAS, L_VXEST, L_XREF, L_VXREF = LF["x_meas"], LF["vx_est"], LF["x_ref"], LF["vx_ref"]
-L_AXFF, L_AXCMD, L_THRUST, L_ROLLCMD = LF["ax_ff"], LF["ax_cmd"], LF["thrust_cmd"], LF["roll_cmd"]
-L_ARMED, L_MAGE, L_SIGX, L_GROUND, L_F1 = LF["armed"], LF["mocap_age"], LF["sigma_x"], LF["ground"], LF["f1"]
 
 
 @dataclass
@@ -83,7 +61,7 @@ class FlightLog:
     Attributes:
         names: vehicle names (N,), leader first.
         t: times (T,) [s].
-        data: records (T, N, LOG_SIZE).
+        data: records (T, N, LOG.SIZE).
         events: list of (t [s], vehicle name, event, value).
         meta: free-form metadata (scenario, seed, formation geometry for metrics).
     """
@@ -188,7 +166,7 @@ def start_write_log(log: FlightLog, out_dir: Path, background: bool = True) -> L
 
 def _write_vehicle_csv(log: FlightLog, k: int, path: Path) -> None:
     header = "t," + ",".join(LOG_FIELDS)
-    fmt = ["%.4f", "%d"] + ["%.7g"] * (LOG_SIZE - 1)
+    fmt = ["%.4f", "%d"] + ["%.7g"] * (LOG.SIZE - 1)
     table = np.column_stack([log.t, log.data[:, k, :]])
     np.savetxt(path, table, delimiter=",", header=header, comments="", fmt=fmt)
 
@@ -209,7 +187,7 @@ def read_flight_log(folder: Path) -> FlightLog:
             raise ValueError(f"{folder}: flight log fields do not match this formflight version")
         for line in fh:
             parts = line.rstrip("\n").split(",")
-            if len(parts) != LOG_SIZE + 2 or not line.endswith("\n"):
+            if len(parts) != LOG.SIZE + 2 or not line.endswith("\n"):
                 continue
             try:
                 t = float(parts[0])
@@ -218,7 +196,7 @@ def read_flight_log(folder: Path) -> FlightLog:
                 continue
             rows.setdefault(t, {})[parts[1]] = vals
     times = sorted(t for t, d in rows.items() if len(d) == len(names))
-    data = np.array([[rows[t][n] for n in names] for t in times]).reshape(len(times), len(names), LOG_SIZE)
+    data = np.array([[rows[t][n] for n in names] for t in times]).reshape(len(times), len(names), LOG.SIZE)
     events: list = []
     ev_path = folder / "events.csv"
     if ev_path.exists():

@@ -31,49 +31,16 @@ from numba import typeof, types
 
 from . import precompile
 from ._jit import inline_kernel, kernel, stage_kernel
-from .autopilot import (
-    SP_ARMED,
-    SP_GUST,
-    SP_OUTSIDE,
-    SP_SIZE,
-    autopilot_events,
-    autopilot_tick,
-    init_autopilot,
-)
-from .dynamics import (
-    X_F1,
-    X_GROUND,
-    X_PX,
-    X_QW,
-    X_VX,
-    X_WX,
-    quat_to_euler,
-    step_vehicle,
-)
-from .events import EV_ARENA_EXIT, log_event
-from .link.simulated import send
-from .log import (
-    L_ARMED,
-    L_F1,
-    L_GROUND,
-    L_P,
-    L_ROLL,
-    L_VX,
-    L_X,
-    LOG_SIZE,
-)
-from .mission import (
-    CS_CMD,
-    CS_MNEXT,
-    CS_SIZE,
-    consume_sample,
-    control_tick,
-    controller_log_row,
-    init_controller,
-)
-from .mocap.simulated import MR_P, MR_Q, MR_T, MR_VALID, capture_frame
+from .autopilot import SP, autopilot_events, autopilot_tick, init_autopilot
+from .dynamics import X, quat_to_euler, step_vehicle
+from .events import EV_ARENA_EXIT, EVR, log_event
+from .layout import layout
+from .link.simulated import LC, LR, send
+from .log import LOG
+from .mission import CS, consume_sample, control_tick, controller_log_row, init_controller
+from .mocap.simulated import MR, capture_frame
 from .safety import RULE_ARENA, fence_rule, judge, log_onsets, safety_params
-from .vehicle import VP_TAU, motor_lag_factor
+from .vehicle import VP, motor_lag_factor
 
 if TYPE_CHECKING:
     _A = np.ndarray
@@ -86,28 +53,45 @@ if TYPE_CHECKING:
     AutopilotFn = Callable[[_A, _A, _A, _A, _A, _A, _A, float, float], int]
     WriteLogFn = Callable[[_A, _A, _A, _A, _A, int, float], None]
 
-# ---- clock (int64) ----
-C_KM, C_KC, C_KL, C_KA, C_KLOG, C_NPHYS, C_NLOG = 0, 1, 2, 3, 4, 5, 6
-
-C_SIZE = 7
-
-# ---- world parameters (float64) ----
-GP_DT, GP_FM, GP_FC, GP_FL, GP_FA, GP_FLOG, GP_MLAT, GP_LLAT, GP_MODEL = 0, 1, 2, 3, 4, 5, 6, 7, 8
-
-GP_SIZE = 9
+#: the loop's clock (int64): next tick index of each rate, and counts
+# fmt: off
+CLK = layout(
+    "CLKLayout",
+    "loop clock",
+    [
+        ("KM", 1), ("KC", 1), ("KL", 1), ("KA", 1), ("KLOG", 1),  # next tick of mocap, control, link, AP, log
+        ("NPHYS", 1), ("NLOG", 1),  # physics steps taken, log rows written
+    ],
+)
+# fmt: on
+#: one gust event: start [s], duration [s], peak force [N; world] (1-cosine pulse)
+GU = layout("GULayout", "gust event", [("T0", 1), ("DURATION", 1), ("F", 3)])
+#: world parameters (float64)
+# fmt: off
+GP = layout(
+    "GPLayout",
+    "world parameters",
+    [
+        ("DT", 1),  # physics step [s]
+        ("FM", 1), ("FC", 1), ("FL", 1), ("FA", 1), ("FLOG", 1),  # mocap, control, link, onboard, log [Hz]
+        ("MLAT", 1), ("LLAT", 1),  # mocap and link latency [s]
+        ("MODEL", 1),  # MODEL_FULL or MODEL_PAPER
+    ],
+)
+# fmt: on
 
 
 @dataclass
 class World:
     """All arrays of one simulated run (see the module docstrings for each layout).
 
-    Shapes: ``x`` (N, X_SIZE) true states; ``vp`` (N, VP_SIZE); ``cp`` (N, CP_SIZE);
-    ``cs`` (N, CS_SIZE); ``op`` (N, OP_SIZE); ``sp`` (N, SP_SIZE); ``fcmd`` (N, 4) [N];
-    ``mring`` (N, R, MR_SIZE); ``lring`` (N, R, LR_SIZE); ``lcount`` (N, 2) int64;
+    Shapes: ``x`` (N, X.SIZE) true states; ``vp`` (N, VP.SIZE); ``cp`` (N, CP.SIZE);
+    ``cs`` (N, CS.SIZE); ``op`` (N, OP.SIZE); ``sp`` (N, SP.SIZE); ``fcmd`` (N, 4) [N];
+    ``mring`` (N, R, MR.SIZE); ``lring`` (N, R, LR.SIZE); ``lcount`` (N, 2) int64;
     ``mnoise`` (K_m, N, 6); ``mmiss`` (K_m, N) uint8; ``lloss`` (K_l, N) uint8;
-    ``gusts`` (N, G, 5) = (t0, duration, fx, fy, fz); ``log_t`` (L,), ``log`` (L, N, LOG_SIZE);
-    ``ev`` (E, 4), ``evn`` (1,) int64; ``clock`` (C_SIZE,) int64; ``tnow`` (1,) [s];
-    ``gp`` world parameters, ``mp`` schedule, ``tp`` leader path; ``sf`` (SF_SIZE,) the
+    ``gusts`` (N, G, 5) = (t0, duration, fx, fy, fz); ``log_t`` (L,), ``log`` (L, N, LOG.SIZE);
+    ``ev`` (E, 4), ``evn`` (1,) int64; ``clock`` (CLK.SIZE,) int64; ``tnow`` (1,) [s];
+    ``gp`` world parameters, ``mp`` schedule, ``tp`` leader path; ``sf`` (SF.SIZE,) the
     safety rules' thresholds (:mod:`formflight.safety`).
     """
 
@@ -166,8 +150,8 @@ def new_world(
     events: int = 4096,
 ) -> World:
     """Allocate every array of a run once (nothing is allocated inside the loop)."""
-    cs = np.zeros((n, CS_SIZE))
-    sp = np.zeros((n, SP_SIZE))
+    cs = np.zeros((n, CS.SIZE))
+    sp = np.zeros((n, SP.SIZE))
     init_controller(cs, cp, mp)
     init_autopilot(sp)
     return World(
@@ -178,18 +162,18 @@ def new_world(
         op=op,
         sp=sp,
         fcmd=np.zeros((n, 4)),
-        mring=np.zeros((n, mocap_ring, 9)),
-        lring=np.zeros((n, link_ring, 7)),
-        lcount=np.zeros((n, 2), dtype=np.int64),
+        mring=np.zeros((n, mocap_ring, MR.SIZE)),
+        lring=np.zeros((n, link_ring, LR.SIZE)),
+        lcount=np.zeros((n, LC.SIZE), dtype=np.int64),
         mnoise=mnoise,
         mmiss=mmiss,
         lloss=lloss,
         gusts=gusts,
         log_t=np.zeros(log_len),
-        log=_touched((log_len, n, LOG_SIZE)),
-        ev=np.zeros((events, 4)),
+        log=_touched((log_len, n, LOG.SIZE)),
+        ev=np.zeros((events, EVR.SIZE)),
         evn=np.zeros(1, dtype=np.int64),
-        clock=np.zeros(C_SIZE, dtype=np.int64),
+        clock=np.zeros(CLK.SIZE, dtype=np.int64),
         tnow=np.zeros(1),
         gp=gp,
         mp=mp,
@@ -209,15 +193,15 @@ def _touched(shape: tuple[int, ...]) -> np.ndarray:
 @inline_kernel
 def _gust_force(gusts: np.ndarray, sp: np.ndarray, i: int, t: float) -> tuple[float, float, float]:
     """World-frame gust force on vehicle i at time t [N]: 1-cosine pulses, one at a time."""
-    g = int(sp[i, SP_GUST])
+    g = int(sp[i, SP.GUST])
     ng = gusts.shape[1]
-    while g < ng and t > gusts[i, g, 0] + gusts[i, g, 1]:
+    while g < ng and t > gusts[i, g, GU.T0] + gusts[i, g, GU.DURATION]:
         g += 1
-    sp[i, SP_GUST] = g
-    if g >= ng or t < gusts[i, g, 0] or gusts[i, g, 1] <= 0.0:
+    sp[i, SP.GUST] = g
+    if g >= ng or t < gusts[i, g, GU.T0] or gusts[i, g, GU.DURATION] <= 0.0:
         return 0.0, 0.0, 0.0
-    s = 0.5 * (1.0 - math.cos(2.0 * math.pi * (t - gusts[i, g, 0]) / gusts[i, g, 1]))
-    return s * gusts[i, g, 2], s * gusts[i, g, 3], s * gusts[i, g, 4]
+    s = 0.5 * (1.0 - math.cos(2.0 * math.pi * (t - gusts[i, g, GU.T0]) / gusts[i, g, GU.DURATION]))
+    return s * gusts[i, g, GU.F], s * gusts[i, g, GU.F + 1], s * gusts[i, g, GU.F + 2]
 
 
 @stage_kernel
@@ -238,7 +222,7 @@ def _integrate(
     nsub = int(math.ceil((t_ev - t) * inv_dt - 1e-7))
     h = (t_ev - t) / nsub
     for i in range(x.shape[0]):
-        alpha = motor_lag_factor(h, vp[i, VP_TAU])
+        alpha = motor_lag_factor(h, vp[i, VP.TAU])
         ts = t
         for _ in range(nsub):
             gx, gy, gz = _gust_force(gusts, sp, i, ts)
@@ -261,30 +245,30 @@ def _consume_mocap(
 ) -> None:
     """Deliver to the ground station every frame of body i that has arrived by t."""
     r = mring.shape[1]
-    k = int(cs[i, CS_MNEXT])
+    k = int(cs[i, CS.MNEXT])
     while k < k_written:
         slot = k % r
-        ts = mring[i, slot, MR_T]
+        ts = mring[i, slot, MR.T]
         if ts + latency > t + 1e-12:
             break
-        if mring[i, slot, MR_VALID] > 0.5:
+        if mring[i, slot, MR.VALID] > 0.5:
             consume_sample(
                 cs,
                 cp,
                 i,
                 ts,
-                mring[i, slot, MR_P],
-                mring[i, slot, MR_P + 1],
-                mring[i, slot, MR_P + 2],
-                mring[i, slot, MR_Q],
-                mring[i, slot, MR_Q + 1],
-                mring[i, slot, MR_Q + 2],
-                mring[i, slot, MR_Q + 3],
+                mring[i, slot, MR.P],
+                mring[i, slot, MR.P + 1],
+                mring[i, slot, MR.P + 2],
+                mring[i, slot, MR.Q],
+                mring[i, slot, MR.Q + 1],
+                mring[i, slot, MR.Q + 2],
+                mring[i, slot, MR.Q + 3],
                 ev,
                 evn,
             )
         k += 1
-    cs[i, CS_MNEXT] = k
+    cs[i, CS.MNEXT] = k
 
 
 @stage_kernel
@@ -297,17 +281,17 @@ def _write_log(
         row = log[k, i]
         controller_log_row(cs, i, t, row)  # what the ground station knows; then the truth
         for a in range(3):
-            row[L_X + a] = x[i, X_PX + a]
-            row[L_VX + a] = x[i, X_VX + a]
-            row[L_P + a] = x[i, X_WX + a]
-        phi, theta, psi = quat_to_euler(x[i, X_QW], x[i, X_QW + 1], x[i, X_QW + 2], x[i, X_QW + 3])
-        row[L_ROLL] = phi
-        row[L_ROLL + 1] = theta
-        row[L_ROLL + 2] = psi
-        row[L_ARMED] = sp[i, SP_ARMED]
-        row[L_GROUND] = x[i, X_GROUND]
+            row[LOG.X + a] = x[i, X.P + a]
+            row[LOG.V + a] = x[i, X.V + a]
+            row[LOG.RATE + a] = x[i, X.W + a]
+        phi, theta, psi = quat_to_euler(x[i, X.Q], x[i, X.Q + 1], x[i, X.Q + 2], x[i, X.Q + 3])
+        row[LOG.ATT] = phi
+        row[LOG.ATT + 1] = theta
+        row[LOG.ATT + 2] = psi
+        row[LOG.ARMED] = sp[i, SP.ARMED]
+        row[LOG.GROUND] = x[i, X.GROUND]
         for a in range(4):
-            row[L_F1 + a] = x[i, X_F1 + a]
+            row[LOG.F + a] = x[i, X.F + a]
 
 
 @kernel
@@ -354,58 +338,58 @@ def advance(
     serves every vehicle); ``docs/performance.md`` has the measurements."""
     n = x.shape[0]
     sft = safety_params(sf)  # by value into the safety tick (no array to count references of)
-    dt = gp[GP_DT]
-    fm, fc, fl, fa, flog = gp[GP_FM], gp[GP_FC], gp[GP_FL], gp[GP_FA], gp[GP_FLOG]
-    mlat, llat = gp[GP_MLAT], gp[GP_LLAT]
-    model = int(gp[GP_MODEL])
+    dt = gp[GP.DT]
+    fm, fc, fl, fa, flog = gp[GP.FM], gp[GP.FC], gp[GP.FL], gp[GP.FA], gp[GP.FLOG]
+    mlat, llat = gp[GP.MLAT], gp[GP.LLAT]
+    model = int(gp[GP.MODEL])
     inv_dt = 1.0 / dt
     t = tnow[0]
     eps = 1e-9
     # next instant of each event: k / f, recomputed only when that event fires
-    t_m = clock[C_KM] / fm
-    t_c = clock[C_KC] / fc
-    t_l = clock[C_KL] / fl
-    t_a = clock[C_KA] / fa
-    t_g = clock[C_KLOG] / flog
+    t_m = clock[CLK.KM] / fm
+    t_c = clock[CLK.KC] / fc
+    t_l = clock[CLK.KL] / fl
+    t_a = clock[CLK.KA] / fa
+    t_g = clock[CLK.KLOG] / flog
     while t < t_stop - eps:
         t_ev = min(t_m, t_c, t_l, t_a, t_g, t_stop)
         if t_ev > t + eps:
-            clock[C_NPHYS] += integrate(x, vp, fcmd, sp, gusts, t, t_ev, inv_dt, model)
+            clock[CLK.NPHYS] += integrate(x, vp, fcmd, sp, gusts, t, t_ev, inv_dt, model)
         t = t_ev
         if t >= t_m - eps:
-            capture(x, mring, clock[C_KM], t_m, mnoise, mmiss)
-            clock[C_KM] += 1
-            t_m = clock[C_KM] / fm
+            capture(x, mring, clock[CLK.KM], t_m, mnoise, mmiss)
+            clock[CLK.KM] += 1
+            t_m = clock[CLK.KM] / fm
         if t >= t_c - eps:
             for i in range(n):
-                consume(cs, cp, mring, i, t, mlat, clock[C_KM], ev, evn)
+                consume(cs, cp, mring, i, t, mlat, clock[CLK.KM], ev, evn)
             if judge(cs, sft, t):  # the safety rules, before control as in the station
                 log_onsets(cs, t, ev, evn)
             control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
             for i in range(n):  # the truth leaving the arena: the one fence test, on the true state
-                rule, _ = fence_rule(sft, x[i, X_PX], x[i, X_PX + 1], x[i, X_PX + 2])
+                rule, _ = fence_rule(sft, x[i, X.P], x[i, X.P + 1], x[i, X.P + 2])
                 out = rule == RULE_ARENA
-                if out and sp[i, SP_OUTSIDE] < 0.5:
-                    log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X_PX + 2])
-                sp[i, SP_OUTSIDE] = 1.0 if out else 0.0
-            clock[C_KC] += 1
-            t_c = clock[C_KC] / fc
+                if out and sp[i, SP.OUTSIDE] < 0.5:
+                    log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X.P + 2])
+                sp[i, SP.OUTSIDE] = 1.0 if out else 0.0
+            clock[CLK.KC] += 1
+            t_c = clock[CLK.KC] / fc
         if t >= t_l - eps:
-            send_packet(cs, CS_CMD, lring, lcount, clock[C_KL], t, llat, lloss)
-            clock[C_KL] += 1
-            t_l = clock[C_KL] / fl
+            send_packet(cs, CS.CMD, lring, lcount, clock[CLK.KL], t, llat, lloss)
+            clock[CLK.KL] += 1
+            t_l = clock[CLK.KL] / fl
         if t >= t_a - eps:
             if autopilot(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa):
                 autopilot_events(sp, t, ev, evn)
-            clock[C_KA] += 1
-            t_a = clock[C_KA] / fa
+            clock[CLK.KA] += 1
+            t_a = clock[CLK.KA] / fa
         if t >= t_g - eps:
-            k = clock[C_NLOG]
+            k = clock[CLK.NLOG]
             if k < log.shape[0]:
                 write_log(x, cs, sp, log_t, log, k, t)
-                clock[C_NLOG] = k + 1
-            clock[C_KLOG] += 1
-            t_g = clock[C_KLOG] / flog
+                clock[CLK.NLOG] = k + 1
+            clock[CLK.KLOG] += 1
+            t_g = clock[CLK.KLOG] / flog
     tnow[0] = t
 
 
@@ -442,22 +426,22 @@ def advance_vehicles(
     """Vehicles only (physics + autopilot), for the software-in-the-loop lab: setpoints come
     from outside through ``lring`` (see :func:`push_setpoint`). Same clock rules as
     :func:`advance`."""
-    dt = gp[GP_DT]
-    fa = gp[GP_FA]
-    model = int(gp[GP_MODEL])
+    dt = gp[GP.DT]
+    fa = gp[GP.FA]
+    model = int(gp[GP.MODEL])
     t = tnow[0]
     eps = 1e-9
-    t_a = clock[C_KA] / fa
+    t_a = clock[CLK.KA] / fa
     while t < t_stop - eps:
         t_ev = min(t_a, t_stop)
         if t_ev > t + eps:
-            clock[C_NPHYS] += _integrate(x, vp, fcmd, sp, gusts, t, t_ev, 1.0 / dt, model)
+            clock[CLK.NPHYS] += _integrate(x, vp, fcmd, sp, gusts, t, t_ev, 1.0 / dt, model)
         t = t_ev
         if t >= t_a - eps:
             if autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa):
                 autopilot_events(sp, t, ev, evn)
-            clock[C_KA] += 1
-            t_a = clock[C_KA] / fa
+            clock[CLK.KA] += 1
+            t_a = clock[CLK.KA] / fa
     tnow[0] = t
 
 
@@ -472,12 +456,12 @@ def push_setpoint(
 ) -> None:
     """Hand vehicle ``i``'s autopilot a setpoint (quaternion body FLU -> ENU, thrust [N])."""
     r = lring.shape[1]
-    slot = int(lcount[i, 0]) % r
+    slot = int(lcount[i, LC.SENT]) % r
     lring[i, slot, 0] = t_arrival
     lring[i, slot, 1:5] = q
     lring[i, slot, 5] = thrust_n
     lring[i, slot, 6] = 1.0 if armed else 0.0
-    lcount[i, 0] += 1
+    lcount[i, LC.SENT] += 1
 
 
 # ---------------------------------------------------------------------------------------

@@ -14,73 +14,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .autopilot import (
-    AutopilotParams,
     pack_autopilot,
 )
-from .control import (
-    CP_ALPHA,
-    CP_AZMAX,
-    CP_AZMIN,
-    CP_C,
-    CP_DELTA,
-    CP_DLF,
-    CP_FF,
-    CP_G,
-    CP_GEOM,
-    CP_HEIGHT,
-    CP_ILIM,
-    CP_ILIMZ,
-    CP_K,
-    CP_KD,
-    CP_KDP,
-    CP_KDV,
-    CP_KDZ,
-    CP_KI,
-    CP_KIZ,
-    CP_KP,
-    CP_KPZ,
-    CP_L1,
-    CP_MASS,
-    CP_PADX,
-    CP_PADY,
-    CP_RHOMAX,
-    CP_RHOMIN,
-    CP_ROLE,
-    CP_SIZE,
-    CP_SMC,
-    CP_TILT,
-    CP_VMODE,
-    CP_VTARGET,
-    CP_YAW,
-    FF_NAMES,
-    ROLE_FOLLOWER,
-    ROLE_LEADER,
-    SMC_NAMES,
-    TARGET_NAMES,
-)
+from .control import CP, FF_NAMES, ROLE_FOLLOWER, ROLE_LEADER, SMC_NAMES, TARGET_NAMES
 from .dynamics import (
     MODEL_FULL,
     MODEL_PAPER,
 )
 from .estimation import FILTER_NAMES
 from .formation import GEOMETRY_NAMES
-from .mission import (
-    LAND_FINAL_SPEED_M_S,
-    LAND_FINAL_Z_M,
-    MP_FORM_DUR,
-    MP_IDLE_FRAC,
-    MP_JOIN_DUR,
-    MP_LAND_DEPTH,
-    MP_LAND_DUR,
-    MP_LAND_SPEED,
-    MP_SIZE,
-    MP_T_ARM,
-    MP_T_FORM,
-    MP_T_JOIN,
-    MP_T_LAND,
-    MP_T_TAKEOFF,
-    MP_TO_DUR,
-)
+from .mission import LAND_FINAL_SPEED_M_S, LAND_FINAL_Z_M, MP
 from .safety import pack_safety
 from .vehicle import VehicleParams, pack_vehicles
 
@@ -106,23 +49,27 @@ def schedule(sc: Scenario) -> np.ndarray:
     """Flight schedule (MP_* layout) from a scenario: arm, spin up, take off, join, formation
     for ``duration_s``, land at ``land_speed_m_s``."""
     m = sc.mission
-    mp = np.zeros(MP_SIZE)
-    mp[MP_T_ARM] = m.arm_s
-    mp[MP_T_TAKEOFF] = m.arm_s + m.spinup_s
-    mp[MP_TO_DUR] = m.takeoff_s
-    mp[MP_T_JOIN] = mp[MP_T_TAKEOFF] + m.takeoff_s
-    mp[MP_JOIN_DUR] = m.join_s
-    mp[MP_T_FORM] = mp[MP_T_JOIN] + m.join_s
-    mp[MP_FORM_DUR] = sc.duration_s
-    mp[MP_T_LAND] = mp[MP_T_FORM] + sc.duration_s
-    mp[MP_LAND_DEPTH] = 0.15
-    mp[MP_LAND_SPEED] = m.land_speed_m_s
+    t_takeoff = m.arm_s + m.spinup_s
+    t_join = t_takeoff + m.takeoff_s
+    t_form = t_join + m.join_s
+    land_depth = 0.15  # the landing reference ends this far below the floor [m]
     top = max([sc.leader_height] + [sc.follower_height(k) for k in range(len(sc.followers))])
     # the longest landing: the min-jerk part from the highest vehicle, then the final part
     first = max(top - min(top, LAND_FINAL_Z_M), 0.0) / m.land_speed_m_s
-    mp[MP_LAND_DUR] = max(first, 0.5) + (min(top, LAND_FINAL_Z_M) + mp[MP_LAND_DEPTH]) / LAND_FINAL_SPEED_M_S
-    mp[MP_IDLE_FRAC] = m.idle_thrust_frac
-    return mp
+    return MP.new(
+        T_ARM=m.arm_s,
+        T_TAKEOFF=t_takeoff,
+        TO_DUR=m.takeoff_s,
+        T_JOIN=t_join,
+        JOIN_DUR=m.join_s,
+        T_FORM=t_form,
+        FORM_DUR=sc.duration_s,
+        T_LAND=t_form + sc.duration_s,
+        LAND_DEPTH=land_depth,
+        LAND_SPEED=m.land_speed_m_s,
+        LAND_DUR=max(first, 0.5) + (min(top, LAND_FINAL_Z_M) + land_depth) / LAND_FINAL_SPEED_M_S,
+        IDLE_FRAC=m.idle_thrust_frac,
+    )
 
 
 @dataclass
@@ -130,8 +77,8 @@ class Setup:
     """Everything a scenario fixes before any randomness: vehicles, controller, autopilot,
     schedule, path and pads. Shared by the simulator, the SITL lab and the ground station.
 
-    Shapes: ``vp`` (N, VP_SIZE), ``cp`` (N, CP_SIZE), ``op`` (N, OP_SIZE), ``mp`` (MP_SIZE,),
-    ``tp`` path array, ``pads`` (N, 2) [m], ``sf`` (SF_SIZE,) the safety rules' thresholds.
+    Shapes: ``vp`` (N, VP.SIZE), ``cp`` (N, CP.SIZE), ``op`` (N, OP.SIZE), ``mp`` (MP.SIZE,),
+    ``tp`` path array, ``pads`` (N, 2) [m], ``sf`` (SF.SIZE,) the safety rules' thresholds.
     """
 
     names: list[str]
@@ -148,7 +95,7 @@ class Setup:
     @property
     def t_end(self) -> float:
         """End of a whole session: landing plus 2 s [s]."""
-        return float(self.mp[MP_T_LAND] + self.mp[MP_LAND_DUR] + 2.0)
+        return float(self.mp[MP.T_LAND] + self.mp[MP.LAND_DUR] + 2.0)
 
 
 def run_info(sc: Scenario, st: Setup, seed: int) -> RunInfo:
@@ -156,8 +103,8 @@ def run_info(sc: Scenario, st: Setup, seed: int) -> RunInfo:
     return RunInfo(
         names=st.names,
         t_end=st.t_end,
-        t_form=float(st.mp[MP_T_FORM]),
-        t_land=float(st.mp[MP_T_LAND]),
+        t_form=float(st.mp[MP.T_FORM]),
+        t_land=float(st.mp[MP.T_LAND]),
         settle_s=sc.settle_s,
         ramp_s=sc.ramp_s,
         seed=seed,
@@ -171,63 +118,62 @@ def setup(sc: Scenario) -> Setup:
     n = len(names)
     mp = schedule(sc)
     # vehicles
-    base = sc.vehicle.model_dump()
-    model = MODEL_PAPER if base.pop("model") == "paper" else MODEL_FULL
-    params = []
-    for name in names:
-        d = dict(base)
-        if name in sc.vehicles:
-            d.update({k: v for k, v in sc.vehicles[name].model_dump().items() if v is not None})
-        dist = sc.disturbances.get(name, sc.disturbance)
-        params.append(
-            VehicleParams(**d, disturbance_force_n=dist.force_n, disturbance_torque_nm=dist.torque_nm)
-        )
+    model = MODEL_PAPER if sc.vehicle.model == "paper" else MODEL_FULL
+    params = [
+        sc.vehicle.params(sc.vehicles.get(name), sc.disturbances.get(name, sc.disturbance)) for name in names
+    ]
     vp = pack_vehicles(params)
 
     # controller
     c = sc.control
-    cp = np.zeros((n, CP_SIZE))
+    cp = np.zeros((n, CP.SIZE))
     pads = sc.pads()
     w = sc.weights
     for i in range(n):
-        cp[i, CP_KP], cp[i, CP_KI], cp[i, CP_KD], cp[i, CP_KDP], cp[i, CP_KDV] = (
-            c.kp,
-            c.ki,
-            c.kd,
-            c.kdp,
-            c.kdv,
-        )
-        cp[i, CP_C], cp[i, CP_K], cp[i, CP_DELTA], cp[i, CP_SMC] = c.c, c.k_smc, c.delta, SMC_NAMES[c.smc]
-        cp[i, CP_ILIM] = c.i_limit_m_s2
-        cp[i, CP_KPZ], cp[i, CP_KIZ], cp[i, CP_KDZ], cp[i, CP_ILIMZ] = (
-            c.kp_z,
-            c.ki_z,
-            c.kd_z,
-            c.i_limit_z_m_s2,
-        )
-        cp[i, CP_TILT] = math.radians(c.tilt_max_deg)
-        cp[i, CP_AZMIN], cp[i, CP_AZMAX] = c.az_min_m_s2, c.az_max_m_s2
-        cp[i, CP_MASS], cp[i, CP_G] = params[i].mass_kg, params[i].gravity_m_s2
-        cp[i, CP_YAW] = math.radians(c.yaw_deg)
-        cp[i, CP_VMODE] = FILTER_NAMES[c.velocity_filter]
-        cp[i, CP_VTARGET] = TARGET_NAMES[c.filter_target]
-        cp[i, CP_L1 : CP_L1 + 3] = w
-        cp[i, CP_FF] = FF_NAMES[c.feedforward]
-        cp[i, CP_GEOM] = GEOMETRY_NAMES[sc.formation.geometry]
-        cp[i, CP_RHOMIN], cp[i, CP_RHOMAX] = sc.formation.rho_min_m, sc.formation.rho_max_m
-        cp[i, CP_PADX], cp[i, CP_PADY] = pads[i]
         if i == 0:
-            cp[i, CP_ROLE] = ROLE_LEADER
-            cp[i, CP_HEIGHT] = sc.leader_height
+            role = dict(ROLE=ROLE_LEADER, HEIGHT=sc.leader_height)
         else:
             f = sc.followers[i - 1]
-            cp[i, CP_ROLE] = ROLE_FOLLOWER
-            cp[i, CP_ALPHA] = math.radians(f.angle_deg)
-            cp[i, CP_DLF] = sc.d_lc + f.distance_m
-            cp[i, CP_HEIGHT] = sc.follower_height(i - 1)
+            role = dict(
+                ROLE=ROLE_FOLLOWER,
+                ALPHA=math.radians(f.angle_deg),
+                DLF=sc.d_lc + f.distance_m,
+                HEIGHT=sc.follower_height(i - 1),
+            )
+        CP.pack(
+            cp[i],
+            KP=c.kp,
+            KI=c.ki,
+            KD=c.kd,
+            KDP=c.kdp,
+            KDV=c.kdv,
+            C=c.c,
+            K=c.k_smc,
+            DELTA=c.delta,
+            SMC=SMC_NAMES[c.smc],
+            ILIM=c.i_limit_m_s2,
+            KPZ=c.kp_z,
+            KIZ=c.ki_z,
+            KDZ=c.kd_z,
+            ILIMZ=c.i_limit_z_m_s2,
+            TILT=math.radians(c.tilt_max_deg),
+            AZMIN=c.az_min_m_s2,
+            AZMAX=c.az_max_m_s2,
+            MASS=params[i].mass_kg,
+            G=params[i].gravity_m_s2,
+            YAW=math.radians(c.yaw_deg),
+            VMODE=FILTER_NAMES[c.velocity_filter],
+            VTARGET=TARGET_NAMES[c.filter_target],
+            L=w,
+            FF=FF_NAMES[c.feedforward],
+            GEOM=GEOMETRY_NAMES[sc.formation.geometry],
+            RHOMIN=sc.formation.rho_min_m,
+            RHOMAX=sc.formation.rho_max_m,
+            PAD=pads[i],
+            **role,
+        )
 
-    ap = sc.autopilot.model_dump()
-    op = pack_autopilot([AutopilotParams(**ap) for _ in range(n)])
+    op = pack_autopilot([sc.autopilot.params() for _ in range(n)])
 
     return Setup(
         names=names,

@@ -37,38 +37,33 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ._jit import inline_kernel, kernel
-from .estimation import CH_P
+from .estimation import CH
 from .events import EV_SAFETY, log_event
-from .mission import (
-    CS_FORCE,
-    CS_MTIME,
-    CS_OWN,
-    CS_PHASE,
-    CS_SAFETY,
-    CS_SAFETY_JUDGED,
-    CS_SAFETY_NOW,
-    PH_ARMED,
-    PH_HOLD,
-    PH_LAND,
-    PH_LANDED,
-    PH_PREFLIGHT,
-)
+from .layout import layout
+from .mission import CS, PH_ARMED, PH_HOLD, PH_LAND, PH_LANDED, PH_PREFLIGHT
 
 if TYPE_CHECKING:
     from .scenario import Scenario
 
-# ---- safety parameters: (SF_SIZE,) float64 ----
-SF_FENCE = 0  # geofence: xmin, xmax, ymin, ymax, zmax [m] (5)
-SF_ARENA = 5  # arena: xmin, xmax, ymin, ymax, zmax [m] (5)
-SF_MINSEP = 10  # separation threshold [m]
-SF_KILL = 11  # 1: outside the arena -> kill; 0: land
-SF_MOCAP_S = 12  # mocap watchdog [s]
-SF_ON_LOSS = 13  # what the others do when one is lost (ON_LOSS_*)
-SF_ACT = 14  # simulation: 1 = act on the decisions; 0 = count their onsets only
-SF_T_ARM = 15  # the schedule's arming time [s]: the watchdog waits for it
-SF_SIZE = 16
+#: the safety rules' thresholds: (SF.SIZE,) float64
+# fmt: off
+SF = layout(
+    "SFLayout",
+    "safety thresholds",
+    [
+        ("FENCE", 5),  # geofence: xmin, xmax, ymin, ymax, zmax [m]
+        ("ARENA", 5),  # arena: xmin, xmax, ymin, ymax, zmax [m]
+        ("MINSEP", 1),  # separation threshold [m]
+        ("KILL", 1),  # 1: outside the arena -> kill; 0: land
+        ("MOCAP_S", 1),  # mocap watchdog [s]
+        ("ON_LOSS", 1),  # what the others do when one is lost (ON_LOSS_*)
+        ("ACT", 1),  # simulation: 1 = act on the decisions; 0 = count their onsets only
+        ("T_ARM", 1),  # the schedule's arming time [s]: the watchdog waits for it
+    ],
+)
+# fmt: on
 
-#: rule codes (bit k of a vehicle's ``CS_SAFETY`` while rule k holds; event values)
+#: rule codes (bit k of a vehicle's ``CS.SAFETY`` while rule k holds; event values)
 RULE_GEOFENCE, RULE_ARENA, RULE_SEPARATION, RULE_MOCAP_LOST = 0, 1, 2, 3
 RULE_NAMES = ("geofence", "arena", "separation", "mocap_lost")
 N_RULES = 4  # len(RULE_NAMES), as a number: a compiled loop must not build the tuple of names
@@ -88,23 +83,23 @@ def pack_safety(
     mocap_timeout_s: float | None = None,
     on_loss: str | None = None,
 ) -> np.ndarray:
-    """The (SF_SIZE,) safety row of scenario ``sc``; ``fly``'s options override its values."""
+    """The (SF.SIZE,) safety row of scenario ``sc``; ``fly``'s options override its values."""
     s = sc.safety
     ar = sc.arena
     m = s.geofence_margin_m if geofence_margin_m is None else geofence_margin_m
-    sf = np.zeros(SF_SIZE)
-    sf[SF_FENCE : SF_FENCE + 5] = (ar.x_m[0] + m, ar.x_m[1] - m, ar.y_m[0] + m, ar.y_m[1] - m, ar.z_m[1] - m)
-    sf[SF_ARENA : SF_ARENA + 5] = (ar.x_m[0], ar.x_m[1], ar.y_m[0], ar.y_m[1], ar.z_m[1])
-    sf[SF_MINSEP] = (
+    sf = np.zeros(SF.SIZE)
+    sf[SF.FENCE : SF.FENCE + 5] = (ar.x_m[0] + m, ar.x_m[1] - m, ar.y_m[0] + m, ar.y_m[1] - m, ar.z_m[1] - m)
+    sf[SF.ARENA : SF.ARENA + 5] = (ar.x_m[0], ar.x_m[1], ar.y_m[0], ar.y_m[1], ar.z_m[1])
+    sf[SF.MINSEP] = (
         s.separation_fraction * sc.formation.min_separation_m
         if min_separation_m is None
         else min_separation_m
     )
-    sf[SF_KILL] = 1.0 if ar.exit_action == "kill" else 0.0
-    sf[SF_MOCAP_S] = s.mocap_timeout_s if mocap_timeout_s is None else mocap_timeout_s
-    sf[SF_ON_LOSS] = ON_LOSS_NAMES[s.on_loss if on_loss is None else on_loss]
-    sf[SF_ACT] = 1.0 if s.in_simulation == "act" else 0.0
-    sf[SF_T_ARM] = sc.mission.arm_s
+    sf[SF.KILL] = 1.0 if ar.exit_action == "kill" else 0.0
+    sf[SF.MOCAP_S] = s.mocap_timeout_s if mocap_timeout_s is None else mocap_timeout_s
+    sf[SF.ON_LOSS] = ON_LOSS_NAMES[s.on_loss if on_loss is None else on_loss]
+    sf[SF.ACT] = 1.0 if s.in_simulation == "act" else 0.0
+    sf[SF.T_ARM] = sc.mission.arm_s
     return sf
 
 
@@ -125,9 +120,9 @@ def fence_rule(sft: tuple[float, ...], px: float, py: float, pz: float) -> tuple
     [m; mocap frame]: outside the arena ``(RULE_ARENA, ACT_KILL or ACT_LAND)``, outside the
     geofence ``(RULE_GEOFENCE, ACT_LAND)``, else ``(-1, ACT_NONE)``. Walls and ceiling; the
     floor is where vehicles land."""
-    a, f = SF_ARENA, SF_FENCE
+    a, f = SF.ARENA, SF.FENCE
     if px < sft[a] or px > sft[a + 1] or py < sft[a + 2] or py > sft[a + 3] or pz > sft[a + 4]:
-        return RULE_ARENA, ACT_KILL if sft[SF_KILL] > 0.5 else ACT_LAND
+        return RULE_ARENA, ACT_KILL if sft[SF.KILL] > 0.5 else ACT_LAND
     if px < sft[f] or px > sft[f + 1] or py < sft[f + 2] or py > sft[f + 3] or pz > sft[f + 4]:
         return RULE_GEOFENCE, ACT_LAND
     return -1, ACT_NONE
@@ -175,7 +170,7 @@ def separation_rule(p: np.ndarray, judged: np.ndarray, min_m: float) -> tuple[in
 @inline_kernel
 def mocap_lost(t_arm: float, timeout_s: float, t: float, age_s: float) -> bool:
     """The mocap watchdog: no valid own sample for longer than ``timeout_s``
-    (``sf[SF_MOCAP_S]``) once the schedule has armed (``t_arm``: ``sf[SF_T_ARM]``) [s]."""
+    (``sf[SF.MOCAP_S]``) once the schedule has armed (``t_arm``: ``sf[SF.T_ARM]``) [s]."""
     return t > t_arm and age_s > timeout_s
 
 
@@ -189,66 +184,66 @@ def airborne(leader_phase: int) -> bool:
 def _force_land(cs: np.ndarray, i: int, phase: int) -> None:
     """Land vehicle ``i`` (``phase`` PH_LAND), or kill it (PH_LANDED: motors off); a
     leader's landing lands the followers."""
-    if int(cs[i, CS_PHASE]) == PH_LANDED or int(cs[i, CS_FORCE]) == PH_LANDED:
+    if int(cs[i, CS.PHASE]) == PH_LANDED or int(cs[i, CS.FORCE]) == PH_LANDED:
         return
-    cs[i, CS_FORCE] = phase
+    cs[i, CS.FORCE] = phase
     if i == 0:
         for j in range(1, cs.shape[0]):
-            if int(cs[j, CS_FORCE]) < 0 or int(cs[j, CS_FORCE]) == PH_HOLD:
-                cs[j, CS_FORCE] = PH_LAND
+            if int(cs[j, CS.FORCE]) < 0 or int(cs[j, CS.FORCE]) == PH_HOLD:
+                cs[j, CS.FORCE] = PH_LAND
 
 
 @inline_kernel
 def judge(cs: np.ndarray, sft: tuple[float, ...], t: float) -> bool:
-    """The rules on the controller's state ``cs`` (N, CS_SIZE) at time t [s] (``sft``:
-    :func:`safety_params`): this tick's bits per vehicle go to ``cs[i, CS_SAFETY_NOW]``
-    and, with ``SF_ACT``, the decisions are applied while a rule holds, as ``fly`` applies
+    """The rules on the controller's state ``cs`` (N, CS.SIZE) at time t [s] (``sft``:
+    :func:`safety_params`): this tick's bits per vehicle go to ``cs[i, CS.SAFETY_NOW]``
+    and, with ``SF.ACT``, the decisions are applied while a rule holds, as ``fly`` applies
     them. Returns whether any vehicle's bits differ from the last tick's
-    (``cs[i, CS_SAFETY]``): then :func:`log_onsets` must run. No call with array arguments
+    (``cs[i, CS.SAFETY]``): then :func:`log_onsets` must run. No call with array arguments
     in here: a compiled function containing one pays reference counts at every call, even
     when the call is not taken (about 24 ns), and this runs at every control tick."""
     n = cs.shape[0]
-    if not airborne(int(cs[0, CS_PHASE])):
+    if not airborne(int(cs[0, CS.PHASE])):
         return False
-    o = CS_OWN + CH_P
+    o = CS.OWN + CH.P
     changed = False  # any rule holding now or at the last tick
     for i in range(n):
         judged = 0.0
         bits = 0
-        if int(cs[i, CS_PHASE]) != PH_LANDED:
-            if mocap_lost(sft[SF_T_ARM], sft[SF_MOCAP_S], t, t - cs[i, CS_MTIME]):
+        if int(cs[i, CS.PHASE]) != PH_LANDED:
+            if mocap_lost(sft[SF.T_ARM], sft[SF.MOCAP_S], t, t - cs[i, CS.MTIME]):
                 bits = 1 << RULE_MOCAP_LOST
             else:
                 judged = 1.0
                 rule, _ = fence_rule(sft, cs[i, o], cs[i, o + 1], cs[i, o + 2])
                 if rule >= 0:
                     bits = 1 << rule
-        cs[i, CS_SAFETY_JUDGED] = judged
-        cs[i, CS_SAFETY_NOW] = bits
-        changed = changed or bits != 0 or cs[i, CS_SAFETY] != 0.0
-    first, second, _ = _first_close_pair(cs, o, cs, CS_SAFETY_JUDGED, sft[SF_MINSEP])
+        cs[i, CS.SAFETY_JUDGED] = judged
+        cs[i, CS.SAFETY_NOW] = bits
+        changed = changed or bits != 0 or cs[i, CS.SAFETY] != 0.0
+    first, second, _ = _first_close_pair(cs, o, cs, CS.SAFETY_JUDGED, sft[SF.MINSEP])
     if first < 0 and not changed:
         return False  # nothing holds and nothing held: the common case
     if first >= 0:
-        cs[first, CS_SAFETY_NOW] = float(int(cs[first, CS_SAFETY_NOW]) | 1 << RULE_SEPARATION)
-        cs[second, CS_SAFETY_NOW] = float(int(cs[second, CS_SAFETY_NOW]) | 1 << RULE_SEPARATION)
-    act = sft[SF_ACT] > 0.5
+        cs[first, CS.SAFETY_NOW] = float(int(cs[first, CS.SAFETY_NOW]) | 1 << RULE_SEPARATION)
+        cs[second, CS.SAFETY_NOW] = float(int(cs[second, CS.SAFETY_NOW]) | 1 << RULE_SEPARATION)
+    act = sft[SF.ACT] > 0.5
     differs = False
     for i in range(n):
-        now = int(cs[i, CS_SAFETY_NOW])
-        differs = differs or now != int(cs[i, CS_SAFETY])
+        now = int(cs[i, CS.SAFETY_NOW])
+        differs = differs or now != int(cs[i, CS.SAFETY])
         if not act or now == 0:
             continue
         if now & (1 << RULE_MOCAP_LOST):
             _force_land(cs, i, PH_LAND)
-            policy = int(sft[SF_ON_LOSS])
+            policy = int(sft[SF.ON_LOSS])
             for j in range(n):
                 if j != i and policy == ON_LOSS_LAND:
                     _force_land(cs, j, PH_LAND)
-                elif j != i and policy == ON_LOSS_HOLD and int(cs[j, CS_FORCE]) < 0:
-                    cs[j, CS_FORCE] = PH_HOLD
+                elif j != i and policy == ON_LOSS_HOLD and int(cs[j, CS.FORCE]) < 0:
+                    cs[j, CS.FORCE] = PH_HOLD
         if now & (1 << RULE_ARENA):
-            _force_land(cs, i, PH_LANDED if sft[SF_KILL] > 0.5 else PH_LAND)
+            _force_land(cs, i, PH_LANDED if sft[SF.KILL] > 0.5 else PH_LAND)
         if now & (1 << RULE_GEOFENCE):
             _force_land(cs, i, PH_LAND)
         if now & (1 << RULE_SEPARATION):
@@ -262,9 +257,9 @@ def log_onsets(cs: np.ndarray, t: float, ev: np.ndarray, evn: np.ndarray) -> Non
     """After :func:`judge` said so: each rule's onset per vehicle as an event ``safety``
     (value = rule code), and this tick's bits kept for the next."""
     for i in range(cs.shape[0]):
-        now = int(cs[i, CS_SAFETY_NOW])
-        was = int(cs[i, CS_SAFETY])
+        now = int(cs[i, CS.SAFETY_NOW])
+        was = int(cs[i, CS.SAFETY])
         for r in range(N_RULES):
             if now & (1 << r) and not was & (1 << r):
                 log_event(ev, evn, t, i, EV_SAFETY, float(r))
-        cs[i, CS_SAFETY] = float(now)
+        cs[i, CS.SAFETY] = float(now)

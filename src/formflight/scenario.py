@@ -17,10 +17,14 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from .autopilot import AutopilotParams
 from .errors import UserError
 from .estimation import DEFAULT_WEIGHTS, validate_weights
 from .formation import FollowerSpec, check_separation, reference_path
+from .link.simulated import LinkConfig
+from .mocap.simulated import MocapConfig
 from .trajectory import pack_circle, pack_figure8, pack_waypoints, plan
+from .vehicle import VehicleParams
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -50,7 +54,8 @@ class Rates(_Section):
 
 
 class VehicleModel(_Section):
-    """Vehicle parameters (Table I defaults, see ``vehicle.VehicleParams``)."""
+    """Vehicle parameters: Table I, and the documented assumptions beyond it
+    (``vehicle.ASSUMPTIONS``); the one source of their defaults (``vehicle.VehicleParams``)."""
 
     model: Literal["full", "paper"] = "full"
     mass_kg: float = Field(0.79, gt=0, le=50)
@@ -60,10 +65,26 @@ class VehicleModel(_Section):
     jyy: float = Field(0.0031, gt=0)
     jzz: float = Field(0.00609, gt=0)
     thrust_to_weight: float = Field(2.0, gt=1.05, le=10)
+    min_thrust_frac: float = Field(0.02, ge=0, lt=0.5)
     yaw_moment_m: float = Field(0.016, gt=0, le=0.2)
+    thrust_coeff: float = Field(1.1e-5, gt=0, le=1)
     motor_tau_s: float = Field(0.02, ge=0, le=0.5)
     drag_xy: float = Field(0.10, ge=0)
     drag_z: float = Field(0.15, ge=0)
+    max_speed_m_s: float = Field(12.0, gt=0, le=100)
+
+    def params(
+        self,
+        override: VehicleOverride | None = None,
+        disturbance: Disturbance | None = None,
+    ) -> VehicleParams:
+        """The physical parameters of one vehicle: these, with a vehicle's ``override`` of
+        some of them and its constant ``disturbance`` (force [N; world], torque [N m; body])."""
+        d = self.model_dump(exclude={"model"})
+        if override is not None:
+            d.update({k: v for k, v in override.model_dump().items() if v is not None})
+        dist = disturbance or Disturbance()
+        return VehicleParams(**d, disturbance_force_n=dist.force_n, disturbance_torque_nm=dist.torque_nm)
 
 
 class VehicleOverride(_Section):
@@ -163,11 +184,27 @@ class Mocap(_Section):
     dropout_rate_per_s: float = Field(0.05, ge=0, le=100)
     dropout_mean_s: float = Field(0.02, gt=0, le=10)
 
+    def config(self, rate_hz: float) -> MocapConfig:
+        """The simulated mocap's settings; ``rate_hz`` [Hz] applies when the table sets
+        none (the scenario's ``rates.mocap_hz``)."""
+        return MocapConfig(
+            rate_hz=self.rate_hz or rate_hz,
+            noise_m=self.noise_m,
+            noise_deg=self.noise_deg,
+            latency_s=self.latency_s,
+            dropout_rate_per_s=self.dropout_rate_per_s,
+            dropout_mean_s=self.dropout_mean_s,
+        )
+
 
 class Link(_Section):
     rate_hz: float = Field(50.0, gt=0, le=10000)
     latency_s: float = Field(0.010, ge=0, le=2)
     loss: float = Field(0.01, ge=0, lt=1)
+
+    def config(self) -> LinkConfig:
+        """The simulated radio's settings."""
+        return LinkConfig(rate_hz=self.rate_hz, latency_s=self.latency_s, loss=self.loss)
 
 
 class Autopilot(_Section):
@@ -179,6 +216,10 @@ class Autopilot(_Section):
     rate_max_rad_s: float = Field(6.0, gt=0, le=50)
     failsafe_s: float = Field(1.0, gt=0, le=60)
     failsafe_thrust_frac: float = Field(0.9, gt=0, lt=1)
+
+    def params(self) -> AutopilotParams:
+        """The onboard loop's gains and failsafe of one vehicle."""
+        return AutopilotParams(**self.model_dump())
 
 
 class Mission(_Section):

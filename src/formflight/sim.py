@@ -14,39 +14,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .dynamics import (
-    X_GROUND,
-    X_PX,
-    X_QW,
-    X_SIZE,
-)
+from .dynamics import X
 from .events import EV_PHASE, EV_SAFETY, EVENT_NAMES
-from .link.simulated import LinkConfig, generate_loss
+from .link.simulated import generate_loss
 from .link.simulated import ring_size as link_ring
 from .log import (
     FlightLog,
 )
-from .loop import (
-    C_NLOG,
-    C_NPHYS,
-    GP_DT,
-    GP_FA,
-    GP_FC,
-    GP_FL,
-    GP_FLOG,
-    GP_FM,
-    GP_LLAT,
-    GP_MLAT,
-    GP_MODEL,
-    GP_SIZE,
-    World,
-    new_world,
-    timed_advance,
-)
+from .loop import CLK, GP, GU, World, new_world, timed_advance
 from .mission import (
     PHASE_NAMES,
 )
-from .mocap.simulated import MocapConfig, generate_noise
+from .mocap.simulated import generate_noise
 from .mocap.simulated import ring_size as mocap_ring
 from .packing import RunInfo, run_info, run_meta, setup
 from .precompile import begin
@@ -57,10 +36,10 @@ if TYPE_CHECKING:
 
 
 def _gust_events(d: Disturbance, t_end: float, rng: np.random.Generator, max_events: int) -> np.ndarray:
-    """1-cosine gust events (t0, duration, fx, fy, fz) for one vehicle: Poisson arrivals,
+    """1-cosine gust events (max_events, GU.SIZE) for one vehicle: Poisson arrivals,
     horizontal direction uniform, peak force ``gust_peak_n``; never overlapping."""
-    out = np.zeros((max_events, 5))
-    out[:, 0] = np.inf
+    out = np.zeros((max_events, GU.SIZE))
+    out[:, GU.T0] = np.inf
     if d.gust_rate_per_s <= 0.0 or d.gust_peak_n <= 0.0:
         return out
     t, k = 0.0, 0
@@ -69,7 +48,12 @@ def _gust_events(d: Disturbance, t_end: float, rng: np.random.Generator, max_eve
         if t >= t_end:
             break
         ang = rng.uniform(0.0, 2.0 * math.pi)
-        out[k] = (t, d.gust_duration_s, d.gust_peak_n * math.cos(ang), d.gust_peak_n * math.sin(ang), 0.0)
+        GU.pack(
+            out[k],
+            T0=t,
+            DURATION=d.gust_duration_s,
+            F=(d.gust_peak_n * math.cos(ang), d.gust_peak_n * math.sin(ang), 0.0),
+        )
         t += d.gust_duration_s
         k += 1
     return out
@@ -98,15 +82,8 @@ def build_world(sc: Scenario, seed: int | None = None, log_hz: float | None = No
     )
     t_end = st.t_end
     c = sc.control
-    mcfg = MocapConfig(
-        rate_hz=sc.mocap.rate_hz or sc.rates.mocap_hz,
-        noise_m=sc.mocap.noise_m,
-        noise_deg=sc.mocap.noise_deg,
-        latency_s=sc.mocap.latency_s,
-        dropout_rate_per_s=sc.mocap.dropout_rate_per_s,
-        dropout_mean_s=sc.mocap.dropout_mean_s,
-    )
-    lcfg = LinkConfig(rate_hz=sc.link.rate_hz, latency_s=sc.link.latency_s, loss=sc.link.loss)
+    mcfg = sc.mocap.config(sc.rates.mocap_hz)
+    lcfg = sc.link.config()
     ss = np.random.SeedSequence(seed)
     s_mocap, s_link, s_gust = (np.random.default_rng(s) for s in ss.spawn(3))
     n_frames = int(math.ceil(t_end * mcfg.rate_hz)) + 2
@@ -119,24 +96,24 @@ def build_world(sc: Scenario, seed: int | None = None, log_hz: float | None = No
         [_gust_events(sc.disturbances.get(name, sc.disturbance), t_end, s_gust, max_g) for name in names]
     )
 
-    gp = np.zeros(GP_SIZE)
-    gp[GP_DT] = 1.0 / sc.rates.physics_hz
-    gp[GP_FM], gp[GP_FC], gp[GP_FL], gp[GP_FA] = (
+    gp = np.zeros(GP.SIZE)
+    gp[GP.DT] = 1.0 / sc.rates.physics_hz
+    gp[GP.FM], gp[GP.FC], gp[GP.FL], gp[GP.FA] = (
         mcfg.rate_hz,
         sc.rates.control_hz,
         lcfg.rate_hz,
         sc.rates.autopilot_hz,
     )
-    gp[GP_FLOG] = log_hz or sc.rates.log_hz
-    gp[GP_MLAT], gp[GP_LLAT], gp[GP_MODEL] = mcfg.latency_s, lcfg.latency_s, model
+    gp[GP.FLOG] = log_hz or sc.rates.log_hz
+    gp[GP.MLAT], gp[GP.LLAT], gp[GP.MODEL] = mcfg.latency_s, lcfg.latency_s, model
 
-    x0 = np.zeros((n, X_SIZE))
+    x0 = np.zeros((n, X.SIZE))
     yaw = math.radians(c.yaw_deg)
     for i in range(n):
-        x0[i, X_PX], x0[i, X_PX + 1] = pads[i]
-        x0[i, X_QW], x0[i, X_QW + 3] = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-        x0[i, X_GROUND] = 1.0
-    log_len = int(math.ceil(t_end * gp[GP_FLOG])) + 2
+        x0[i, X.P], x0[i, X.P + 1] = pads[i]
+        x0[i, X.Q], x0[i, X.Q + 3] = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+        x0[i, X.GROUND] = 1.0
+    log_len = int(math.ceil(t_end * gp[GP.FLOG])) + 2
     world = new_world(
         n,
         x0=x0,
@@ -235,14 +212,14 @@ def simulate(
         prepare_s=prepare,
         wall_s=wall,
         sim_s=info.t_end,
-        physics_steps=int(world.clock[C_NPHYS]),
+        physics_steps=int(world.clock[CLK.NPHYS]),
         world=world,
     )
 
 
 def log_of(world: World, info: RunInfo, sc: Scenario) -> FlightLog:
     """The run's log as a :class:`~formflight.log.FlightLog` (views of the world's arrays)."""
-    n = int(world.clock[C_NLOG])
+    n = int(world.clock[CLK.NLOG])
     return FlightLog(
         names=info.names,
         t=world.log_t[:n],

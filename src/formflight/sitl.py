@@ -46,10 +46,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .autopilot import OP_KATT_RP, SP_SIZE, init_autopilot
-from .control import CP_G, CP_MASS, CP_TILT, PL_SIZE, acceleration_to_attitude, position_control
-from .dynamics import X_GROUND, X_PX, X_QW, X_SIZE, X_VX, X_WX
+from .autopilot import OP, SP, init_autopilot
+from .control import CP, PL, acceleration_to_attitude, position_control
+from .dynamics import X
 from .errors import UserError
+from .events import EVR
 from .link import failsafe, tuning
 from .link.frames import enu_to_ned, ned_to_enu, quat_enu_to_ned, quat_ned_to_enu, quat_to_euler_frd
 from .link.mavlink import (
@@ -71,12 +72,13 @@ from .link.mavlink import (
     load_signing_key,
     mavutil,
 )
-from .loop import C_SIZE, GP_DT, GP_FA, GP_MODEL, GP_SIZE, advance_vehicles, push_setpoint
+from .link.simulated import LR
+from .loop import CLK, GP, GU, advance_vehicles, push_setpoint
 from .mocap.natnet import NatNetServer
 from .packing import setup
 from .realtime import raise_priority
 from .ui import console
-from .vehicle import VP_FDX, VP_FMAX
+from .vehicle import VP
 
 if TYPE_CHECKING:
     from .link.radio import RadioSpec
@@ -307,29 +309,29 @@ class SitlLab:
         self.dialect = dialect
         self.host = host
         n = len(self.st.names)
-        self.x = np.zeros((n, X_SIZE))
+        self.x = np.zeros((n, X.SIZE))
         for i in range(n):
-            self.x[i, X_PX], self.x[i, X_PX + 1] = self.st.pads[i]
-            self.x[i, X_QW] = 1.0
-            self.x[i, X_GROUND] = 1.0
-        self.sp = np.zeros((n, SP_SIZE))
+            self.x[i, X.P], self.x[i, X.P + 1] = self.st.pads[i]
+            self.x[i, X.Q] = 1.0
+            self.x[i, X.GROUND] = 1.0
+        self.sp = np.zeros((n, SP.SIZE))
         init_autopilot(self.sp)
         self.fcmd = np.zeros((n, 4))
-        self.lring = np.zeros((n, 64, 7))
+        self.lring = np.zeros((n, 64, LR.SIZE))
         self.lcount = np.zeros((n, 2), dtype=np.int64)
-        self.gusts = np.zeros((n, 1, 5))
-        self.gusts[:, :, 0] = np.inf
-        self.ev = np.zeros((1024, 4))
+        self.gusts = np.zeros((n, 1, GU.SIZE))
+        self.gusts[:, :, GU.T0] = np.inf
+        self.ev = np.zeros((1024, EVR.SIZE))
         self.evn = np.zeros(1, dtype=np.int64)
-        self.clock = np.zeros(C_SIZE, dtype=np.int64)
+        self.clock = np.zeros(CLK.SIZE, dtype=np.int64)
         self.tnow = np.zeros(1)
-        self.gp = np.zeros(GP_SIZE)
-        self.gp[GP_DT] = 1.0 / sc.rates.physics_hz
-        self.gp[GP_FA] = sc.rates.autopilot_hz
-        self.gp[GP_MODEL] = self.st.model
-        self.mem = np.zeros((n, PL_SIZE))  # onboard position-controller memory
-        self.fmax_total = 4.0 * self.st.vp[:, VP_FMAX]
-        weight = self.st.cp[:, CP_MASS] * self.st.cp[:, CP_G]
+        self.gp = np.zeros(GP.SIZE)
+        self.gp[GP.DT] = 1.0 / sc.rates.physics_hz
+        self.gp[GP.FA] = sc.rates.autopilot_hz
+        self.gp[GP.MODEL] = self.st.model
+        self.mem = np.zeros((n, PL.SIZE))  # onboard position-controller memory
+        self.fmax_total = 4.0 * self.st.vp[:, VP.FMAX]
+        weight = self.st.cp[:, CP.MASS] * self.st.cp[:, CP.G]
         if hover_throttle is not None and not 0.1 <= hover_throttle <= 0.9:
             raise UserError(f"--hover-throttle = {hover_throttle}: allowed 0.1 to 0.9")
         #: the throttle (fraction 0..1) each airframe hovers at: force = throttle x weight / it
@@ -372,7 +374,7 @@ class SitlLab:
             v.params.update(params or {})
             # the onboard attitude loop flies the firmware's angle gain (one gain for roll and
             # pitch in this model: the lower of the two)
-            self.st.op[i, OP_KATT_RP] = min(tuning.attitude_gain(dialect, v.params))
+            self.st.op[i, OP.KATT_RP] = min(tuning.attitude_gain(dialect, v.params))
             self.vehicles.append(v)
         try:
             self.natnet = NatNetServer(
@@ -402,12 +404,12 @@ class SitlLab:
         [m/s] (its true state, sampled every loop pass)."""
         for v in self.vehicles:
             i = v.index
-            on = bool(self.x[i, X_GROUND] > 0.5)
+            on = bool(self.x[i, X.GROUND] > 0.5)
             if on and not v.on_ground and self.t_first_arm is not None:
                 v.touchdowns.append(v.last_vz)
                 self._say(v, f"touched down at {abs(v.last_vz):.2f} m/s")
             v.on_ground = on
-            v.last_vz = float(self.x[i, X_VX + 2])
+            v.last_vz = float(self.x[i, X.V + 2])
 
     def _warm_up(self) -> None:
         """Run every compiled function the loop uses once, on scratch data, before the lab
@@ -439,7 +441,7 @@ class SitlLab:
             False,
             np.bool_(True),
         )
-        acceleration_to_attitude(0.0, 0.0, 0.0, 0.0, cp[0, CP_MASS], cp[0, CP_G], cp[0, CP_TILT], -5.0, 5.0)
+        acceleration_to_attitude(0.0, 0.0, 0.0, 0.0, cp[0, CP.MASS], cp[0, CP.G], cp[0, CP.TILT], -5.0, 5.0)
         lring, lcount = self.lring.copy(), self.lcount.copy()
         push_setpoint(lring, lcount, 0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, False)
         self._advance(0.0)
@@ -524,7 +526,7 @@ class SitlLab:
             cmd = int(m.command)
             if cmd == MAV_CMD_ARM:
                 if m.param1 > 0.5:
-                    ok = bool(self.x[v.index, X_GROUND] > 0.5 or v.armed)
+                    ok = bool(self.x[v.index, X.GROUND] > 0.5 or v.armed)
                     if not v.armed and self._fault_active("arm-refused", v.name, t, from_start=True):
                         self._refuse_arming(v, cmd, arm=True)
                         return
@@ -544,7 +546,7 @@ class SitlLab:
                         self.t_first_arm = t
                 else:
                     forced = int(m.param2) == FORCE_DISARM
-                    ok = bool(self.x[v.index, X_GROUND] > 0.5 or forced)
+                    ok = bool(self.x[v.index, X.GROUND] > 0.5 or forced)
                     if not forced and (not ok or self._fault_active("disarm-refused", v.name, t)):
                         self._refuse_arming(v, cmd, arm=False)  # its land detector disagrees
                         return
@@ -597,8 +599,8 @@ class SitlLab:
                     or (
                         v.mode == MODE_OFFBOARD
                         and not v.nogps
-                        and self.x[v.index, X_GROUND] > 0.5
-                        and h > self.x[v.index, X_PX + 2]
+                        and self.x[v.index, X.GROUND] > 0.5
+                        and h > self.x[v.index, X.P + 2]
                     )
                 )
                 if ok:
@@ -681,7 +683,7 @@ class SitlLab:
 
     def _here(self, v: SitlVehicle) -> np.ndarray:
         """The vehicle's true position [m; ENU] (3,), a copy: a hold or land target."""
-        return self.x[v.index, X_PX : X_PX + 3].copy()
+        return self.x[v.index, X.P : X.P + 3].copy()
 
     def _start_land(self, v: SitlVehicle, t: float, why: str = "land command") -> None:
         """Enter the firmware's LAND: straight down at its land speed (PX4 MPC_LAND_SPEED,
@@ -690,7 +692,7 @@ class SitlLab:
         position), drifting with the speed it had."""
         if v.mode != MODE_LAND:
             v.blind = self._no_position(v, t)
-            x, y = self.x[v.index, X_PX], self.x[v.index, X_PX + 1]
+            x, y = self.x[v.index, X.P], self.x[v.index, X.P + 1]
             self._say(
                 v, f"{why} at ({x:.2f}, {y:.2f}) m" + (" (blind: no position estimate)" if v.blind else "")
             )
@@ -706,7 +708,7 @@ class SitlLab:
             self.dialect == "ardupilot"
             and not v.nogps
             and not v.took_off
-            and bool(self.x[v.index, X_GROUND] > 0.5)
+            and bool(self.x[v.index, X.GROUND] > 0.5)
         )
 
     def _land_speed(self, v: SitlVehicle) -> float:
@@ -720,10 +722,10 @@ class SitlLab:
         ``q`` (w, x, y, z): ArduCopter's vertical-speed loop (AC_PosControl, PSC_VELZ_P) as
         its climb-rate thrust, a blind descent and a level hold use it."""
         cp = self.st.cp
-        mass, g = cp[i, CP_MASS], cp[i, CP_G]
+        mass, g = cp[i, CP.MASS], cp[i, CP.G]
         kz = self.vehicles[i].params.get("PSC_VELZ_P", 5.0)
         tilt_cos = max(0.5, 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))
-        f = mass * (g + kz * (climb_m_s - self.x[i, X_VX + 2])) / tilt_cos
+        f = mass * (g + kz * (climb_m_s - self.x[i, X.V + 2])) / tilt_cos
         return float(min(max(f, 0.0), self.fmax_total[i]))
 
     def _attitude_thrust(self, v: SitlVehicle) -> float:
@@ -738,11 +740,11 @@ class SitlLab:
             thr = min(1.0, max(0.0, v.thrust_frac))
             up, down = v.params["WPNAV_SPEED_UP"] / 100.0, v.params["WPNAV_SPEED_DN"] / 100.0
             climb = (thr - 0.5) * 2.0 * up if thr >= 0.5 else (thr - 0.5) * 2.0 * down
-            if self.x[i, X_GROUND] > 0.5 and climb <= 0.0:
-                return 0.1 * cp[i, CP_MASS] * cp[i, CP_G]  # landed, not climbing: ground idle
+            if self.x[i, X.GROUND] > 0.5 and climb <= 0.0:
+                return 0.1 * cp[i, CP.MASS] * cp[i, CP.G]  # landed, not climbing: ground idle
             return self._climb_force(i, climb, v.att)
         thr = min(1.0, max(0.0, v.thrust_frac))
-        return float(min(thr / self.hover_true[i] * cp[i, CP_MASS] * cp[i, CP_G], self.fmax_total[i]))
+        return float(min(thr / self.hover_true[i] * cp[i, CP.MASS] * cp[i, CP.G], self.fmax_total[i]))
 
     def _failsafes(self, v: SitlVehicle, t: float) -> None:
         """Each firmware's own reaction to a lost station, as configured by its parameters.
@@ -757,7 +759,7 @@ class SitlLab:
         armed and idle for DISARM_DELAY (10 s) it disarms itself (``motors.cpp``,
         auto_disarm_check)."""
         i = v.index
-        airborne = self.x[i, X_GROUND] < 0.5
+        airborne = self.x[i, X.GROUND] < 0.5
         if self.dialect == "px4":
             streamed = v.last_setpoint >= v.mode_since - 1.0  # setpoints came in this mode
             lost = t - v.last_setpoint > self.sc.autopilot.failsafe_s
@@ -809,13 +811,13 @@ class SitlLab:
         then fly over its pad and land there."""
         self._say(v, f"{why}, climbing to {alt_m:g} m")
         v.mode, v.target = MODE_RTL, self._here(v)
-        v.climb_to, v.climb_v = max(alt_m, float(self.x[v.index, X_PX + 2])), 0.0
+        v.climb_to, v.climb_v = max(alt_m, float(self.x[v.index, X.P + 2])), 0.0
 
     # ---- onboard behaviour ------------------------------------------------------------
     def _onboard(self, v: SitlVehicle, t: float, dt: float) -> None:
         i = v.index
         cp = self.st.cp
-        mass, g, tilt = cp[i, CP_MASS], cp[i, CP_G], cp[i, CP_TILT]
+        mass, g, tilt = cp[i, CP.MASS], cp[i, CP.G], cp[i, CP.TILT]
         self._failsafes(v, t)
         if not v.armed:
             push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
@@ -834,9 +836,9 @@ class SitlLab:
             return
         if v.mode == MODE_LAND:
             speed = self._land_speed(v)
-            if self.x[i, X_GROUND] > 0.5 and v.target is not None and v.target[2] < 0.0:
+            if self.x[i, X.GROUND] > 0.5 and v.target is not None and v.target[2] < 0.0:
                 v.armed, v.mode = False, MODE_MANUAL  # landed: disarm
-                self._say(v, f"landed, disarmed at ({self.x[i, X_PX]:.2f}, {self.x[i, X_PX + 1]:.2f}) m")
+                self._say(v, f"landed, disarmed at ({self.x[i, X.P]:.2f}, {self.x[i, X.P + 1]:.2f}) m")
                 push_setpoint(self.lring, self.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
                 return
             v.blind = v.blind or self._no_position(v, t)
@@ -865,19 +867,19 @@ class SitlLab:
                 if target[2] >= v.climb_to and v.mode == MODE_TAKEOFF and apm:
                     v.mode = MODE_OFFBOARD  # GUIDED's take-off is done: hold there, take targets
                     v.vel, v.accel, v.accel_only = np.zeros(3), np.zeros(3), False
-                    self._say(v, f"take-off complete at {self.x[i, X_PX + 2]:.2f} m")
+                    self._say(v, f"take-off complete at {self.x[i, X.P + 2]:.2f} m")
             elif v.mode == MODE_RTL:  # at the return height: over the pad, then land
                 pad = self.st.pads[i]
                 target[0], target[1] = pad[0], pad[1]
-                if math.hypot(self.x[i, X_PX] - pad[0], self.x[i, X_PX + 1] - pad[1]) < 0.2:
+                if math.hypot(self.x[i, X.P] - pad[0], self.x[i, X.P + 1] - pad[1]) < 0.2:
                     v.mode = MODE_LAND
                     self._say(v, "RTL over its pad: landing")
             tgt = target.copy()
             if v.mode == MODE_LAND:
                 target[2] = max(-0.3, target[2] - self._land_speed(v) * dt)
                 tgt = target
-            p = self.x[i, X_PX : X_PX + 3]
-            vel = self.x[i, X_VX : X_VX + 3]
+            p = self.x[i, X.P : X.P + 3]
+            vel = self.x[i, X.V : X.V + 3]
             ax, ay, az, _, _ = position_control(
                 self.mem,
                 i,
@@ -900,7 +902,7 @@ class SitlLab:
                 fa[1],
                 fa[2],
                 False,
-                self.x[i, X_GROUND] < 0.5,
+                self.x[i, X.GROUND] < 0.5,
             )
             qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(ax, ay, az, 0.0, mass, g, tilt, -5.0, 5.0)
             push_setpoint(self.lring, self.lcount, i, t, (qw, qx, qy, qz), thrust, True)
@@ -938,14 +940,14 @@ class SitlLab:
         mav = v.conn.mav
         ms = int(t * 1000) & 0xFFFFFFFF
         if typ == "LOCAL_POSITION_NED":
-            x, y, z = enu_to_ned(self.x[i, X_PX : X_PX + 3])
+            x, y, z = enu_to_ned(self.x[i, X.P : X.P + 3])
             if self._fault_active("estimate-jump", v.name, t):
                 z -= 1.0  # its estimator believes it is 1 m higher (NED z is down)
-            vx, vy, vz = enu_to_ned(self.x[i, X_VX : X_VX + 3])
+            vx, vy, vz = enu_to_ned(self.x[i, X.V : X.V + 3])
             mav.local_position_ned_send(ms, x, y, z, vx, vy, vz)
         elif typ in ("ATTITUDE_QUATERNION", "ATTITUDE"):
-            q = quat_enu_to_ned(self.x[i, X_QW : X_QW + 4])
-            w = self.x[i, X_WX : X_WX + 3]
+            q = quat_enu_to_ned(self.x[i, X.Q : X.Q + 4])
+            w = self.x[i, X.W : X.W + 3]
             if typ == "ATTITUDE_QUATERNION":
                 mav.attitude_quaternion_send(ms, *q, w[0], -w[1], -w[2])
             else:
@@ -996,25 +998,25 @@ class SitlLab:
             first = k not in self._fired
             self._fired.add(k)
             if f.kind == "push" and first:
-                self.st.vp[i, VP_FDX] = 6.0  # [N], world +x
+                self.st.vp[i, VP.FD] = 6.0  # [N], world +x
                 console.print(f"{f.vehicle}: pushed (fault)")
             elif f.kind == "collide" and k not in self._ended and len(self.vehicles) > 1:
                 # pushed toward the nearest vehicle (harder than the tilt limit can resist)
                 # until the two are 0.35 m apart: a near miss, which the station must catch
-                d = self.x[:, X_PX : X_PX + 2] - self.x[i, X_PX : X_PX + 2]
+                d = self.x[:, X.P : X.P + 2] - self.x[i, X.P : X.P + 2]
                 dist = np.hypot(d[:, 0], d[:, 1])
                 dist[i] = np.inf
                 j = int(np.argmin(dist))
                 if first:
                     console.print(f"{f.vehicle}: pushed toward {self.st.names[j]} (fault)")
                 if dist[j] > 0.35 and since < 5.0:
-                    self.st.vp[i, VP_FDX : VP_FDX + 2] = 7.0 * self.st.cp[i, CP_MASS] * d[j] / dist[j]
+                    self.st.vp[i, VP.FD : VP.FD + 2] = 7.0 * self.st.cp[i, CP.MASS] * d[j] / dist[j]
                 else:
-                    self.st.vp[i, VP_FDX : VP_FDX + 2] = 0.0
+                    self.st.vp[i, VP.FD : VP.FD + 2] = 0.0
                     self._ended.add(k)
             elif f.kind == "stuck":
-                weight = self.st.cp[i, CP_MASS] * self.st.cp[i, CP_G]
-                self.st.vp[i, VP_FDX + 2] = -3.0 * weight if self.x[i, X_PX + 2] > 0.05 else 0.0
+                weight = self.st.cp[i, CP.MASS] * self.st.cp[i, CP.G]
+                self.st.vp[i, VP.FD + 2] = -3.0 * weight if self.x[i, X.P + 2] > 0.05 else 0.0
             elif f.kind == "garbage" and since < 3.0:
                 if first:
                     console.print(f"{f.vehicle}: sending malformed MAVLink (fault)")
@@ -1061,8 +1063,8 @@ class SitlLab:
             stopped = any(
                 f.kind == "mocap-stop" and f.vehicle == v.name and t_rel >= f.seconds for f in self.faults
             )
-            p = self.x[i, X_PX : X_PX + 3] + noise[i, :3] * m.noise_m
-            q = self.x[i, X_QW : X_QW + 4]
+            p = self.x[i, X.P : X.P + 3] + noise[i, :3] * m.noise_m
+            q = self.x[i, X.Q : X.Q + 4]
             for f in self.faults:
                 if f.vehicle == v.name and t_rel >= f.seconds:
                     if f.kind == "mocap-nan":

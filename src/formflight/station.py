@@ -44,34 +44,18 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from rich.markup import escape
 
-from .control import CP_G, CP_HEIGHT, CP_MASS
+from .command import CMD
+from .control import CP
 from .dynamics import quat_to_euler
 from .errors import UserError
-from .estimation import CH_OUT1
+from .estimation import CH
+from .events import EVR
 from .link import failsafe, tuning
 from .link.mavlink import APM_STREAMS, MAV_CMD_TAKEOFF, MavlinkVehicle, link_budget
-from .log import (
-    L_ARMED,
-    L_ROLL,
-    L_VX,
-    L_VXEST,
-    L_X,
-    L_XMEAS,
-    LOG_FIELDS,
-)
+from .log import LOG, LOG_FIELDS
 from .mission import (
-    CS_ACC,
-    CS_CMD,
-    CS_FORCE,
-    CS_NSAMP,
-    CS_OWN,
-    CS_PHASE,
-    CS_QMEAS,
-    CS_R,
-    CS_RA,
-    CS_RV,
-    CS_SIZE,
-    MP_T_TAKEOFF,
+    CS,
+    MP,
     PH_FORMATION,
     PH_HOLD,
     PH_JOIN,
@@ -91,10 +75,7 @@ from .safety import (
     ACT_KILL,
     RULE_ARENA,
     RULE_GEOFENCE,
-    SF_FENCE,
-    SF_MINSEP,
-    SF_MOCAP_S,
-    SF_T_ARM,
+    SF,
     airborne,
     fence_rule,
     mocap_lost,
@@ -103,7 +84,7 @@ from .safety import (
     separation_rule,
 )
 from .ui import console
-from .vehicle import VP_FMAX
+from .vehicle import VP
 
 if TYPE_CHECKING:
     from rich.live import Live
@@ -309,18 +290,18 @@ def warm_kernels(st: Any) -> None:
     """Call the station's compiled controller once on scratch arrays of the scenario setup
     ``st`` (``packing.setup``): a first call compiles, later ones load from the disk cache
     (``formflight warm`` does this ahead of a flight)."""
-    cs = np.zeros((len(st.names), CS_SIZE))
+    cs = np.zeros((len(st.names), CS.SIZE))
     init_controller(cs, st.cp, st.mp)
-    ev = np.zeros((16, 4))
+    ev = np.zeros((16, EVR.SIZE))
     evn = np.zeros(1, dtype=np.int64)
     consume_sample(cs, st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
     control_tick(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
     controller_log_row(cs, 0, 0.0, np.zeros(len(LOG_FIELDS)))  # the flight log's row
     # the supervisor's rules (formflight.safety), with the argument types the station uses
     airborne(0)
-    mocap_lost(st.sf[SF_T_ARM], st.sf[SF_MOCAP_S], 0.0, 0.0)
+    mocap_lost(st.sf[SF.T_ARM], st.sf[SF.MOCAP_S], 0.0, 0.0)
     fence_rule(safety_params(st.sf), 0.0, 0.0, 0.0)
-    separation_rule(cs[:, CS_OWN : CS_OWN + 3], np.zeros(len(st.names)), st.sf[SF_MINSEP])
+    separation_rule(cs[:, CS.OWN + CH.P : CS.OWN + CH.P + 3], np.zeros(len(st.names)), st.sf[SF.MINSEP])
 
 
 class GroundStation:
@@ -405,12 +386,12 @@ class GroundStation:
             self.mocap = MotionCaptureSource(mocap, self.names)
         self.log_dir = Path(log_dir)
         n = len(self.names)
-        self.cs = np.zeros((n, CS_SIZE))
+        self.cs = np.zeros((n, CS.SIZE))
         init_controller(self.cs, self.st.cp, self.st.mp)
-        self.ev = np.zeros((4096, 4))
+        self.ev = np.zeros((4096, EVR.SIZE))
         self.evn = np.zeros(1, dtype=np.int64)
-        self.fmax_total = 4.0 * self.st.vp[:, VP_FMAX]
-        self.weight = self.st.cp[:, CP_MASS] * self.st.cp[:, CP_G]
+        self.fmax_total = 4.0 * self.st.vp[:, VP.FMAX]
+        self.weight = self.st.cp[:, CP.MASS] * self.st.cp[:, CP.G]
         #: the autopilots' hover thrust (fraction 0..1), read in pre-flight (MOT_THST_HOVER,
         #: MPC_THR_HOVER; :mod:`formflight.link.tuning`): thrust fraction = hover x force / m g.
         #: Until read, the scenario's (weight over maximum thrust).
@@ -454,8 +435,8 @@ class GroundStation:
         console.print(f"[{t:7.2f} s] {vehicle}: {what} {value}")
 
     def _land(self, i: int, t: float, cause: str) -> None:
-        if int(self.cs[i, CS_FORCE]) != PH_LAND and int(self.cs[i, CS_PHASE]) != PH_LANDED:
-            self.cs[i, CS_FORCE] = PH_LAND
+        if int(self.cs[i, CS.FORCE]) != PH_LAND and int(self.cs[i, CS.PHASE]) != PH_LANDED:
+            self.cs[i, CS.FORCE] = PH_LAND
             self._event(t, self.names[i], "land", cause)
             self.interventions.append((t, self.names[i], cause))
             if i == 0:  # the followers' references come from the leader: they land too
@@ -507,7 +488,7 @@ class GroundStation:
         timeout_s = self.preflight_timeout_s if timeout_s is None else timeout_s
         sc = self.sc
         # the flight's geofence (the one fence test's box, safety.py): xmin, xmax, ymin, ymax, zmax
-        fence = tuple(float(v) for v in self._safety_row()[SF_FENCE : SF_FENCE + 5])
+        fence = tuple(float(v) for v in self._safety_row()[SF.FENCE : SF.FENCE + 5])
         path = sc.sample_leader_path(720)
         from .formation import reference_path
 
@@ -850,7 +831,7 @@ class GroundStation:
         relaying = self.mocap is not None and self.mocap.relaying  # the reader sends vision
         self.t0 = time.monotonic()
         k = 0
-        phases = [int(p) for p in self.cs[:, CS_PHASE]]
+        phases = [int(p) for p in self.cs[:, CS.PHASE]]
         last_cmd = [-1.0] * len(self.names)
         t_last = 0.0
         reason = ""
@@ -896,7 +877,7 @@ class GroundStation:
                         q,
                         self.safety.max_speed_m_s,
                         self.frame_dt,
-                        self.cs[i, CS_OWN + CH_OUT1 : CS_OWN + CH_OUT1 + 3],
+                        self.cs[i, CS.OWN + CH.OUT1 : CS.OWN + CH.OUT1 + 3],
                     )
                     if why:
                         if why != self.last_rejection.get(name):  # log each new reason once
@@ -915,10 +896,10 @@ class GroundStation:
                 waiting = [
                     n for n in self.names if n not in self.confirmed and n not in self.lost | self.killed
                 ]
-                if waiting and not self.aborted and t - self.hold_s >= mp[MP_T_TAKEOFF] - dt:
+                if waiting and not self.aborted and t - self.hold_s >= mp[MP.T_TAKEOFF] - dt:
                     if self.hold_s == 0.0:
                         self._event(t, waiting[0], "hold_for_arming", ", ".join(waiting))
-                    self.hold_s = t - (mp[MP_T_TAKEOFF] - dt)
+                    self.hold_s = t - (mp[MP.T_TAKEOFF] - dt)
                     if self.hold_s > ARM_TIMEOUT_S:
                         self.aborted = (
                             f"{', '.join(waiting)} not armed in the command mode after "
@@ -943,7 +924,7 @@ class GroundStation:
                     if frame_host is not None:  # frame arrival -> every vehicle's command sent
                         self.send_latency.append(time.monotonic() - frame_host)
                 for i, name in enumerate(self.names):
-                    ph = int(self.cs[i, CS_PHASE])
+                    ph = int(self.cs[i, CS.PHASE])
                     if ph != phases[i]:
                         self._event(t, name, "phase", PHASE_NAMES[ph])
                         phases[i] = ph
@@ -968,7 +949,7 @@ class GroundStation:
                     if ph == PH_LANDED and v.tm.armed:
                         v.arm(False)
                         last_cmd[i] = t
-                    elif ph == PH_LAND and not v.tm.armed and self.cs[i, CS_OWN + 2] < 0.2:
+                    elif ph == PH_LAND and not v.tm.armed and self.cs[i, CS.OWN + CH.P + 2] < 0.2:
                         pass  # touched down and disarmed by its own land detector: landed
                     elif ph not in (0, PH_LANDED) and name in self.confirmed:
                         self._check_taken(i, name, t, in_mode)
@@ -987,14 +968,14 @@ class GroundStation:
                     for v in self.vehicles.values():
                         v.heartbeat()
                     last_hb = t
-                if np.all(self.cs[:, CS_NSAMP] > 0):  # log once every body has a pose
+                if np.all(self.cs[:, CS.NSAMP] > 0):  # log once every body has a pose
                     self._log(t)
                 writer.maybe_flush()
                 if self.live and t >= next_status:
                     self._status(t)
                     next_status = t + 0.5
                 landed = [
-                    int(self.cs[i, CS_PHASE]) == PH_LANDED or n in self.killed or n in self.lost
+                    int(self.cs[i, CS.PHASE]) == PH_LANDED or n in self.killed or n in self.lost
                     for i, n in enumerate(self.names)
                 ]
                 armed = [  # a vehicle whose link is lost cannot confirm anything: not waited for
@@ -1002,7 +983,7 @@ class GroundStation:
                     for n in self.names
                     if n not in self.killed and n not in self.silent and self.vehicles[n].tm.armed
                 ]
-                if all(landed) and (t - self.hold_s > mp[MP_T_TAKEOFF] or self.aborted):
+                if all(landed) and (t - self.hold_s > mp[MP.T_TAKEOFF] or self.aborted):
                     # done once every vehicle's own heartbeat says disarmed (commands repeat above)
                     t_all_landed = t if t_all_landed is None else t_all_landed
                     if not armed:
@@ -1073,8 +1054,8 @@ class GroundStation:
         (everyone lands) naming it: "flight completed" means every phase was flown."""
         if name in self.lost or name in self.killed or self.aborted:
             return
-        h = float(self.st.cp[i, CP_HEIGHT])
-        z = float(self.cs[i, CS_OWN + 2])
+        h = float(self.st.cp[i, CP.HEIGHT])
+        z = float(self.cs[i, CS.OWN + CH.P + 2])
         why = ""
         if ph == PH_JOIN and z < 0.5 * h:
             why = f"{name} did not leave the pad: at {z:.2f} m when the take-off to {h:.2f} m ended"
@@ -1153,7 +1134,7 @@ class GroundStation:
             self.takeoff_accepted.add(name)
             self._event(t, name, "autopilot_takeoff", "accepted")
             return
-        v.takeoff(float(self.st.cp[i, CP_HEIGHT]))
+        v.takeoff(float(self.st.cp[i, CP.HEIGHT]))
         self.takeoff_sent[name] = t
 
     def _send_command(self, i: int, name: str) -> None:
@@ -1164,17 +1145,19 @@ class GroundStation:
         until the autopilot's own take-off is over (a target would abandon it)."""
         v = self.vehicles[name]
         cs = self.cs
-        ph = int(cs[i, CS_PHASE])
+        ph = int(cs[i, CS.PHASE])
         if self.autopilot_takeoff and ph in (0, 1, PH_TAKEOFF, PH_LANDED):
             return
         if self.command == "attitude" or ph in (0, 1, PH_LANDED):
-            c = cs[i, CS_CMD : CS_CMD + 6]
-            v.send_attitude(c[:4], self.hover[i] * c[4] / self.weight[i])
+            v.send_attitude(
+                cs[i, CS.CMD + CMD.Q : CS.CMD + CMD.Q + 4],
+                self.hover[i] * cs[i, CS.CMD + CMD.THRUST] / self.weight[i],
+            )
         elif self.command == "acceleration":
-            v.send_acceleration(cs[i, CS_ACC : CS_ACC + 3])
+            v.send_acceleration(cs[i, CS.ACC : CS.ACC + 3])
         else:
             v.send_velocity_acceleration(
-                cs[i, CS_R : CS_R + 3], cs[i, CS_RV : CS_RV + 3], cs[i, CS_RA : CS_RA + 3]
+                cs[i, CS.R : CS.R + 3], cs[i, CS.RV : CS.RV + 3], cs[i, CS.RA : CS.RA + 3]
             )
 
     def _supervise(self, t: float) -> None:
@@ -1186,15 +1169,15 @@ class GroundStation:
         if self.estops >= 2:
             for i in range(len(self.names)):
                 self._kill(i, t, "operator e-stop (second)")
-        if not airborne(int(self.cs[0, CS_PHASE])):
+        if not airborne(int(self.cs[0, CS.PHASE])):
             return
         for i, name in enumerate(self.names):
-            if name in self.killed or int(self.cs[i, CS_PHASE]) == PH_LANDED:
+            if name in self.killed or int(self.cs[i, CS.PHASE]) == PH_LANDED:
                 continue
             # mocap loss: this vehicle cannot be position-controlled; its autopilot lands it.
             # Only plausible poses count: a body streamed as NaN or jumping is as good as lost.
             seen = self.accepted[name]
-            if name not in self.lost and mocap_lost(sf[SF_T_ARM], sf[SF_MOCAP_S], t, now_host - seen):
+            if name not in self.lost and mocap_lost(sf[SF.T_ARM], sf[SF.MOCAP_S], t, now_host - seen):
                 self.lost.add(name)
                 self.vehicles[name].land()
                 why = f"{now_host - seen:.2f} s without a plausible pose"
@@ -1211,7 +1194,7 @@ class GroundStation:
                 self._others(i, t, f"{name} lost its link")
             if name in self.lost:
                 continue  # its autopilot is landing it; its mocap pose is no longer trusted
-            p = self.cs[i, CS_OWN : CS_OWN + 3]
+            p = self.cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 3]
             # the autopilot's own estimate must agree with mocap: its position loop and its
             # failsafe landing fly on it
             bad = self._estimate_problem(name, p, ESTIMATE_FLIGHT_M)
@@ -1229,7 +1212,7 @@ class GroundStation:
                 self._land(i, t, f"geofence at {where}")
         # separation, all pairs (vehicles with a stale pose left out)
         judged = np.array([0.0 if n in self.lost else 1.0 for n in self.names])
-        a, b, d = separation_rule(self.cs[:, CS_OWN : CS_OWN + 3], judged, sf[SF_MINSEP])
+        a, b, d = separation_rule(self.cs[:, CS.OWN + CH.P : CS.OWN + CH.P + 3], judged, sf[SF.MINSEP])
         if a >= 0:
             why = f"separation {self.names[a]}-{self.names[b]} {d:.2f} m < {s.min_separation_m:.2f} m"
             for i in range(len(self.names)):
@@ -1257,8 +1240,8 @@ class GroundStation:
                 continue
             if act == "land":
                 self._land(j, t, cause)
-            elif act == "hold" and int(self.cs[j, CS_FORCE]) < 0:
-                self.cs[j, CS_FORCE] = PH_HOLD
+            elif act == "hold" and int(self.cs[j, CS.FORCE]) < 0:
+                self.cs[j, CS.FORCE] = PH_HOLD
                 self._event(t, self.names[j], "hold", cause)
 
     def _log(self, t: float) -> None:
@@ -1267,10 +1250,10 @@ class GroundStation:
         cs, L = self.cs, self.log_rows
         for i, name in enumerate(self.names):
             controller_log_row(cs, i, t, L[i])  # the same fields as in a simulation's log
-            L[i, L_ROLL : L_ROLL + 3] = quat_to_euler(*cs[i, CS_QMEAS : CS_QMEAS + 4])
-            L[i, L_ARMED] = 1.0 if self.vehicles[name].tm.armed else 0.0
-        L[:, L_X : L_X + 3] = L[:, L_XMEAS : L_XMEAS + 3]
-        L[:, L_VX : L_VX + 3] = L[:, L_VXEST : L_VXEST + 3]
+            L[i, LOG.ATT : LOG.ATT + 3] = quat_to_euler(*cs[i, CS.QMEAS : CS.QMEAS + 4])
+            L[i, LOG.ARMED] = 1.0 if self.vehicles[name].tm.armed else 0.0
+        L[:, LOG.X : LOG.X + 3] = L[:, LOG.XMEAS : LOG.XMEAS + 3]
+        L[:, LOG.V : LOG.V + 3] = L[:, LOG.VEST : LOG.VEST + 3]
         if self.writer is not None:
             self.writer.rows(t, self.names, L)
 
@@ -1292,17 +1275,21 @@ class GroundStation:
                 else "lost"
                 if name in self.lost
                 else "land (forced)"
-                if int(self.cs[i, CS_FORCE]) == PH_LAND
+                if int(self.cs[i, CS.FORCE]) == PH_LAND
                 else "hold"
-                if int(self.cs[i, CS_FORCE]) == PH_HOLD
+                if int(self.cs[i, CS.FORCE]) == PH_HOLD
                 else "ok"
             )
             rows.append(
                 VehicleStatus(
                     name,
-                    PHASE_NAMES[int(self.cs[i, CS_PHASE])],
-                    tuple(self.cs[i, CS_OWN : CS_OWN + 3]),
-                    float(np.linalg.norm(self.cs[i, CS_OWN : CS_OWN + 3] - self.cs[i, CS_R : CS_R + 3])),
+                    PHASE_NAMES[int(self.cs[i, CS.PHASE])],
+                    tuple(self.cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 3]),
+                    float(
+                        np.linalg.norm(
+                            self.cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 3] - self.cs[i, CS.R : CS.R + 3]
+                        )
+                    ),
                     float(len(seen)),
                     link_hz,
                     v.tm.armed,

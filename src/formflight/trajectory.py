@@ -15,17 +15,29 @@ from collections.abc import Sequence
 import numpy as np
 
 from ._jit import inline_kernel, kernel
+from .layout import concat, layout
 
 PATH_CIRCLE = 0
 PATH_FIGURE8 = 1
 PATH_WAYPOINTS = 2
 PATH_NAMES = {"circle": PATH_CIRCLE, "figure8": PATH_FIGURE8, "waypoints": PATH_WAYPOINTS}
 
-TP_KIND, TP_DURATION, TP_RAMP = 0, 1, 2
-TP_CX, TP_CY, TP_A, TP_OMEGA, TP_Z, TP_B = 3, 4, 5, 6, 7, 8  # circle / figure-eight
-TP_PHASE0 = 9
-TP_NWP = 3  # waypoints: count, then (t, x, y, z) per waypoint from TP_WP
-TP_WP = 4
+#: the header every leader path starts with: kind (PATH_*), duration [s], speed ramp [s]
+PATH_HEADER = [("KIND", 1), ("DURATION", 1), ("RAMP", 1)]
+#: circle and figure-eight: centre [m], radius or half-width a [m], omega [rad/s], height [m],
+#: half-height b [m], starting angle [rad]
+# fmt: off
+TP = layout(
+    "TPLayout",
+    "periodic path",
+    concat(PATH_HEADER, [("CX", 1), ("CY", 1), ("A", 1), ("OMEGA", 1), ("Z", 1), ("B", 1), ("PHASE0", 1)]),
+)
+# fmt: on
+#: one waypoint: the time it is reached [s, from formation start] and its position [m; world]
+WPT = layout("WPTLayout", "waypoint", [("T", 1), ("P", 3)])
+#: waypoints: their count, then one WPT per waypoint from ``WP`` on (the first is declared,
+#: the others follow it at a stride of WPT.SIZE)
+TW = layout("TWLayout", "waypoint path", concat(PATH_HEADER, [("NWP", 1), ("WP", WPT)]))
 
 
 def pack_circle(
@@ -40,12 +52,17 @@ def pack_circle(
     """Circle about ``center`` [m] of ``radius`` [m] at angular speed ``omega`` [rad/s]
     (positive = counter-clockwise seen from above) and ``height`` [m]; starts at angle
     ``phase0`` [rad]."""
-    tp = np.zeros(10)
-    tp[TP_KIND] = PATH_CIRCLE
-    tp[TP_DURATION], tp[TP_RAMP] = duration, ramp
-    tp[TP_CX], tp[TP_CY], tp[TP_A], tp[TP_OMEGA], tp[TP_Z] = center[0], center[1], radius, omega, height
-    tp[TP_PHASE0] = phase0
-    return tp
+    return TP.new(
+        KIND=PATH_CIRCLE,
+        DURATION=duration,
+        RAMP=ramp,
+        CX=center[0],
+        CY=center[1],
+        A=radius,
+        OMEGA=omega,
+        Z=height,
+        PHASE0=phase0,
+    )
 
 
 def pack_figure8(
@@ -58,12 +75,17 @@ def pack_figure8(
     ramp: float,
 ) -> np.ndarray:
     """Gerono lemniscate x = cx + a sin s, y = cy + b sin s cos s, s' = omega [rad/s]."""
-    tp = np.zeros(10)
-    tp[TP_KIND] = PATH_FIGURE8
-    tp[TP_DURATION], tp[TP_RAMP] = duration, ramp
-    tp[TP_CX], tp[TP_CY], tp[TP_A], tp[TP_OMEGA], tp[TP_Z] = center[0], center[1], half_width, omega, height
-    tp[TP_B] = half_height
-    return tp
+    return TP.new(
+        KIND=PATH_FIGURE8,
+        DURATION=duration,
+        RAMP=ramp,
+        CX=center[0],
+        CY=center[1],
+        A=half_width,
+        OMEGA=omega,
+        Z=height,
+        B=half_height,
+    )
 
 
 def pack_waypoints(
@@ -73,13 +95,11 @@ def pack_waypoints(
     increasing, first 0]; minimum-jerk between consecutive ones, at rest at each."""
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     ts = np.asarray(times, dtype=float).reshape(-1)
-    tp = np.zeros(TP_WP + 4 * len(ts))
-    tp[TP_KIND] = PATH_WAYPOINTS
-    tp[TP_DURATION] = duration
-    tp[TP_NWP] = len(ts)
+    tp = np.zeros(TW.WP + WPT.SIZE * len(ts))
+    TW.pack(tp[: TW.SIZE], KIND=PATH_WAYPOINTS, DURATION=duration, NWP=len(ts))
     for k in range(len(ts)):
-        tp[TP_WP + 4 * k] = ts[k]
-        tp[TP_WP + 4 * k + 1 : TP_WP + 4 * k + 4] = pts[k]
+        b = TW.WP + WPT.SIZE * k
+        WPT.pack(tp[b : b + WPT.SIZE], T=ts[k], P=pts[k])
     return tp
 
 
@@ -136,25 +156,25 @@ def ramped_phase(tau: float, duration: float, ramp: float, omega: float) -> tupl
 @kernel
 def plan(tp: np.ndarray, tau: float) -> tuple[float, float, float, float, float, float, float, float, float]:
     """Planned leader state at ``tau`` [s]: (px, py, pz, vx, vy, vz, ax, ay, az) [SI, world]."""
-    kind = int(tp[TP_KIND])
+    kind = int(tp[TP.KIND])
     if kind == PATH_WAYPOINTS:
-        n = int(tp[TP_NWP])
-        if tau <= tp[TP_WP] or n == 1:
-            b = TP_WP
-            return tp[b + 1], tp[b + 2], tp[b + 3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        n = int(tp[TW.NWP])
+        if tau <= tp[TW.WP + WPT.T] or n == 1:
+            b = TW.WP
+            return tp[b + WPT.P], tp[b + WPT.P + 1], tp[b + WPT.P + 2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
         for k in range(n - 1):
-            b0 = TP_WP + 4 * k
-            b1 = b0 + 4
-            if tau < tp[b1]:
-                T = tp[b1] - tp[b0]
-                s, ds, dds = min_jerk((tau - tp[b0]) / T)
-                dx = tp[b1 + 1] - tp[b0 + 1]
-                dy = tp[b1 + 2] - tp[b0 + 2]
-                dz = tp[b1 + 3] - tp[b0 + 3]
+            b0 = TW.WP + WPT.SIZE * k
+            b1 = b0 + WPT.SIZE
+            if tau < tp[b1 + WPT.T]:
+                T = tp[b1 + WPT.T] - tp[b0 + WPT.T]
+                s, ds, dds = min_jerk((tau - tp[b0 + WPT.T]) / T)
+                dx = tp[b1 + WPT.P] - tp[b0 + WPT.P]
+                dy = tp[b1 + WPT.P + 1] - tp[b0 + WPT.P + 1]
+                dz = tp[b1 + WPT.P + 2] - tp[b0 + WPT.P + 2]
                 return (
-                    tp[b0 + 1] + s * dx,
-                    tp[b0 + 2] + s * dy,
-                    tp[b0 + 3] + s * dz,
+                    tp[b0 + WPT.P] + s * dx,
+                    tp[b0 + WPT.P + 1] + s * dy,
+                    tp[b0 + WPT.P + 2] + s * dz,
                     ds * dx / T,
                     ds * dy / T,
                     ds * dz / T,
@@ -162,12 +182,12 @@ def plan(tp: np.ndarray, tau: float) -> tuple[float, float, float, float, float,
                     dds * dy / (T * T),
                     dds * dz / (T * T),
                 )
-        b = TP_WP + 4 * (n - 1)
-        return tp[b + 1], tp[b + 2], tp[b + 3], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    s, ds, dds = ramped_phase(tau, tp[TP_DURATION], tp[TP_RAMP], tp[TP_OMEGA])
-    cx, cy, a, z = tp[TP_CX], tp[TP_CY], tp[TP_A], tp[TP_Z]
+        b = TW.WP + WPT.SIZE * (n - 1)
+        return tp[b + WPT.P], tp[b + WPT.P + 1], tp[b + WPT.P + 2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    s, ds, dds = ramped_phase(tau, tp[TP.DURATION], tp[TP.RAMP], tp[TP.OMEGA])
+    cx, cy, a, z = tp[TP.CX], tp[TP.CY], tp[TP.A], tp[TP.Z]
     if kind == PATH_CIRCLE:
-        th = s + tp[TP_PHASE0]
+        th = s + tp[TP.PHASE0]
         c, sn = math.cos(th), math.sin(th)
         return (
             cx + a * c,
@@ -181,7 +201,7 @@ def plan(tp: np.ndarray, tau: float) -> tuple[float, float, float, float, float,
             0.0,
         )
     # figure-eight (Gerono): x = a sin s, y = b sin s cos s = (b/2) sin 2s
-    b = tp[TP_B]
+    b = tp[TP.B]
     sn, c = math.sin(s), math.cos(s)
     s2, c2 = math.sin(2 * s), math.cos(2 * s)
     return (

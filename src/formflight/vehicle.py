@@ -17,27 +17,25 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ._jit import inline_kernel, kernel
+from .layout import layout
 
-# ---- packed layout of one vehicle's parameters (row of an (N, VP_SIZE) float64 array) ----
-VP_MASS = 0
-VP_G = 1
-VP_L = 2
-VP_JXX = 3
-VP_JYY = 4
-VP_JZZ = 5
-VP_KM = 6  # yaw reaction torque per newton of thrust [m]
-VP_TAU = 7  # motor time constant [s]
-VP_FMIN = 8  # per-motor thrust limits [N]
-VP_FMAX = 9
-VP_DRAG_XY = 10  # linear drag [N/(m/s)]
-VP_DRAG_Z = 11
-VP_FDX = 12  # constant disturbance force, world frame [N]
-VP_FDY = 13
-VP_FDZ = 14
-VP_TDX = 15  # constant disturbance torque, body frame [N m]
-VP_TDY = 16
-VP_TDZ = 17
-VP_SIZE = 18
+#: one vehicle's physical parameters: row of an (N, VP.SIZE) float64 array
+# fmt: off
+VP = layout(
+    "VPLayout",
+    "vehicle parameters",
+    [
+        ("MASS", 1), ("G", 1), ("L", 1),  # [kg], [m/s^2], arm [m]
+        ("JXX", 1), ("JYY", 1), ("JZZ", 1),  # inertia [kg m^2]
+        ("KM", 1),  # yaw reaction torque per newton of thrust [m]
+        ("TAU", 1),  # motor time constant [s]
+        ("FMIN", 1), ("FMAX", 1),  # per-motor thrust limits [N]
+        ("DRAG_XY", 1), ("DRAG_Z", 1),  # linear drag [N/(m/s)]
+        ("FD", 3),  # constant disturbance force [N; world]
+        ("TD", 3),  # constant disturbance torque [N m; body]
+    ],
+)
+# fmt: on
 
 
 @dataclass(frozen=True)
@@ -45,7 +43,9 @@ class VehicleParams:
     """Physical parameters of one quadrotor.
 
     Table I of the paper gives mass, gravity, arm length and inertia. Everything else is not
-    in the paper and is a documented assumption (see ``ASSUMPTIONS``).
+    in the paper and is a documented assumption (see ``ASSUMPTIONS``). The values have one
+    source, the scenario's ``[vehicle]`` table (``formflight.scenario.VehicleModel``, whose
+    defaults are the numbers quoted here); build one with ``VehicleModel().params()``.
 
     Attributes:
         mass_kg: m [kg] (Table I: 0.79).
@@ -66,22 +66,22 @@ class VehicleParams:
         disturbance_torque_nm: constant torque in the body frame [N m], shape (3,).
     """
 
-    mass_kg: float = 0.79
-    gravity_m_s2: float = 9.794
-    arm_m: float = 0.150
-    jxx: float = 0.0031
-    jyy: float = 0.0031
-    jzz: float = 0.00609
-    thrust_to_weight: float = 2.0
-    min_thrust_frac: float = 0.02
-    yaw_moment_m: float = 0.016
-    thrust_coeff: float = 1.1e-5
-    motor_tau_s: float = 0.02
-    drag_xy: float = 0.10
-    drag_z: float = 0.15
-    max_speed_m_s: float = 12.0
-    disturbance_force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    disturbance_torque_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    mass_kg: float
+    gravity_m_s2: float
+    arm_m: float
+    jxx: float
+    jyy: float
+    jzz: float
+    thrust_to_weight: float
+    min_thrust_frac: float
+    yaw_moment_m: float
+    thrust_coeff: float
+    motor_tau_s: float
+    drag_xy: float
+    drag_z: float
+    max_speed_m_s: float
+    disturbance_force_n: tuple[float, float, float]
+    disturbance_torque_nm: tuple[float, float, float]
 
     @property
     def max_motor_thrust_n(self) -> float:
@@ -118,24 +118,27 @@ ASSUMPTIONS: dict[str, str] = {
 
 
 def pack_vehicles(params: tuple[VehicleParams, ...] | list[VehicleParams]) -> np.ndarray:
-    """Pack vehicle parameters into the (N, VP_SIZE) float64 layout the kernels read."""
-    out = np.zeros((len(params), VP_SIZE))
+    """Pack vehicle parameters into the (N, VP.SIZE) float64 layout the kernels read."""
+    out = np.zeros((len(params), VP.SIZE))
     for i, p in enumerate(params):
         fmax = p.max_motor_thrust_n
-        out[i, VP_MASS] = p.mass_kg
-        out[i, VP_G] = p.gravity_m_s2
-        out[i, VP_L] = p.arm_m
-        out[i, VP_JXX] = p.jxx
-        out[i, VP_JYY] = p.jyy
-        out[i, VP_JZZ] = p.jzz
-        out[i, VP_KM] = p.yaw_moment_m
-        out[i, VP_TAU] = p.motor_tau_s
-        out[i, VP_FMIN] = p.min_thrust_frac * fmax
-        out[i, VP_FMAX] = fmax
-        out[i, VP_DRAG_XY] = p.drag_xy
-        out[i, VP_DRAG_Z] = p.drag_z
-        out[i, VP_FDX : VP_FDZ + 1] = p.disturbance_force_n
-        out[i, VP_TDX : VP_TDZ + 1] = p.disturbance_torque_nm
+        VP.pack(
+            out[i],
+            MASS=p.mass_kg,
+            G=p.gravity_m_s2,
+            L=p.arm_m,
+            JXX=p.jxx,
+            JYY=p.jyy,
+            JZZ=p.jzz,
+            KM=p.yaw_moment_m,
+            TAU=p.motor_tau_s,
+            FMIN=p.min_thrust_frac * fmax,
+            FMAX=fmax,
+            DRAG_XY=p.drag_xy,
+            DRAG_Z=p.drag_z,
+            FD=p.disturbance_force_n,
+            TD=p.disturbance_torque_nm,
+        )
     return out
 
 

@@ -15,18 +15,32 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._jit import inline_kernel, stage_kernel
+from ..command import CMD
+from ..layout import layout
 
-LR_T, LR_Q, LR_THRUST, LR_ARMED = 0, 1, 5, 6  # arrival time, quaternion (4), thrust [N], armed
-LR_SIZE = 7
+#: each vehicle's radio counters: packets written into its ring, packets it has consumed
+#: ((N, LC.SIZE) int64)
+LC = layout("LCLayout", "radio counters", [("SENT", 1), ("RECEIVED", 1)])
+
+#: one packet in the radio ring: (N, R, LR.SIZE) float64
+# fmt: off
+LR = layout(
+    "LRLayout",
+    "radio packet",
+    [("T", 1), ("CMD", CMD)],  # arrival time [s], the attitude command it carries
+)
+# fmt: on
 
 
 @dataclass(frozen=True)
 class LinkConfig:
-    """Simulated radio settings: send rate [Hz], one-way latency [s], packet loss [0-1]."""
+    """Simulated radio settings: send rate [Hz], one-way latency [s], packet loss [0-1]. The
+    values have one source, the scenario's ``[link]`` table
+    (``formflight.scenario.Link().config()``)."""
 
-    rate_hz: float = 50.0
-    latency_s: float = 0.010
-    loss: float = 0.01
+    rate_hz: float
+    latency_s: float
+    loss: float
 
 
 def ring_size(cfg: LinkConfig) -> int:
@@ -50,33 +64,33 @@ def send(
     latency: float,
     lost: np.ndarray,
 ) -> None:
-    """Send packet ``k`` at time t [s]: every vehicle's command ``cmd_src[i, off:off+6]``
-    (qw, qx, qy, qz, thrust, armed) enters its ring unless lost."""
+    """Send packet ``k`` at time t [s]: every vehicle's attitude command, the
+    :data:`formflight.command.CMD` record at ``cmd_src[i, off:]``, enters its ring unless lost."""
     n = cmd_src.shape[0]
     r = lring.shape[1]
     kk = min(k, lost.shape[0] - 1)
     for i in range(n):
         if lost[kk, i] != 0:
             continue
-        slot = lcount[i, 0] % r
-        lring[i, slot, LR_T] = t + latency
-        for a in range(6):
-            lring[i, slot, LR_Q + a] = cmd_src[i, off + a]
-        lcount[i, 0] += 1
+        slot = lcount[i, LC.SENT] % r
+        lring[i, slot, LR.T] = t + latency
+        for a in range(CMD.SIZE):
+            lring[i, slot, LR.CMD + a] = cmd_src[i, off + a]
+        lcount[i, LC.SENT] += 1
 
 
 @inline_kernel
 def receive(lring: np.ndarray, lcount: np.ndarray, i: int, t: float) -> int:
     """Index into ``lring[i]`` of the newest packet arrived by t [s], or -1 if none is new.
 
-    ``lcount[i] = (written, consumed)``; packets arrive in order (constant latency).
+    ``lcount[i]``: :data:`LC`; packets arrive in order (constant latency).
     """
     r = lring.shape[1]
     newest = -1
-    while lcount[i, 1] < lcount[i, 0]:
-        slot = lcount[i, 1] % r
-        if lring[i, slot, LR_T] > t + 1e-12:
+    while lcount[i, LC.RECEIVED] < lcount[i, LC.SENT]:
+        slot = lcount[i, LC.RECEIVED] % r
+        if lring[i, slot, LR.T] > t + 1e-12:
             break
         newest = slot
-        lcount[i, 1] += 1
+        lcount[i, LC.RECEIVED] += 1
     return newest

@@ -23,15 +23,26 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._jit import stage_kernel
-from ..dynamics import X_PX, X_QW, quat_mul
+from ..dynamics import X, quat_mul
+from ..layout import layout
 
-MR_T, MR_VALID, MR_P, MR_Q = 0, 1, 2, 5
-MR_SIZE = 9
+#: one frame's noise draw for one body: position noise [m; world], rotation-vector noise [rad; body]
+MN = layout("MNLayout", "mocap noise", [("P", 3), ("ROT", 3)])
+
+#: one mocap sample in the ring: (N, R, MR.SIZE) float64
+# fmt: off
+MR = layout(
+    "MRLayout",
+    "mocap sample",
+    [("T", 1), ("VALID", 1), ("P", 3), ("Q", 4)],  # capture time [s], valid, position [m; world], quaternion
+)
+# fmt: on
 
 
 @dataclass(frozen=True)
 class MocapConfig:
-    """Simulated mocap settings.
+    """Simulated mocap settings; the values have one source, the scenario's ``[mocap]``
+    table (``formflight.scenario.Mocap().config(rate_hz)``).
 
     Attributes:
         rate_hz: frame rate [Hz] (Vicon in the paper: 200).
@@ -42,12 +53,12 @@ class MocapConfig:
         dropout_mean_s: mean burst length [s].
     """
 
-    rate_hz: float = 200.0
-    noise_m: float = 0.001
-    noise_deg: float = 0.1
-    latency_s: float = 0.005
-    dropout_rate_per_s: float = 0.05
-    dropout_mean_s: float = 0.02
+    rate_hz: float
+    noise_m: float
+    noise_deg: float
+    latency_s: float
+    dropout_rate_per_s: float
+    dropout_mean_s: float
 
 
 def ring_size(cfg: MocapConfig, control_hz: float) -> int:
@@ -61,12 +72,12 @@ def generate_noise(
     """Draw all mocap noise for a run.
 
     Returns:
-        noise (n_frames, n_bodies, 6): position noise [m] then rotation-vector noise [rad];
+        noise (n_frames, n_bodies, MN.SIZE): position noise [m] then rotation-vector noise [rad];
         missing (n_frames, n_bodies) uint8: 1 where the body is occluded in that frame.
     """
-    noise = rng.standard_normal((n_frames, n_bodies, 6))
-    noise[:, :, :3] *= cfg.noise_m
-    noise[:, :, 3:] *= math.radians(cfg.noise_deg)
+    noise = rng.standard_normal((n_frames, n_bodies, MN.SIZE))
+    noise[:, :, MN.span("P")] *= cfg.noise_m
+    noise[:, :, MN.span("ROT")] *= math.radians(cfg.noise_deg)
     missing = np.zeros((n_frames, n_bodies), dtype=np.uint8)
     if cfg.dropout_rate_per_s > 0.0 and n_frames > 0:
         p_start = min(1.0, cfg.dropout_rate_per_s / cfg.rate_hz)
@@ -82,7 +93,7 @@ def generate_noise(
 def capture_frame(
     x: np.ndarray, mring: np.ndarray, k: int, t: float, noise: np.ndarray, missing: np.ndarray
 ) -> None:
-    """Capture frame ``k`` at time t [s] of every body into the ring buffer (N, R, MR_SIZE).
+    """Capture frame ``k`` at time t [s] of every body into the ring buffer (N, R, MR.SIZE).
 
     Position = true + noise; orientation = true * exp(noise/2) (body-frame perturbation).
     Occluded bodies get a slot marked invalid.
@@ -92,17 +103,18 @@ def capture_frame(
     slot = k % r
     kk = min(k, noise.shape[0] - 1)
     for i in range(n):
-        mring[i, slot, MR_T] = t
+        mring[i, slot, MR.T] = t
         if missing[kk, i] != 0:
-            mring[i, slot, MR_VALID] = 0.0
+            mring[i, slot, MR.VALID] = 0.0
             continue
-        mring[i, slot, MR_VALID] = 1.0
+        mring[i, slot, MR.VALID] = 1.0
         for a in range(3):
-            mring[i, slot, MR_P + a] = x[i, X_PX + a] + noise[kk, i, a]
-        hx, hy, hz = 0.5 * noise[kk, i, 3], 0.5 * noise[kk, i, 4], 0.5 * noise[kk, i, 5]
-        qw, qx, qy, qz = quat_mul(x[i, X_QW], x[i, X_QW + 1], x[i, X_QW + 2], x[i, X_QW + 3], 1.0, hx, hy, hz)
+            mring[i, slot, MR.P + a] = x[i, X.P + a] + noise[kk, i, MN.P + a]
+        r = MN.ROT
+        hx, hy, hz = 0.5 * noise[kk, i, r], 0.5 * noise[kk, i, r + 1], 0.5 * noise[kk, i, r + 2]
+        qw, qx, qy, qz = quat_mul(x[i, X.Q], x[i, X.Q + 1], x[i, X.Q + 2], x[i, X.Q + 3], 1.0, hx, hy, hz)
         nq = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        mring[i, slot, MR_Q] = qw * nq
-        mring[i, slot, MR_Q + 1] = qx * nq
-        mring[i, slot, MR_Q + 2] = qy * nq
-        mring[i, slot, MR_Q + 3] = qz * nq
+        mring[i, slot, MR.Q] = qw * nq
+        mring[i, slot, MR.Q + 1] = qx * nq
+        mring[i, slot, MR.Q + 2] = qy * nq
+        mring[i, slot, MR.Q + 3] = qz * nq
