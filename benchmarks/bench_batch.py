@@ -18,8 +18,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import table, write_json
 
-from formflight.batch import simulate_batch, throughput
 from formflight.scenario import load_scenario, with_overrides
+from formflight.worlds.batch import simulate_batch, throughput
 
 
 def main() -> None:

@@ -21,7 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_json
 
-from formflight.study import SweepSpec, run_sweep
+from formflight.studies.sweep import SweepSpec, run_sweep
 
 
 def main() -> None:

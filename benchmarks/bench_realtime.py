@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ring_scenario, table, write_json
 
 from formflight.scenario import load_scenario, with_overrides
-from formflight.sim import build_world, simulate
+from formflight.worlds.sim import build_world, simulate
 
 
 def best_rtf(sc, repeats: int) -> tuple[float, float, int]:
@@ -67,7 +67,7 @@ def main() -> None:
     # memory of a 600 s run with full logging, in a fresh process
     code = (
         "import resource; from formflight.scenario import load_scenario, with_overrides; "
-        "from formflight.sim import simulate; "
+        "from formflight.worlds.sim import simulate; "
         "r = simulate(with_overrides(load_scenario('paper'), {'duration_s': 600.0})); "
         "print(r.log.data.nbytes / 2**20, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
     )

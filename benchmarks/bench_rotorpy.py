@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_json
 
 from formflight.scenario import load_scenario, with_overrides
-from formflight.sim import build_world
+from formflight.worlds.sim import build_world
 
 
 def rotorpy_rtf(rate: float, t_final: float = 20.0) -> float:

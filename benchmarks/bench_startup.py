@@ -40,7 +40,7 @@ API = r"""
 import json, time
 t0 = time.perf_counter()
 from formflight.scenario import load_scenario, with_overrides
-from formflight.sim import simulate
+from formflight.worlds.sim import simulate
 t1 = time.perf_counter()
 sc = with_overrides(load_scenario("paper"), {"duration_s": 20.0})
 t2 = time.perf_counter()

@@ -26,7 +26,7 @@ import tomli_w
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ring_scenario, table, write_json
 
-from formflight.station import GroundStation
+from formflight.worlds.station import GroundStation
 
 
 def run(n: int, duration: float, port: int, nice: int = 0) -> dict:

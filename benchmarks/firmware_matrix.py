@@ -29,12 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the flight tests' helpers
 from _common import table, write_json
 
-from formflight.link import tuning
+from formflight.ground.mission import PH_FORMATION, PH_LAND
+from formflight.interfaces.link import tuning
 from formflight.log import read_log
-from formflight.metrics import compute_metrics
-from formflight.mission import PH_FORMATION, PH_LAND
 from formflight.scenario import load_scenario, with_overrides
-from formflight.sim import simulate
+from formflight.studies.metrics import compute_metrics
+from formflight.worlds.sim import simulate
 from lab import events, fly_in_lab
 
 COMMANDS = ("attitude", "acceleration", "position")

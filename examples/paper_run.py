@@ -2,10 +2,10 @@
 
 from pathlib import Path
 
-from formflight.metrics import compute_metrics
-from formflight.plots import paper_figures
 from formflight.scenario import load_scenario
-from formflight.sim import simulate
+from formflight.studies.metrics import compute_metrics
+from formflight.studies.plots import paper_figures
+from formflight.worlds.sim import simulate
 
 scenario = load_scenario("paper")  # or a path to your own TOML file
 result = simulate(scenario, seed=1)

@@ -20,9 +20,9 @@ os.environ.pop("NUMBA_CACHE_DIR", None)  # a user's own cache folder is not the 
 
 import pytest  # noqa: E402
 
-from formflight.metrics import compute_metrics  # noqa: E402
 from formflight.scenario import load_scenario  # noqa: E402
-from formflight.sim import simulate  # noqa: E402
+from formflight.studies.metrics import compute_metrics  # noqa: E402
+from formflight.worlds.sim import simulate  # noqa: E402
 
 _skipped: list[str] = []
 

@@ -242,9 +242,9 @@ def simulated(scen: str, firmware: str | None = None) -> dict:
     ``firmware``: its onboard attitude loop flown with that dialect's default angle gain, as
     ``sitl --autopilot DIALECT`` flies it without matched gains (``formflight simulate
     --firmware``); None: the scenario's own ``autopilot.att_rp`` (a lab with matched gains)."""
-    from formflight.link import tuning
-    from formflight.metrics import compute_metrics
-    from formflight.sim import simulate
+    from formflight.interfaces.link import tuning
+    from formflight.studies.metrics import compute_metrics
+    from formflight.worlds.sim import simulate
 
     sc = load_scenario(scen)
     if firmware is not None:
@@ -257,7 +257,7 @@ def takeoff_heights(tmp_path: Path) -> dict[str, tuple[float, float]]:
     formation began) [m]."""
     import numpy as np
 
-    from formflight.mission import PH_FORMATION, PH_LAND
+    from formflight.ground.mission import PH_FORMATION, PH_LAND
 
     log = read_log(tmp_path / "log")
     out = {}

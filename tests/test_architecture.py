@@ -10,12 +10,14 @@ import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "formflight"
 
-#: the layers, lowest first (docs/architecture.md); a module may import only from its own
-#: layer or below
-VEHICLE = {"vehicle", "dynamics", "autopilot"}
-GROUND_LAW = {"estimation", "formation", "trajectory", "control", "mission", "safety"}
-WORLDS = {"loop", "sim", "batch", "sitl", "station"}
-STUDIES = {"metrics", "spectral", "plots", "study"}
+#: the layers (docs/architecture.md): a package's modules may import only from the layers
+#: its rules allow; the foundation (layouts, records, logs, the compile cache, errors, the
+#: console) sits below everything, the CLI above everything
+FOUNDATION = {"layout", "command", "events", "log", "errors", "ui", "_jit", "cache", "precompile", "realtime"}
+
+
+def _in(package: str) -> set[str]:
+    return {m for m in GRAPH if m == package or m.startswith(package + ".")}
 
 
 def _module_name(path: Path) -> str:
@@ -65,9 +67,30 @@ def _reachable(start: str) -> set[str]:
     return seen
 
 
+VEHICLE, GROUND_LAW, WORLDS, STUDIES, INTERFACES = (
+    _in(p) for p in ("vehicle", "ground", "worlds", "studies", "interfaces")
+)
+
+
 def test_the_graph_sees_the_package():
-    assert {"sim", "loop", "station", "mission", "link.mavlink", "mocap.relay"} <= set(GRAPH)
-    assert "packing" in GRAPH["station"] and "loop" in GRAPH["sim"]
+    assert {
+        "worlds.sim",
+        "worlds.loop",
+        "worlds.station",
+        "ground.mission",
+        "interfaces.link.mavlink",
+    } <= set(GRAPH)
+    assert "worlds.packing" in GRAPH["worlds.station"] and "worlds.loop" in GRAPH["worlds.sim"]
+    assert {"vehicle.airframe", "vehicle.dynamics", "vehicle.autopilot"} <= VEHICLE
+    top = {m for m in GRAPH if "." not in m} - {
+        "__init__",
+        "vehicle",
+        "ground",
+        "worlds",
+        "studies",
+        "interfaces",
+    }
+    assert top == FOUNDATION | {"scenario", "cli"}, "a module outside the packages that is not foundation"
 
 
 def test_no_import_circle():
@@ -77,22 +100,41 @@ def test_no_import_circle():
 
 @pytest.mark.parametrize("mod", sorted(VEHICLE))
 def test_the_vehicle_side_does_not_import_the_ground_side(mod):
-    assert not _reachable(mod) & (GROUND_LAW | WORLDS | STUDIES), sorted(_reachable(mod))
+    assert not _reachable(mod) & (GROUND_LAW | WORLDS | STUDIES | {"scenario"}), sorted(_reachable(mod))
 
 
 @pytest.mark.parametrize("mod", sorted(GROUND_LAW))
 def test_the_ground_law_imports_no_world_and_no_study(mod):
-    assert not _reachable(mod) & (WORLDS | STUDIES), sorted(_reachable(mod))
+    assert not _reachable(mod) & (WORLDS | STUDIES | {"scenario"}), sorted(_reachable(mod))
 
 
 def test_the_station_does_not_load_the_simulator():
-    assert not _reachable("station") & (WORLDS | STUDIES), sorted(_reachable("station"))
+    assert not _reachable("worlds.station") & ((WORLDS - {"worlds.packing", "worlds"}) | STUDIES), sorted(
+        _reachable("worlds.station")
+    )
 
 
-def test_interfaces_import_no_world_and_no_control_law():
-    for mod in GRAPH:
-        if mod.startswith(("link", "mocap")):
-            assert not _reachable(mod) & (WORLDS | GROUND_LAW | STUDIES), (mod, sorted(_reachable(mod)))
+@pytest.mark.parametrize("mod", sorted(INTERFACES))
+def test_interfaces_import_no_world_no_law_and_no_study(mod):
+    assert not _reachable(mod) & (WORLDS | GROUND_LAW | STUDIES | {"scenario"}), sorted(_reachable(mod))
+
+
+@pytest.mark.parametrize("mod", sorted(STUDIES))
+def test_studies_run_no_lab(mod):
+    assert not _reachable(mod) & {"worlds.station", *_in("worlds.sitl")}, sorted(_reachable(mod))
+
+
+@pytest.mark.parametrize("mod", sorted(FOUNDATION))
+def test_the_foundation_imports_only_the_foundation(mod):
+    assert _reachable(mod) <= FOUNDATION | {"__init__"}, sorted(_reachable(mod))
+
+
+def test_the_scenario_reaches_no_world_and_no_study():
+    assert not _reachable("scenario") & (WORLDS | STUDIES), sorted(_reachable("scenario"))
+
+
+def test_nothing_imports_the_cli():
+    assert not [m for m, deps in GRAPH.items() if "cli" in deps]
 
 
 def test_the_compile_machinery_imports_nothing_it_compiles():

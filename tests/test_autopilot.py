@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from formflight.autopilot import OP, SP, autopilot_events, autopilot_tick, init_autopilot
-from formflight.dynamics import X, euler_to_quat
 from formflight.events import EV_FAILSAFE, EV_VEHICLE_DISARMED
-from formflight.loop import push_setpoint
-from formflight.packing import setup
-from formflight.vehicle import VP
+from formflight.vehicle.airframe import VP
+from formflight.vehicle.autopilot import OP, SP, autopilot_events, autopilot_tick, init_autopilot
+from formflight.vehicle.dynamics import X, euler_to_quat
+from formflight.worlds.loop import push_setpoint
+from formflight.worlds.packing import setup
 
 DT = 0.002
 LEVEL = (1.0, 0.0, 0.0, 0.0)

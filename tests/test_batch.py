@@ -1,9 +1,9 @@
 import numpy as np
 
-from formflight.batch import run_one, simulate_batch, throughput
-from formflight.metrics import compute_metrics
 from formflight.scenario import with_overrides
-from formflight.sim import simulate
+from formflight.studies.metrics import compute_metrics
+from formflight.worlds.batch import run_one, simulate_batch, throughput
+from formflight.worlds.sim import simulate
 
 
 def short(sc, **kw):

@@ -11,7 +11,7 @@ SCRIPT = r"""
 import json, sys
 import numpy as np
 from formflight.scenario import load_scenario, with_overrides
-from formflight.sim import simulate
+from formflight.worlds.sim import simulate
 sc = with_overrides(load_scenario("paper"), {"duration_s": 4.0, "settle_s": 0.5, "mission.takeoff_s": 2.0,
                                              "mission.join_s": 2.0, "rates.log_hz": 50.0})
 res = simulate(sc, seed=11)

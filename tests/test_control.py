@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formflight.control import (
+from formflight.ground.control import (
     CP,
     PL,
     SMC_OFF,
@@ -15,7 +15,7 @@ from formflight.control import (
     position_control,
     switching,
 )
-from formflight.dynamics import quat_body_z, quat_to_euler
+from formflight.vehicle.dynamics import quat_body_z, quat_to_euler
 
 G = 9.794
 

@@ -4,9 +4,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formflight.dynamics import MODEL_FULL, MODEL_PAPER, X, euler_to_quat, quat_to_euler, step_vehicle
 from formflight.scenario import VehicleModel
-from formflight.vehicle import motor_lag_factor, pack_vehicles
+from formflight.vehicle.airframe import motor_lag_factor, pack_vehicles
+from formflight.vehicle.dynamics import MODEL_FULL, MODEL_PAPER, X, euler_to_quat, quat_to_euler, step_vehicle
 
 P = VehicleModel(drag_xy=0.0, drag_z=0.0).params()
 VP = pack_vehicles([P])

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from formflight.estimation import (
+from formflight.ground.estimation import (
     CH,
     DEFAULT_WEIGHTS,
     FILTER_FIR,

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formflight.formation import (
+from formflight.ground.formation import (
     FLAG_BEARING_HELD,
     FLAG_PAPER_SINGULAR,
     FLAG_RHO_CLIPPED,
@@ -135,7 +135,7 @@ def test_vectorised_reference_path_matches_the_compiled_function():
     xy[10] = (0.01, 0.0)  # near the centre: bearing held
     xy[20] = (3.0, 0.0)  # outside D_LF: rho clipped
     spec = FollowerSpec("f", 70.0, 1.0)
-    from formflight.formation import reference_path
+    from formflight.ground.formation import reference_path
 
     for geom, g in (("atan2", GEOMETRY_ATAN2), ("paper", GEOMETRY_PAPER)):
         vec = reference_path(xy, spec, 1.0, geom, 0.2, 3.0)

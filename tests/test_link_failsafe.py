@@ -1,6 +1,6 @@
 """Which autopilot failsafe settings are unsafe under a low ceiling (closed cases)."""
 
-from formflight.link.failsafe import DEFAULTS, LAB_VALUES, PARAMS, problems
+from formflight.interfaces.link.failsafe import DEFAULTS, LAB_VALUES, PARAMS, problems
 
 
 def test_the_lab_guides_values_are_safe_on_both_firmwares():

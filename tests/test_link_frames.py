@@ -4,14 +4,14 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formflight.dynamics import euler_to_quat, quat_to_euler
-from formflight.link.frames import (
+from formflight.interfaces.link.frames import (
     enu_to_ned,
     ned_to_enu,
     quat_enu_to_ned,
     quat_ned_to_enu,
     yaw_enu_to_ned,
 )
+from formflight.vehicle.dynamics import euler_to_quat, quat_to_euler
 
 f = st.floats(-10, 10)
 
@@ -65,7 +65,7 @@ def test_yaw_map_matches_the_quaternion_map_when_level(psi):
 
 
 def test_link_budget_numbers():
-    from formflight.link.mavlink import link_budget
+    from formflight.interfaces.link.mavlink import link_budget
 
     need, cap = link_budget(50.0, 30.0, 57600)
     assert cap == 5760.0 and need == 50 * 51 + 30 * 48 + 21
@@ -75,7 +75,7 @@ def test_link_budget_numbers():
 
 
 def test_implausible_mocap_rejected():
-    from formflight.station import implausible
+    from formflight.worlds.station import implausible
 
     q = np.array([1.0, 0, 0, 0])
     p = np.array([0.5, 0.2, 1.0])
@@ -90,7 +90,7 @@ def test_implausible_mocap_rejected():
 def test_live_status_table_shows_the_vehicle_state():
     from rich.console import Console
 
-    from formflight.station import VehicleStatus, status_table
+    from formflight.worlds.station import VehicleStatus, status_table
 
     rows = [
         VehicleStatus("leader", "formation", (1.0, 0.0, 1.0), 0.012, 199.0, 52.0, True, 15.8, "ok"),
@@ -120,7 +120,7 @@ def test_live_status_table_shows_the_vehicle_state():
     st.floats(-math.pi + 1e-3, math.pi - 1e-3),
 )
 def test_mavlink_attitude_angles_round_trip(roll, pitch, yaw):
-    from formflight.link.frames import euler_to_quat_frd, quat_to_euler_frd
+    from formflight.interfaces.link.frames import euler_to_quat_frd, quat_to_euler_frd
 
     q = euler_to_quat_frd(roll, pitch, yaw)
     assert math.isclose(sum(c * c for c in q), 1.0, rel_tol=1e-12)
@@ -128,7 +128,7 @@ def test_mavlink_attitude_angles_round_trip(roll, pitch, yaw):
 
 
 def test_mavlink_attitude_of_a_known_heading():
-    from formflight.link.frames import euler_to_quat_frd, quat_ned_to_enu
+    from formflight.interfaces.link.frames import euler_to_quat_frd, quat_ned_to_enu
 
     # level, nose east (NED yaw +90 deg): in ENU, the body x axis points along +x (yaw 0)
     q_enu = quat_ned_to_enu(euler_to_quat_frd(0.0, 0.0, math.pi / 2))

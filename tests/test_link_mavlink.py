@@ -6,7 +6,7 @@ import time
 import pytest
 
 from formflight.errors import UserError
-from formflight.link.mavlink import MSG_BYTES, MavlinkVehicle, link_budget, mavutil, parse_link
+from formflight.interfaces.link.mavlink import MSG_BYTES, MavlinkVehicle, link_budget, mavutil, parse_link
 
 
 def test_parse_link_forms_and_errors():

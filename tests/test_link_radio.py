@@ -4,7 +4,7 @@ import time
 import pytest
 
 from formflight.errors import UserError
-from formflight.link.radio import RadioRelay, parse_radio
+from formflight.interfaces.link.radio import RadioRelay, parse_radio
 
 
 def test_parse_radio():

@@ -1,6 +1,6 @@
 import numpy as np
 
-from formflight.link.simulated import generate_loss, receive, send
+from formflight.interfaces.link.simulated import generate_loss, receive, send
 from formflight.scenario import Link
 
 

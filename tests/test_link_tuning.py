@@ -2,7 +2,15 @@
 
 import pytest
 
-from formflight.link.tuning import DEFAULTS, LAB_VALUES, PARAMS, advice, attitude_gain, hover_thrust, problems
+from formflight.interfaces.link.tuning import (
+    DEFAULTS,
+    LAB_VALUES,
+    PARAMS,
+    advice,
+    attitude_gain,
+    hover_thrust,
+    problems,
+)
 
 
 def test_defaults_cover_what_is_read():

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from formflight.log import LF, LOG, FlightLog
-from formflight.metrics import chattering, compute_metrics, fit_circle
+from formflight.studies.metrics import chattering, compute_metrics, fit_circle
 
 
 @settings(max_examples=50, deadline=None)
@@ -87,11 +87,11 @@ def test_metrics_from_measured_positions(paper_run):
 
 
 def test_chattering_metrics_equal_scipy_signal_bit_for_bit(paper_run, monkeypatch):
-    """The metrics' filters and spectra (formflight.spectral) give the numbers that
+    """The metrics' filters and spectra (formflight.studies.spectral) give the numbers that
     scipy.signal gave them before the port, on a simulated paper run."""
     from scipy import signal
 
-    import formflight.metrics as metrics
+    import formflight.studies.metrics as metrics
 
     log = paper_run[0].log
     mask = metrics.settled_window(log)

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from formflight.command import CMD
-from formflight.control import CP
-from formflight.estimation import CH
 from formflight.events import EV_PHASE, log_event
-from formflight.formation import follower_reference
-from formflight.mission import (
+from formflight.ground.control import CP
+from formflight.ground.estimation import CH
+from formflight.ground.formation import follower_reference
+from formflight.ground.mission import (
     CS,
     LANDED_Z_M,
     MP,
@@ -27,7 +27,7 @@ from formflight.mission import (
     init_controller,
     phase_at,
 )
-from formflight.packing import setup
+from formflight.worlds.packing import setup
 
 PHASES_IN_ORDER = [PH_PREFLIGHT, PH_ARMED, PH_TAKEOFF, PH_JOIN, PH_FORMATION, PH_LAND]
 
@@ -135,11 +135,11 @@ def test_one_log_row_for_the_controllers_fields():
     """controller_log_row fills the fields both worlds' logs share from the controller state
     (the simulator's row adds its truth, the station's its measured attitude): the same
     values as the simulator's log of a run, and nothing else of the row."""
+    from formflight.ground.mission import controller_log_row
     from formflight.log import LF, LOG
-    from formflight.loop import CLK
-    from formflight.mission import controller_log_row
     from formflight.scenario import load_scenario, with_overrides
-    from formflight.sim import build_world
+    from formflight.worlds.loop import CLK
+    from formflight.worlds.sim import build_world
 
     sc = with_overrides(load_scenario("paper"), {"duration_s": 10.0, "settle_s": 1.0})
     world, info = build_world(sc, 3)

@@ -9,11 +9,11 @@ import time
 import numpy as np
 import pytest
 
-from formflight.mocap.lab import MotionCaptureSource, parse_mocap_url, to_z_up
+from formflight.interfaces.mocap.lab import MotionCaptureSource, parse_mocap_url, to_z_up
 
 SERVER = r"""
 import math, sys, time
-from formflight.mocap.natnet import NatNetServer
+from formflight.interfaces.mocap.natnet import NatNetServer
 srv = NatNetServer(["leader", "follower1"], command_port=0, data_port=None)  # free ports
 print("ready", srv.command_port, flush=True)
 t0 = time.monotonic()

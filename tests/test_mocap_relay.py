@@ -6,8 +6,8 @@ import sys
 
 import pytest
 
-from formflight.mocap import lab
-from formflight.mocap.relay import relay_from_spec
+from formflight.interfaces.mocap import lab
+from formflight.interfaces.mocap.relay import relay_from_spec
 
 LEVEL = (1.0, 0.0, 0.0, 0.0)
 

@@ -2,7 +2,7 @@ import math
 
 import numpy as np
 
-from formflight.mocap.simulated import MN, generate_noise
+from formflight.interfaces.mocap.simulated import MN, generate_noise
 from formflight.scenario import Mocap
 
 

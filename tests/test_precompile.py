@@ -12,23 +12,25 @@ import numba
 import numpy as np
 import pytest
 
-from formflight import loop, precompile
+from formflight import precompile
 from formflight.scenario import load_scenario, with_overrides
-from formflight.sim import simulate
+from formflight.worlds import loop
+from formflight.worlds.sim import simulate
 
 OVERRIDES = {"duration_s": 6.0, "settle_s": 1.0, "mission.takeoff_s": 2.0, "mission.join_s": 2.0}
 
 SCRIPT = r"""
 import json, sys
 import numpy as np
-from formflight import loop, precompile
+from formflight import precompile
+from formflight.worlds import loop
 from formflight.scenario import load_scenario, with_overrides
-from formflight.sim import simulate
+from formflight.worlds.sim import simulate
 sc = with_overrides(load_scenario("paper"), json.loads(sys.argv[1]))
 warm_before = precompile.cache_is_warm()
 res = simulate(sc, seed=5)
-from formflight import spectral
-from formflight.metrics import compute_metrics
+from formflight.studies import spectral
+from formflight.studies.metrics import compute_metrics
 compute_metrics(res.log)  # runs the metrics' filter kernel, which the helper compiled
 np.save(sys.argv[2], res.log.data)
 out = {}

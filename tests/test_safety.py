@@ -1,4 +1,4 @@
-"""The safety rules (formflight.safety): closed-form cases, a property test of the fence,
+"""The safety rules (formflight.ground.safety): closed-form cases, a property test of the fence,
 the simulator's count and act modes, and the one margin rule of a scenario."""
 
 import math
@@ -8,11 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formflight.estimation import CH
 from formflight.events import EV_SAFETY
-from formflight.metrics import compute_metrics
-from formflight.mission import CS, PH_FORMATION, PH_HOLD, PH_LAND, PH_LANDED
-from formflight.safety import (
+from formflight.ground.estimation import CH
+from formflight.ground.mission import CS, PH_FORMATION, PH_HOLD, PH_LAND, PH_LANDED
+from formflight.ground.safety import (
     ACT_KILL,
     ACT_LAND,
     ACT_NONE,
@@ -26,13 +25,14 @@ from formflight.safety import (
     judge,
     log_onsets,
     mocap_lost,
-    pack_safety,
     safety_params,
     separation_rule,
 )
 from formflight.scenario import ScenarioError, load_scenario, with_overrides
-from formflight.sim import simulate
-from formflight.study import variant_scenario, variant_table
+from formflight.studies.compare import variant_scenario, variant_table
+from formflight.studies.metrics import compute_metrics
+from formflight.worlds.packing import pack_safety
+from formflight.worlds.sim import simulate
 
 PAPER = load_scenario("paper")  # arena +-2.5 m x +-2.5 m x 2.7 m; geofence 0.15 m inside
 
@@ -42,8 +42,13 @@ def _t(sf):
     return safety_params(sf)
 
 
+def test_the_rules_tuple_is_the_whole_row_in_order():
+    sf = pack_safety(PAPER)
+    assert list(_t(sf)) == sf.tolist() and len(sf) == SF.SIZE
+
+
 def safety_tick(cs, sft, t, ev, evn):
-    """One control tick's safety work, as formflight.loop.advance does it."""
+    """One control tick's safety work, as formflight.worlds.loop.advance does it."""
     if judge(cs, sft, t):
         log_onsets(cs, t, ev, evn)
 

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from formflight.log import LF
-from formflight.metrics import compute_metrics
 from formflight.scenario import load_scenario, with_overrides
-from formflight.sim import build_world, simulate
+from formflight.studies.metrics import compute_metrics
+from formflight.worlds.sim import build_world, simulate
 
 
 def short(sc, **kw):
@@ -102,7 +102,7 @@ def test_phases_in_order_and_landed(paper_run):
 def test_link_loss_failsafe_lands_the_vehicles(paper):
     # every packet after take-off is lost: the autopilot's own failsafe must bring it down
     sc = short(paper, **{"link.loss": 0.0})
-    from formflight import sim as simmod
+    from formflight.worlds import sim as simmod
 
     world, info = simmod.build_world(sc, 1)
     k_cut = int(6.0 * sc.link.rate_hz)
@@ -136,7 +136,7 @@ def test_other_shipped_scenarios_fly(name):
 def test_touchdown_is_slow_on_every_vehicle():
     """The landing ends with a constant slow descent: every vehicle touches the floor at
     about LAND_FINAL_SPEED_M_S (0.15 m/s), well under 0.3 m/s, and is then disarmed."""
-    from formflight.mission import LAND_FINAL_SPEED_M_S, PH_LAND
+    from formflight.ground.mission import LAND_FINAL_SPEED_M_S, PH_LAND
 
     res = simulate(load_scenario("three_followers"), seed=2)
     log = res.log

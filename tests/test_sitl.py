@@ -6,9 +6,9 @@ import time
 import numpy as np
 import pytest
 
-from formflight.link.mavlink import MavlinkVehicle, load_signing_key
+from formflight.interfaces.link.mavlink import MavlinkVehicle, load_signing_key
 from formflight.scenario import load_scenario
-from formflight.sitl import SitlLab
+from formflight.worlds.sitl import SitlLab
 
 pytestmark = pytest.mark.xdist_group("sitl")  # real time, in this process: one test at a time
 
@@ -126,7 +126,7 @@ def test_unsigned_commands_are_ignored_by_a_signing_vehicle(tmp_path):
 
 def test_fault_specs_are_checked():
     from formflight.errors import UserError
-    from formflight.sitl import parse_fault
+    from formflight.worlds.sitl import parse_fault
 
     f = parse_fault("collide:follower1:8.5", ["leader", "follower1"])
     assert (f.kind, f.vehicle, f.seconds) == ("collide", "follower1", 8.5)
@@ -141,7 +141,7 @@ def test_fault_specs_are_checked():
 
 
 def test_serial_endpoint_answers_like_the_udp_one():
-    from formflight.link.mavlink import MavlinkVehicle
+    from formflight.interfaces.link.mavlink import MavlinkVehicle
 
     lab_, th = lab(serial=True)
     try:
@@ -219,7 +219,7 @@ def test_ardupilot_streams_only_when_asked():
 
 
 def test_px4_streams_its_onboard_defaults_and_a_quiet_vehicle_nothing():
-    from formflight.sitl import DEFAULT_STREAMS, Fault
+    from formflight.worlds.sitl import DEFAULT_STREAMS, Fault
 
     lb, th = lab(faults=[Fault("no-streams", "follower1", 0.0)])
     try:

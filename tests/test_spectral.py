@@ -1,4 +1,4 @@
-"""formflight.spectral is bit-identical to the scipy.signal calls it replaces (exact equality,
+"""formflight.studies.spectral is bit-identical to the scipy.signal calls it replaces (exact equality,
 no tolerance), and importing it does not import scipy.signal."""
 
 import os
@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import signal
 
-from formflight.spectral import butter_highpass_sos, sosfiltfilt, welch
+from formflight.studies.spectral import butter_highpass_sos, sosfiltfilt, welch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -211,7 +211,7 @@ def test_welch_property(case):
 
 
 def test_import_does_not_load_scipy_signal():
-    code = "import sys, formflight.spectral; print(sorted(m for m in sys.modules if m.startswith('scipy')))"
+    code = "import sys, formflight.studies.spectral\nprint(sorted(m for m in sys.modules if 'scipy' in m))"
     r = subprocess.run(
         [sys.executable, "-c", code],
         cwd=ROOT,

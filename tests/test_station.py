@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from formflight.log import read_log
-from formflight.metrics import compute_metrics
+from formflight.studies.metrics import compute_metrics
 from lab import (
     FAULTS,
     SHORT,
@@ -453,7 +453,7 @@ def relay_processes(mocap_port: str) -> list[int]:
             cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             continue
-        if "formflight.mocap.lab" in cmd and f'"port_command": "{mocap_port}"' in cmd:
+        if "formflight.interfaces.mocap.lab" in cmd and f'"port_command": "{mocap_port}"' in cmd:
             out.append(int(d.name))
     return out
 
@@ -525,7 +525,7 @@ def test_separation_violated_lands_all(tmp_path):
     assert rc == 1 and "separation" in out
     ev = events(tmp_path)
     lands = {e[1] for e in ev if e[2] == "land" and "separation leader-follower1" in str(e[3])}
-    assert lands == {"leader", "follower1"}
+    assert lands == {"leader", "follower1"}, (ev, out, lab_out)
     assert not [e for e in ev if e[2] == "kill"]
     for name in ("leader", "follower1"):
         assert phases(ev, name)[-1] == "landed"

@@ -14,13 +14,13 @@ import pytest
 
 from formflight.command import CMD
 from formflight.errors import UserError
-from formflight.estimation import CH
-from formflight.link import tuning
-from formflight.link.failsafe import DEFAULTS, LAB_VALUES
-from formflight.link.mavlink import Telemetry
-from formflight.mission import CS, PH_ARMED, PH_FORMATION, PH_HOLD, PH_LAND
+from formflight.ground.estimation import CH
+from formflight.ground.mission import CS, PH_ARMED, PH_FORMATION, PH_HOLD, PH_LAND
+from formflight.interfaces.link import tuning
+from formflight.interfaces.link.failsafe import DEFAULTS, LAB_VALUES
+from formflight.interfaces.link.mavlink import Telemetry
 from formflight.scenario import load_scenario, with_overrides
-from formflight.station import ESTIMATE_ERROR_M, MAX_REFUSALS, GroundStation, SafetyConfig, implausible
+from formflight.worlds.station import ESTIMATE_ERROR_M, MAX_REFUSALS, GroundStation, SafetyConfig, implausible
 from lab import FAULTS
 
 T = 10.0  # flight time of the supervised tick [s]
@@ -359,7 +359,7 @@ class FakeMocap:
         return self
 
     def drain(self) -> list:
-        from formflight.mocap.lab import MocapSample
+        from formflight.interfaces.mocap.lab import MocapSample
 
         now = time.monotonic()
         q = np.array([1.0, 0.0, 0.0, 0.0])
@@ -436,8 +436,8 @@ def test_preflight_reads_missing_parameters(tmp_path):
 
 
 def test_take_off_progress_is_verified(tmp_path):
-    from formflight.mission import PH_FORMATION, PH_JOIN
-    from formflight.station import TAKEOFF_TOLERANCE_M
+    from formflight.ground.mission import PH_FORMATION, PH_JOIN
+    from formflight.worlds.station import TAKEOFF_TOLERANCE_M
 
     gs = station(tmp_path)
     gs.cs[0, CS.OWN + CH.P + 2], gs.cs[1, CS.OWN + CH.P + 2] = 0.9, 0.9  # 1.0 m take-off height
@@ -471,7 +471,7 @@ def test_preflight_refuses_ardupilot_attitude_thrust_read_as_a_climb_rate(tmp_pa
 
 
 def test_the_thrust_fraction_is_scaled_by_the_hover_thrust_read(tmp_path):
-    from formflight.mission import CS
+    from formflight.ground.mission import CS
 
     gs = station(tmp_path)
     gs.vehicles = on_pads(gs)
@@ -497,7 +497,7 @@ def test_attitude_gains_unlike_the_scenarios_are_named(tmp_path):
 
 
 def test_a_vehicle_its_autopilot_took_is_left_to_it_once_every_heartbeat_says_so(tmp_path):
-    from formflight.station import TAKEN_CONFIRM_S
+    from formflight.worlds.station import TAKEN_CONFIRM_S
 
     gs = station(tmp_path)
     gs.confirmed = set(NAMES)

@@ -3,7 +3,14 @@ import math
 import numpy as np
 import pytest
 
-from formflight.trajectory import min_jerk, pack_circle, pack_figure8, pack_waypoints, plan, ramped_phase
+from formflight.ground.trajectory import (
+    min_jerk,
+    pack_circle,
+    pack_figure8,
+    pack_waypoints,
+    plan,
+    ramped_phase,
+)
 
 
 def numeric_derivatives(tp, t, h=1e-4):

@@ -42,7 +42,7 @@ kernel: _JITWrapper = njit(**_OPTIONS, no_cfunc_wrapper=True)  # type: ignore[ca
 #: inlining types them again at every call site)
 inline_kernel: _JITWrapper = njit(**_OPTIONS, no_cfunc_wrapper=True, inline="always")  # type: ignore[call-overload]
 
-#: a stage of the simulator's loop: :func:`formflight.loop.advance` calls it through a
+#: a stage of the simulator's loop: :func:`formflight.worlds.loop.advance` calls it through a
 #: function pointer (its C-callable wrapper), so that each stage and the loop itself
 #: compile independently, on two processes on a cold cache (``formflight.precompile``)
 stage_kernel: _JITWrapper = njit(**_OPTIONS)

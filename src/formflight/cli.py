@@ -18,7 +18,7 @@ from .errors import UserError
 from .ui import console, err_console, progress
 
 if TYPE_CHECKING:
-    from .station import GroundStation
+    from .worlds.station import GroundStation
 
 
 def _fmt(v: float, unit: str = "", digits: int = 3) -> str:
@@ -91,9 +91,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     begin()  # on a cold cache a helper compiles while this process imports, loads and checks
 
     from .log import start_write_log
-    from .metrics import compute_metrics
     from .scenario import load_scenario, with_overrides
-    from .sim import simulate
+    from .studies.metrics import compute_metrics
+    from .worlds.sim import simulate
 
     sc = load_scenario(args.scenario)
     overrides = {}
@@ -102,7 +102,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.seed is not None:
         overrides["seed"] = args.seed
     if args.firmware is not None:  # the firmware's default attitude loop (link/tuning.py)
-        from .link import tuning
+        from .interfaces.link import tuning
 
         gain = tuning.default_attitude_gain(args.firmware)
         overrides["autopilot.att_rp"] = gain
@@ -122,7 +122,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     writing = start_write_log(res.log, out)  # the CSVs are written while the figures are drawn
     figures = []
     if not args.no_plots:
-        from .plots import paper_figures  # matplotlib: imported only when plotting
+        from .studies.plots import paper_figures  # matplotlib: imported only when plotting
 
         figures = paper_figures(res.log, out)
     files = writing.wait() + figures
@@ -141,8 +141,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from .log import read_log
-    from .metrics import compute_metrics
-    from .plots import paper_figures
+    from .studies.metrics import compute_metrics
+    from .studies.plots import paper_figures
 
     path = Path(args.log)
     if not path.exists():
@@ -163,14 +163,14 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_sitl(args: argparse.Namespace) -> int:
-    from .sitl import cmd_sitl
+    from .worlds.sitl import cmd_sitl
 
     return cmd_sitl(args)
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
     from .scenario import load_scenario
-    from .station import GroundStation, SafetyConfig
+    from .worlds.station import GroundStation, SafetyConfig
 
     sc = load_scenario(args.scenario)
     links = {}
@@ -417,17 +417,17 @@ def _cmd_warm(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     cold = not cache_is_warm()
     begin()
-    from .packing import setup
     from .scenario import load_scenario, with_overrides
-    from .sim import simulate
-    from .station import warm_kernels
+    from .worlds.packing import setup
+    from .worlds.sim import simulate
+    from .worlds.station import warm_kernels
 
     sc = load_scenario(args.scenario)
     simulate(with_overrides(sc, {"duration_s": 5.0, "settle_s": 1.0}, source="warm"))
     warm_kernels(setup(sc))
     done = ["simulator", "ground station"]
     try:
-        from .sitl import SitlLab
+        from .worlds.sitl import SitlLab
 
         SitlLab(sc, base_port=0, mocap_port=0).close()  # builds and warms its loop, binds loopback only
         done.append("simulated lab")
@@ -441,15 +441,51 @@ def _cmd_warm(args: argparse.Namespace) -> int:
 # the commands' modules are imported when a command runs, never to build the parser: `--help`
 # and usage errors import no numba, scipy, pydantic or matplotlib (benchmarks/bench_startup.py)
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from .study import cmd_compare
+    from .scenario import load_scenario, with_overrides
+    from .studies.compare import compare_markdown, run_compare, write_compare
 
-    return cmd_compare(args)
+    if args.seeds < 1:
+        raise UserError(f"--seeds = {args.seeds}: must be a whole number >= 1")
+    sc = load_scenario(args.scenario)
+    if args.duration is not None:
+        sc = with_overrides(sc, {"duration_s": args.duration}, source="command line")
+    seeds = list(range(sc.seed, sc.seed + args.seeds))
+    with progress(f"compare {sc.name}") as prog:
+        task = prog.add_task("runs", total=1.0)
+        cr = run_compare(
+            sc, seeds, workers=args.workers, progress=lambda d, n: prog.update(task, completed=d / n)
+        )
+    paths = write_compare(cr, Path(args.out), sc.name)
+    console.print(compare_markdown(cr, sc.name).split("\n\n")[1])
+    console.print(f"wrote {', '.join(p.name for p in paths)} to {args.out}/")
+    return 0
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .study import cmd_sweep
+    from .studies.sweep import load_sweep_spec, run_sweep
 
-    return cmd_sweep(args)
+    path = Path(args.spec)
+    if not path.is_file():
+        raise UserError(f"SPEC = {str(path)!r}: no such file")
+    if args.workers is not None and args.workers < 1:
+        raise UserError(f"--workers = {args.workers}: must be >= 1")
+    spec = load_sweep_spec(path)
+    out = Path(args.out)
+    with progress(f"sweep {path.name}") as prog:
+        task = prog.add_task("runs", total=1.0)
+        res = run_sweep(
+            spec,
+            out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            progress=lambda d, n: prog.update(task, completed=d / n),
+        )
+    failed = sum(r["status"] != "ok" for r in res.rows)
+    console.print(
+        f"{len(res.rows)} runs ({res.executed} new, {res.skipped} already done, {failed} failed); "
+        f"wrote {', '.join(p.name for p in res.paths)} to {out}/"
+    )
+    return 0
 
 
 def _cancel_compile() -> None:

@@ -1,6 +1,7 @@
 """The attitude command: the record the ground station's law writes for each vehicle
-(:data:`formflight.mission.CS` field ``CMD``), the radio carries (:data:`formflight.link.simulated.LR`
-field ``CMD``) and the onboard autopilot flies. One declaration, so the three agree by
+(:data:`formflight.ground.mission.CS` field ``CMD``), the radio carries
+(:data:`formflight.interfaces.link.simulated.LR` field ``CMD``) and the onboard autopilot
+flies. One declaration, so the three agree by
 construction."""
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Rows of an (E, EVR.SIZE) float64 array ``ev`` = (t [s], vehicle index, code, value), with the count
 in ``evn`` (1,) int64. Written by the compiled loop on both sides (the ground station's
 mission logic and the vehicles' autopilots), read into a log by
-:func:`formflight.sim.events_of` (names: :data:`EVENT_NAMES`).
+:func:`formflight.worlds.sim.events_of` (names: :data:`EVENT_NAMES`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ EVR = layout(
 
 #: event codes are floats so that :func:`log_event` compiles once, not once per literal code
 EV_PHASE, EV_ARENA_EXIT, EV_FORMATION_FLAG, EV_FAILSAFE, EV_VEHICLE_DISARMED = 1.0, 2.0, 3.0, 4.0, 5.0
-EV_SAFETY = 6.0  # a safety rule began to hold (value: its code, formflight.safety.RULE_NAMES)
+EV_SAFETY = 6.0  # a safety rule began to hold (value: its code, formflight.ground.safety.RULE_NAMES)
 EVENT_NAMES = {
     EV_PHASE: "phase",
     EV_ARENA_EXIT: "arena_exit",

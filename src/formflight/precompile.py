@@ -2,12 +2,12 @@
 
 numba compiles one function at a time under a global lock, and on a cold cache the
 simulator's chain of kernels takes several seconds, almost all of it numba's own type
-inference and lowering (``docs/performance.md``). The loop (:func:`formflight.loop.advance`)
+inference and lowering (``docs/performance.md``). The loop (:func:`formflight.worlds.loop.advance`)
 calls its stages (physics, mocap capture and delivery, control, link, autopilot, log)
 through function pointers, so the loop and every stage compile independently of each
 other: on a cold cache a helper process compiles one part into the shared on-disk cache
 (:data:`HELPER_TARGETS`) while this process compiles the other, then loads the helper's
-part from the cache (:func:`ensure_compiled`; the parts: ``formflight.loop.HELPER_PART``
+part from the cache (:func:`ensure_compiled`; the parts: ``formflight.worlds.loop.HELPER_PART``
 and ``MAIN_PART``). This module is the mechanism only: it names what the helper compiles
 and imports none of it. The compiled code is the same either way: the helper
 is only a way to get there sooner, and if it fails for any reason this process compiles
@@ -54,7 +54,7 @@ PRUNE_AFTER_DAYS = 14.0  # other versions' caches unused for this long are remov
 #: what the helper process compiles, as ``module:function`` (named, not imported: this module
 #: is below the loop in the import order): the loop's helper part, then the metrics' filter,
 #: which the first process needs only once the run is over
-HELPER_TARGETS = ("formflight.loop:compile_helper_part", "formflight.spectral:compile_kernel")
+HELPER_TARGETS = ("formflight.worlds.loop:compile_helper_part", "formflight.studies.spectral:compile_kernel")
 
 
 _begun = False
@@ -187,7 +187,7 @@ def ensure_compiled(compile_main: Callable[[], None], load_helper_part: Callable
     compiles the other, then load the helper's part from the cache (``load_helper_part``,
     which compiles whatever it did not deliver). Returns the seconds spent, or None when
     nothing was done (cache warm, JIT disabled, one core, or ``FORMFLIGHT_PRECOMPILE=0``).
-    Called once per process, by :func:`formflight.loop.compiled_advance`."""
+    Called once per process, by :func:`formflight.worlds.loop.compiled_advance`."""
     cache = _cache_dir()
     if not _wanted() or cache is None or (cache / STAMP).exists():
         return None

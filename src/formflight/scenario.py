@@ -17,14 +17,14 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .autopilot import AutopilotParams
 from .errors import UserError
-from .estimation import DEFAULT_WEIGHTS, validate_weights
-from .formation import FollowerSpec, check_separation, reference_path
-from .link.simulated import LinkConfig
-from .mocap.simulated import MocapConfig
-from .trajectory import pack_circle, pack_figure8, pack_waypoints, plan
-from .vehicle import VehicleParams
+from .ground.estimation import DEFAULT_WEIGHTS, validate_weights
+from .ground.formation import FollowerSpec, check_separation, reference_path
+from .ground.trajectory import pack_circle, pack_figure8, pack_waypoints, plan
+from .interfaces.link.simulated import LinkConfig
+from .interfaces.mocap.simulated import MocapConfig
+from .vehicle.airframe import VehicleParams
+from .vehicle.autopilot import AutopilotParams
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -243,7 +243,7 @@ class Arena(_Section):
 
 
 class Safety(_Section):
-    """The safety rules (:mod:`formflight.safety`); ``fly``'s options override them."""
+    """The safety rules (:mod:`formflight.ground.safety`); ``fly``'s options override them."""
 
     #: the geofence: the arena shrunk by this on every side and at the ceiling [m]; less
     #: than ``arena.margin_m``, the plans' clearance, so that a vehicle on its plan never
@@ -325,7 +325,7 @@ class Scenario(_Section):
         return float(np.mean(np.hypot(xy[:, 0], xy[:, 1])))
 
     def pack_path(self) -> np.ndarray:
-        """The leader path in the packed layout of :mod:`formflight.trajectory`."""
+        """The leader path in the packed layout of :mod:`formflight.ground.trajectory`."""
         p = self.leader.path
         if p.kind == "circle":
             return pack_circle(

@@ -1,0 +1,571 @@
+"""The compiled loop: vehicles + simulated Vicon + simulated radio + the ground-station
+controller, advanced on one event clock, over the arrays of a :class:`World`.
+
+Rates are independent (none has to divide another): physics steps of at most
+``physics_hz^-1`` are cut to land exactly on the next event (mocap frame, control tick,
+link packet, autopilot tick, log tick), so every event happens at its own exact time.
+Order at a shared instant: mocap capture, ground-station control, link send, autopilot,
+log.
+
+The whole loop is compiled: :func:`advance` over arrays with the vehicle as leading axis,
+calling its compiled stages (:func:`stages`) through function pointers; it can be called
+in chunks (progress bars, live use) because all state lives in the arrays of a
+:class:`World`.
+
+On a cold cache the loop's stages are compiled on two processes (:mod:`formflight.precompile`
+runs the helper; :data:`HELPER_PART` and :data:`MAIN_PART` say which process compiles what).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numba import typeof, types
+
+from .. import precompile
+from .._jit import inline_kernel, kernel, stage_kernel
+from ..events import EV_ARENA_EXIT, EVR, log_event
+from ..ground.mission import CS, consume_sample, control_tick, controller_log_row, init_controller
+from ..ground.safety import RULE_ARENA, fence_rule, judge, log_onsets, safety_params
+from ..interfaces.link.simulated import LC, LR, send
+from ..interfaces.mocap.simulated import MR, capture_frame
+from ..layout import layout
+from ..log import LOG
+from ..vehicle.airframe import VP, motor_lag_factor
+from ..vehicle.autopilot import SP, autopilot_events, autopilot_tick, init_autopilot
+from ..vehicle.dynamics import X, quat_to_euler, step_vehicle
+
+if TYPE_CHECKING:
+    _A = np.ndarray
+    #: the stages' signatures, as :func:`advance` calls them (see :func:`stages`)
+    IntegrateFn = Callable[[_A, _A, _A, _A, _A, float, float, float, int], int]
+    CaptureFn = Callable[[_A, _A, int, float, _A, _A], None]
+    ConsumeFn = Callable[[_A, _A, _A, int, float, float, int, _A, _A], None]
+    ControlFn = Callable[[_A, _A, _A, _A, float, float, _A, _A], None]
+    SendFn = Callable[[_A, int, _A, _A, int, float, float, _A], None]
+    AutopilotFn = Callable[[_A, _A, _A, _A, _A, _A, _A, float, float], int]
+    WriteLogFn = Callable[[_A, _A, _A, _A, _A, int, float], None]
+
+#: the loop's clock (int64): next tick index of each rate, and counts
+# fmt: off
+CLK = layout(
+    "CLKLayout",
+    "loop clock",
+    [
+        ("KM", 1), ("KC", 1), ("KL", 1), ("KA", 1), ("KLOG", 1),  # next tick of mocap, control, link, AP, log
+        ("NPHYS", 1), ("NLOG", 1),  # physics steps taken, log rows written
+    ],
+)
+# fmt: on
+#: one gust event: start [s], duration [s], peak force [N; world] (1-cosine pulse)
+GU = layout("GULayout", "gust event", [("T0", 1), ("DURATION", 1), ("F", 3)])
+#: world parameters (float64)
+# fmt: off
+GP = layout(
+    "GPLayout",
+    "world parameters",
+    [
+        ("DT", 1),  # physics step [s]
+        ("FM", 1), ("FC", 1), ("FL", 1), ("FA", 1), ("FLOG", 1),  # mocap, control, link, onboard, log [Hz]
+        ("MLAT", 1), ("LLAT", 1),  # mocap and link latency [s]
+        ("MODEL", 1),  # MODEL_FULL or MODEL_PAPER
+    ],
+)
+# fmt: on
+
+
+@dataclass
+class World:
+    """All arrays of one simulated run (see the module docstrings for each layout).
+
+    Shapes: ``x`` (N, X.SIZE) true states; ``vp`` (N, VP.SIZE); ``cp`` (N, CP.SIZE);
+    ``cs`` (N, CS.SIZE); ``op`` (N, OP.SIZE); ``sp`` (N, SP.SIZE); ``fcmd`` (N, 4) [N];
+    ``mring`` (N, R, MR.SIZE); ``lring`` (N, R, LR.SIZE); ``lcount`` (N, 2) int64;
+    ``mnoise`` (K_m, N, 6); ``mmiss`` (K_m, N) uint8; ``lloss`` (K_l, N) uint8;
+    ``gusts`` (N, G, 5) = (t0, duration, fx, fy, fz); ``log_t`` (L,), ``log`` (L, N, LOG.SIZE);
+    ``ev`` (E, 4), ``evn`` (1,) int64; ``clock`` (CLK.SIZE,) int64; ``tnow`` (1,) [s];
+    ``gp`` world parameters, ``mp`` schedule, ``tp`` leader path; ``sf`` (SF.SIZE,) the
+    safety rules' thresholds (:mod:`formflight.ground.safety`).
+    """
+
+    x: np.ndarray
+    vp: np.ndarray
+    cp: np.ndarray
+    cs: np.ndarray
+    op: np.ndarray
+    sp: np.ndarray
+    fcmd: np.ndarray
+    mring: np.ndarray
+    lring: np.ndarray
+    lcount: np.ndarray
+    mnoise: np.ndarray
+    mmiss: np.ndarray
+    lloss: np.ndarray
+    gusts: np.ndarray
+    log_t: np.ndarray
+    log: np.ndarray
+    ev: np.ndarray
+    evn: np.ndarray
+    clock: np.ndarray
+    tnow: np.ndarray
+    gp: np.ndarray
+    mp: np.ndarray
+    tp: np.ndarray
+    sf: np.ndarray
+
+    def advance(self, t_stop: float) -> None:
+        """Run the compiled loop until simulated time ``t_stop`` [s]."""
+        compiled_advance(self)(t_stop, *stages(), *(getattr(self, f) for f in WORLD_FIELDS))
+
+
+#: the World's arrays in the order :func:`advance` takes them (after the stages)
+WORLD_FIELDS = tuple(World.__dataclass_fields__)
+
+
+def new_world(
+    n: int,
+    *,
+    x0: np.ndarray,
+    vp: np.ndarray,
+    cp: np.ndarray,
+    op: np.ndarray,
+    gp: np.ndarray,
+    mp: np.ndarray,
+    tp: np.ndarray,
+    sf: np.ndarray,
+    mnoise: np.ndarray,
+    mmiss: np.ndarray,
+    lloss: np.ndarray,
+    gusts: np.ndarray,
+    mocap_ring: int,
+    link_ring: int,
+    log_len: int,
+    events: int = 4096,
+) -> World:
+    """Allocate every array of a run once (nothing is allocated inside the loop)."""
+    cs = np.zeros((n, CS.SIZE))
+    sp = np.zeros((n, SP.SIZE))
+    init_controller(cs, cp, mp)
+    init_autopilot(sp)
+    return World(
+        x=x0.copy(),
+        vp=vp,
+        cp=cp,
+        cs=cs,
+        op=op,
+        sp=sp,
+        fcmd=np.zeros((n, 4)),
+        mring=np.zeros((n, mocap_ring, MR.SIZE)),
+        lring=np.zeros((n, link_ring, LR.SIZE)),
+        lcount=np.zeros((n, LC.SIZE), dtype=np.int64),
+        mnoise=mnoise,
+        mmiss=mmiss,
+        lloss=lloss,
+        gusts=gusts,
+        log_t=np.zeros(log_len),
+        log=_touched((log_len, n, LOG.SIZE)),
+        ev=np.zeros((events, EVR.SIZE)),
+        evn=np.zeros(1, dtype=np.int64),
+        clock=np.zeros(CLK.SIZE, dtype=np.int64),
+        tnow=np.zeros(1),
+        gp=gp,
+        mp=mp,
+        tp=tp,
+        sf=sf,
+    )
+
+
+def _touched(shape: tuple[int, ...]) -> np.ndarray:
+    """A zeroed array whose pages are already mapped (``np.zeros`` maps them lazily, so the
+    first write of each page would otherwise fault inside the timed loop)."""
+    a = np.empty(shape)
+    a.fill(0.0)
+    return a
+
+
+@inline_kernel
+def _gust_force(gusts: np.ndarray, sp: np.ndarray, i: int, t: float) -> tuple[float, float, float]:
+    """World-frame gust force on vehicle i at time t [N]: 1-cosine pulses, one at a time."""
+    g = int(sp[i, SP.GUST])
+    ng = gusts.shape[1]
+    while g < ng and t > gusts[i, g, GU.T0] + gusts[i, g, GU.DURATION]:
+        g += 1
+    sp[i, SP.GUST] = g
+    if g >= ng or t < gusts[i, g, GU.T0] or gusts[i, g, GU.DURATION] <= 0.0:
+        return 0.0, 0.0, 0.0
+    s = 0.5 * (1.0 - math.cos(2.0 * math.pi * (t - gusts[i, g, GU.T0]) / gusts[i, g, GU.DURATION]))
+    return s * gusts[i, g, GU.F], s * gusts[i, g, GU.F + 1], s * gusts[i, g, GU.F + 2]
+
+
+@stage_kernel
+def _integrate(
+    x: np.ndarray,
+    vp: np.ndarray,
+    fcmd: np.ndarray,
+    sp: np.ndarray,
+    gusts: np.ndarray,
+    t: float,
+    t_ev: float,
+    inv_dt: float,
+    model: int,
+) -> int:
+    """Physics from t to t_ev [s] in equal steps of at most the physics period; returns the
+    number of steps. Vehicles do not interact between events, so each one is integrated
+    through the whole interval (motor-lag factor computed once per vehicle and interval)."""
+    nsub = int(math.ceil((t_ev - t) * inv_dt - 1e-7))
+    h = (t_ev - t) / nsub
+    for i in range(x.shape[0]):
+        alpha = motor_lag_factor(h, vp[i, VP.TAU])
+        ts = t
+        for _ in range(nsub):
+            gx, gy, gz = _gust_force(gusts, sp, i, ts)
+            step_vehicle(x, i, vp, fcmd, h, alpha, model, gx, gy, gz)
+            ts += h
+    return nsub
+
+
+@stage_kernel
+def _consume_mocap(
+    cs: np.ndarray,
+    cp: np.ndarray,
+    mring: np.ndarray,
+    i: int,
+    t: float,
+    latency: float,
+    k_written: int,
+    ev: np.ndarray,
+    evn: np.ndarray,
+) -> None:
+    """Deliver to the ground station every frame of body i that has arrived by t."""
+    r = mring.shape[1]
+    k = int(cs[i, CS.MNEXT])
+    while k < k_written:
+        slot = k % r
+        ts = mring[i, slot, MR.T]
+        if ts + latency > t + 1e-12:
+            break
+        if mring[i, slot, MR.VALID] > 0.5:
+            consume_sample(
+                cs,
+                cp,
+                i,
+                ts,
+                mring[i, slot, MR.P],
+                mring[i, slot, MR.P + 1],
+                mring[i, slot, MR.P + 2],
+                mring[i, slot, MR.Q],
+                mring[i, slot, MR.Q + 1],
+                mring[i, slot, MR.Q + 2],
+                mring[i, slot, MR.Q + 3],
+                ev,
+                evn,
+            )
+        k += 1
+    cs[i, CS.MNEXT] = k
+
+
+@stage_kernel
+def _write_log(
+    x: np.ndarray, cs: np.ndarray, sp: np.ndarray, log_t: np.ndarray, log: np.ndarray, k: int, t: float
+) -> None:
+    log_t[k] = t
+    n = x.shape[0]
+    for i in range(n):
+        row = log[k, i]
+        controller_log_row(cs, i, t, row)  # what the ground station knows; then the truth
+        for a in range(3):
+            row[LOG.X + a] = x[i, X.P + a]
+            row[LOG.V + a] = x[i, X.V + a]
+            row[LOG.RATE + a] = x[i, X.W + a]
+        phi, theta, psi = quat_to_euler(x[i, X.Q], x[i, X.Q + 1], x[i, X.Q + 2], x[i, X.Q + 3])
+        row[LOG.ATT] = phi
+        row[LOG.ATT + 1] = theta
+        row[LOG.ATT + 2] = psi
+        row[LOG.ARMED] = sp[i, SP.ARMED]
+        row[LOG.GROUND] = x[i, X.GROUND]
+        for a in range(4):
+            row[LOG.F + a] = x[i, X.F + a]
+
+
+@kernel
+def advance(
+    t_stop: float,
+    integrate: IntegrateFn,
+    capture: CaptureFn,
+    consume: ConsumeFn,
+    control: ControlFn,
+    send_packet: SendFn,
+    autopilot: AutopilotFn,
+    write_log: WriteLogFn,
+    x: np.ndarray,
+    vp: np.ndarray,
+    cp: np.ndarray,
+    cs: np.ndarray,
+    op: np.ndarray,
+    sp: np.ndarray,
+    fcmd: np.ndarray,
+    mring: np.ndarray,
+    lring: np.ndarray,
+    lcount: np.ndarray,
+    mnoise: np.ndarray,
+    mmiss: np.ndarray,
+    lloss: np.ndarray,
+    gusts: np.ndarray,
+    log_t: np.ndarray,
+    log: np.ndarray,
+    ev: np.ndarray,
+    evn: np.ndarray,
+    clock: np.ndarray,
+    tnow: np.ndarray,
+    gp: np.ndarray,
+    mp: np.ndarray,
+    tp: np.ndarray,
+    sf: np.ndarray,
+) -> None:
+    """Advance the world to ``t_stop`` [s] (see :class:`World` for the arrays).
+
+    The loop's stages come in as arguments (:func:`stages`, in that order) and are called
+    through function pointers: this function then compiles without them and links none of
+    their code, so it and each stage compile independently (``formflight.precompile``).
+    The indirect calls cost 4-7 % of the loop at two vehicles, less with more (each call
+    serves every vehicle); ``docs/performance.md`` has the measurements."""
+    n = x.shape[0]
+    sft = safety_params(sf)  # by value into the safety tick (no array to count references of)
+    dt = gp[GP.DT]
+    fm, fc, fl, fa, flog = gp[GP.FM], gp[GP.FC], gp[GP.FL], gp[GP.FA], gp[GP.FLOG]
+    mlat, llat = gp[GP.MLAT], gp[GP.LLAT]
+    model = int(gp[GP.MODEL])
+    inv_dt = 1.0 / dt
+    t = tnow[0]
+    eps = 1e-9
+    # next instant of each event: k / f, recomputed only when that event fires
+    t_m = clock[CLK.KM] / fm
+    t_c = clock[CLK.KC] / fc
+    t_l = clock[CLK.KL] / fl
+    t_a = clock[CLK.KA] / fa
+    t_g = clock[CLK.KLOG] / flog
+    while t < t_stop - eps:
+        t_ev = min(t_m, t_c, t_l, t_a, t_g, t_stop)
+        if t_ev > t + eps:
+            clock[CLK.NPHYS] += integrate(x, vp, fcmd, sp, gusts, t, t_ev, inv_dt, model)
+        t = t_ev
+        if t >= t_m - eps:
+            capture(x, mring, clock[CLK.KM], t_m, mnoise, mmiss)
+            clock[CLK.KM] += 1
+            t_m = clock[CLK.KM] / fm
+        if t >= t_c - eps:
+            for i in range(n):
+                consume(cs, cp, mring, i, t, mlat, clock[CLK.KM], ev, evn)
+            if judge(cs, sft, t):  # the safety rules, before control as in the station
+                log_onsets(cs, t, ev, evn)
+            control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
+            for i in range(n):  # the truth leaving the arena: the one fence test, on the true state
+                rule, _ = fence_rule(sft, x[i, X.P], x[i, X.P + 1], x[i, X.P + 2])
+                out = rule == RULE_ARENA
+                if out and sp[i, SP.OUTSIDE] < 0.5:
+                    log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X.P + 2])
+                sp[i, SP.OUTSIDE] = 1.0 if out else 0.0
+            clock[CLK.KC] += 1
+            t_c = clock[CLK.KC] / fc
+        if t >= t_l - eps:
+            send_packet(cs, CS.CMD, lring, lcount, clock[CLK.KL], t, llat, lloss)
+            clock[CLK.KL] += 1
+            t_l = clock[CLK.KL] / fl
+        if t >= t_a - eps:
+            if autopilot(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa):
+                autopilot_events(sp, t, ev, evn)
+            clock[CLK.KA] += 1
+            t_a = clock[CLK.KA] / fa
+        if t >= t_g - eps:
+            k = clock[CLK.NLOG]
+            if k < log.shape[0]:
+                write_log(x, cs, sp, log_t, log, k, t)
+                clock[CLK.NLOG] = k + 1
+            clock[CLK.KLOG] += 1
+            t_g = clock[CLK.KLOG] / flog
+    tnow[0] = t
+
+
+def stages() -> tuple[IntegrateFn, CaptureFn, ConsumeFn, ControlFn, SendFn, AutopilotFn, WriteLogFn]:
+    """The loop's stages in the order :func:`advance` takes them: physics, mocap capture,
+    mocap delivery, control, link, autopilot, log."""
+    return (_integrate, capture_frame, _consume_mocap, control_tick, send, autopilot_tick, _write_log)
+
+
+def timed_advance(world: World, t_stop: float) -> float:
+    """Advance and return the wall time spent in the compiled loop [s]."""
+    t0 = time.perf_counter()
+    world.advance(t_stop)
+    return time.perf_counter() - t0
+
+
+@kernel
+def advance_vehicles(
+    t_stop: float,
+    x: np.ndarray,
+    vp: np.ndarray,
+    op: np.ndarray,
+    sp: np.ndarray,
+    fcmd: np.ndarray,
+    lring: np.ndarray,
+    lcount: np.ndarray,
+    gusts: np.ndarray,
+    ev: np.ndarray,
+    evn: np.ndarray,
+    clock: np.ndarray,
+    tnow: np.ndarray,
+    gp: np.ndarray,
+) -> None:
+    """Vehicles only (physics + autopilot), for the software-in-the-loop lab: setpoints come
+    from outside through ``lring`` (see :func:`push_setpoint`). Same clock rules as
+    :func:`advance`."""
+    dt = gp[GP.DT]
+    fa = gp[GP.FA]
+    model = int(gp[GP.MODEL])
+    t = tnow[0]
+    eps = 1e-9
+    t_a = clock[CLK.KA] / fa
+    while t < t_stop - eps:
+        t_ev = min(t_a, t_stop)
+        if t_ev > t + eps:
+            clock[CLK.NPHYS] += _integrate(x, vp, fcmd, sp, gusts, t, t_ev, 1.0 / dt, model)
+        t = t_ev
+        if t >= t_a - eps:
+            if autopilot_tick(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa):
+                autopilot_events(sp, t, ev, evn)
+            clock[CLK.KA] += 1
+            t_a = clock[CLK.KA] / fa
+    tnow[0] = t
+
+
+def push_setpoint(
+    lring: np.ndarray,
+    lcount: np.ndarray,
+    i: int,
+    t_arrival: float,
+    q: Sequence[float],
+    thrust_n: float,
+    armed: bool,
+) -> None:
+    """Hand vehicle ``i``'s autopilot a setpoint (quaternion body FLU -> ENU, thrust [N])."""
+    r = lring.shape[1]
+    slot = int(lcount[i, LC.SENT]) % r
+    lring[i, slot, 0] = t_arrival
+    lring[i, slot, 1:5] = q
+    lring[i, slot, 5] = thrust_n
+    lring[i, slot, 6] = 1.0 if armed else 0.0
+    lcount[i, LC.SENT] += 1
+
+
+# ---------------------------------------------------------------------------------------
+# compiling the loop (on two processes on a cold cache, formflight.precompile)
+# ---------------------------------------------------------------------------------------
+
+#: which stages each process compiles; the split balances the measured compile times
+#: (this process also compiles what loading a scenario and building a world need)
+HELPER_PART = ("control_tick", "_integrate", "capture_frame", "send", "_write_log")
+
+MAIN_PART = ("_consume_mocap", "autopilot_tick", "advance")
+
+#: dtype and number of dimensions of every :class:`World` array: all the
+#: helper needs to know to compile for any scenario (tests check it against built worlds)
+WORLD_TYPES = {
+    **dict.fromkeys(("x", "vp", "cp", "cs", "op", "sp", "fcmd", "ev"), ("f8", 2)),
+    **dict.fromkeys(("mring", "lring", "mnoise", "gusts", "log"), ("f8", 3)),
+    **dict.fromkeys(("log_t", "tnow", "gp", "mp", "tp", "sf"), ("f8", 1)),
+    **dict.fromkeys(("evn", "clock"), ("i8", 1)),
+    "lcount": ("i8", 2),
+    "mmiss": ("u1", 2),
+    "lloss": ("u1", 2),
+}
+
+
+def signatures(w: World) -> dict[str, tuple]:
+    """Each stage of :func:`advance` (in the order it takes them), with the
+    signature it is called with (the arrays of world ``w``; floats; int64 indices and
+    counters) as a ``(function, numba signature)`` pair."""
+    t = typeof
+    f8, i8, none = types.float64, types.int64, types.none
+    args = {
+        "_integrate": (i8, (t(w.x), t(w.vp), t(w.fcmd), t(w.sp), t(w.gusts), f8, f8, f8, i8)),
+        "capture_frame": (none, (t(w.x), t(w.mring), i8, f8, t(w.mnoise), t(w.mmiss))),
+        "_consume_mocap": (none, (t(w.cs), t(w.cp), t(w.mring), i8, f8, f8, i8, t(w.ev), t(w.evn))),
+        "control_tick": (none, (t(w.cs), t(w.cp), t(w.tp), t(w.mp), f8, f8, t(w.ev), t(w.evn))),
+        "send": (none, (t(w.cs), i8, t(w.lring), t(w.lcount), i8, f8, f8, t(w.lloss))),
+        "autopilot_tick": (
+            i8,
+            (t(w.x), t(w.vp), t(w.op), t(w.sp), t(w.fcmd), t(w.lring), t(w.lcount), f8, f8),
+        ),
+        "_write_log": (none, (t(w.x), t(w.cs), t(w.sp), t(w.log_t), t(w.log), i8, f8)),
+    }
+    out = {}
+    for fn in stages():
+        ret, a = args[fn.__name__]
+        out[fn.__name__] = (fn, ret(*a))
+    return out
+
+
+def advance_signature(w: World) -> tuple:
+    """Argument types of :func:`advance` for world ``w``: the stages as
+    function pointers of their signatures, then the world's arrays."""
+    fns = tuple(types.FunctionType(sig) for _, sig in signatures(w).values())
+    return (types.float64, *fns, *(typeof(getattr(w, f)) for f in WORLD_FIELDS))
+
+
+def compile_part(w: World, names: tuple[str, ...]) -> None:
+    """Compile the named stages (or ``"advance"``) for world ``w``'s argument types, into
+    the disk cache (or load them from it)."""
+    sigs = signatures(w)
+    for name in names:
+        if name == "advance":
+            advance.compile(advance_signature(w))
+            continue
+        fn, sig = sigs[name]
+        # the full signature (with its return type), as advance's pointer type asks for it
+        # when it is called: the disk cache is keyed by exactly that
+        fn.compile(sig)
+
+
+_entry: Callable[..., None] | None = None
+
+_entry_lock = threading.Lock()
+
+
+def compiled_advance(w: World) -> Callable[..., None]:
+    """The compiled :func:`advance` for ``w``'s types, ready to call (the
+    plain Python function when the JIT is off). On a cold cache it is compiled on two
+    processes (:func:`formflight.precompile.ensure_compiled`); otherwise it is loaded from the disk cache once
+    per process. Thread-safe (batches call it from many threads)."""
+    global _entry
+    if _entry is None:
+        with _entry_lock:
+            if _entry is None:
+                if precompile.config.DISABLE_JIT:
+                    _entry = advance
+                else:
+                    precompile.ensure_compiled(
+                        lambda: compile_part(w, MAIN_PART),
+                        lambda: compile_part(w, HELPER_PART),  # loads what the helper compiled
+                    )
+                    _entry = advance.compile(advance_signature(w))
+                    precompile.mark_used()
+    return _entry
+
+
+def type_world() -> SimpleNamespace:
+    """Stand-ins with the types of a :class:`World`'s arrays (shape 1 in
+    every dimension): compiling needs only the types, and every scenario has the same."""
+    return SimpleNamespace(**{k: np.zeros((1,) * nd, dtype=dt) for k, (dt, nd) in WORLD_TYPES.items()})
+
+
+def compile_helper_part() -> None:
+    """What the helper process compiles (:data:`HELPER_PART`), without building a world, so
+    that it starts compiling at once (named in :data:`formflight.precompile.HELPER_TARGETS`)."""
+    compile_part(type_world(), HELPER_PART)  # type: ignore[arg-type]

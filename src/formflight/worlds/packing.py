@@ -1,0 +1,233 @@
+"""The scenario packed for the compiled code: the parameter rows and schedule a scenario fixes
+before any randomness, and the run's metadata. Shared by the three worlds: the simulator
+(:mod:`formflight.worlds.sim`), the simulated lab (:mod:`formflight.worlds.sitl`) and the ground station
+(:mod:`formflight.worlds.station`), so that each packs a scenario the same way and none of them
+needs another's module for it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..ground.control import CP, FF_NAMES, ROLE_FOLLOWER, ROLE_LEADER, SMC_NAMES, TARGET_NAMES
+from ..ground.estimation import FILTER_NAMES
+from ..ground.formation import GEOMETRY_NAMES
+from ..ground.mission import LAND_FINAL_SPEED_M_S, LAND_FINAL_Z_M, MP
+from ..ground.safety import ON_LOSS_NAMES, SF
+from ..vehicle.airframe import VehicleParams, pack_vehicles
+from ..vehicle.autopilot import pack_autopilot
+from ..vehicle.dynamics import MODEL_FULL, MODEL_PAPER
+
+if TYPE_CHECKING:
+    from ..scenario import Scenario
+
+
+@dataclass
+class RunInfo:
+    """What a run needs besides the arrays: names, schedule and metric settings."""
+
+    names: list[str]
+    t_end: float
+    t_form: float
+    t_land: float
+    settle_s: float
+    ramp_s: float
+    seed: int
+    scenario: str
+
+
+def schedule(sc: Scenario) -> np.ndarray:
+    """Flight schedule (MP_* layout) from a scenario: arm, spin up, take off, join, formation
+    for ``duration_s``, land at ``land_speed_m_s``."""
+    m = sc.mission
+    t_takeoff = m.arm_s + m.spinup_s
+    t_join = t_takeoff + m.takeoff_s
+    t_form = t_join + m.join_s
+    land_depth = 0.15  # the landing reference ends this far below the floor [m]
+    top = max([sc.leader_height] + [sc.follower_height(k) for k in range(len(sc.followers))])
+    # the longest landing: the min-jerk part from the highest vehicle, then the final part
+    first = max(top - min(top, LAND_FINAL_Z_M), 0.0) / m.land_speed_m_s
+    return MP.new(
+        T_ARM=m.arm_s,
+        T_TAKEOFF=t_takeoff,
+        TO_DUR=m.takeoff_s,
+        T_JOIN=t_join,
+        JOIN_DUR=m.join_s,
+        T_FORM=t_form,
+        FORM_DUR=sc.duration_s,
+        T_LAND=t_form + sc.duration_s,
+        LAND_DEPTH=land_depth,
+        LAND_SPEED=m.land_speed_m_s,
+        LAND_DUR=max(first, 0.5) + (min(top, LAND_FINAL_Z_M) + land_depth) / LAND_FINAL_SPEED_M_S,
+        IDLE_FRAC=m.idle_thrust_frac,
+    )
+
+
+@dataclass
+class Setup:
+    """Everything a scenario fixes before any randomness: vehicles, controller, autopilot,
+    schedule, path and pads. Shared by the simulator, the SITL lab and the ground station.
+
+    Shapes: ``vp`` (N, VP.SIZE), ``cp`` (N, CP.SIZE), ``op`` (N, OP.SIZE), ``mp`` (MP.SIZE,),
+    ``tp`` path array, ``pads`` (N, 2) [m], ``sf`` (SF.SIZE,) the safety rules' thresholds.
+    """
+
+    names: list[str]
+    params: list[VehicleParams]
+    model: int
+    vp: np.ndarray
+    cp: np.ndarray
+    op: np.ndarray
+    mp: np.ndarray
+    tp: np.ndarray
+    pads: np.ndarray
+    sf: np.ndarray
+
+    @property
+    def t_end(self) -> float:
+        """End of a whole session: landing plus 2 s [s]."""
+        return float(self.mp[MP.T_LAND] + self.mp[MP.LAND_DUR] + 2.0)
+
+
+def run_info(sc: Scenario, st: Setup, seed: int) -> RunInfo:
+    """Names, schedule and metric settings of a run of ``sc`` (simulated or flown)."""
+    return RunInfo(
+        names=st.names,
+        t_end=st.t_end,
+        t_form=float(st.mp[MP.T_FORM]),
+        t_land=float(st.mp[MP.T_LAND]),
+        settle_s=sc.settle_s,
+        ramp_s=sc.ramp_s,
+        seed=seed,
+        scenario=sc.name,
+    )
+
+
+def setup(sc: Scenario) -> Setup:
+    """Build the deterministic arrays of a scenario (see :class:`Setup`)."""
+    names = sc.names
+    n = len(names)
+    mp = schedule(sc)
+    # vehicles
+    model = MODEL_PAPER if sc.vehicle.model == "paper" else MODEL_FULL
+    params = [
+        sc.vehicle.params(sc.vehicles.get(name), sc.disturbances.get(name, sc.disturbance)) for name in names
+    ]
+    vp = pack_vehicles(params)
+
+    # controller
+    c = sc.control
+    cp = np.zeros((n, CP.SIZE))
+    pads = sc.pads()
+    w = sc.weights
+    for i in range(n):
+        if i == 0:
+            role = dict(ROLE=ROLE_LEADER, HEIGHT=sc.leader_height)
+        else:
+            f = sc.followers[i - 1]
+            role = dict(
+                ROLE=ROLE_FOLLOWER,
+                ALPHA=math.radians(f.angle_deg),
+                DLF=sc.d_lc + f.distance_m,
+                HEIGHT=sc.follower_height(i - 1),
+            )
+        CP.pack(
+            cp[i],
+            KP=c.kp,
+            KI=c.ki,
+            KD=c.kd,
+            KDP=c.kdp,
+            KDV=c.kdv,
+            C=c.c,
+            K=c.k_smc,
+            DELTA=c.delta,
+            SMC=SMC_NAMES[c.smc],
+            ILIM=c.i_limit_m_s2,
+            KPZ=c.kp_z,
+            KIZ=c.ki_z,
+            KDZ=c.kd_z,
+            ILIMZ=c.i_limit_z_m_s2,
+            TILT=math.radians(c.tilt_max_deg),
+            AZMIN=c.az_min_m_s2,
+            AZMAX=c.az_max_m_s2,
+            MASS=params[i].mass_kg,
+            G=params[i].gravity_m_s2,
+            YAW=math.radians(c.yaw_deg),
+            VMODE=FILTER_NAMES[c.velocity_filter],
+            VTARGET=TARGET_NAMES[c.filter_target],
+            L=w,
+            FF=FF_NAMES[c.feedforward],
+            GEOM=GEOMETRY_NAMES[sc.formation.geometry],
+            RHOMIN=sc.formation.rho_min_m,
+            RHOMAX=sc.formation.rho_max_m,
+            PAD=pads[i],
+            **role,
+        )
+
+    op = pack_autopilot([sc.autopilot.params() for _ in range(n)])
+
+    return Setup(
+        names=names,
+        params=params,
+        model=model,
+        vp=vp,
+        cp=cp,
+        op=op,
+        mp=mp,
+        tp=sc.pack_path(),
+        pads=pads,
+        sf=pack_safety(sc),
+    )
+
+
+def run_meta(sc: Scenario, info: RunInfo) -> dict:
+    """Metadata that metrics and plots need from a run (also stored in the log)."""
+    return {
+        "scenario": sc.name,
+        "seed": info.seed,
+        "duration_s": sc.duration_s,
+        "t_form": info.t_form,
+        "t_land": info.t_land,
+        "settle_s": info.settle_s,
+        "ramp_s": info.ramp_s,
+        "d_lc": sc.d_lc,
+        "geometry": sc.formation.geometry,
+        "rho_min": sc.formation.rho_min_m,
+        "rho_max": sc.formation.rho_max_m,
+        "min_separation_m": sc.formation.min_separation_m,
+        "followers": [
+            {"name": f.name, "angle_deg": f.angle_deg, "distance_m": f.distance_m} for f in sc.followers
+        ],
+        "arena": {"x": list(sc.arena.x_m), "y": list(sc.arena.y_m), "z": list(sc.arena.z_m)},
+    }
+
+
+def pack_safety(
+    sc: Scenario,
+    *,
+    geofence_margin_m: float | None = None,
+    min_separation_m: float | None = None,
+    mocap_timeout_s: float | None = None,
+    on_loss: str | None = None,
+) -> np.ndarray:
+    """The (SF.SIZE,) safety row of scenario ``sc`` (:mod:`formflight.ground.safety`): the
+    fence is the arena shrunk by ``safety.geofence_margin_m`` [m] on every side and at the
+    ceiling. ``fly``'s options override the scenario's values."""
+    s = sc.safety
+    ar = sc.arena
+    m = s.geofence_margin_m if geofence_margin_m is None else geofence_margin_m
+    minsep = s.separation_fraction * sc.formation.min_separation_m
+    return SF.new(
+        FENCE=(ar.x_m[0] + m, ar.x_m[1] - m, ar.y_m[0] + m, ar.y_m[1] - m, ar.z_m[1] - m),
+        ARENA=(ar.x_m[0], ar.x_m[1], ar.y_m[0], ar.y_m[1], ar.z_m[1]),
+        MINSEP=minsep if min_separation_m is None else min_separation_m,
+        KILL=1.0 if ar.exit_action == "kill" else 0.0,
+        MOCAP_S=s.mocap_timeout_s if mocap_timeout_s is None else mocap_timeout_s,
+        ON_LOSS=ON_LOSS_NAMES[s.on_loss if on_loss is None else on_loss],
+        ACT=1.0 if s.in_simulation == "act" else 0.0,
+        T_ARM=sc.mission.arm_s,
+    )
