@@ -8,10 +8,11 @@ import pytest
 
 from formflight.events import EV_FAILSAFE, EV_VEHICLE_DISARMED
 from formflight.vehicle.airframe import VP
-from formflight.vehicle.autopilot import OP, SP, autopilot_events, autopilot_tick, init_autopilot
+from formflight.vehicle.autopilot import OP, SP, autopilot_events, autopilot_tick
 from formflight.vehicle.dynamics import X, euler_to_quat
 from formflight.worlds.loop import push_setpoint
 from formflight.worlds.packing import setup
+from formflight.worlds.state import new_state
 
 DT = 0.002
 LEVEL = (1.0, 0.0, 0.0, 0.0)
@@ -24,21 +25,10 @@ def st(paper):
 
 def rig(st, on_ground=False, yaw=0.0):
     """Every vehicle at rest, level with heading ``yaw`` [rad], and empty link rings."""
-    n = len(st.names)
-    x = np.zeros((n, X.SIZE))
-    x[:, X.Q : X.Q + 4] = euler_to_quat(0.0, 0.0, yaw)
-    x[:, X.GROUND] = 1.0 if on_ground else 0.0
-    sp = np.zeros((n, SP.SIZE))
-    init_autopilot(sp)
-    return dict(
-        x=x,
-        sp=sp,
-        fcmd=np.zeros((n, 4)),
-        lring=np.zeros((n, 8, 7)),
-        lcount=np.zeros((n, 2), dtype=np.int64),
-        ev=np.zeros((16, 4)),
-        evn=np.zeros(1, dtype=np.int64),
-    )
+    s = new_state(st, events=16)
+    s.x[:, X.Q : X.Q + 4] = euler_to_quat(0.0, 0.0, yaw)
+    s.x[:, X.GROUND] = 1.0 if on_ground else 0.0
+    return dict(x=s.x, sp=s.sp, fcmd=s.fcmd, lring=s.lring, lcount=s.lcount, ev=s.ev, evn=s.evn)
 
 
 def tick(st, r, t):

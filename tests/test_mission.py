@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from formflight.command import CMD
-from formflight.events import EV_PHASE, log_event
+from formflight.events import EV_PHASE, EVR, log_event
 from formflight.ground.control import CP
 from formflight.ground.estimation import CH
 from formflight.ground.formation import follower_reference
@@ -24,10 +24,10 @@ from formflight.ground.mission import (
     PH_TAKEOFF,
     consume_sample,
     control_tick,
-    init_controller,
     phase_at,
 )
 from formflight.worlds.packing import setup
+from formflight.worlds.state import new_state
 
 PHASES_IN_ORDER = [PH_PREFLIGHT, PH_ARMED, PH_TAKEOFF, PH_JOIN, PH_FORMATION, PH_LAND]
 
@@ -38,9 +38,8 @@ def st(paper):
 
 
 def fresh(st, events=16):
-    cs = np.zeros((len(st.names), CS.SIZE))
-    init_controller(cs, st.cp, st.mp)
-    return cs, np.zeros((events, 4)), np.zeros(1, dtype=np.int64)
+    s = new_state(st, events=events)
+    return s.cs, s.ev, s.evn
 
 
 def test_schedule_phases_in_order_at_their_boundaries(st):
@@ -93,7 +92,8 @@ def test_on_the_pad_commands_are_disarmed_then_idle(st):
     assert np.array_equal(cs[:, CS.CMD + CMD.THRUST], idle) and np.all(cs[:, CS.CMD + CMD.ARMED] == 1.0)
     assert np.array_equal(cs[:, CS.CMD + CMD.Q : CS.CMD + CMD.THRUST], np.tile([1.0, 0.0, 0.0, 0.0], (2, 1)))
     # one phase event per vehicle: (t, vehicle, EV_PHASE, new phase)
-    assert evn[0] == 2 and ev[:2, 2].tolist() == [EV_PHASE] * 2 and ev[:2, 3].tolist() == [PH_ARMED] * 2
+    assert evn[0] == 2 and ev[:2, EVR.CODE].tolist() == [EV_PHASE] * 2
+    assert ev[:2, EVR.VALUE].tolist() == [PH_ARMED] * 2
 
 
 def test_landing_ends_disarmed_once_on_the_floor(st):
@@ -124,7 +124,7 @@ def test_a_forced_land_from_the_pad_stays_on_the_ground(st):
 
 
 def test_event_table_counts_overflow_without_failing():
-    ev, evn = np.zeros((2, 4)), np.zeros(1, dtype=np.int64)
+    ev, evn = np.zeros((2, EVR.SIZE)), np.zeros(1, dtype=np.int64)
     for k in range(5):
         log_event(ev, evn, float(k), 1, EV_PHASE, 3.0)
     assert evn[0] == 5

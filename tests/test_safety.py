@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from formflight.events import EV_SAFETY
+from formflight.events import EV_SAFETY, EVR
 from formflight.ground.estimation import CH
 from formflight.ground.mission import CS, PH_FORMATION, PH_HOLD, PH_LAND, PH_LANDED
 from formflight.ground.safety import (
@@ -124,7 +124,7 @@ def _state(n=3):
     cs[:, CS.MTIME] = 10.0
     for i in range(n):
         cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (i * 1.0, 0.0, 1.0)
-    return cs, np.zeros((64, 4)), np.zeros(1, dtype=np.int64)
+    return cs, np.zeros((64, EVR.SIZE)), np.zeros(1, dtype=np.int64)
 
 
 def _events(ev, evn):

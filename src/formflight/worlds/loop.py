@@ -31,16 +31,16 @@ from numba import typeof, types
 
 from .. import precompile
 from .._jit import inline_kernel, kernel, stage_kernel
-from ..events import EV_ARENA_EXIT, EVR, log_event
-from ..ground.mission import CS, consume_sample, control_tick, controller_log_row, init_controller
+from ..events import EV_ARENA_EXIT, log_event
+from ..ground.mission import CS, consume_sample, control_tick, controller_log_row
 from ..ground.safety import RULE_ARENA, fence_rule, judge, log_onsets, safety_params
-from ..interfaces.link.simulated import LC, LR, send
+from ..interfaces.link.simulated import LC, send
 from ..interfaces.mocap.simulated import MR, capture_frame
-from ..layout import layout
 from ..log import LOG
 from ..vehicle.airframe import VP, motor_lag_factor
-from ..vehicle.autopilot import SP, autopilot_events, autopilot_tick, init_autopilot
+from ..vehicle.autopilot import SP, autopilot_events, autopilot_tick
 from ..vehicle.dynamics import X, quat_to_euler, step_vehicle
+from .state import CLK, GP, GU, State
 
 if TYPE_CHECKING:
     _A = np.ndarray
@@ -52,33 +52,6 @@ if TYPE_CHECKING:
     SendFn = Callable[[_A, int, _A, _A, int, float, float, _A], None]
     AutopilotFn = Callable[[_A, _A, _A, _A, _A, _A, _A, float, float], int]
     WriteLogFn = Callable[[_A, _A, _A, _A, _A, int, float], None]
-
-#: the loop's clock (int64): next tick index of each rate, and counts
-# fmt: off
-CLK = layout(
-    "CLKLayout",
-    "loop clock",
-    [
-        ("KM", 1), ("KC", 1), ("KL", 1), ("KA", 1), ("KLOG", 1),  # next tick of mocap, control, link, AP, log
-        ("NPHYS", 1), ("NLOG", 1),  # physics steps taken, log rows written
-    ],
-)
-# fmt: on
-#: one gust event: start [s], duration [s], peak force [N; world] (1-cosine pulse)
-GU = layout("GULayout", "gust event", [("T0", 1), ("DURATION", 1), ("F", 3)])
-#: world parameters (float64)
-# fmt: off
-GP = layout(
-    "GPLayout",
-    "world parameters",
-    [
-        ("DT", 1),  # physics step [s]
-        ("FM", 1), ("FC", 1), ("FL", 1), ("FA", 1), ("FLOG", 1),  # mocap, control, link, onboard, log [Hz]
-        ("MLAT", 1), ("LLAT", 1),  # mocap and link latency [s]
-        ("MODEL", 1),  # MODEL_FULL or MODEL_PAPER
-    ],
-)
-# fmt: on
 
 
 @dataclass
@@ -130,9 +103,8 @@ WORLD_FIELDS = tuple(World.__dataclass_fields__)
 
 
 def new_world(
-    n: int,
+    state: State,
     *,
-    x0: np.ndarray,
     vp: np.ndarray,
     cp: np.ndarray,
     op: np.ndarray,
@@ -143,38 +115,34 @@ def new_world(
     mnoise: np.ndarray,
     mmiss: np.ndarray,
     lloss: np.ndarray,
-    gusts: np.ndarray,
     mocap_ring: int,
-    link_ring: int,
     log_len: int,
-    events: int = 4096,
 ) -> World:
-    """Allocate every array of a run once (nothing is allocated inside the loop)."""
-    cs = np.zeros((n, CS.SIZE))
-    sp = np.zeros((n, SP.SIZE))
-    init_controller(cs, cp, mp)
-    init_autopilot(sp)
+    """A simulated run: the run's ``state`` (:func:`formflight.worlds.state.new_state`), its
+    parameters and randomness, and what only the simulator has: the mocap ring of
+    ``mocap_ring`` samples per vehicle and a log of ``log_len`` rows."""
+    n = state.x.shape[0]
     return World(
-        x=x0.copy(),
+        x=state.x,
         vp=vp,
         cp=cp,
-        cs=cs,
+        cs=state.cs,
         op=op,
-        sp=sp,
-        fcmd=np.zeros((n, 4)),
+        sp=state.sp,
+        fcmd=state.fcmd,
         mring=np.zeros((n, mocap_ring, MR.SIZE)),
-        lring=np.zeros((n, link_ring, LR.SIZE)),
-        lcount=np.zeros((n, LC.SIZE), dtype=np.int64),
+        lring=state.lring,
+        lcount=state.lcount,
         mnoise=mnoise,
         mmiss=mmiss,
         lloss=lloss,
-        gusts=gusts,
+        gusts=state.gusts,
         log_t=np.zeros(log_len),
         log=_touched((log_len, n, LOG.SIZE)),
-        ev=np.zeros((events, EVR.SIZE)),
-        evn=np.zeros(1, dtype=np.int64),
-        clock=np.zeros(CLK.SIZE, dtype=np.int64),
-        tnow=np.zeros(1),
+        ev=state.ev,
+        evn=state.evn,
+        clock=state.clock,
+        tnow=state.tnow,
         gp=gp,
         mp=mp,
         tp=tp,

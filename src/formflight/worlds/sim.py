@@ -23,9 +23,9 @@ from ..interfaces.mocap.simulated import generate_noise
 from ..interfaces.mocap.simulated import ring_size as mocap_ring
 from ..log import FlightLog
 from ..precompile import begin
-from ..vehicle.dynamics import X
-from .loop import CLK, GP, GU, World, new_world, timed_advance
+from .loop import World, new_world, timed_advance
 from .packing import RunInfo, run_info, run_meta, setup
+from .state import CLK, GP, GU, new_state, world_params
 
 if TYPE_CHECKING:
     from ..scenario import Disturbance, Scenario
@@ -66,18 +66,8 @@ def build_world(sc: Scenario, seed: int | None = None, log_hz: float | None = No
     begin()  # on a cold cache, a helper process starts compiling the loop's kernels
     seed = sc.seed if seed is None else int(seed)
     st = setup(sc)
-    names, n, mp, vp, cp, op, pads, model = (
-        st.names,
-        len(st.names),
-        st.mp,
-        st.vp,
-        st.cp,
-        st.op,
-        st.pads,
-        st.model,
-    )
+    names, n = st.names, len(st.names)
     t_end = st.t_end
-    c = sc.control
     mcfg = sc.mocap.config(sc.rates.mocap_hz)
     lcfg = sc.link.config()
     ss = np.random.SeedSequence(seed)
@@ -91,41 +81,30 @@ def build_world(sc: Scenario, seed: int | None = None, log_hz: float | None = No
     gusts = np.stack(
         [_gust_events(sc.disturbances.get(name, sc.disturbance), t_end, s_gust, max_g) for name in names]
     )
-
-    gp = np.zeros(GP.SIZE)
-    gp[GP.DT] = 1.0 / sc.rates.physics_hz
-    gp[GP.FM], gp[GP.FC], gp[GP.FL], gp[GP.FA] = (
-        mcfg.rate_hz,
-        sc.rates.control_hz,
-        lcfg.rate_hz,
-        sc.rates.autopilot_hz,
+    gp = world_params(
+        sc,
+        st,
+        mocap_hz=mcfg.rate_hz,
+        control_hz=sc.rates.control_hz,
+        mocap_latency_s=mcfg.latency_s,
+        link_hz=lcfg.rate_hz,
+        link_latency_s=lcfg.latency_s,
+        log_hz=log_hz or sc.rates.log_hz,
     )
-    gp[GP.FLOG] = log_hz or sc.rates.log_hz
-    gp[GP.MLAT], gp[GP.LLAT], gp[GP.MODEL] = mcfg.latency_s, lcfg.latency_s, model
-
-    x0 = np.zeros((n, X.SIZE))
-    yaw = math.radians(c.yaw_deg)
-    for i in range(n):
-        x0[i, X.P], x0[i, X.P + 1] = pads[i]
-        x0[i, X.Q], x0[i, X.Q + 3] = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-        x0[i, X.GROUND] = 1.0
     log_len = int(math.ceil(t_end * gp[GP.FLOG])) + 2
     world = new_world(
-        n,
-        x0=x0,
-        vp=vp,
-        cp=cp,
-        op=op,
+        new_state(st, link_ring=link_ring(lcfg), gusts=gusts),
+        vp=st.vp,
+        cp=st.cp,
+        op=st.op,
         gp=gp,
-        mp=mp,
+        mp=st.mp,
         tp=sc.pack_path(),
         sf=st.sf,
         mnoise=mnoise,
         mmiss=mmiss,
         lloss=lloss,
-        gusts=gusts,
         mocap_ring=mocap_ring(mcfg, sc.rates.control_hz),
-        link_ring=link_ring(lcfg),
         log_len=log_len,
     )
     info = run_info(sc, st, seed)

@@ -47,7 +47,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import UserError
-from ..events import EVR
 from ..ground.control import CP, PL, acceleration_to_attitude, position_control
 from ..interfaces.link import failsafe, tuning
 from ..interfaces.link.frames import (
@@ -76,15 +75,15 @@ from ..interfaces.link.mavlink import (
     load_signing_key,
     mavutil,
 )
-from ..interfaces.link.simulated import LR
 from ..interfaces.mocap.natnet import NatNetServer
 from ..realtime import raise_priority
 from ..ui import console
 from ..vehicle.airframe import VP
-from ..vehicle.autopilot import OP, SP, init_autopilot
+from ..vehicle.autopilot import OP
 from ..vehicle.dynamics import X
-from .loop import CLK, GP, GU, advance_vehicles, push_setpoint
+from .loop import advance_vehicles, push_setpoint
 from .packing import setup
+from .state import new_state, world_params
 
 if TYPE_CHECKING:
     from ..interfaces.link.radio import RadioSpec
@@ -316,26 +315,13 @@ class SitlLab:
         self.dialect = dialect
         self.host = host
         n = len(self.st.names)
-        self.x = np.zeros((n, X.SIZE))
-        for i in range(n):
-            self.x[i, X.P], self.x[i, X.P + 1] = self.st.pads[i]
-            self.x[i, X.Q] = 1.0
-            self.x[i, X.GROUND] = 1.0
-        self.sp = np.zeros((n, SP.SIZE))
-        init_autopilot(self.sp)
-        self.fcmd = np.zeros((n, 4))
-        self.lring = np.zeros((n, 64, LR.SIZE))
-        self.lcount = np.zeros((n, 2), dtype=np.int64)
-        self.gusts = np.zeros((n, 1, GU.SIZE))
-        self.gusts[:, :, GU.T0] = np.inf
-        self.ev = np.zeros((1024, EVR.SIZE))
-        self.evn = np.zeros(1, dtype=np.int64)
-        self.clock = np.zeros(CLK.SIZE, dtype=np.int64)
-        self.tnow = np.zeros(1)
-        self.gp = np.zeros(GP.SIZE)
-        self.gp[GP.DT] = 1.0 / sc.rates.physics_hz
-        self.gp[GP.FA] = sc.rates.autopilot_hz
-        self.gp[GP.MODEL] = self.st.model
+        # the vehicles' arrays, from the one constructor the simulator uses (the lab's
+        # ground arrays stay unused: the station flies these vehicles over MAVLink)
+        state = new_state(self.st, events=1024, link_ring=64)
+        self.x, self.sp, self.fcmd, self.gusts = state.x, state.sp, state.fcmd, state.gusts
+        self.lring, self.lcount, self.ev, self.evn = state.lring, state.lcount, state.ev, state.evn
+        self.clock, self.tnow = state.clock, state.tnow
+        self.gp = world_params(sc, self.st)
         self.mem = np.zeros((n, PL.SIZE))  # onboard position-controller memory
         self.fmax_total = 4.0 * self.st.vp[:, VP.FMAX]
         weight = self.st.cp[:, CP.MASS] * self.st.cp[:, CP.G]

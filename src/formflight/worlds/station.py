@@ -46,7 +46,6 @@ from rich.markup import escape
 
 from ..command import CMD
 from ..errors import UserError
-from ..events import EVR
 from ..ground.control import CP
 from ..ground.estimation import CH
 from ..ground.mission import (
@@ -62,7 +61,6 @@ from ..ground.mission import (
     consume_sample,
     control_tick,
     controller_log_row,
-    init_controller,
 )
 from ..ground.safety import (
     ACT_KILL,
@@ -84,6 +82,7 @@ from ..ui import console
 from ..vehicle.airframe import VP
 from ..vehicle.dynamics import quat_to_euler
 from .packing import pack_safety, run_info, run_meta, setup
+from .state import new_state
 
 if TYPE_CHECKING:
     from rich.live import Live
@@ -289,10 +288,8 @@ def warm_kernels(st: Any) -> None:
     """Call the station's compiled controller once on scratch arrays of the scenario setup
     ``st`` (``packing.setup``): a first call compiles, later ones load from the disk cache
     (``formflight warm`` does this ahead of a flight)."""
-    cs = np.zeros((len(st.names), CS.SIZE))
-    init_controller(cs, st.cp, st.mp)
-    ev = np.zeros((16, EVR.SIZE))
-    evn = np.zeros(1, dtype=np.int64)
+    state = new_state(st, events=16)
+    cs, ev, evn = state.cs, state.ev, state.evn
     consume_sample(cs, st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
     control_tick(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
     controller_log_row(cs, 0, 0.0, np.zeros(len(LOG_FIELDS)))  # the flight log's row
@@ -384,11 +381,9 @@ class GroundStation:
 
             self.mocap = MotionCaptureSource(mocap, self.names)
         self.log_dir = Path(log_dir)
-        n = len(self.names)
-        self.cs = np.zeros((n, CS.SIZE))
-        init_controller(self.cs, self.st.cp, self.st.mp)
-        self.ev = np.zeros((4096, EVR.SIZE))
-        self.evn = np.zeros(1, dtype=np.int64)
+        # the ground arrays of the one constructor the simulator uses (the vehicles are real)
+        state = new_state(self.st, events=4096)
+        self.cs, self.ev, self.evn = state.cs, state.ev, state.evn
         self.fmax_total = 4.0 * self.st.vp[:, VP.FMAX]
         self.weight = self.st.cp[:, CP.MASS] * self.st.cp[:, CP.G]
         #: the autopilots' hover thrust (fraction 0..1), read in pre-flight (MOT_THST_HOVER,
