@@ -219,13 +219,13 @@ def test_ardupilot_streams_only_when_asked():
 
 
 def test_px4_streams_its_onboard_defaults_and_a_quiet_vehicle_nothing():
-    from formflight.worlds.sitl import DEFAULT_STREAMS, Fault
+    from formflight.worlds.sitl import Fault
+    from formflight.worlds.sitl.px4 import Px4
 
     lb, th = lab(faults=[Fault("no-streams", "follower1", 0.0)])
     try:
         assert (
-            lb.vehicles[0].rates == DEFAULT_STREAMS["px4"]
-            and lb.vehicles[0].rates["LOCAL_POSITION_NED"] == 30
+            lb.vehicles[0].rates == Px4.default_streams and lb.vehicles[0].rates["LOCAL_POSITION_NED"] == 30
         )
         lead = MavlinkVehicle("leader", f"udp:127.0.0.1:{lb.vehicles[0].port}")
         quiet = MavlinkVehicle("follower1", f"udp:127.0.0.1:{lb.vehicles[1].port}")

@@ -163,9 +163,90 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_sitl(args: argparse.Namespace) -> int:
-    from .worlds.sitl import cmd_sitl
+    """``formflight sitl``: serve a simulated lab until Ctrl-C."""
+    import signal
 
-    return cmd_sitl(args)
+    from .interfaces.link import failsafe, tuning
+    from .interfaces.link.mavlink import load_signing_key
+    from .scenario import load_scenario, with_overrides
+    from .worlds.sitl import SitlLab, parse_fault
+
+    sc = load_scenario(args.scenario)
+    if args.vehicles is not None:
+        if args.vehicles < 1:
+            raise UserError(f"--vehicles = {args.vehicles}: must be >= 1")
+        d = sc.followers[0].distance_m if sc.followers else sc.d_lc
+        fol = [
+            {"name": f"follower{k}", "angle_deg": 360.0 * k / args.vehicles, "distance_m": d}
+            for k in range(1, args.vehicles)
+        ]
+        sc = with_overrides(sc, {"followers": fol}, source="command line")
+    if args.host not in ("127.0.0.1", "localhost", "::1") and not args.allow_remote:
+        raise UserError(
+            f"--host = {args.host!r}: the lab binds to loopback; pass --allow-remote to bind elsewhere"
+        )
+    params = (
+        {**failsafe.LAB_VALUES[args.autopilot], **tuning.LAB_VALUES[args.autopilot]}
+        if args.guide_params
+        else {}
+    )
+    for item in args.param or []:
+        name, sep, value = item.partition("=")
+        try:
+            params[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise UserError(f"--param = {item!r}: expected NAME=NUMBER, e.g. FS_GCS_ENABLE=5")
+    lab = SitlLab(
+        sc,
+        params=params,
+        base_port=args.mavlink_base_port,
+        mocap_port=args.mocap_port,
+        dialect=args.autopilot,
+        host="127.0.0.1" if args.host == "localhost" else args.host,
+        faults=[parse_fault(f, sc.names) for f in args.fault or []],
+        seed=args.seed,
+        signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
+        serial=args.serial,
+        hover_throttle=args.hover_throttle,
+        estimator=args.estimator,
+        px4_ports=args.px4_ports,
+    )
+    if args.radio and args.serial:
+        raise UserError("--radio and --serial: the radio relay is a UDP relay; choose one")
+    if args.radio and args.px4_ports:
+        raise UserError("--radio and --px4-ports: the radio relay fronts a listening vehicle; choose one")
+    if args.radio:
+        from .interfaces.link.radio import parse_radio
+
+        lab.add_radios(
+            parse_radio(args.radio), args.mavlink_base_port + 1000 if args.mavlink_base_port else 0
+        )
+    signal.signal(signal.SIGINT, lab.stop)
+    signal.signal(signal.SIGTERM, lab.stop)
+    console.print(f"formflight sitl: {len(lab.vehicles)} vehicles ({args.autopilot}), scenario {sc.name}")
+    for e in lab.endpoints():
+        console.print(f"  --vehicle {e}")
+    console.print(f"  --mocap optitrack://{lab.host}:{lab.natnet.command_port}?interface={lab.host}")
+    console.print("ready (Ctrl-C to stop)")
+    sys.stdout.flush()
+    try:
+        lab.run(args.duration)
+    finally:
+        lab.close()
+    for v in lab.vehicles:
+        console.print(
+            f"{v.name}: received {v.setpoints} setpoints, {v.vision} vision estimates, {v.bad_data} malformed"
+            + (f", {v.dropped} lost to the silent link" if v.dropped else "")
+            + (f", {v.refused} disarms refused" if v.refused else "")
+            + (f", {v.ignored} targets ignored" if v.ignored else "")
+        )
+    console.print(
+        f"sitl stopped (longest loop pass in flight: {1000 * lab.max_gap_s:.0f} ms; "
+        f"{lab.stale_frames} stale mocap frames dropped)"
+    )
+    return 0
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:

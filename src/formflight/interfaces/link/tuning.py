@@ -33,25 +33,14 @@ PARAMS = {
     "px4": ("MPC_THR_HOVER", "MC_ROLL_P", "MC_PITCH_P"),
 }
 
-#: the firmwares' defaults (what a vehicle has before the lab guide's settings), with the
-#: emulator's other onboard parameters: ArduCopter WPNAV_SPEED_UP/DN [cm/s] and
-#: WPNAV_ACCEL_Z [cm/s^2] (``AC_WPNav.cpp``: the GUIDED take-off and the climb-rate thrust),
-#: PSC_VELZ_P [1/s] (``AC_PosControl.cpp``), DISARM_DELAY [s] (``ArduCopter/Parameters.cpp``);
-#: PX4 MPC_LAND_SPEED [m/s]. PX4's MC_ROLL_P/MC_PITCH_P are 4.0 since PX4 PR 24968 (June 2025;
-#: 6.5 before, ``mc_att_control_params.yaml``)
+#: the firmwares' defaults of the parameters the station reads (what a vehicle has before
+#: the lab guide's settings; the simulated lab's other onboard parameters are its own:
+#: ``formflight.worlds.sitl.px4``, ``formflight.worlds.sitl.ardupilot``). PX4's
+#: MC_ROLL_P/MC_PITCH_P are 4.0 since PX4 PR 24968 (June 2025; 6.5 before,
+#: ``mc_att_control_params.yaml``)
 DEFAULTS: dict[str, dict[str, float]] = {
-    "ardupilot": {
-        "GUID_OPTIONS": 0.0,
-        "MOT_THST_HOVER": 0.35,
-        "ATC_ANG_RLL_P": 4.5,
-        "ATC_ANG_PIT_P": 4.5,
-        "WPNAV_SPEED_UP": 250.0,
-        "WPNAV_SPEED_DN": 150.0,
-        "WPNAV_ACCEL_Z": 100.0,
-        "PSC_VELZ_P": 5.0,
-        "DISARM_DELAY": 10.0,
-    },
-    "px4": {"MPC_THR_HOVER": 0.5, "MC_ROLL_P": 4.0, "MC_PITCH_P": 4.0, "MPC_LAND_SPEED": 0.7},
+    "ardupilot": {"GUID_OPTIONS": 0.0, "MOT_THST_HOVER": 0.35, "ATC_ANG_RLL_P": 4.5, "ATC_ANG_PIT_P": 4.5},
+    "px4": {"MPC_THR_HOVER": 0.5, "MC_ROLL_P": 4.0, "MC_PITCH_P": 4.0},
 }
 
 #: what the lab guide tells a lab to set (beside the failsafes)

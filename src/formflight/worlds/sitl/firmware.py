@@ -1,0 +1,538 @@
+"""The emulated autopilot firmware: what a PX4 or ArduCopter vehicle does with the MAVLink
+it receives, what it streams, its failsafes and its onboard position controller. The
+behaviour both share is here; what differs per dialect is in :mod:`.px4` and
+:mod:`.ardupilot`, each citing the firmware source it follows.
+
+The onboard position controller is the firmwares' cascade (:class:`PositionLoop`) with
+parameters of its own: the firmware's position and velocity loop gains (PX4 ``MPC_*``,
+ArduCopter ``PSC_*``), its tilt limit (PX4 ``MPC_TILTMAX_AIR``, ArduCopter ``ANGLE_MAX``)
+and the airframe's thrust range, not the ground station's law or gains
+(:meth:`Firmware.position_loop`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import numpy as np
+
+from ...ground.control import CP, acceleration_to_attitude
+from ...interfaces.link import failsafe, tuning
+from ...interfaces.link.frames import (
+    enu_to_ned,
+    ned_to_enu,
+    quat_enu_to_ned,
+    quat_ned_to_enu,
+    quat_to_euler_frd,
+)
+from ...interfaces.link.mavlink import (
+    FORCE_DISARM,
+    MAV_CMD_ARM,
+    MAV_CMD_LAND,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_CMD_SET_MODE,
+    MAV_CMD_TAKEOFF,
+    MAV_CMD_TERMINATE,
+)
+from ...ui import console
+from ...vehicle.dynamics import X
+from ..loop import push_setpoint
+from .vehicle import (
+    MODE_LAND,
+    MODE_MANUAL,
+    MODE_OFFBOARD,
+    MODE_RTL,
+    MODE_TAKEOFF,
+    PositionLoop,
+    SitlVehicle,
+)
+
+if TYPE_CHECKING:
+    from ...scenario import Scenario
+    from ..packing import Setup
+    from .faults import FaultInjector
+
+_ZERO3 = np.zeros(3)  # no feed-forward (read only)
+#: message ids of the streams the lab can send (MAV_CMD_SET_MESSAGE_INTERVAL's param1)
+STREAM_IDS = {32: "LOCAL_POSITION_NED", 31: "ATTITUDE_QUATERNION", 30: "ATTITUDE", 1: "SYS_STATUS"}
+TAKEOFF_DEFAULT_M = 1.0  # when MAV_CMD_NAV_TAKEOFF gives no height (PX4's MIS_TAKEOFF_ALT is 2.5 m)
+ONBOARD_HZ = 100.0  # the onboard position loop's rate in the emulator [Hz]
+
+
+class Lab(Protocol):
+    """What a firmware sees of the lab it runs in (:class:`formflight.worlds.sitl.lab.SitlLab`)."""
+
+    mu: Any  # pymavlink's mavutil
+    sc: Scenario
+    st: Setup
+    x: np.ndarray  # (N, X.SIZE) true states
+    lring: np.ndarray  # (N, R, LR.SIZE) the onboard attitude loop's setpoint ring
+    lcount: np.ndarray  # (N, LC.SIZE) int64
+    fmax_total: np.ndarray  # (N,) full thrust [N]
+    hover_true: np.ndarray  # (N,) hover throttle 0..1
+    estimator: str
+    faults: FaultInjector
+    vehicles: list[SitlVehicle]
+
+
+class Firmware:
+    """The behaviour both firmwares share; a subclass per dialect supplies the rest.
+
+    ``lab`` holds the vehicles' true state and radio ring (the firmware reads its own
+    vehicle's state as its estimator would, and pushes attitude setpoints to the onboard
+    attitude loop through the ring)."""
+
+    dialect: ClassVar[str]
+    #: the telemetry streamed unasked [Hz], of the messages the station reads
+    default_streams: ClassVar[dict[str, float]]
+    #: onboard parameters the station does not read but the emulator flies by (defaults)
+    onboard_defaults: ClassVar[dict[str, float]]
+
+    def __init__(self, lab: Lab) -> None:
+        self.lab = lab
+        self.mu = lab.mu
+
+    # ---- set-up ---------------------------------------------------------------------
+    def parameters(self, hover_true: float, overrides: dict[str, float]) -> dict[str, float]:
+        """The vehicle's parameter table: the firmware's defaults, the emulator's onboard
+        ones, then ``overrides`` (``sitl --param``)."""
+        p = {**failsafe.DEFAULTS[self.dialect], **tuning.DEFAULTS[self.dialect], **self.onboard_defaults}
+        p.update(overrides)
+        return p
+
+    def position_loop(self, v: SitlVehicle, hover: float, fmax_total: float) -> PositionLoop:
+        """The onboard position controller of vehicle ``v`` from its parameters: the
+        firmware's gains and tilt limit (:meth:`cascade_gains`), and the vertical
+        acceleration range [m/s^2] its thrust range gives, from the firmware's lowest
+        throttle in flight (:meth:`min_throttle`, on an airframe hovering at throttle
+        ``hover``) to the full thrust ``fmax_total`` [N]."""
+        cp = self.lab.st.cp
+        mass, g = float(cp[v.index, CP.MASS]), float(cp[v.index, CP.G])
+        xy, z, tilt = self.cascade_gains(v.params)
+        return PositionLoop(
+            k_pos=(xy[0], xy[0], z[0]),
+            k_vel=(xy[1], xy[1], z[1]),
+            k_vel_i=(xy[2], xy[2], z[2]),
+            tilt_rad=tilt,
+            az_min=g * (self.min_throttle(v.params) / hover - 1.0),
+            az_max=fmax_total / mass - g,
+        )
+
+    # ---- per-dialect hooks --------------------------------------------------------------
+    def cascade_gains(
+        self, params: dict[str, float]
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
+        """((position P, velocity P, velocity I) horizontal, the same vertical, tilt limit [rad])."""
+        raise NotImplementedError
+
+    def min_throttle(self, params: dict[str, float]) -> float:
+        """The lowest throttle (fraction 0..1) the position controller commands in flight."""
+        raise NotImplementedError
+
+    def refusal_result(self) -> int:
+        """The COMMAND_ACK result of a refused command."""
+        raise NotImplementedError
+
+    def arming_refusal(self, arm: bool) -> str:
+        """The STATUSTEXT of a refused arm (``arm``) or disarm ("" for none)."""
+        raise NotImplementedError
+
+    def arm_check(self, v: SitlVehicle, t: float) -> str:
+        """Why arming is refused at lab time ``t`` [s] ("" when it is not)."""
+        return ""
+
+    def set_mode(self, v: SitlVehicle, want: int, t: float) -> bool | None:
+        """MAV_CMD_DO_SET_MODE to custom mode ``want``: True/False accepted/refused (the
+        lab answers), None when the firmware has answered itself."""
+        raise NotImplementedError
+
+    def takeoff_allowed(self, v: SitlVehicle, h: float) -> bool:
+        """Whether MAV_CMD_NAV_TAKEOFF to ``h`` [m] is accepted (the vehicle is armed)."""
+        raise NotImplementedError
+
+    def ignores_targets(self, v: SitlVehicle) -> bool:
+        """Whether position and acceleration targets are ignored now."""
+        return False
+
+    def idles_on_floor(self, v: SitlVehicle) -> bool:
+        """Whether the vehicle, in offboard with a position or acceleration target, stays at
+        idle on the floor (a take-off command is missing)."""
+        return False
+
+    def vertical_speed_gain(self, v: SitlVehicle) -> float:
+        """The vertical-speed loop's P gain [(m/s^2)/(m/s)]."""
+        raise NotImplementedError
+
+    def land_speed(self, v: SitlVehicle) -> float:
+        """The firmware's LAND descent speed [m/s]."""
+        raise NotImplementedError
+
+    def climb_limits(self, v: SitlVehicle) -> tuple[float, float]:
+        """The take-off and RTL climb's speed [m/s] and acceleration [m/s^2]."""
+        raise NotImplementedError
+
+    def takeoff_done(self, v: SitlVehicle) -> None:
+        """The take-off climb has reached its height."""
+
+    def attitude_thrust(self, v: SitlVehicle) -> float:
+        """Total thrust [N] of the last attitude target's ``thrust`` field."""
+        raise NotImplementedError
+
+    def failsafes(self, v: SitlVehicle, t: float) -> None:
+        """The firmware's own reaction to a lost station, at lab time ``t`` [s]."""
+        raise NotImplementedError
+
+    def heartbeat_mode(self, v: SitlVehicle) -> tuple[int, int]:
+        """(custom mode, MAV_AUTOPILOT) of the vehicle's HEARTBEAT."""
+        raise NotImplementedError
+
+    def other_message(self, v: SitlVehicle, m: Any, typ: str, t: float) -> None:
+        """A message only one dialect handles."""
+
+    # ---- shared behaviour ------------------------------------------------------------
+    def say(self, v: SitlVehicle, what: str) -> None:
+        console.print(f"{v.name}: {what}")
+
+    def here(self, v: SitlVehicle) -> np.ndarray:
+        """The vehicle's true position [m; ENU] (3,), a copy: a hold or land target."""
+        return self.lab.x[v.index, X.P : X.P + 3].copy()
+
+    def no_position(self, v: SitlVehicle, t: float) -> bool:
+        """Whether the vehicle has no position estimate at lab time ``t`` [s]: its only
+        source is vision (``estimator = "vision"``) and none has arrived for 1 s (PX4
+        COM_POS_FS_DELAY = 1 s; EKF2/EKF3 time out their external-vision fusion about then)."""
+        return self.lab.estimator == "vision" and t - v.last_vision > 1.0
+
+    def on_floor(self, v: SitlVehicle) -> bool:
+        return bool(self.lab.x[v.index, X.GROUND] > 0.5)
+
+    def ack(self, v: SitlVehicle, cmd: int, ok: bool) -> None:
+        res = self.mu.mavlink.MAV_RESULT_ACCEPTED if ok else self.mu.mavlink.MAV_RESULT_DENIED
+        v.conn.mav.command_ack_send(cmd, res)
+
+    def refuse(self, v: SitlVehicle, cmd: int, text: str = "", severity: int | None = None) -> None:
+        """Refuse command ``cmd`` as the firmware does: its reason first, as a STATUSTEXT
+        (when it gives one; critical unless ``severity``), then its COMMAND_ACK result."""
+        ml = self.mu.mavlink
+        with contextlib.suppress(OSError):
+            if text:
+                v.conn.mav.statustext_send(
+                    ml.MAV_SEVERITY_CRITICAL if severity is None else severity, text.encode()
+                )
+            v.conn.mav.command_ack_send(cmd, self.refusal_result())
+
+    def refuse_arming(self, v: SitlVehicle, cmd: int, arm: bool, why: str = "") -> None:
+        """A refused arm or disarm, as the firmware answers it; ``why``: the text (default:
+        the firmware's)."""
+        v.refused += 1
+        self.refuse(v, cmd, why or self.arming_refusal(arm))
+
+    def start_land(self, v: SitlVehicle, t: float, why: str = "land command") -> None:
+        """Enter the firmware's LAND: straight down at its land speed over where it is, or,
+        with no position estimate (vision gone), a blind descent: level, no horizontal hold
+        (PX4's Descend, ArduCopter's LAND without position), drifting with the speed it had."""
+        if v.mode != MODE_LAND:
+            v.blind = self.no_position(v, t)
+            x, y = self.lab.x[v.index, X.P], self.lab.x[v.index, X.P + 1]
+            self.say(
+                v, f"{why} at ({x:.2f}, {y:.2f}) m" + (" (blind: no position estimate)" if v.blind else "")
+            )
+            v.mode = MODE_LAND
+            v.target = self.here(v)
+            v.events.append(("land", time.monotonic()))
+
+    def start_rtl(self, v: SitlVehicle, t: float, alt_m: float, why: str) -> None:
+        """Return to launch: climb to ``alt_m`` [m] over where it is first (both firmwares),
+        then fly over its pad and land there."""
+        self.say(v, f"{why}, climbing to {alt_m:g} m")
+        v.mode, v.target = MODE_RTL, self.here(v)
+        v.climb_to, v.climb_v = max(alt_m, float(self.lab.x[v.index, X.P + 2])), 0.0
+
+    def climb_force(self, i: int, climb_m_s: float, q: tuple) -> float:
+        """Total thrust [N] that flies vertical speed ``climb_m_s`` [m/s, up] at attitude
+        ``q`` (w, x, y, z): the firmware's vertical-speed loop (:meth:`vertical_speed_gain`),
+        as its climb-rate thrust, a blind descent and a level hold use it."""
+        lab = self.lab
+        cp = lab.st.cp
+        mass, g = cp[i, CP.MASS], cp[i, CP.G]
+        kz = self.vertical_speed_gain(lab.vehicles[i])
+        tilt_cos = max(0.5, 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))
+        f = mass * (g + kz * (climb_m_s - lab.x[i, X.V + 2])) / tilt_cos
+        return float(min(max(f, 0.0), lab.fmax_total[i]))
+
+    def set_stream(self, v: SitlVehicle, typ: str, hz: float, t: float) -> None:
+        """Stream ``typ`` at ``hz`` (0: off) from lab time ``t``."""
+        v.rates[typ] = hz
+        if hz > 0.0:
+            v.next_send.setdefault(typ, t)
+
+    # ---- MAVLink in ------------------------------------------------------------------
+    def handle(self, v: SitlVehicle, m: Any, t: float) -> None:
+        """One received message ``m`` at lab time ``t`` [s]."""
+        lab = self.lab
+        faults = lab.faults
+        typ = m.get_type()
+        if typ == "BAD_DATA":
+            v.bad_data += 1
+            return
+        if faults.active("link-stop", v.name, t):
+            v.dropped += 1  # the radio is out: nothing reaches the autopilot
+            return
+        if typ == "COMMAND_LONG":
+            self.command(v, m, t)
+        elif typ == "SET_ATTITUDE_TARGET":
+            v.setpoints += 1
+            v.setpoint_times.append(t)
+            v.last_setpoint = t
+            v.att = quat_ned_to_enu(m.q)
+            v.thrust_frac = float(m.thrust)
+            v.level_hold = False
+            if v.mode not in (MODE_LAND, MODE_TAKEOFF):  # autonomous modes keep their own target
+                v.target = None
+                v.accel_only = False  # an attitude target switches offboard to attitude control
+        elif typ == "SET_POSITION_TARGET_LOCAL_NED":
+            v.setpoints += 1
+            v.setpoint_times.append(t)
+            v.last_setpoint = t
+            if v.mode == MODE_OFFBOARD and self.ignores_targets(v):
+                v.ignored += 1
+            elif v.mode not in (MODE_LAND, MODE_TAKEOFF):
+                mask = int(m.type_mask)
+                v.accel = np.array(ned_to_enu((m.afx, m.afy, m.afz))) if not mask & 64 else np.zeros(3)
+                v.vel = np.array(ned_to_enu((m.vx, m.vy, m.vz))) if not mask & 8 else np.zeros(3)
+                v.target = np.array(ned_to_enu((m.x, m.y, m.z))) if not mask & 1 else None
+                v.accel_only = bool(mask & 1)
+        elif typ == "VISION_POSITION_ESTIMATE":
+            v.vision += 1
+            v.last_vision = t
+        elif typ == "HEARTBEAT":
+            v.last_gcs = t  # the ground station's (ArduPilot's GCS failsafe watches these)
+        elif typ == "PARAM_REQUEST_READ":
+            name = m.param_id.decode(errors="replace") if isinstance(m.param_id, bytes) else str(m.param_id)
+            name = name.rstrip("\x00")
+            if name in v.params:  # an unknown name gets no answer (as on both firmwares)
+                names = sorted(v.params)
+                with contextlib.suppress(OSError):
+                    v.conn.mav.param_value_send(
+                        name.encode(),
+                        v.params[name],
+                        self.mu.mavlink.MAV_PARAM_TYPE_REAL32,
+                        len(names),
+                        names.index(name),
+                    )
+        else:
+            self.other_message(v, m, typ, t)
+
+    def command(self, v: SitlVehicle, m: Any, t: float) -> None:
+        """A COMMAND_LONG."""
+        lab = self.lab
+        faults = lab.faults
+        cmd = int(m.command)
+        if cmd == MAV_CMD_ARM:
+            if m.param1 > 0.5:
+                ok = self.on_floor(v) or v.armed
+                if not v.armed and faults.active("arm-refused", v.name, t, from_start=True):
+                    self.refuse_arming(v, cmd, arm=True)
+                    return
+                why = "" if v.armed else self.arm_check(v, t)
+                if why:
+                    self.refuse_arming(v, cmd, arm=True, why=why)
+                    return
+                if ok and not v.armed:
+                    self.say(v, "armed")
+                    v.took_off, v.gcs_failsafe, v.blind = False, False, False
+                    v.ground_since = t
+                v.armed = v.armed or ok
+                if ok and faults.t_first_arm is None:
+                    faults.t_first_arm = t
+            else:
+                forced = int(m.param2) == FORCE_DISARM
+                ok = self.on_floor(v) or forced
+                if not forced and (not ok or faults.active("disarm-refused", v.name, t)):
+                    self.refuse_arming(v, cmd, arm=False)  # its land detector disagrees
+                    return
+                if ok and v.armed:
+                    self.say(v, "disarmed" if not forced else "force-disarmed")
+                if ok:
+                    v.armed, v.mode = False, MODE_MANUAL
+            self.ack(v, cmd, ok)
+        elif cmd == MAV_CMD_SET_MODE:
+            res = self.set_mode(v, int(m.param2), t)
+            if res is not None:
+                self.ack(v, cmd, res)
+        elif cmd == MAV_CMD_LAND:
+            self.start_land(v, t)
+            self.ack(v, cmd, True)
+        elif cmd == MAV_CMD_TAKEOFF:
+            h = float(m.param7) if math.isfinite(m.param7) and m.param7 > 0 else TAKEOFF_DEFAULT_M
+            ok = v.armed and self.takeoff_allowed(v, h)
+            if ok:
+                v.climb_to, v.climb_v = h, 0.0
+                v.target = self.here(v)
+                v.mode = MODE_TAKEOFF
+                v.took_off = True
+                self.say(v, f"take-off to {h:.2f} m")
+            self.ack(v, cmd, ok)
+        elif cmd == MAV_CMD_SET_MESSAGE_INTERVAL:
+            if faults.active("no-streams", v.name, t, from_start=True):
+                return  # the request never reaches anything that streams
+            typ = STREAM_IDS.get(int(m.param1))
+            if typ is None:
+                v.conn.mav.command_ack_send(cmd, self.mu.mavlink.MAV_RESULT_UNSUPPORTED)
+                return
+            us = float(m.param2)  # -1: off, 0: the default rate, else the interval [us]
+            hz = 0.0 if us < 0 else self.default_streams.get(typ, 0.0) if us == 0 else 1e6 / us
+            self.set_stream(v, typ, hz, t)
+            self.ack(v, cmd, True)
+        elif cmd == MAV_CMD_TERMINATE:
+            v.armed, v.mode = False, MODE_MANUAL
+            self.ack(v, cmd, True)
+        else:
+            self.ack(v, cmd, False)
+
+    def enter_offboard(self, v: SitlVehicle, t: float, recent: list[float]) -> None:
+        """Offboard (PX4) or GUIDED (ArduPilot) accepted at lab time ``t`` [s]; ``recent``:
+        the setpoints of the last second."""
+        if v.mode != MODE_OFFBOARD:
+            v.mode, v.mode_since = MODE_OFFBOARD, t
+            if not recent:  # ArduPilot GUIDED without targets: hold where it is
+                v.target = self.here(v)
+                v.vel, v.accel, v.accel_only = np.zeros(3), np.zeros(3), False
+
+    # ---- onboard behaviour ------------------------------------------------------------
+    def onboard(self, v: SitlVehicle, t: float, dt: float) -> None:
+        """One pass of the onboard loop at lab time ``t`` [s], ``dt`` [s] after the last:
+        failsafes, then the attitude setpoint for the onboard attitude loop."""
+        lab = self.lab
+        i = v.index
+        x = lab.x
+        loop = v.loop
+        assert loop is not None  # set up with the vehicle
+        mass, g = lab.st.cp[i, CP.MASS], lab.st.cp[i, CP.G]
+        tilt, az_min, az_max = loop.tilt_rad, loop.az_min, loop.az_max
+        self.failsafes(v, t)
+        if not v.armed:
+            push_setpoint(lab.lring, lab.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
+            return
+        idle = 0.1 * mass * g
+        position_type = v.target is not None or v.accel_only  # (attitude targets may take off)
+        if v.mode == MODE_OFFBOARD and position_type and self.idles_on_floor(v):
+            push_setpoint(lab.lring, lab.lcount, i, t, (1.0, 0.0, 0.0, 0.0), idle, True)
+            return
+        if v.mode == MODE_OFFBOARD and v.accel_only:  # acceleration target: onboard mapping only
+            a = v.accel
+            qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(
+                a[0], a[1], a[2], 0.0, mass, g, tilt, az_min, az_max
+            )
+            push_setpoint(lab.lring, lab.lcount, i, t, (qw, qx, qy, qz), thrust, True)
+            return
+        if v.mode == MODE_LAND:
+            speed = self.land_speed(v)
+            if self.on_floor(v) and v.target is not None and v.target[2] < 0.0:
+                v.armed, v.mode = False, MODE_MANUAL  # landed: disarm
+                self.say(v, f"landed, disarmed at ({x[i, X.P]:.2f}, {x[i, X.P + 1]:.2f}) m")
+                push_setpoint(lab.lring, lab.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
+                return
+            v.blind = v.blind or self.no_position(v, t)
+            if v.blind:  # no position: level, down at the land speed, no horizontal hold
+                if v.target is not None:
+                    v.target[2] = max(-0.3, v.target[2] - speed * dt)
+                level = (1.0, 0.0, 0.0, 0.0)
+                push_setpoint(lab.lring, lab.lcount, i, t, level, self.climb_force(i, -speed, level), True)
+                return
+        target = v.target  # always set in LAND, TAKEOFF and RTL (on entry)
+        if target is not None and v.mode in (MODE_LAND, MODE_TAKEOFF, MODE_OFFBOARD, MODE_RTL):
+            fv = v.vel if v.mode == MODE_OFFBOARD else _ZERO3
+            fa = v.accel if v.mode == MODE_OFFBOARD else _ZERO3
+            if v.mode in (MODE_TAKEOFF, MODE_RTL) and target[2] < v.climb_to:
+                # a jerk-free climb: up to the climb speed, braking so as to stop at the height
+                vmax, amax = self.climb_limits(v)
+                brake = math.sqrt(2.0 * amax * max(0.0, v.climb_to - target[2]))
+                v_new = min(vmax, brake, v.climb_v + amax * dt)
+                # the climb profile's own velocity and acceleration, fed forward
+                fv, fa = np.array((0.0, 0.0, v_new)), np.array((0.0, 0.0, (v_new - v.climb_v) / dt))
+                v.climb_v = v_new
+                target[2] = min(v.climb_to, target[2] + v.climb_v * dt)
+                if target[2] >= v.climb_to and v.mode == MODE_TAKEOFF:
+                    self.takeoff_done(v)
+            elif v.mode == MODE_RTL:  # at the return height: over the pad, then land
+                pad = lab.st.pads[i]
+                target[0], target[1] = pad[0], pad[1]
+                if math.hypot(x[i, X.P] - pad[0], x[i, X.P + 1] - pad[1]) < 0.2:
+                    v.mode = MODE_LAND
+                    self.say(v, "RTL over its pad: landing")
+            tgt = target.copy()
+            if v.mode == MODE_LAND:
+                target[2] = max(-0.3, target[2] - self.land_speed(v) * dt)
+                tgt = target
+            ax, ay, az = loop.acceleration(
+                x[i, X.P : X.P + 3], x[i, X.V : X.V + 3], tgt, fv, fa, dt, bool(x[i, X.GROUND] < 0.5)
+            )
+            qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(
+                ax, ay, az, 0.0, mass, g, tilt, az_min, az_max
+            )
+            push_setpoint(lab.lring, lab.lcount, i, t, (qw, qx, qy, qz), thrust, True)
+        elif v.mode == MODE_OFFBOARD:
+            force = self.climb_force(i, 0.0, v.att) if v.level_hold else self.attitude_thrust(v)
+            push_setpoint(lab.lring, lab.lcount, i, t, v.att, force, True)
+        else:  # armed, not in offboard: idle on the floor
+            push_setpoint(lab.lring, lab.lcount, i, t, (1.0, 0.0, 0.0, 0.0), idle, True)
+
+    # ---- telemetry out ----------------------------------------------------------------
+    def telemetry(self, v: SitlVehicle, t: float) -> None:
+        """Send every stream of ``v`` that is due at lab time ``t`` [s] (HEARTBEAT at 1 Hz,
+        the others at the firmware's default rates or as the station asked)."""
+        lab = self.lab
+        if lab.faults.active("link-stop", v.name, t):
+            if not v.link_stopped:
+                v.link_stopped = True
+                self.say(v, "link silent (fault)")
+            return
+        for typ, due in list(v.next_send.items()):
+            if t < due:
+                continue
+            hz = 1.0 if typ == "HEARTBEAT" else v.rates.get(typ, 0.0)
+            if hz <= 0.0:
+                del v.next_send[typ]
+                continue
+            nxt = due + 1.0 / hz
+            v.next_send[typ] = nxt if nxt > t else t + 1.0 / hz  # behind: skip, no burst
+            with contextlib.suppress(OSError):  # no ground station yet
+                self.send_stream(v, typ, t)
+
+    def send_stream(self, v: SitlVehicle, typ: str, t: float) -> None:
+        """One message of stream ``typ`` at lab time ``t`` [s], from the vehicle's true state
+        (its estimator is taken as perfect, the faults aside)."""
+        lab = self.lab
+        i = v.index
+        mav = v.conn.mav
+        ms = int(t * 1000) & 0xFFFFFFFF
+        if typ == "LOCAL_POSITION_NED":
+            x, y, z = enu_to_ned(lab.x[i, X.P : X.P + 3])
+            if lab.faults.active("estimate-jump", v.name, t):
+                z -= 1.0  # its estimator believes it is 1 m higher (NED z is down)
+            vx, vy, vz = enu_to_ned(lab.x[i, X.V : X.V + 3])
+            mav.local_position_ned_send(ms, x, y, z, vx, vy, vz)
+        elif typ in ("ATTITUDE_QUATERNION", "ATTITUDE"):
+            q = quat_enu_to_ned(lab.x[i, X.Q : X.Q + 4])
+            w = lab.x[i, X.W : X.W + 3]
+            if typ == "ATTITUDE_QUATERNION":
+                mav.attitude_quaternion_send(ms, *q, w[0], -w[1], -w[2])
+            else:
+                mav.attitude_send(ms, *quat_to_euler_frd(q), w[0], -w[1], -w[2])
+        elif typ == "SYS_STATUS":
+            mav.sys_status_send(0, 0, 0, 500, 16000, -1, 90, 0, 0, 0, 0, 0, 0)
+        elif typ == "HEARTBEAT":
+            ml = self.mu.mavlink
+            base = (ml.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0) | ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            custom, ap = self.heartbeat_mode(v)
+            mav.heartbeat_send(
+                ml.MAV_TYPE_QUADROTOR,
+                ap,
+                base,
+                custom,
+                ml.MAV_STATE_ACTIVE if v.armed else ml.MAV_STATE_STANDBY,
+            )

@@ -1,0 +1,128 @@
+"""The simulated lab's firmware parts (formflight.worlds.sitl.firmware, .px4, .ardupilot,
+.vehicle): the onboard position loop in closed form, and the parameters each firmware flies
+by. The flights themselves are in tests/test_sitl.py and tests/test_station.py."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from formflight.interfaces.link import tuning
+from formflight.scenario import load_scenario
+from formflight.worlds.sitl import SitlLab
+from formflight.worlds.sitl.ardupilot import ArduPilot
+from formflight.worlds.sitl.px4 import Px4
+from formflight.worlds.sitl.vehicle import PositionLoop
+
+G = 9.794
+
+
+def fly_axis(loop: PositionLoop, axis: int, target: float, t_end: float, push: float = 0.0) -> np.ndarray:
+    """A point mass under the loop's acceleration command (plus a constant ``push``
+    [m/s^2]) toward ``target`` on one axis, from rest at 0: its positions every 1 ms."""
+    p, v = np.zeros(3), np.zeros(3)
+    r = np.zeros(3)
+    r[axis] = target
+    out = []
+    dt = 0.001
+    for _ in range(int(t_end / dt)):
+        a = np.array(loop.acceleration(p, v, r, np.zeros(3), np.zeros(3), dt, True))
+        a[axis] += push
+        v += a * dt
+        p += v * dt
+        out.append(p[axis])
+    return np.array(out)
+
+
+def px4_loop(**params: float) -> PositionLoop:
+    xy, z, tilt = Px4.cascade_gains(None, {**Px4.onboard_defaults, **params})  # type: ignore[arg-type]
+    return PositionLoop((xy[0], xy[0], z[0]), (xy[1], xy[1], z[1]), (xy[2], xy[2], z[2]), tilt, -G, G)
+
+
+def test_the_cascade_closes_a_step_without_overshoot():
+    """PX4's vertical gains (MPC_Z_P 1, MPC_Z_VEL_P_ACC 4, MPC_Z_VEL_I_ACC 2): the closed
+    loop (4 s + 2) / (s^3 + 4 s^2 + 6 s + 2) has no overshoot and settles to the target."""
+    z = fly_axis(px4_loop(), 2, 1.0, 12.0)
+    assert z.max() <= 1.0 + 1e-3
+    assert abs(z[-1] - 1.0) < 0.01
+    # about 3 s to within 3 %: the slow real pole at -0.47 1/s
+    assert 2.0 < np.argmax(z > 0.97) * 0.001 < 4.5
+
+
+def test_the_velocity_integral_removes_a_constant_push():
+    x = fly_axis(px4_loop(), 0, 0.5, 40.0, push=0.5)
+    assert abs(x[-1] - 0.5) < 0.005
+
+
+def test_without_the_integral_a_push_leaves_the_offset_of_the_proportional_loops():
+    """Velocity I = 0: the steady offset is push / (k_pos k_vel)."""
+    x = fly_axis(px4_loop(MPC_XY_VEL_I_ACC=0.0), 0, 0.0, 40.0, push=0.5)
+    assert math.isclose(x[-1], 0.5 / (0.95 * 1.8), rel_tol=1e-3)
+
+
+@pytest.fixture(params=["px4", "ardupilot"])
+def lab(request):
+    lb = SitlLab(
+        load_scenario("paper"), base_port=0, mocap_port=0, dialect=request.param, estimator="onboard"
+    )
+    yield lb
+    lb.close()
+
+
+def test_each_firmware_flies_its_own_onboard_parameters(lab):
+    v = lab.vehicles[0]
+    loop = v.loop
+    if lab.dialect == "px4":
+        assert (
+            loop.k_pos == (0.95, 0.95, 1.0)
+            and loop.k_vel == (1.8, 1.8, 4.0)
+            and loop.k_vel_i == (0.4, 0.4, 2.0)
+        )
+        assert math.isclose(loop.tilt_rad, math.radians(45.0))
+        thr_min = 0.12
+    else:
+        assert (
+            loop.k_pos == (1.0, 1.0, 1.0)
+            and loop.k_vel == (2.0, 2.0, 5.0)
+            and loop.k_vel_i == (1.0, 1.0, 0.0)
+        )
+        assert math.isclose(loop.tilt_rad, math.radians(30.0))  # ANGLE_MAX 3000 cdeg
+        thr_min = 0.15
+    g = float(lab.sc.vehicle.gravity_m_s2)
+    mass = float(lab.sc.vehicle.mass_kg)
+    hover = float(lab.hover_true[0])
+    assert math.isclose(loop.az_min, g * (thr_min / hover - 1.0))
+    assert math.isclose(loop.az_max, lab.fmax_total[0] / mass - g)
+    # the station's gains are not the onboard loop's
+    assert loop.k_vel[0] != lab.sc.control.kd
+
+
+def test_onboard_parameters_are_the_vehicles_and_can_be_set(lab):
+    own = Px4.onboard_defaults if lab.dialect == "px4" else ArduPilot.onboard_defaults
+    v = lab.vehicles[0]
+    assert set(own) <= set(v.params) and set(tuning.PARAMS[lab.dialect]) <= set(v.params)
+    # what the station reads stays in the link's tables; the emulator's own are not there
+    assert not set(own) & set(tuning.DEFAULTS[lab.dialect])
+    name = "MPC_XY_P" if lab.dialect == "px4" else "PSC_POSXY_P"
+    lb2 = SitlLab(
+        load_scenario("paper"),
+        base_port=0,
+        mocap_port=0,
+        dialect=lab.dialect,
+        estimator="onboard",
+        params={name: 0.5},
+    )
+    try:
+        assert lb2.vehicles[0].loop.k_pos[:2] == (0.5, 0.5)
+    finally:
+        lb2.close()
+
+
+def test_ardupilot_reports_its_learned_hover_throttle():
+    lb = SitlLab(load_scenario("paper"), base_port=0, mocap_port=0, dialect="ardupilot", hover_throttle=0.42)
+    try:
+        assert lb.vehicles[0].params["MOT_THST_HOVER"] == 0.42
+    finally:
+        lb.close()
