@@ -17,4 +17,4 @@ print(
 )
 
 x = result.log.field("x", "follower1")  # true x of the follower, one value per log tick
-paper_figures(result.log, Path("out_example"))
+paper_figures(result.log, Path("out") / "paper_run")  # out/ is ignored by git

@@ -59,11 +59,12 @@ def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert (tmp_path / "cache" / precompile.STAMP).exists()
     assert out["warm_before"] is False and out["warm_after"] is True
-    for name in (*loop.HELPER_PART, "sosfiltfilt"):
+    for name in loop.HELPER_PART:
         # compiled by the helper process, loaded here from the disk cache, never recompiled
         assert out[name] == {"n_signatures": 1, "hits": 1, "misses": 0}, name
-    for name in loop.MAIN_PART:
-        # each compiled here once, for the one signature advance calls it through
+    for name in (*loop.MAIN_PART, "sosfiltfilt"):
+        # each compiled here once (advance's stages for the one signature advance calls them
+        # through; the metrics' filter while the helper compiles its part)
         assert out[name]["n_signatures"] == 1, name
     # the same numbers as this process's ordinary compile
     here = simulate(with_overrides(load_scenario("paper"), OVERRIDES), seed=5)

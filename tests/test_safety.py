@@ -21,6 +21,7 @@ from formflight.ground.safety import (
     RULE_NAMES,
     RULE_SEPARATION,
     SF,
+    act,
     fence_rule,
     judge,
     log_onsets,
@@ -48,8 +49,12 @@ def test_the_rules_tuple_is_the_whole_row_in_order():
 
 
 def safety_tick(cs, sft, t, ev, evn):
-    """One control tick's safety work, as formflight.worlds.loop.advance does it."""
-    if judge(cs, sft, t):
+    """One control tick's safety work, as the loop's safety stage does it
+    (formflight.worlds.loop._safety, less its arena-exit event on the true state)."""
+    changed, holds = judge(cs, sft, t)
+    if holds and sft[SF.ACT] > 0.5:
+        act(cs, sft)
+    if changed:
         log_onsets(cs, t, ev, evn)
 
 

@@ -30,7 +30,7 @@ NAMES = ("leader", "follower1")
 def station(tmp_path, sc=None, **safety) -> GroundStation:
     sc = sc or load_scenario(FAULTS)
     links = {n: "udp:127.0.0.1:9" for n in NAMES}
-    cfg = SafetyConfig(min_separation_m=0.6 * sc.formation.min_separation_m, **safety)
+    cfg = SafetyConfig.from_scenario(sc, min_separation_m=0.6 * sc.formation.min_separation_m, **safety)
     gs = GroundStation(sc, "mavlink", links, tmp_path / "log", safety=cfg, live=False)
     # "mavlink" spares the tests a mocap reader process; the rules are checked as with mocap
     # (the margin for estimates has a test of its own)

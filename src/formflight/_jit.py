@@ -12,16 +12,94 @@ function on a cold cache.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal, TypedDict
+import operator
+from typing import TYPE_CHECKING, Any, Literal, TypedDict
 
 from . import cache
 
 cache.configure()  # before numba compiles or loads anything
 
 from numba import njit  # noqa: E402
+from numba.core import ir  # noqa: E402
+from numba.core.rewrites import Rewrite, register_rewrite  # noqa: E402
+
+from .layout import _LayoutMethods  # noqa: E402
 
 if TYPE_CHECKING:
     from numba.core.decorators import _JITWrapper
+
+
+@register_rewrite("before-inference")
+class _FoldLayoutOffsets(Rewrite):
+    """``LAYOUT.FIELD`` in a compiled function -> the constant offset, before typing, and the
+    sums of such constants (``CS.REF + CH.OUT1 + 1``) -> one constant.
+
+    numba would otherwise type each access as an attribute of a constant named tuple, lower
+    it as a value extracted from a constant struct and type every addition of two offsets:
+    the same machine code once LLVM has folded it, but typing and lowering steps that made
+    a cold compile about 40 % slower (11.8 s against 8.4 s in one process, measured). With
+    the rewrite the IR is what literal offsets gave (the layouts: :mod:`formflight.layout`)."""
+
+    def match(self, func_ir: Any, block: Any, typemap: Any, calltypes: Any) -> bool:
+        self.func_ir = func_ir
+        self.block = block
+        self.layouts = {}
+        for inst in block.body:
+            if isinstance(inst, ir.Assign) and isinstance(inst.value, ir.Expr) and inst.value.op == "getattr":
+                try:
+                    base = func_ir.get_definition(inst.value.value)
+                except KeyError:
+                    continue
+                if isinstance(base, (ir.Global, ir.FreeVar)) and isinstance(base.value, _LayoutMethods):
+                    self.layouts[inst.value.value.name] = base.value
+        return bool(self.layouts)
+
+    def apply(self) -> Any:
+        consts: dict[str, int] = {}  # variables of this block that hold a known int
+        touched: set[str] = set(self.layouts)  # variables whose only reads may be folded away
+        for inst in self.block.body:
+            if not isinstance(inst, ir.Assign):
+                continue
+            v = inst.value
+            if isinstance(v, ir.Const) and type(v.value) is int:
+                consts[inst.target.name] = v.value
+            elif isinstance(v, ir.Expr) and v.op == "getattr" and v.value.name in self.layouts:
+                off = getattr(self.layouts[v.value.name], v.attr, None)
+                if type(off) is int:
+                    inst.value = ir.Const(off, v.loc)
+                    consts[inst.target.name] = off
+            elif (
+                isinstance(v, ir.Expr)
+                and v.op in ("binop", "inplace_binop")
+                and v.fn in (operator.add, operator.sub)
+                and v.lhs.name in consts
+                and v.rhs.name in consts
+                and (v.lhs.name in touched or v.rhs.name in touched)
+            ):
+                a, b = consts[v.lhs.name], consts[v.rhs.name]
+                inst.value = ir.Const(a + b if v.fn is operator.add else a - b, v.loc)
+                consts[inst.target.name] = inst.value.value
+                touched |= {v.lhs.name, v.rhs.name, inst.target.name}
+        # the loads of the layouts and the partial sums are dead now: drop them, so that
+        # they are neither typed nor lowered (numba's temporaries, "$...", are assigned once)
+        used = {
+            var.name
+            for blk in self.func_ir.blocks.values()
+            for i in blk.body
+            for var in i.list_vars()
+            if not (isinstance(i, ir.Assign) and i.target.name == var.name)
+        }
+        self.block.body = [
+            i
+            for i in self.block.body
+            if not (
+                isinstance(i, ir.Assign)
+                and i.target.name in touched
+                and i.target.name.startswith("$")
+                and i.target.name not in used
+            )
+        ]
+        return self.block
 
 
 class _Options(TypedDict):

@@ -6,12 +6,12 @@ inference and lowering (``docs/performance.md``). The loop (:func:`formflight.wo
 calls its stages (physics, mocap capture and delivery, control, link, autopilot, log)
 through function pointers, so the loop and every stage compile independently of each
 other: on a cold cache a helper process compiles one part into the shared on-disk cache
-(:data:`HELPER_TARGETS`) while this process compiles the other, then loads the helper's
-part from the cache (:func:`ensure_compiled`; the parts: ``formflight.worlds.loop.HELPER_PART``
-and ``MAIN_PART``). This module is the mechanism only: it names what the helper compiles
-and imports none of it. The compiled code is the same either way: the helper
-is only a way to get there sooner, and if it fails for any reason this process compiles
-whatever is missing itself.
+(:data:`HELPER_TARGETS`) while this process compiles the other and :data:`MAIN_TARGETS`,
+then loads the helper's part from the cache (:func:`ensure_compiled`; the parts:
+``formflight.worlds.loop.HELPER_PART`` and ``MAIN_PART``). This module is the mechanism
+only: it names what the helper compiles and imports none of it. The compiled code is the
+same either way: the helper is only a way to get there sooner, and if it fails for any
+reason this process compiles whatever is missing itself.
 
 A stamp file in the cache folder (which is keyed by a hash of formflight's source, see
 ``formflight.cache``) records that the cache is complete; a file lock
@@ -30,6 +30,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -52,14 +53,25 @@ HELPER_TIMEOUT_S = 300.0
 PRUNE_AFTER_DAYS = 14.0  # other versions' caches unused for this long are removed
 
 #: what the helper process compiles, as ``module:function`` (named, not imported: this module
-#: is below the loop in the import order): the loop's helper part, then the metrics' filter,
-#: which the first process needs only once the run is over
-HELPER_TARGETS = ("formflight.worlds.loop:compile_helper_part", "formflight.studies.spectral:compile_kernel")
+#: is below the loop in the import order): the loop's helper part
+HELPER_TARGETS = ("formflight.worlds.loop:compile_helper_part",)
+#: what this process compiles after its own part of the loop and before it waits for the
+#: helper: the metrics' filter, which it needs only once the run is over. The split
+#: balances the measured compile times (the helper's part of the loop is the longer one)
+MAIN_TARGETS = ("formflight.studies.spectral:compile_kernel",)
 
 
-_begun = False
-_thread: threading.Thread | None = None
-_helper: subprocess.Popen | None = None
+@dataclass
+class _HelperState:
+    """This process's helper: whether :func:`begin` has run, the helper process it started
+    and the thread that waits for it (one per process; nothing else is kept between calls)."""
+
+    begun: bool = False
+    process: subprocess.Popen | None = None
+    thread: threading.Thread | None = None
+
+
+_HELPER = _HelperState()
 
 
 def mark_used() -> None:
@@ -129,10 +141,9 @@ def begin() -> None:
 
     The lock file is held only while the helper runs, by a thread that waits for it, so
     no process ever waits on another that could be waiting on it."""
-    global _begun, _thread, _helper
-    if _begun or not _wanted():
+    if _HELPER.begun or not _wanted():
         return
-    _begun = True
+    _HELPER.begun = True
     cache = _cache_dir()
     assert cache is not None
     if (cache / STAMP).exists():
@@ -157,7 +168,7 @@ def begin() -> None:
         fh.close()
         return
 
-    _helper = helper
+    _HELPER.process = helper
 
     def wait() -> None:
         try:
@@ -169,17 +180,17 @@ def begin() -> None:
             fcntl.flock(fh, fcntl.LOCK_UN)
             fh.close()
 
-    _thread = threading.Thread(target=wait, name="formflight-precompile", daemon=True)
-    _thread.start()
+    _HELPER.thread = threading.Thread(target=wait, name="formflight-precompile", daemon=True)
+    _HELPER.thread.start()
 
 
 def cancel() -> None:
     """Stop the helper if it is still compiling (the command it was started for ended
     early, e.g. on a user error); what it already wrote to the cache stays valid."""
-    if _helper is not None and _helper.poll() is None:
-        _helper.kill()
-    if _thread is not None:
-        _thread.join()
+    if _HELPER.process is not None and _HELPER.process.poll() is None:
+        _HELPER.process.kill()
+    if _HELPER.thread is not None:
+        _HELPER.thread.join()
 
 
 def ensure_compiled(compile_main: Callable[[], None], load_helper_part: Callable[[], None]) -> float | None:
@@ -193,8 +204,10 @@ def ensure_compiled(compile_main: Callable[[], None], load_helper_part: Callable
         return None
     t0 = time.perf_counter()
     compile_main()
-    if _thread is not None:
-        _thread.join()
+    for target in MAIN_TARGETS:
+        _run(target)
+    if _HELPER.thread is not None:
+        _HELPER.thread.join()
     else:  # a helper of another process may be compiling: wait until it is done
         with open(cache / (STAMP + ".lock"), "a+") as fh:
             fcntl.flock(fh, fcntl.LOCK_EX)
@@ -209,11 +222,16 @@ def ensure_compiled(compile_main: Callable[[], None], load_helper_part: Callable
     return dt
 
 
+def _run(target: str) -> None:
+    """Call ``module:function``."""
+    module, function = target.split(":")
+    getattr(importlib.import_module(module), function)()
+
+
 def _helper_main() -> int:
     """The helper process: run each of :data:`HELPER_TARGETS`."""
     for target in HELPER_TARGETS:
-        module, function = target.split(":")
-        getattr(importlib.import_module(module), function)()
+        _run(target)
     return 0
 
 

@@ -87,7 +87,7 @@ def safety_params(sf: np.ndarray) -> tuple[float, ...]:
     )  # fmt: skip
 
 
-@inline_kernel
+@kernel
 def fence_rule(sft: tuple[float, ...], px: float, py: float, pz: float) -> tuple[int, int]:
     """The one fence test (``sft``: :func:`safety_params`): (rule, action) for a position
     [m; mocap frame]: outside the arena ``(RULE_ARENA, ACT_KILL or ACT_LAND)``, outside the
@@ -101,7 +101,7 @@ def fence_rule(sft: tuple[float, ...], px: float, py: float, pz: float) -> tuple
     return -1, ACT_NONE
 
 
-@inline_kernel
+@kernel
 def too_close(min_m: float, a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
     """The separation rule for one pair of positions [m]: their distance if both are above
     :data:`SEPARATION_MIN_Z_M` and they are closer than ``min_m``, else -1."""
@@ -153,7 +153,7 @@ def airborne(leader_phase: int) -> bool:
     return leader_phase != PH_PREFLIGHT and leader_phase != PH_ARMED and leader_phase != PH_LANDED
 
 
-@inline_kernel
+@kernel
 def _force_land(cs: np.ndarray, i: int, phase: int) -> None:
     """Land vehicle ``i`` (``phase`` PH_LAND), or kill it (PH_LANDED: motors off); a
     leader's landing lands the followers."""
@@ -167,17 +167,17 @@ def _force_land(cs: np.ndarray, i: int, phase: int) -> None:
 
 
 @inline_kernel
-def judge(cs: np.ndarray, sft: tuple[float, ...], t: float) -> bool:
+def judge(cs: np.ndarray, sft: tuple[float, ...], t: float) -> tuple[bool, bool]:
     """The rules on the controller's state ``cs`` (N, CS.SIZE) at time t [s] (``sft``:
     :func:`safety_params`): this tick's bits per vehicle go to ``cs[i, CS.SAFETY_NOW]``
-    and, with ``SF.ACT``, the decisions are applied while a rule holds, as ``fly`` applies
-    them. Returns whether any vehicle's bits differ from the last tick's
-    (``cs[i, CS.SAFETY]``): then :func:`log_onsets` must run. No call with array arguments
+    (:func:`act` applies their decisions). Returns (whether any vehicle's bits differ from
+    the last tick's, ``cs[i, CS.SAFETY]``: then :func:`log_onsets` must run; whether any
+    rule holds now: then, with ``SF.ACT``, :func:`act` must run). No call with array arguments
     in here: a compiled function containing one pays reference counts at every call, even
     when the call is not taken (about 24 ns), and this runs at every control tick."""
     n = cs.shape[0]
     if not airborne(int(cs[0, CS.PHASE])):
-        return False
+        return False, False
     o = CS.OWN + CH.P
     changed = False  # any rule holding now or at the last tick
     for i in range(n):
@@ -196,16 +196,29 @@ def judge(cs: np.ndarray, sft: tuple[float, ...], t: float) -> bool:
         changed = changed or bits != 0 or cs[i, CS.SAFETY] != 0.0
     first, second, _ = _first_close_pair(cs, o, cs, CS.SAFETY_JUDGED, sft[SF.MINSEP])
     if first < 0 and not changed:
-        return False  # nothing holds and nothing held: the common case
+        return False, False  # nothing holds and nothing held: the common case
     if first >= 0:
         cs[first, CS.SAFETY_NOW] = float(int(cs[first, CS.SAFETY_NOW]) | 1 << RULE_SEPARATION)
         cs[second, CS.SAFETY_NOW] = float(int(cs[second, CS.SAFETY_NOW]) | 1 << RULE_SEPARATION)
-    act = sft[SF.ACT] > 0.5
     differs = False
+    holds = False
+    for i in range(n):
+        differs = differs or int(cs[i, CS.SAFETY_NOW]) != int(cs[i, CS.SAFETY])
+        holds = holds or cs[i, CS.SAFETY_NOW] != 0.0
+    return differs, holds
+
+
+@kernel
+def act(cs: np.ndarray, sft: tuple[float, ...]) -> None:
+    """Apply the decisions of the rules that hold this tick (``cs[i, CS.SAFETY_NOW]``, as
+    :func:`judge` left them), as ``fly`` applies them: forced phases in ``cs[:, CS.FORCE]``
+    (a landing leader lands the followers; a lost vehicle's others do ``SF.ON_LOSS``). The
+    simulator calls it with ``SF.ACT`` set, after :func:`judge`; a separate compiled
+    function, so that the rules' common path (nothing holds) stays small to compile."""
+    n = cs.shape[0]
     for i in range(n):
         now = int(cs[i, CS.SAFETY_NOW])
-        differs = differs or now != int(cs[i, CS.SAFETY])
-        if not act or now == 0:
+        if now == 0:
             continue
         if now & (1 << RULE_MOCAP_LOST):
             _force_land(cs, i, PH_LAND)
@@ -222,7 +235,6 @@ def judge(cs: np.ndarray, sft: tuple[float, ...], t: float) -> bool:
         if now & (1 << RULE_SEPARATION):
             for j in range(n):
                 _force_land(cs, j, PH_LAND)
-    return differs
 
 
 @inline_kernel

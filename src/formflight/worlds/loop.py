@@ -33,7 +33,7 @@ from .. import precompile
 from .._jit import inline_kernel, kernel, stage_kernel
 from ..events import EV_ARENA_EXIT, log_event
 from ..ground.mission import CS, consume_sample, control_tick, controller_log_row
-from ..ground.safety import RULE_ARENA, fence_rule, judge, log_onsets, safety_params
+from ..ground.safety import RULE_ARENA, SF, act, fence_rule, judge, log_onsets, safety_params
 from ..interfaces.link.simulated import LC, send
 from ..interfaces.mocap.simulated import MR, capture_frame
 from ..log import LOG
@@ -52,6 +52,7 @@ if TYPE_CHECKING:
     SendFn = Callable[[_A, int, _A, _A, int, float, float, _A], None]
     AutopilotFn = Callable[[_A, _A, _A, _A, _A, _A, _A, float, float], int]
     WriteLogFn = Callable[[_A, _A, _A, _A, _A, int, float], None]
+    SafetyFn = Callable[[_A, _A, _A, _A, float, _A, _A], None]
 
 
 @dataclass
@@ -272,6 +273,7 @@ def advance(
     send_packet: SendFn,
     autopilot: AutopilotFn,
     write_log: WriteLogFn,
+    safety: SafetyFn,
     x: np.ndarray,
     vp: np.ndarray,
     cp: np.ndarray,
@@ -305,7 +307,6 @@ def advance(
     The indirect calls cost 4-7 % of the loop at two vehicles, less with more (each call
     serves every vehicle); ``docs/performance.md`` has the measurements."""
     n = x.shape[0]
-    sft = safety_params(sf)  # by value into the safety tick (no array to count references of)
     dt = gp[GP.DT]
     fm, fc, fl, fa, flog = gp[GP.FM], gp[GP.FC], gp[GP.FL], gp[GP.FA], gp[GP.FLOG]
     mlat, llat = gp[GP.MLAT], gp[GP.LLAT]
@@ -331,15 +332,8 @@ def advance(
         if t >= t_c - eps:
             for i in range(n):
                 consume(cs, cp, mring, i, t, mlat, clock[CLK.KM], ev, evn)
-            if judge(cs, sft, t):  # the safety rules, before control as in the station
-                log_onsets(cs, t, ev, evn)
+            safety(cs, x, sp, sf, t, ev, evn)  # the safety rules, before control as in the station
             control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
-            for i in range(n):  # the truth leaving the arena: the one fence test, on the true state
-                rule, _ = fence_rule(sft, x[i, X.P], x[i, X.P + 1], x[i, X.P + 2])
-                out = rule == RULE_ARENA
-                if out and sp[i, SP.OUTSIDE] < 0.5:
-                    log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X.P + 2])
-                sp[i, SP.OUTSIDE] = 1.0 if out else 0.0
             clock[CLK.KC] += 1
             t_c = clock[CLK.KC] / fc
         if t >= t_l - eps:
@@ -361,10 +355,44 @@ def advance(
     tnow[0] = t
 
 
-def stages() -> tuple[IntegrateFn, CaptureFn, ConsumeFn, ControlFn, SendFn, AutopilotFn, WriteLogFn]:
+@stage_kernel
+def _safety(
+    cs: np.ndarray, x: np.ndarray, sp: np.ndarray, sf: np.ndarray, t: float, ev: np.ndarray, evn: np.ndarray
+) -> None:
+    """The safety rules at a control tick (:mod:`formflight.ground.safety`): ``judge``, and
+    the onsets logged when any vehicle's rules changed; then the truth leaving the arena,
+    the one fence test on the true state (event ``arena_exit``). A stage of its own, called
+    through a pointer as the others are: it compiles apart from :func:`advance` (and on the
+    helper process on a cold cache), which inlining it would make several seconds longer."""
+    sft = safety_params(sf)  # by value into the rules (no array to count references of)
+    changed, holds = judge(cs, sft, t)
+    if holds and sft[SF.ACT] > 0.5:
+        act(cs, sft)
+    if changed:
+        log_onsets(cs, t, ev, evn)
+    for i in range(x.shape[0]):
+        rule, _ = fence_rule(sft, x[i, X.P], x[i, X.P + 1], x[i, X.P + 2])
+        out = rule == RULE_ARENA
+        if out and sp[i, SP.OUTSIDE] < 0.5:
+            log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X.P + 2])
+        sp[i, SP.OUTSIDE] = 1.0 if out else 0.0
+
+
+def stages() -> tuple[
+    IntegrateFn, CaptureFn, ConsumeFn, ControlFn, SendFn, AutopilotFn, WriteLogFn, SafetyFn
+]:
     """The loop's stages in the order :func:`advance` takes them: physics, mocap capture,
-    mocap delivery, control, link, autopilot, log."""
-    return (_integrate, capture_frame, _consume_mocap, control_tick, send, autopilot_tick, _write_log)
+    mocap delivery, control, link, autopilot, log, safety."""
+    return (
+        _integrate,
+        capture_frame,
+        _consume_mocap,
+        control_tick,
+        send,
+        autopilot_tick,
+        _write_log,
+        _safety,
+    )
 
 
 def timed_advance(world: World, t_stop: float) -> float:
@@ -438,9 +466,9 @@ def push_setpoint(
 
 #: which stages each process compiles; the split balances the measured compile times
 #: (this process also compiles what loading a scenario and building a world need)
-HELPER_PART = ("control_tick", "_integrate", "capture_frame", "send", "_write_log")
+HELPER_PART = ("control_tick", "_integrate", "_safety")
 
-MAIN_PART = ("_consume_mocap", "autopilot_tick", "advance")
+MAIN_PART = ("_consume_mocap", "autopilot_tick", "capture_frame", "send", "_write_log", "advance")
 
 #: dtype and number of dimensions of every :class:`World` array: all the
 #: helper needs to know to compile for any scenario (tests check it against built worlds)
@@ -472,6 +500,7 @@ def signatures(w: World) -> dict[str, tuple]:
             (t(w.x), t(w.vp), t(w.op), t(w.sp), t(w.fcmd), t(w.lring), t(w.lcount), f8, f8),
         ),
         "_write_log": (none, (t(w.x), t(w.cs), t(w.sp), t(w.log_t), t(w.log), i8, f8)),
+        "_safety": (none, (t(w.cs), t(w.x), t(w.sp), t(w.sf), f8, t(w.ev), t(w.evn))),
     }
     out = {}
     for fn in stages():

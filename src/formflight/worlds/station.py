@@ -122,16 +122,16 @@ TAKEOFF_RETRY_S = 0.5  # ArduPilot GUIDED: MAV_CMD_NAV_TAKEOFF repeated until ac
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """The station's safety settings: the scenario's ``[safety]`` values
-    (:meth:`from_scenario`), which ``fly``'s options override, plus the link watchdog and
-    the plausibility limit, which only a flight has."""
+    """The station's safety settings: the scenario's ``[safety]`` values and its vehicles'
+    plausible speed (:meth:`from_scenario`, the one source of their defaults), which
+    ``fly``'s options override, plus the link watchdog, which only a flight has."""
 
-    geofence_margin_m: float = 0.15
-    min_separation_m: float = 0.5
-    mocap_timeout_s: float = 0.1
-    link_timeout_s: float = 1.5
-    max_speed_m_s: float = 12.0  # Table I: faster mocap jumps are implausible
-    others_on_loss: str = "land"  # "land" | "hold" | "continue"
+    geofence_margin_m: float
+    min_separation_m: float
+    mocap_timeout_s: float
+    others_on_loss: str  # "land" | "hold" | "continue"
+    max_speed_m_s: float  # Table I's 12 m/s (vehicle.max_speed_m_s): faster mocap jumps are implausible
+    link_timeout_s: float = 1.5  # a flight's own: no valid message for this long [s]
 
     @classmethod
     def from_scenario(cls, sc: Scenario, **overrides: Any) -> SafetyConfig:
@@ -142,6 +142,7 @@ class SafetyConfig:
             "min_separation_m": s.separation_fraction * sc.formation.min_separation_m,
             "mocap_timeout_s": s.mocap_timeout_s,
             "others_on_loss": s.on_loss,
+            "max_speed_m_s": sc.vehicle.max_speed_m_s,
         }
         return cls(**{**own, **{k: v for k, v in overrides.items() if v is not None}})
 

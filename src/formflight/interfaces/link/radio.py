@@ -5,7 +5,7 @@ station talks to the relay's port, the relay forwards each datagram after it has
 the air" (queued behind earlier bytes at ``baud / 10`` bytes per second, plus the latency),
 or drops it with probability ``loss``; the same in the other direction. A serial radio such
 as an XBee at 57600 baud carries 5760 B/s, which is what makes a 100 Hz setpoint stream fall
-behind (INTERFACES.md).
+behind (docs/lab-guide.md, "Radios: one link per vehicle").
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Simulated radio link from the ground station to each vehicle: send rate, latency, loss.
 
 The ground station computes commands at the control rate and the link sends the newest one
-at its own rate (a 57600-baud XBee cannot carry 200 Hz; see INTERFACES.md). Each packet is
+at its own rate (a 57600-baud XBee cannot carry 200 Hz; docs/lab-guide.md, "Radios"). Each packet is
 lost with probability ``loss`` (independently) or arrives ``latency_s`` later. The vehicle
 uses the newest packet that has arrived. Default: 50 Hz, 10 ms, 1 % loss: 50 Hz attitude
 setpoints (51 B) plus 30 Hz mocap forwarding fit a 57600-baud radio with margin.
