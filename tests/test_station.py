@@ -437,7 +437,10 @@ def test_station_killed_vehicles_land_in_place(tmp_path, dialect):
         began = re.search(rf"{name}: failsafe land \([^)]*\) {xy}", lab.output)
         down = re.search(rf"{name}: landed, disarmed {xy}", lab.output)
         start, end = np.array([float(began[1]), float(began[2])]), np.array([float(down[1]), float(down[2])])
-        assert np.hypot(*(end - start)) < 0.2, (name, start, end)  # the landing itself: in place
+        # the landing itself: in place (the firmware's position loop stops it from the
+        # formation speed, 0.5 m/s, within 0.21 m at its default gains; blind, with no
+        # horizontal hold, it would drift about 1 m on the way down)
+        assert np.hypot(*(end - start)) < 0.3, (name, start, end)
         # before it, the failsafe's delay at formation speed (0.5 m/s) from the last record
         assert np.hypot(*(end - last)) < 1.5, (name, last, end)
 

@@ -153,7 +153,7 @@ def airborne(leader_phase: int) -> bool:
     return leader_phase != PH_PREFLIGHT and leader_phase != PH_ARMED and leader_phase != PH_LANDED
 
 
-@kernel
+@inline_kernel
 def _force_land(cs: np.ndarray, i: int, phase: int) -> None:
     """Land vehicle ``i`` (``phase`` PH_LAND), or kill it (PH_LANDED: motors off); a
     leader's landing lands the followers."""
@@ -208,13 +208,13 @@ def judge(cs: np.ndarray, sft: tuple[float, ...], t: float) -> tuple[bool, bool]
     return differs, holds
 
 
-@kernel
+@inline_kernel
 def act(cs: np.ndarray, sft: tuple[float, ...]) -> None:
     """Apply the decisions of the rules that hold this tick (``cs[i, CS.SAFETY_NOW]``, as
     :func:`judge` left them), as ``fly`` applies them: forced phases in ``cs[:, CS.FORCE]``
     (a landing leader lands the followers; a lost vehicle's others do ``SF.ON_LOSS``). The
-    simulator calls it with ``SF.ACT`` set, after :func:`judge`; a separate compiled
-    function, so that the rules' common path (nothing holds) stays small to compile."""
+    simulator calls it with ``SF.ACT`` set, after :func:`judge`, in the loop's safety stage
+    (``formflight.worlds.loop._safety``)."""
     n = cs.shape[0]
     for i in range(n):
         now = int(cs[i, CS.SAFETY_NOW])

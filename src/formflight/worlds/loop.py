@@ -52,7 +52,7 @@ if TYPE_CHECKING:
     SendFn = Callable[[_A, int, _A, _A, int, float, float, _A], None]
     AutopilotFn = Callable[[_A, _A, _A, _A, _A, _A, _A, float, float], int]
     WriteLogFn = Callable[[_A, _A, _A, _A, _A, int, float], None]
-    SafetyFn = Callable[[_A, _A, _A, _A, float, _A, _A], None]
+    SafetyFn = Callable[[_A, _A, float], int]
 
 
 @dataclass
@@ -307,6 +307,7 @@ def advance(
     The indirect calls cost 4-7 % of the loop at two vehicles, less with more (each call
     serves every vehicle); ``docs/performance.md`` has the measurements."""
     n = x.shape[0]
+    sft = safety_params(sf)  # the fence, by value (no array to count references of)
     dt = gp[GP.DT]
     fm, fc, fl, fa, flog = gp[GP.FM], gp[GP.FC], gp[GP.FL], gp[GP.FA], gp[GP.FLOG]
     mlat, llat = gp[GP.MLAT], gp[GP.LLAT]
@@ -332,8 +333,15 @@ def advance(
         if t >= t_c - eps:
             for i in range(n):
                 consume(cs, cp, mring, i, t, mlat, clock[CLK.KM], ev, evn)
-            safety(cs, x, sp, sf, t, ev, evn)  # the safety rules, before control as in the station
+            if safety(cs, sf, t):  # the safety rules, before control as in the station
+                log_onsets(cs, t, ev, evn)
             control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
+            for i in range(n):  # the truth leaving the arena: the one fence test, on the true state
+                rule, _ = fence_rule(sft, x[i, X.P], x[i, X.P + 1], x[i, X.P + 2])
+                out = rule == RULE_ARENA
+                if out and sp[i, SP.OUTSIDE] < 0.5:
+                    log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X.P + 2])
+                sp[i, SP.OUTSIDE] = 1.0 if out else 0.0
             clock[CLK.KC] += 1
             t_c = clock[CLK.KC] / fc
         if t >= t_l - eps:
@@ -356,26 +364,19 @@ def advance(
 
 
 @stage_kernel
-def _safety(
-    cs: np.ndarray, x: np.ndarray, sp: np.ndarray, sf: np.ndarray, t: float, ev: np.ndarray, evn: np.ndarray
-) -> None:
-    """The safety rules at a control tick (:mod:`formflight.ground.safety`): ``judge``, and
-    the onsets logged when any vehicle's rules changed; then the truth leaving the arena,
-    the one fence test on the true state (event ``arena_exit``). A stage of its own, called
-    through a pointer as the others are: it compiles apart from :func:`advance` (and on the
-    helper process on a cold cache), which inlining it would make several seconds longer."""
+def _safety(cs: np.ndarray, sf: np.ndarray, t: float) -> int:
+    """The safety rules at a control tick (:mod:`formflight.ground.safety`): ``judge``, and,
+    with ``SF.ACT``, ``act`` while a rule holds; returns 1 when any vehicle's rules changed
+    (the loop then logs the onsets). A stage of its own, called through a pointer as the
+    others are, so that it compiles apart from :func:`advance` (on the helper process on a
+    cold cache): inlined into advance the rules made its compile several seconds longer. It
+    takes two arrays only and calls nothing with array arguments, so the call costs little
+    at every control tick."""
     sft = safety_params(sf)  # by value into the rules (no array to count references of)
     changed, holds = judge(cs, sft, t)
     if holds and sft[SF.ACT] > 0.5:
         act(cs, sft)
-    if changed:
-        log_onsets(cs, t, ev, evn)
-    for i in range(x.shape[0]):
-        rule, _ = fence_rule(sft, x[i, X.P], x[i, X.P + 1], x[i, X.P + 2])
-        out = rule == RULE_ARENA
-        if out and sp[i, SP.OUTSIDE] < 0.5:
-            log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X.P + 2])
-        sp[i, SP.OUTSIDE] = 1.0 if out else 0.0
+    return 1 if changed else 0
 
 
 def stages() -> tuple[
@@ -500,7 +501,7 @@ def signatures(w: World) -> dict[str, tuple]:
             (t(w.x), t(w.vp), t(w.op), t(w.sp), t(w.fcmd), t(w.lring), t(w.lcount), f8, f8),
         ),
         "_write_log": (none, (t(w.x), t(w.cs), t(w.sp), t(w.log_t), t(w.log), i8, f8)),
-        "_safety": (none, (t(w.cs), t(w.x), t(w.sp), t(w.sf), f8, t(w.ev), t(w.evn))),
+        "_safety": (i8, (t(w.cs), t(w.sf), f8)),
     }
     out = {}
     for fn in stages():
