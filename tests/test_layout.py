@@ -220,3 +220,28 @@ def test_no_hand_numbered_offsets_remain() -> None:
     old = re.compile(r"\b(CS|CP|MP|GP|SP|OP|VP|MR|LR|CH|PL|SF|TP)_[A-Z][A-Z0-9]*(_[A-Z0-9]+)* *= *\d")
     hits = [f"{p.relative_to(ROOT)}: {m.group(0)}" for p in _sources() for m in old.finditer(p.read_text())]
     assert not hits, hits
+
+
+def test_offsets_reach_the_compiler_as_constants():
+    """formflight._jit's rewrite folds ``LAYOUT.FIELD`` and sums of offsets to constants
+    before typing: the typed IR holds no named tuple and no attribute access."""
+    import contextlib
+    import io
+
+    from numba import njit
+
+    import formflight._jit  # noqa: F401  # registers the rewrite for every compile
+
+    cs = LAYOUTS["CS"]
+    ch = LAYOUTS["CH"]
+
+    @njit
+    def read(row: np.ndarray) -> float:
+        return row[cs.REF + ch.OUT1 + 1] + row[cs.SIZE - 1]
+
+    row = np.arange(float(cs.SIZE))
+    assert read(row) == row[cs.REF + ch.OUT1 + 1] + row[cs.SIZE - 1]
+    typed = io.StringIO()
+    with contextlib.redirect_stdout(typed):
+        read.inspect_types()
+    assert "CSLayout" not in typed.getvalue() and "getattr" not in typed.getvalue()

@@ -36,9 +36,10 @@ class _FoldLayoutOffsets(Rewrite):
 
     numba would otherwise type each access as an attribute of a constant named tuple, lower
     it as a value extracted from a constant struct and type every addition of two offsets:
-    the same machine code once LLVM has folded it, but typing and lowering steps that made
-    a cold compile about 40 % slower (11.8 s against 8.4 s in one process, measured). With
-    the rewrite the IR is what literal offsets gave (the layouts: :mod:`formflight.layout`)."""
+    the same machine code once LLVM has folded it, but typing and lowering work: a cold
+    compile of the simulator in one process took 12.4-12.5 s without the rewrite against
+    11.2-12.0 s with it (two interleaved pairs). With it the IR is what literal offsets gave
+    (the layouts: :mod:`formflight.layout`)."""
 
     def match(self, func_ir: Any, block: Any, typemap: Any, calltypes: Any) -> bool:
         self.func_ir = func_ir

@@ -55,7 +55,8 @@ class Rates(_Section):
 
 class VehicleModel(_Section):
     """Vehicle parameters: Table I, and the documented assumptions beyond it
-    (``vehicle.ASSUMPTIONS``); the one source of their defaults (``vehicle.VehicleParams``)."""
+    (``vehicle.airframe.ASSUMPTIONS``); the one source of their defaults
+    (``vehicle.airframe.VehicleParams``)."""
 
     model: Literal["full", "paper"] = "full"
     mass_kg: float = Field(0.79, gt=0, le=50)
