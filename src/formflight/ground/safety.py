@@ -153,7 +153,7 @@ def airborne(leader_phase: int) -> bool:
     return leader_phase != PH_PREFLIGHT and leader_phase != PH_ARMED and leader_phase != PH_LANDED
 
 
-@inline_kernel
+@kernel
 def _force_land(cs: np.ndarray, i: int, phase: int) -> None:
     """Land vehicle ``i`` (``phase`` PH_LAND), or kill it (PH_LANDED: motors off); a
     leader's landing lands the followers."""

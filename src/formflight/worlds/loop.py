@@ -467,9 +467,9 @@ def push_setpoint(
 
 #: which stages each process compiles; the split balances the measured compile times
 #: (this process also compiles what loading a scenario and building a world need)
-HELPER_PART = ("control_tick", "_integrate", "_safety")
+HELPER_PART = ("control_tick", "_integrate", "_safety", "send", "_write_log")
 
-MAIN_PART = ("_consume_mocap", "autopilot_tick", "capture_frame", "send", "_write_log", "advance")
+MAIN_PART = ("_consume_mocap", "autopilot_tick", "capture_frame", "advance")
 
 #: dtype and number of dimensions of every :class:`World` array: all the
 #: helper needs to know to compile for any scenario (tests check it against built worlds)
