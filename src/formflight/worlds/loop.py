@@ -31,10 +31,11 @@ from numba import typeof, types
 
 from .. import precompile
 from .._jit import inline_kernel, kernel, stage_kernel
+from ..command import CMD
 from ..events import EV_ARENA_EXIT, log_event
 from ..ground.mission import CS, consume_sample, control_tick, controller_log_row
 from ..ground.safety import RULE_ARENA, SF, act, fence_rule, judge, log_onsets, safety_params
-from ..interfaces.link.simulated import LC, send
+from ..interfaces.link.simulated import LC, LR, send
 from ..interfaces.mocap.simulated import MR, capture_frame
 from ..log import LOG
 from ..vehicle.airframe import VP, motor_lag_factor
@@ -454,10 +455,10 @@ def push_setpoint(
     """Hand vehicle ``i``'s autopilot a setpoint (quaternion body FLU -> ENU, thrust [N])."""
     r = lring.shape[1]
     slot = int(lcount[i, LC.SENT]) % r
-    lring[i, slot, 0] = t_arrival
-    lring[i, slot, 1:5] = q
-    lring[i, slot, 5] = thrust_n
-    lring[i, slot, 6] = 1.0 if armed else 0.0
+    lring[i, slot, LR.T] = t_arrival
+    lring[i, slot, LR.CMD + CMD.Q : LR.CMD + CMD.Q + 4] = q
+    lring[i, slot, LR.CMD + CMD.THRUST] = thrust_n
+    lring[i, slot, LR.CMD + CMD.ARMED] = 1.0 if armed else 0.0
     lcount[i, LC.SENT] += 1
 
 
