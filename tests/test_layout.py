@@ -206,6 +206,43 @@ def test_no_offset_is_written_outside_its_declaration() -> None:
     assert not problems, "offsets beyond their field:\n" + "\n".join(problems)
 
 
+#: names the code gives arrays whose last axis is a layout's row
+ROW_ARRAYS = {
+    "x", "x0", "cs", "cp", "vp", "sp", "op", "mp", "gp", "sf", "tp", "lring", "mring", "lcount",
+    "gusts", "ev", "log", "row", "clock", "noise", "mnoise",
+}  # fmt: skip
+
+
+def _literal_indices(tree: ast.AST, where: str) -> list[str]:
+    """Subscripts of a row array (:data:`ROW_ARRAYS`, also as ``self.x``) whose last index
+    is a literal number or a slice with literal bounds: an offset written by hand."""
+    out = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Subscript) or not isinstance(node.slice, ast.Tuple):
+            continue
+        v = node.value
+        name = v.id if isinstance(v, ast.Name) else v.attr if isinstance(v, ast.Attribute) else ""
+        if name not in ROW_ARRAYS:
+            continue
+        last = node.slice.elts[-1]
+        bounds = [last.lower, last.upper] if isinstance(last, ast.Slice) else [last]
+        if any(isinstance(b, ast.Constant) and isinstance(b.value, int) for b in bounds):
+            out.append(f"{where}:{node.lineno}: {ast.unparse(node)}")
+    return out
+
+
+def test_no_row_is_indexed_by_a_literal_offset() -> None:
+    problems: list[str] = []
+    for p in _sources():
+        if p.is_relative_to(SRC):
+            problems += _literal_indices(ast.parse(p.read_text()), str(p.relative_to(ROOT)))
+    assert not problems, "literal offsets:\n" + "\n".join(problems)
+    assert _literal_indices(ast.parse("lring[i, slot, 5] = 1\ncs[:, 0:3] = 0\nq = x[i, X.P]\n"), "demo") == [
+        "demo:1: lring[i, slot, 5]",
+        "demo:2: cs[:, 0:3]",
+    ]
+
+
 def test_the_rule_catches_a_literal_offset() -> None:
     bad = ast.parse("x = cs[i, CS.REF + 4]\ny = cs[i, CS.R + 3]\nz = cs[i, CS.R : CS.R + 3]\n")
     assert len(_offset_problems(bad, "demo")) == 2

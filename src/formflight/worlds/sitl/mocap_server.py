@@ -12,6 +12,7 @@ import numpy as np
 
 from ...errors import UserError
 from ...interfaces.mocap.natnet import NatNetServer
+from ...interfaces.mocap.simulated import MN
 from ...vehicle.dynamics import X
 
 if TYPE_CHECKING:
@@ -47,14 +48,14 @@ class MocapServer:
         of mean length ``mocap.dropout_mean_s``, the faults' corruptions; released
         ``mocap.latency_s`` later."""
         m = self.sc.mocap
-        noise = self.rng.standard_normal((len(self.names), 6))
+        noise = self.rng.standard_normal((len(self.names), MN.SIZE))  # the simulator's draw (MN)
         poses = []
         for i, name in enumerate(self.names):
             if self.occluded[i] > 0:
                 self.occluded[i] -= 1
             elif self.rng.random() < m.dropout_rate_per_s / self.sc.rates.mocap_hz:
                 self.occluded[i] = max(1, int(math.ceil(self.rng.exponential(m.dropout_mean_s) * 200)))
-            p = x[i, X.P : X.P + 3] + noise[i, :3] * m.noise_m
+            p = x[i, X.P : X.P + 3] + noise[i, MN.P : MN.P + 3] * m.noise_m
             p, q, tracked = faults.mocap_pose(name, t, p, x[i, X.Q : X.Q + 4])
             poses.append((tuple(p), tuple(q), self.occluded[i] == 0 and tracked))
         self.queue.append((t + m.latency_s, poses))
