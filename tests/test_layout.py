@@ -39,7 +39,7 @@ LAYOUTS = _all_layouts()
 def test_offsets_are_running_sums_of_widths() -> None:
     P = layout("PLayout", "demo", [("A", 3), ("B", 1), ("C", 2)])
     assert (P.A, P.B, P.C, P.SIZE) == (0, 3, 4, 6)
-    assert P.span("A") == slice(0, 3) and P.width("C") == 2
+    assert P.span("A") == slice(0, 3) and P.widths["C"] == 2
 
 
 def test_every_declared_layout_is_contiguous() -> None:
@@ -72,8 +72,8 @@ def test_every_declared_layout_is_contiguous() -> None:
 
 def test_nested_layouts_fit_their_fields() -> None:
     cs, ch, pl = LAYOUTS["CS"], LAYOUTS["CH"], LAYOUTS["PL"]
-    assert cs.width("OWN") == cs.width("REF") == ch.SIZE and cs.nested["OWN"] is ch
-    assert cs.width("PL") == pl.SIZE and cs.nested["PL"] is pl
+    assert cs.widths["OWN"] == cs.widths["REF"] == ch.SIZE and cs.nested["OWN"] is ch
+    assert cs.widths["PL"] == pl.SIZE and cs.nested["PL"] is pl
     tp, tw = LAYOUTS["TP"], LAYOUTS["TW"]
     assert (tp.KIND, tp.DURATION, tp.RAMP) == (tw.KIND, tw.DURATION, tw.RAMP)
 
@@ -86,12 +86,11 @@ def test_log_layout_is_the_log_files_columns() -> None:
     assert LF["thrust_cmd"] == LOG.THRUST and LF["f4"] == LOG.F + 3 and LF["sigma_y"] == LOG.SIGMA + 1
 
 
-def test_pack_and_unpack_by_name() -> None:
+def test_pack_by_name_and_read_back() -> None:
     P = layout("PLayout", "demo row", [("A", 3), ("B", 1)])
     row = P.new(A=[1.0, 2.0, 3.0], B=4.0)
     assert row.tolist() == [1.0, 2.0, 3.0, 4.0]
-    got = P.unpack(row)
-    assert got["B"] == 4.0 and got["A"].tolist() == [1.0, 2.0, 3.0]
+    assert row[P.B] == 4.0 and row[P.span("A")].tolist() == [1.0, 2.0, 3.0]
     rows = P.new(2, B=[5.0, 6.0])
     assert rows[:, P.B].tolist() == [5.0, 6.0]
     rows = P.pack(np.zeros((2, P.SIZE)), A=np.ones((2, 3)))

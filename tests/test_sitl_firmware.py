@@ -37,7 +37,7 @@ def fly_axis(loop: PositionLoop, axis: int, target: float, t_end: float, push: f
 
 
 def px4_loop(**params: float) -> PositionLoop:
-    xy, z, tilt = Px4.cascade_gains(None, {**Px4.onboard_defaults, **params})  # type: ignore[arg-type]
+    xy, z, tilt = Px4.cascade_gains({**Px4.onboard_defaults, **params})
     return PositionLoop((xy[0], xy[0], z[0]), (xy[1], xy[1], z[1]), (xy[2], xy[2], z[2]), tilt, -G, G)
 
 
@@ -118,6 +118,17 @@ def test_onboard_parameters_are_the_vehicles_and_can_be_set(lab):
         assert lb2.vehicles[0].loop.k_pos[:2] == (0.5, 0.5)
     finally:
         lb2.close()
+
+
+def test_a_dialect_must_supply_every_hook():
+    from formflight.worlds.sitl.firmware import Firmware
+
+    class Half(Firmware):
+        dialect = "half"
+
+    with pytest.raises(TypeError, match="abstract"):
+        Half(None)  # type: ignore[arg-type]
+    assert not Px4.__abstractmethods__ and not ArduPilot.__abstractmethods__
 
 
 def test_ardupilot_reports_its_learned_hover_throttle():

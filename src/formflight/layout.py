@@ -5,8 +5,8 @@ A layout is a named tuple of offsets (``CS.R`` is where vehicle i's reference st
 ``cs[i]``), plus ``SIZE``, the row's length. The compiled kernels read fields by name
 (``cs[i, CS.R + a]`` for component ``a`` of a 3-vector field); numba takes a module-level
 named tuple of ints as a compile-time constant, so ``x[CS.R]`` compiles to the same machine
-code as a literal offset. The Python side packs rows by field name (:meth:`Layout.pack`),
-with the width of every field checked, and reads them back (:meth:`Layout.unpack`).
+code as a literal offset. The Python side packs rows by field name
+(:meth:`_LayoutMethods.pack`), with the width of every field checked.
 
 The rule that keeps offsets in one place (checked by ``tests/test_layout.py`` over every
 source file): outside this module and the declarations, an offset is a layout's field,
@@ -36,10 +36,6 @@ class _LayoutMethods:
     #: field name -> the layout it holds, for fields that hold another layout
     nested: dict[str, Any]
 
-    def width(self, name: str) -> int:
-        """Number of slots of field ``name``."""
-        return self.widths[name]
-
     def span(self, name: str) -> slice:
         """The slice of field ``name`` in a row."""
         off = getattr(self, name)
@@ -63,15 +59,6 @@ class _LayoutMethods:
             else:
                 raise ValueError(f"{self.title}: field {name!r} holds {w} value(s), got shape {v.shape}")
         return row
-
-    def unpack(self, row: np.ndarray) -> dict[str, float | np.ndarray]:
-        """The fields of one row (shape (SIZE,)) by name: floats for 1-wide fields, arrays
-        for wider ones (copies)."""
-        out: dict[str, float | np.ndarray] = {}
-        for name, w in self.widths.items():
-            off = getattr(self, name)
-            out[name] = float(row[off]) if w == 1 else np.array(row[off : off + w])
-        return out
 
     def __reduce__(self) -> tuple:
         """Pickle as the declaration (the class is made by :func:`layout`)."""

@@ -50,7 +50,8 @@ class ArduPilot(Firmware):
         "DISARM_DELAY": 10.0,
     }
 
-    def min_throttle(self, params: dict[str, float]) -> float:
+    @staticmethod
+    def min_throttle(params: dict[str, float]) -> float:
         """MOT_SPIN_MIN (``AP_MotorsMulticopter.cpp``): the lowest throttle in flight."""
         return float(params["MOT_SPIN_MIN"])
 
@@ -60,8 +61,9 @@ class ArduPilot(Firmware):
         throttle."""
         return super().parameters(hover_true, {"MOT_THST_HOVER": round(float(hover_true), 3), **overrides})
 
+    @staticmethod
     def cascade_gains(
-        self, params: dict[str, float]
+        params: dict[str, float],
     ) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
         """``AC_PosControl.cpp``: a (square-root, linear near the target) position P to a
         velocity PID plus the feed-forward acceleration, horizontally and vertically (z then

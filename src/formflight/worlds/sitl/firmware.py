@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
@@ -78,8 +79,10 @@ class Lab(Protocol):
     vehicles: list[SitlVehicle]
 
 
-class Firmware:
-    """The behaviour both firmwares share; a subclass per dialect supplies the rest.
+class Firmware(ABC):
+    """The behaviour both firmwares share; a subclass per dialect supplies the rest (the
+    abstract methods below: :class:`formflight.worlds.sitl.px4.Px4`,
+    :class:`formflight.worlds.sitl.ardupilot.ArduPilot`).
 
     ``lab`` holds the vehicles' true state and radio ring (the firmware reads its own
     vehicle's state as its estimator would, and pushes attitude setpoints to the onboard
@@ -122,36 +125,38 @@ class Firmware:
         )
 
     # ---- per-dialect hooks --------------------------------------------------------------
+    @staticmethod
+    @abstractmethod
     def cascade_gains(
-        self, params: dict[str, float]
+        params: dict[str, float],
     ) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
         """((position P, velocity P, velocity I) horizontal, the same vertical, tilt limit [rad])."""
-        raise NotImplementedError
 
-    def min_throttle(self, params: dict[str, float]) -> float:
+    @staticmethod
+    @abstractmethod
+    def min_throttle(params: dict[str, float]) -> float:
         """The lowest throttle (fraction 0..1) the position controller commands in flight."""
-        raise NotImplementedError
 
+    @abstractmethod
     def refusal_result(self) -> int:
         """The COMMAND_ACK result of a refused command."""
-        raise NotImplementedError
 
+    @abstractmethod
     def arming_refusal(self, arm: bool) -> str:
         """The STATUSTEXT of a refused arm (``arm``) or disarm ("" for none)."""
-        raise NotImplementedError
 
     def arm_check(self, v: SitlVehicle, t: float) -> str:
         """Why arming is refused at lab time ``t`` [s] ("" when it is not)."""
         return ""
 
+    @abstractmethod
     def set_mode(self, v: SitlVehicle, want: int, t: float) -> bool | None:
         """MAV_CMD_DO_SET_MODE to custom mode ``want``: True/False accepted/refused (the
         lab answers), None when the firmware has answered itself."""
-        raise NotImplementedError
 
+    @abstractmethod
     def takeoff_allowed(self, v: SitlVehicle, h: float) -> bool:
         """Whether MAV_CMD_NAV_TAKEOFF to ``h`` [m] is accepted (the vehicle is armed)."""
-        raise NotImplementedError
 
     def ignores_targets(self, v: SitlVehicle) -> bool:
         """Whether position and acceleration targets are ignored now."""
@@ -162,35 +167,37 @@ class Firmware:
         idle on the floor (a take-off command is missing)."""
         return False
 
+    @abstractmethod
     def vertical_speed_gain(self, v: SitlVehicle) -> float:
         """The vertical-speed loop's P gain [(m/s^2)/(m/s)]."""
-        raise NotImplementedError
 
+    @abstractmethod
     def land_speed(self, v: SitlVehicle) -> float:
         """The firmware's LAND descent speed [m/s]."""
-        raise NotImplementedError
 
+    @abstractmethod
     def climb_limits(self, v: SitlVehicle) -> tuple[float, float]:
         """The take-off and RTL climb's speed [m/s] and acceleration [m/s^2]."""
-        raise NotImplementedError
 
+    @abstractmethod
     def takeoff_done(self, v: SitlVehicle) -> None:
         """The take-off climb has reached its height."""
 
+    @abstractmethod
     def attitude_thrust(self, v: SitlVehicle) -> float:
         """Total thrust [N] of the last attitude target's ``thrust`` field."""
-        raise NotImplementedError
 
+    @abstractmethod
     def failsafes(self, v: SitlVehicle, t: float) -> None:
         """The firmware's own reaction to a lost station, at lab time ``t`` [s]."""
-        raise NotImplementedError
 
+    @abstractmethod
     def heartbeat_mode(self, v: SitlVehicle) -> tuple[int, int]:
         """(custom mode, MAV_AUTOPILOT) of the vehicle's HEARTBEAT."""
-        raise NotImplementedError
 
+    @abstractmethod
     def other_message(self, v: SitlVehicle, m: Any, typ: str, t: float) -> None:
-        """A message only one dialect handles."""
+        """A message the shared handling does not know: each dialect's own, or ignored."""
 
     # ---- shared behaviour ------------------------------------------------------------
     def say(self, v: SitlVehicle, what: str) -> None:

@@ -40,12 +40,14 @@ class Px4(Firmware):
         "MPC_LAND_SPEED": 0.7,
     }
 
-    def min_throttle(self, params: dict[str, float]) -> float:
+    @staticmethod
+    def min_throttle(params: dict[str, float]) -> float:
         """MPC_THR_MIN (``multicopter_position_control_limits_params.c``)."""
         return float(params["MPC_THR_MIN"])
 
+    @staticmethod
     def cascade_gains(
-        self, params: dict[str, float]
+        params: dict[str, float],
     ) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
         """``PositionControl.cpp``: velocity setpoint = feed-forward + MPC_XY_P (r - p), then a
         velocity PID (its D acts on the measured acceleration and is left out here) plus the
@@ -93,6 +95,16 @@ class Px4(Firmware):
         """AUTO.TAKEOFF's climb: 1 m/s at up to 1 m/s^2."""
         return 1.0, 1.0
 
+    def takeoff_done(self, v: SitlVehicle) -> None:
+        """AUTO.TAKEOFF holds at the height (as AUTO.LOITER) until the station switches to
+        OFFBOARD: the mode stays."""
+        return
+
+    def other_message(self, v: SitlVehicle, m: Any, typ: str, t: float) -> None:
+        """PX4 does not implement REQUEST_DATA_STREAM (or anything else not handled in
+        common): ignored."""
+        return
+
     def attitude_thrust(self, v: SitlVehicle) -> float:
         """An attitude target's thrust is a normalised throttle; the airframe hovers at
         :attr:`SitlLab.hover_true`."""
@@ -128,6 +140,3 @@ class Px4(Firmware):
             MODE_RTL: PX4_AUTO_RTL,
         }.get(v.mode, 0)
         return custom, int(self.mu.mavlink.MAV_AUTOPILOT_PX4)
-
-    def other_message(self, v: SitlVehicle, m: Any, typ: str, t: float) -> None:
-        """PX4 does not implement REQUEST_DATA_STREAM: ignored."""
