@@ -7,15 +7,28 @@ from hypothesis import strategies as st
 
 from formflight.ground.formation import (
     FLAG_BEARING_HELD,
+    FLAG_HEADING_HELD,
     FLAG_PAPER_SINGULAR,
     FLAG_RHO_CLIPPED,
     GEOMETRY_ATAN2,
+    GEOMETRY_HEADING,
     GEOMETRY_PAPER,
+    GEOMETRY_WORLD,
+    MAX_SHAPES,
+    SH,
+    V_HOLD_M_S,
     FollowerSpec,
-    check_separation,
+    FormationPlan,
+    closest_pair,
+    course_heading,
     follower_reference,
     follower_reference_derivatives,
     formation_errors,
+    offset_reference,
+    offset_reference_derivatives,
+    offsets_at,
+    shape_offset,
+    shape_offsets,
     wrap_angle,
 )
 
@@ -119,14 +132,13 @@ def test_formation_errors_zero_on_the_reference():
     assert np.allclose(e_d, 0) and np.allclose(e_a, 0)
 
 
-def test_separation_check_rejects_close_followers():
-    th = np.linspace(0, 2 * math.pi, 360)
-    path = np.column_stack([np.cos(th), np.sin(th)])
-    specs = [FollowerSpec("a", 90, 1.0), FollowerSpec("b", 100, 1.0)]
-    with pytest.raises(ValueError, match="a-b"):
-        check_separation(path, 1.0, specs, 0.8)
-    d, pair = check_separation(path, 1.0, [FollowerSpec("a", 90, 1.0)], 0.8)
-    assert math.isclose(d, math.sqrt(2), rel_tol=1e-3) and pair == "leader-a"
+def test_closest_pair_names_the_pair_and_the_time():
+    tau = np.linspace(0, 10, 101)
+    a = np.column_stack([tau - 5.0, np.zeros_like(tau)])  # passes (0, 0) at t = 5
+    b = np.column_stack([np.zeros_like(tau), np.full_like(tau, 0.5)])
+    c = np.column_stack([np.zeros_like(tau), np.full_like(tau, 3.0)])
+    d, pair, when = closest_pair([a, b, c], ["a", "b", "c"], tau)
+    assert math.isclose(d, 0.5) and pair == "a-b" and when == 5.0
 
 
 def test_vectorised_reference_path_matches_the_compiled_function():
@@ -145,3 +157,120 @@ def test_vectorised_reference_path_matches_the_compiled_function():
             if not math.isnan(xf):
                 b = b2
             assert np.allclose(vec[k], (xf, yf), atol=1e-12, equal_nan=True)
+
+
+# ---- offset geometries, shapes and shape changes (beyond the paper) -----------------------
+
+
+def test_shapes_in_closed_form():
+    s = 0.9
+    line = shape_offsets("line", 4, s)
+    assert np.allclose(line, [[0, s], [0, -s], [0, 2 * s], [0, -2 * s]])
+    assert np.allclose(shape_offsets("column", 3, s), [[-s, 0], [-2 * s, 0], [-3 * s, 0]])
+    c = s / math.sqrt(2)
+    assert np.allclose(shape_offsets("wedge", 4, s), [[-c, c], [-c, -c], [-2 * c, 2 * c], [-2 * c, -2 * c]])
+    assert np.allclose(shape_offsets("polygon", 1, s), [[-s, 0]])
+    with pytest.raises(ValueError, match="unknown shape 'circle'"):
+        shape_offsets("circle", 2, s)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 9), st.floats(0.3, 3.0))
+def test_polygon_is_regular_symmetric_and_ordered(n, s):
+    pts = shape_offsets("polygon", n, s)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    assert np.allclose(r, s / (2 * math.sin(math.pi / n)))  # all on the circumcircle
+    ang = np.sort(np.arctan2(pts[:, 1], pts[:, 0]))
+    side = np.hypot(
+        *np.diff(np.vstack([pts[np.argsort(np.arctan2(pts[:, 1], pts[:, 0]))]] * 2)[n - 1 : n + 1], axis=0).T
+    )
+    assert np.allclose(side, s) and np.allclose(np.diff(ang), 2 * math.pi / n)
+    # mirror-symmetric about the leader's x axis, ordered front to back
+    assert np.allclose(np.sort(pts[:, 1]), np.sort(-pts[:, 1]), atol=1e-9)
+    assert np.all(np.diff(pts[:, 0]) <= 1e-9)
+
+
+def _schedule(rows):
+    table = np.zeros((1, SH.SIZE * MAX_SHAPES))
+    for k, (t0, dur, dx, dy) in enumerate(rows):
+        SH.pack(table[0, SH.SIZE * k : SH.SIZE * (k + 1)], T=t0, DUR=dur, OFF=(dx, dy))
+    return table
+
+
+def test_a_shape_change_is_a_min_jerk_blend():
+    rows = [(0.0, 0.0, 1.0, 0.0), (10.0, 4.0, -1.0, 2.0), (20.0, 2.0, 0.0, 0.0)]
+    table = _schedule(rows)
+    at = lambda t: np.array(shape_offset(table, 0, 0, 3, t))  # noqa: E731
+    assert np.allclose(at(5.0), [1, 0, 0, 0, 0, 0])  # before the first change: the initial shape
+    assert np.allclose(at(12.0)[:2], [0.0, 1.0])  # halfway through: halfway (s(1/2) = 1/2)
+    assert np.allclose(at(12.0)[2:4], np.array([-2.0, 2.0]) * 1.875 / 4.0)  # peak rate 15/8 |d| / T
+    assert np.allclose(at(14.0), [-1, 2, 0, 0, 0, 0])  # done: the new shape, at rest
+    assert np.allclose(at(30.0), [0, 0, 0, 0, 0, 0])
+    # continuous in position, velocity and acceleration at both ends of each change
+    for t in (10.0, 14.0, 20.0, 22.0):
+        assert np.allclose(at(t - 1e-7), at(t + 1e-7), atol=1e-5)
+    # the vectorised form (checks, metrics) agrees with the compiled one
+    tau = np.linspace(0, 30, 301)
+    assert np.allclose(offsets_at(np.array(rows), tau), [at(t)[:2] for t in tau], atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.0, 4.0), st.floats(-2, 2), st.floats(-2, 2))
+def test_shape_offset_rates_match_finite_differences(t, dx, dy):
+    table = _schedule([(0.0, 0.0, 0.3, -0.4), (0.5, 3.0, dx, dy)])
+    h = 1e-5
+    f = lambda u: np.array(shape_offset(table, 0, 0, 2, u))  # noqa: E731
+    mid = f(t)
+    assert np.allclose(mid[2:4], (f(t + h)[:2] - f(t - h)[:2]) / (2 * h), atol=1e-4)
+    assert np.allclose(mid[4:6], (f(t + h)[2:4] - f(t - h)[2:4]) / (2 * h), atol=1e-3)
+
+
+def test_offset_reference_in_the_world_and_heading_frames():
+    # world: the offset as given
+    x, y, _, flags = offset_reference(1.0, 2.0, 0.0, 0.7, -1.0, 0.5, GEOMETRY_WORLD, 0.3)
+    assert (x, y, flags) == (0.0, 2.5, 0)
+    # heading: the leader flies +y, so "behind" is -y and "left" is -x
+    x, y, h, flags = offset_reference(1.0, 2.0, 0.0, 0.7, -1.0, 0.5, GEOMETRY_HEADING, 0.3)
+    assert np.allclose((x, y, h), (0.5, 1.0, math.pi / 2)) and flags == 0
+    # too slow to trust the course: the last heading is held and flagged
+    slow = 0.5 * V_HOLD_M_S
+    x, y, h, flags = offset_reference(0.0, 0.0, slow, 0.0, 1.0, 0.0, GEOMETRY_HEADING, math.pi)
+    assert np.allclose((x, y, h), (-1.0, 0.0, math.pi)) and flags == FLAG_HEADING_HELD
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(0.4, 1.5), st.floats(0.3, 1.0), st.floats(-3, 3), st.floats(-1.5, 1.5), st.floats(-1.5, 1.5))
+def test_heading_frame_feedforward_on_a_circle_is_centripetal(r, w, th, dx, dy):
+    # a leader on a circle at constant rate w (faster than V_HOLD_M_S): each heading-frame
+    # offset turns rigidly with it, so its reference is on a circle about the same centre:
+    # p'' = -w^2 p, p' = w J p
+    c, s = math.cos(th), math.sin(th)
+    p, v, a = (r * c, r * s), (-r * w * s, r * w * c), (-r * w * w * c, -r * w * w * s)
+    x, y, h, _ = offset_reference(*p, *v, dx, dy, GEOMETRY_HEADING, 0.0)
+    vx, vy, ax, ay = offset_reference_derivatives(*v, *a, dx, dy, 0.0, 0.0, 0.0, 0.0, GEOMETRY_HEADING, h)
+    assert np.allclose((vx, vy), (-w * y, w * x), atol=1e-9)
+    assert np.allclose((ax, ay), (-w * w * x, -w * w * y), atol=1e-9)
+
+
+def test_vectorised_heading_holds_below_the_threshold():
+    v = np.array([[0.0, 0.0], [0.0, 1.0], [0.01, 0.0], [-1.0, 0.0]])
+    assert np.allclose(course_heading(v, 0.25), [0.25, math.pi / 2, math.pi / 2, math.pi])
+
+
+def test_formation_plan_references_match_the_compiled_reference():
+    tau = np.linspace(0, 20, 201)
+    xy = np.column_stack([np.cos(0.3 * tau), np.sin(0.3 * tau)])
+    vxy = 0.3 * np.column_stack([-np.sin(0.3 * tau), np.cos(0.3 * tau)])
+    rows = np.array([(0.0, 0.0, -0.8, 0.4), (5.0, 3.0, 0.0, 1.0)])
+    spec = FollowerSpec("f", 0.0, 0.0)
+    table = _schedule(rows)
+    for name, g in (("heading", GEOMETRY_HEADING), ("world", GEOMETRY_WORLD)):
+        plan = FormationPlan(name, 1.0, 0.2, 3.0, (spec,), (rows,), heading0=0.0)
+        vec = plan.references(xy, vxy, tau)[0]
+        for k, t in enumerate(tau):
+            dx, dy = shape_offset(table, 0, 0, 2, t)[:2]
+            want = offset_reference(*xy[k], *vxy[k], dx, dy, g, 0.0)[:2]
+            assert np.allclose(vec[k], want, atol=1e-12)
+        assert (
+            FormationPlan.from_meta({**plan.to_meta()}).references(xy, vxy, tau)[0].tolist() == vec.tolist()
+        )

@@ -144,3 +144,68 @@ def test_path_through_the_centre_is_refused():
     d["formation"] = {"d_lc_m": 0.8}
     e = err(d)
     assert e.key == "leader.path" and "max_reference_speed" in e.allowed
+
+
+# ---- offset geometries, shapes and shape changes ----------------------------------------
+
+
+def shapes_dict(**formation):
+    d = paper_dict()
+    d["leader"]["path"].update(radius_m=0.5, angular_speed_rad_s=0.25)
+    d["followers"] = [{"name": f"f{k}"} for k in range(1, 5)]
+    d["formation"] = {"geometry": "world", "shape": "line", "spacing_m": 0.85, **formation}
+    return d
+
+
+def test_shape_changes_are_tabled_in_formation_time():
+    sc = load_scenario("wedge_switch")
+    tables = sc.shape_tables()
+    assert len(tables) == 4 and all(t.shape == (3, 4) for t in tables)
+    assert tables[0][:, :2].tolist() == [[0.0, 0.0], [20.0, 5.0], [40.0, 5.0]]
+    assert tables[2][0, 2:].tolist() == [0.0, 1.7]  # second rank of the line, on the left
+
+
+def test_a_change_that_crosses_the_leader_names_the_pair_and_the_time():
+    # from a wedge to a square whose first place is ahead-left: follower f3 (second rank,
+    # left arm) must pass its neighbour f1 on the way, and the loader says when
+    changes = [{"t_s": 10.0, "shape": "polygon", "spacing_m": 1.2, "transition_s": 3.0}]
+    e = err(shapes_dict(shape="wedge", spacing_m=1.2, changes=changes))
+    assert e.key == "followers" and "closer than min_separation_m" in e.allowed
+    assert "at t = 1" in e.allowed  # during the change, 10 to 13 s into the formation phase
+
+
+def test_bad_shape_keys_name_the_key():
+    e = err(
+        shapes_dict(
+            changes=[{"t_s": 10.0, "shape": "wedge", "transition_s": 4.0}, {"t_s": 12.0, "shape": "line"}]
+        )
+    )
+    assert e.key == "formation.changes[1].t_s" and "do not overlap" in e.allowed
+    e = err(shapes_dict(changes=[{"t_s": 10.0, "offsets_m": [[0.0, 1.0]]}]))
+    assert e.key == "formation.changes[0].offsets_m" and "one [dx, dy] per follower (4)" in e.allowed
+    e = err(shapes_dict(changes=[{"t_s": 10.0}]))
+    assert e.key == "formation.changes[0]" and "exactly one of shape and offsets_m" in e.allowed
+    e = err(shapes_dict(changes=[{"t_s": 58.0, "shape": "wedge", "transition_s": 4.0}]))
+    assert e.key == "formation.changes[0].transition_s" and "after the formation phase" in e.allowed
+    d = shapes_dict(shape=None)
+    e = err(d)
+    assert e.key == "followers[0].offset_m" and "unless formation.shape is set" in e.allowed
+    d["followers"][0]["angle_deg"] = 90.0
+    assert err(d).key == "followers[0].angle_deg"
+    d = paper_dict()
+    d["formation"] = {"shape": "wedge"}
+    assert err(d).key == "formation.shape"
+    d = paper_dict()
+    del d["followers"][0]["distance_m"]
+    e = err(d)
+    assert e.key == "followers[0].distance_m" and "required by formation.geometry = 'atan2'" in e.allowed
+
+
+def test_explicit_offsets_and_a_shape_outside_the_arena():
+    d = shapes_dict(shape=None)
+    for f, off in zip(d["followers"], [(-0.9, 0.9), (-0.9, -0.9), (0.9, 0.9), (0.9, -0.9)], strict=True):
+        f["offset_m"] = off
+    sc = scenario_from_dict(d)
+    assert sc.shape_tables()[1][0].tolist() == [0.0, 0.0, -0.9, -0.9]
+    e = err(shapes_dict(spacing_m=1.2))  # the line reaches 0.5 + 2.4 m
+    assert e.key == "formation" and "outside the arena" in e.allowed

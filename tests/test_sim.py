@@ -148,3 +148,23 @@ def test_touchdown_is_slow_on_every_vehicle():
         assert abs(vz[k - 1]) < 0.3 and abs(vz[k - 1]) == pytest.approx(LAND_FINAL_SPEED_M_S, abs=0.05), name
         assert np.abs(vz[land:k]).max() < 1.0  # the first part of the descent is brisk, not a drop
     assert compute_metrics(log)["flight"]["all_landed_disarmed"]
+
+
+def test_wedge_switch_flies_each_shape_on_schedule():
+    sc = load_scenario("wedge_switch")
+    res = simulate(sc)
+    log, t_form = res.log, res.info.t_form
+    m = compute_metrics(log)
+    assert m["flight"]["all_landed_disarmed"]
+    assert m["formation"]["rms_error_m"] < 0.03 and m["formation"]["max_error_m"] < 0.08
+    assert m["formation"]["min_separation_m"] > 0.7  # planned 0.85 at the closest
+    assert m["safety"]["onsets"] == 0
+    tables = sc.shape_tables()
+    # well after each change the reference in use is the leader's measured position plus the
+    # new shape's offset (world frame), to the reference filter's lag
+    for tau, entry in ((15.0, 0), (32.0, 1), (55.0, 2)):
+        k = int(np.searchsorted(log.t, t_form + tau))
+        lead = log.data[k, 0, LF["x_meas"] : LF["y_meas"] + 1]
+        for f in range(4):
+            ref = log.data[k, f + 1, LF["x_ref"] : LF["y_ref"] + 1]
+            assert np.allclose(ref - lead, tables[f][entry, 2:], atol=0.02), (tau, f)

@@ -17,7 +17,8 @@ import threading
 import numpy as np
 import pytest
 
-from formflight.log import read_log
+from formflight.log import LF, read_log
+from formflight.scenario import load_scenario
 from formflight.studies.metrics import compute_metrics
 from lab import (
     FAULTS,
@@ -147,14 +148,36 @@ def test_nominal_flight_matches_the_simulator(tmp_path, sim_short_px4):
 
 
 @group_c
-def test_three_followers(tmp_path):
-    followers = [{"name": f"follower{k}", "angle_deg": 90.0 * k, "distance_m": 1.0} for k in (1, 2, 3)]
-    scen = write_scenario(tmp_path, {"followers": followers}, "four", base=FAULTS)
+def test_three_followers_change_shape(tmp_path):
+    # N followers at offsets from the leader (world frame), changing from a line abreast to
+    # a wedge a second into formation: the station flies the same shape schedule as the
+    # simulator (formflight.ground.formation), vehicle for vehicle
+    followers = [{"name": f"follower{k}"} for k in (1, 2, 3)]
+    overrides = {
+        "followers": followers,
+        "leader.path.radius_m": 0.5,
+        "formation": {
+            "geometry": "world",
+            "shape": "line",
+            "spacing_m": 0.85,
+            "changes": [{"t_s": 0.5, "shape": "wedge", "spacing_m": 1.2, "transition_s": 2.5}],
+        },
+    }
+    scen = write_scenario(tmp_path, overrides, "four", base=FAULTS)
     rc, out, err, _ = fly_in_lab(tmp_path, scen=scen, vehicles=4)
     assert rc == 0, out + err
-    m = compute_metrics(read_log(tmp_path / "log"), position="meas")
-    assert len(m["formation"]["followers"]) == 3
+    log = read_log(tmp_path / "log")
+    m = compute_metrics(log, position="meas")
+    assert len(m["formation"]["followers"]) == 3 and m["formation"]["min_separation_m"] > 0.7
     within_twice(tmp_path, simulated(scen))
+    # at the end of formation each reference is the leader plus its wedge offset
+    sc = load_scenario(scen)
+    t_end = log.meta["t_land"]
+    k = int(np.searchsorted(log.t, t_end - 0.2))
+    lead = log.data[k, 0, LF["x_meas"] : LF["y_meas"] + 1]
+    for f, table in enumerate(sc.shape_tables()):
+        ref = log.data[k, f + 1, LF["x_ref"] : LF["y_ref"] + 1]
+        assert np.allclose(ref - lead, table[-1, 2:], atol=0.03), (f, ref - lead)
 
 
 @group_b

@@ -172,14 +172,22 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     from .worlds.sitl import SitlLab, parse_fault
 
     sc = load_scenario(args.scenario)
-    if args.vehicles is not None:
+    if args.vehicles is not None and args.vehicles != len(sc.names):
         if args.vehicles < 1:
             raise UserError(f"--vehicles = {args.vehicles}: must be >= 1")
-        d = sc.followers[0].distance_m if sc.followers else sc.d_lc
-        fol = [
-            {"name": f"follower{k}", "angle_deg": 360.0 * k / args.vehicles, "distance_m": d}
-            for k in range(1, args.vehicles)
-        ]
+        if sc.formation_plan.offset:  # the followers take their places in the scenario's shape
+            if sc.formation.shape is None:
+                raise UserError(
+                    f"--vehicles = {args.vehicles}: scenario {sc.name!r} places its followers by "
+                    "offset_m; with --vehicles it needs formation.shape"
+                )
+            fol = [{"name": f"follower{k}"} for k in range(1, args.vehicles)]
+        else:  # evenly spaced on eq 14
+            d = sc.followers[0].distance_m if sc.followers else sc.d_lc
+            fol = [
+                {"name": f"follower{k}", "angle_deg": 360.0 * k / args.vehicles, "distance_m": d}
+                for k in range(1, args.vehicles)
+            ]
         sc = with_overrides(sc, {"followers": fol}, source="command line")
     if args.host not in ("127.0.0.1", "localhost", "::1") and not args.allow_remote:
         raise UserError(
@@ -332,7 +340,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("sitl", help="a simulated lab on loopback: MAVLink vehicles and a NatNet mocap server")
     s.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
-    s.add_argument("--vehicles", type=int, help="number of vehicles (default: the scenario's)")
+    s.add_argument(
+        "--vehicles",
+        type=int,
+        help="number of vehicles (default: the scenario's); the followers evenly spaced on eq 14, or in the "
+        "scenario's formation.shape",
+    )
     s.add_argument(
         "--mavlink-base-port",
         type=int,

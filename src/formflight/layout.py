@@ -33,8 +33,11 @@ class _LayoutMethods:
     widths: dict[str, int]
     #: what the row holds, for error messages and docs
     title: str
-    #: field name -> the layout it holds, for fields that hold another layout
+    #: field name -> the layout it holds, for fields that hold another layout (once, or a
+    #: table of several: entry k of field F starts at ``F + NESTED.SIZE * k``)
     nested: dict[str, Any]
+    #: the declaration's (name, width) pairs, as given (for pickling)
+    declared: dict[str, Any]
 
     def span(self, name: str) -> slice:
         """The slice of field ``name`` in a row."""
@@ -62,7 +65,7 @@ class _LayoutMethods:
 
     def __reduce__(self) -> tuple:
         """Pickle as the declaration (the class is made by :func:`layout`)."""
-        fields = tuple((n, self.nested.get(n, w)) for n, w in self.widths.items())
+        fields = tuple(self.declared.items())
         return (layout, (type(self).__name__, self.title, fields))
 
     def new(self, n: int | None = None, **values: Any) -> np.ndarray:
@@ -74,7 +77,8 @@ class _LayoutMethods:
 def layout(typename: str, title: str, fields: Iterable[tuple[str, Any]]) -> Any:
     """Declare a packed layout: fields in row order as (NAME, width), where the width is a
     number of slots or another layout, which the field then holds (its offsets are added
-    to the field's: ``CS.REF + CH.OUT1``).
+    to the field's: ``CS.REF + CH.OUT1``), or ``(layout, n)``: a table of n entries of it
+    (entry k starts at ``FIELD + LAYOUT.SIZE * k``).
 
     Returns an instance of a named-tuple class ``typename`` whose fields are the offsets
     (running sums of the widths) and ``SIZE``; by convention ``typename`` is the name the
@@ -85,8 +89,10 @@ def layout(typename: str, title: str, fields: Iterable[tuple[str, Any]]) -> Any:
     >>> P.A, P.B, P.SIZE
     (0, 3, 4)
     """
-    nested = {n: w for n, w in fields if isinstance(w, _LayoutMethods)}
-    fields = [(n, getattr(w, "SIZE") if isinstance(w, _LayoutMethods) else w) for n, w in fields]  # noqa: B009
+    fields = list(fields)
+    declared = dict(fields)
+    nested = {n: (w if isinstance(w, _LayoutMethods) else w[0]) for n, w in fields if _holds_layout(w)}
+    fields = [(n, _width(w)) for n, w in fields]
     names = [n for n, _ in fields]
     if len(set(names)) != len(names) or "SIZE" in names:
         raise ValueError(f"{title}: field names must be unique and not SIZE: {names}")
@@ -100,11 +106,27 @@ def layout(typename: str, title: str, fields: Iterable[tuple[str, Any]]) -> Any:
     cls = type(
         typename,
         (_LayoutMethods, base),
-        {"__slots__": (), "widths": dict(fields), "title": title, "nested": nested},
+        {"__slots__": (), "widths": dict(fields), "title": title, "nested": nested, "declared": declared},
     )
     caller = sys._getframe(1).f_globals.get("__name__", __name__)
     cls.__module__ = base.__module__ = caller
     return cls(*offsets, off)
+
+
+def _holds_layout(w: Any) -> bool:
+    return isinstance(w, _LayoutMethods) or (isinstance(w, tuple) and isinstance(w[0], _LayoutMethods))
+
+
+def _width(w: Any) -> int:
+    """Slots of a declared width: a number, a layout, or (layout, entries) for a table."""
+    if isinstance(w, _LayoutMethods):
+        return int(getattr(w, "SIZE"))  # noqa: B009
+    if isinstance(w, tuple):
+        lay, count = w
+        if not (isinstance(count, int) and count >= 1):
+            raise ValueError(f"a table of {lay.title} needs a whole number of entries >= 1, got {count!r}")
+        return int(getattr(lay, "SIZE")) * count  # noqa: B009
+    return w
 
 
 def concat(*parts: Sequence[tuple[str, int]]) -> list[tuple[str, int]]:

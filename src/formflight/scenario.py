@@ -19,7 +19,15 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .errors import UserError
 from .ground.estimation import DEFAULT_WEIGHTS, validate_weights
-from .ground.formation import FollowerSpec, check_separation, reference_path
+from .ground.formation import (
+    MAX_SHAPES,
+    OFFSET_GEOMETRIES,
+    SHAPE_NAMES,
+    FollowerSpec,
+    FormationPlan,
+    closest_pair,
+    shape_offsets,
+)
 from .ground.trajectory import pack_circle, pack_figure8, pack_waypoints, plan
 from .interfaces.link.simulated import LinkConfig
 from .interfaces.mocap.simulated import MocapConfig
@@ -134,15 +142,43 @@ class Leader(_Section):
 
 
 class Follower(_Section):
+    """One follower: its place on eq 14 (``angle_deg``, ``distance_m``: geometries ``atan2``
+    and ``paper``) or its offset from the leader (``offset_m`` [m; formation frame], else
+    from ``formation.shape``: geometries ``heading`` and ``world``)."""
+
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_\-]+$")
-    angle_deg: float = Field(ge=-360, le=360)
-    distance_m: float = Field(gt=0, le=10)
+    angle_deg: float | None = Field(None, ge=-360, le=360)
+    distance_m: float | None = Field(None, gt=0, le=10)
+    offset_m: Vec2 | None = None
     height_m: float | None = Field(None, gt=0, le=10)
     pad_m: Vec2 | None = None
 
 
+Shape = Literal["line", "column", "wedge", "polygon"]
+
+
+class FormationChange(_Section):
+    """A scheduled change of shape (offset geometries): from ``t_s`` [s into the formation
+    phase] every follower's offset blends (minimum jerk) to the new shape over
+    ``transition_s``. The new shape is a named ``shape`` at ``spacing_m`` (default: the
+    formation's) or an explicit ``offsets_m``, one [dx, dy] per follower."""
+
+    t_s: float = Field(ge=0, le=86400)
+    shape: Shape | None = None
+    spacing_m: float | None = Field(None, gt=0, le=10)
+    offsets_m: list[Vec2] | None = None
+    transition_s: float = Field(3.0, gt=0, le=600)
+
+
 class Formation(_Section):
-    geometry: Literal["atan2", "paper"] = "atan2"
+    #: ``atan2`` (eq 14', default), ``paper`` (eq 14 as printed), ``heading`` (offsets in the
+    #: leader's course frame: x forward, y left) or ``world`` (offsets in the world frame)
+    geometry: Literal["atan2", "paper", "heading", "world"] = "atan2"
+    #: offset geometries: the named shape of followers without ``offset_m``, neighbours
+    #: ``spacing_m`` apart (formflight.ground.formation.shape_offsets)
+    shape: Shape | None = None
+    spacing_m: float = Field(1.0, gt=0, le=10)
+    changes: list[FormationChange] = Field(default_factory=list)
     d_lc_m: float | None = Field(None, gt=0, le=10)
     rho_min_m: float = Field(0.2, ge=0, le=10)
     rho_max_m: float = Field(3.0, gt=0, le=20)
@@ -305,7 +341,63 @@ class Scenario(_Section):
 
     @property
     def follower_specs(self) -> list[FollowerSpec]:
-        return [FollowerSpec(f.name, f.angle_deg, f.distance_m, f.height_m) for f in self.followers]
+        """The followers' eq-14 places (angle and distance 0 for offset geometries)."""
+        return [
+            FollowerSpec(f.name, f.angle_deg or 0.0, f.distance_m or 0.0, f.height_m) for f in self.followers
+        ]
+
+    def shape_tables(self) -> list[np.ndarray]:
+        """Offset geometries: every follower's shape schedule, (K, 4) rows of (start [s into
+        the formation phase], transition [s], dx, dy [m; formation frame]); the first row is
+        the initial shape. Empty for eq-14 geometries. Assumes a checked scenario."""
+        fo = self.formation
+        if fo.geometry not in OFFSET_GEOMETRIES:
+            return []
+        n = len(self.followers)
+        named = shape_offsets(fo.shape, n, fo.spacing_m) if fo.shape is not None else None
+        first = [f.offset_m if f.offset_m is not None else named[k] for k, f in enumerate(self.followers)]  # type: ignore[index]
+        rows = [[(0.0, 0.0, float(first[k][0]), float(first[k][1]))] for k in range(n)]
+        for ch in fo.changes:
+            if ch.offsets_m is not None:
+                new = np.asarray(ch.offsets_m, dtype=float)
+            else:
+                new = shape_offsets(ch.shape or "line", n, ch.spacing_m or fo.spacing_m)
+            for k in range(n):
+                rows[k].append((ch.t_s, ch.transition_s, float(new[k, 0]), float(new[k, 1])))
+        return [np.asarray(r, dtype=float) for r in rows]
+
+    @property
+    def formation_plan(self) -> FormationPlan:
+        """The formation as the checks, the pads, the pre-flight and the metrics see it."""
+        return FormationPlan(
+            geometry=self.formation.geometry,
+            d_lc=self.d_lc,
+            rho_min=self.formation.rho_min_m,
+            rho_max=self.formation.rho_max_m,
+            followers=tuple(self.follower_specs),
+            shapes=tuple(self.shape_tables()),
+            heading0=self.initial_heading,
+        )
+
+    @property
+    def initial_heading(self) -> float:
+        """The course [rad] of the leader's plan when it first moves (the ``heading``
+        geometry holds it until the leader's estimated speed is trustworthy); 0 for a path
+        that never moves."""
+        tp = self.pack_path()
+        for tau in np.linspace(0.0, self.duration_s, 4001)[1:]:
+            _, _, _, vx, vy = plan(tp, float(tau))[:5]
+            if vx * vx + vy * vy > 1e-12:
+                return math.atan2(vy, vx)
+        return 0.0
+
+    def planned_references(self, n: int = 720) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """The formation phase as planned, sampled at ``n`` times: (tau (n,) [s], the
+        leader's plan (n, 9) [m, m/s, m/s^2], every follower's reference (n, 2) [m])."""
+        tp = self.pack_path()
+        tau = np.linspace(0.0, self.duration_s, n)
+        lead = np.array([plan(tp, float(t)) for t in tau])
+        return tau, lead, self.formation_plan.references(lead[:, :2], lead[:, 3:5], tau)
 
     @property
     def weights(self) -> tuple[float, float, float]:
@@ -376,22 +468,11 @@ class Scenario(_Section):
         """Take-off pads (N, 2) [m]: given, or the ground projection of where each vehicle is
         at the start of the formation phase."""
         tp = self.pack_path()
-        lx, ly = plan(tp, 0.0)[:2]
-        pads = [self.leader.pad_m or (lx, ly)]
-        start = np.array([[lx, ly]])
-        for f, spec in zip(self.followers, self.follower_specs, strict=True):
-            if f.pad_m is not None:
-                pads.append(f.pad_m)
-            else:
-                ref = reference_path(
-                    start,
-                    spec,
-                    self.d_lc,
-                    "atan2",
-                    self.formation.rho_min_m,
-                    self.formation.rho_max_m,
-                )[0]
-                pads.append((float(ref[0]), float(ref[1])))
+        start = np.array([plan(tp, 0.0)])
+        pads = [self.leader.pad_m or (float(start[0, 0]), float(start[0, 1]))]
+        refs = self.formation_plan.references(start[:, :2], start[:, 3:5], np.zeros(1))
+        for f, ref in zip(self.followers, refs, strict=True):
+            pads.append(f.pad_m if f.pad_m is not None else (float(ref[0, 0]), float(ref[0, 1])))
         return np.asarray(pads, dtype=float)
 
 
@@ -546,49 +627,48 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
             f"must stay inside the arena x {ar.x_m}, y {ar.y_m}, z {ar.z_m} m with a {m} m margin",
             source,
         )
-    for k, (f, spec) in enumerate(zip(sc.followers, sc.follower_specs, strict=True)):
-        # checked with the intended geometry (eq 14'): the printed eq 14 jumps by design
-        ref = reference_path(
-            leader_xyz[:, :2],
-            spec,
-            sc.d_lc,
-            "atan2",
-            sc.formation.rho_min_m,
-            sc.formation.rho_max_m,
-        )
-        dt = sc.duration_s / (len(leader_xyz) - 1)
+    _check_formation(sc, source)
+    tau, lead, refs = sc.planned_references(max(720, int(sc.duration_s * 20)))
+    eq14 = not sc.formation_plan.offset
+    kind = "eq-14' " if eq14 else ""
+    for k, (f, ref) in enumerate(zip(sc.followers, refs, strict=True)):
+        dt = tau[1] - tau[0]
         speed = np.linalg.norm(np.diff(ref, axis=0), axis=1) / dt
         if speed.max() > sc.formation.max_reference_speed_m_s:
             j = int(np.argmax(speed))
+            why = (
+                "eq 14' is polar about the centre, so a leader passing near (0, 0) swings the follower's "
+                "bearing; keep the path away from the centre"
+                if eq14
+                else "slow the leader or the shape changes (longer transition_s)"
+            )
             raise ScenarioError(
-                "leader.path",
-                f"passes ({leader_xyz[j, 0]:.2f}, {leader_xyz[j, 1]:.2f}) m",
-                f"makes {f.name}'s eq-14' reference move at {speed.max():.1f} m/s, more than "
-                f"formation.max_reference_speed_m_s = {sc.formation.max_reference_speed_m_s}: eq 14' is "
-                "polar about the centre, so a leader passing near (0, 0) swings the follower's bearing; "
-                "keep the path away from the centre",
+                "leader.path" if eq14 else "formation",
+                f"passes ({lead[j, 0]:.2f}, {lead[j, 1]:.2f}) m" if eq14 else f"at t = {tau[j]:.1f} s",
+                f"makes {f.name}'s {kind}reference move at {speed.max():.1f} m/s, more than "
+                f"formation.max_reference_speed_m_s = {sc.formation.max_reference_speed_m_s}: {why}",
                 source,
             )
         if not inside(ref, sc.follower_height(k)):
-            far = ref[np.argmax(np.abs(ref).max(axis=1))]
+            j = int(np.argmax(np.abs(ref).max(axis=1)))
+            far = ref[j]
             raise ScenarioError(
-                f"followers[{k}].distance_m",
-                f.distance_m,
+                f"followers[{k}].distance_m" if eq14 else "formation",
+                f.distance_m if eq14 else f"{f.name} at t = {tau[j]:.1f} s",
                 f"puts {f.name}'s reference at ({far[0]:.2f}, {far[1]:.2f}) m, outside "
                 f"the arena x {ar.x_m}, y {ar.y_m} m with a {m} m margin",
                 source,
             )
     if sc.followers:
-        try:
-            check_separation(
-                leader_xyz[:, :2],
-                sc.d_lc,
-                sc.follower_specs,
-                sc.formation.min_separation_m,
-                sc.formation.rho_min_m,
+        d, pair, when = closest_pair([lead[:, :2], *refs], names, tau)
+        if d < sc.formation.min_separation_m:
+            raise ScenarioError(
+                "followers",
+                [f.name for f in sc.followers],
+                f"references of {pair} come {d:.3f} m apart at t = {when:.1f} s of the formation phase, "
+                f"closer than min_separation_m = {sc.formation.min_separation_m} m",
+                source,
             )
-        except ValueError as exc:
-            raise ScenarioError("followers", [f.name for f in sc.followers], str(exc), source) from None
     pads = sc.pads()
     for a in range(len(pads)):
         if not (ar.x_m[0] <= pads[a, 0] <= ar.x_m[1] and ar.y_m[0] <= pads[a, 1] <= ar.y_m[1]):
@@ -603,6 +683,86 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
                     f"formation.min_separation_m = {sc.formation.min_separation_m} m apart",
                     source,
                 )
+
+
+def _check_formation(sc: Scenario, source: str) -> None:
+    """The formation's keys agree with its geometry: eq 14 needs every follower's angle and
+    distance; offsets need every follower's offset (its own ``offset_m`` or the shape's),
+    and shape changes in order, apart, within the formation phase and with the right count."""
+    fo = sc.formation
+    n = len(sc.followers)
+    if fo.geometry not in OFFSET_GEOMETRIES:
+        for k, f in enumerate(sc.followers):
+            for key in ("angle_deg", "distance_m"):
+                if getattr(f, key) is None:
+                    raise ScenarioError(
+                        f"followers[{k}].{key}",
+                        None,
+                        f"is required by formation.geometry = {fo.geometry!r}",
+                        source,
+                    )
+            if f.offset_m is not None:
+                raise ScenarioError(
+                    f"followers[{k}].offset_m",
+                    list(f.offset_m),
+                    "needs formation.geometry = 'heading' or 'world' (eq 14 places followers by "
+                    "angle_deg and distance_m)",
+                    source,
+                )
+        for key, value in (("shape", fo.shape), ("changes", fo.changes or None)):
+            if value is not None:
+                raise ScenarioError(
+                    f"formation.{key}", value if key == "shape" else len(fo.changes),
+                    "needs formation.geometry = 'heading' or 'world'", source,
+                )  # fmt: skip
+        return
+    for k, f in enumerate(sc.followers):
+        for key in ("angle_deg", "distance_m"):
+            if getattr(f, key) is not None:
+                raise ScenarioError(
+                    f"followers[{k}].{key}",
+                    getattr(f, key),
+                    f"is used by geometries 'atan2' and 'paper' only; with {fo.geometry!r} give offset_m "
+                    "or formation.shape",
+                    source,
+                )
+        if f.offset_m is None and fo.shape is None:
+            raise ScenarioError(
+                f"followers[{k}].offset_m",
+                None,
+                f"is required by formation.geometry = {fo.geometry!r} unless formation.shape is set "
+                f"({', '.join(SHAPE_NAMES)})",
+                source,
+            )
+    if len(fo.changes) > MAX_SHAPES - 1:
+        raise ScenarioError("formation.changes", len(fo.changes), f"at most {MAX_SHAPES - 1} changes", source)
+    prev_end = 0.0
+    for c, ch in enumerate(fo.changes):
+        key = f"formation.changes[{c}]"
+        if (ch.shape is None) == (ch.offsets_m is None):
+            raise ScenarioError(
+                key, ch.model_dump(exclude_none=True), "needs exactly one of shape and offsets_m", source
+            )
+        if ch.offsets_m is not None and len(ch.offsets_m) != n:
+            raise ScenarioError(
+                f"{key}.offsets_m", len(ch.offsets_m), f"needs one [dx, dy] per follower ({n})", source
+            )
+        if ch.t_s < prev_end:
+            raise ScenarioError(
+                f"{key}.t_s",
+                ch.t_s,
+                f"must be at or after {prev_end:g} s (the previous change's end: changes are in order and "
+                "do not overlap)",
+                source,
+            )
+        prev_end = ch.t_s + ch.transition_s
+        if prev_end > sc.duration_s:
+            raise ScenarioError(
+                f"{key}.transition_s",
+                ch.transition_s,
+                f"ends at {prev_end:g} s, after the formation phase (duration_s = {sc.duration_s:g} s)",
+                source,
+            )
 
 
 def load_scenario(name_or_path: str | Path = "paper") -> Scenario:

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 
 from .._jit import inline_kernel, kernel
 from ..layout import layout
+from .formation import MAX_SHAPES, SH
 
 if TYPE_CHECKING:
     import numpy as np
@@ -50,6 +51,8 @@ CP = layout(
         ("HEIGHT", 1),  # flight height [m]
         ("GEOM", 1), ("RHOMIN", 1), ("RHOMAX", 1),  # formation geometry (GEOMETRY_*), guard radii [m]
         ("PAD", 2),  # take-off pad [m; world]
+        ("HEAD0", 1),  # heading geometry: the heading held until the leader first moves [rad]
+        ("NSH", 1), ("SH", (SH, MAX_SHAPES)),  # offset geometries: the shape schedule, its entries
     ],
 )
 # fmt: on

@@ -33,7 +33,14 @@ from .control import (
     reset_position_memory,
 )
 from .estimation import CH, FILTER_NONE, channel_push
-from .formation import follower_reference, follower_reference_derivatives
+from .formation import (
+    GEOMETRY_HEADING,
+    follower_reference,
+    follower_reference_derivatives,
+    offset_reference,
+    offset_reference_derivatives,
+    shape_offset,
+)
 from .trajectory import min_jerk, plan
 
 if TYPE_CHECKING:
@@ -147,6 +154,7 @@ def init_controller(cs: np.ndarray, cp: np.ndarray, mp: np.ndarray) -> None:
         cs[i, CS.R + 1] = cp[i, CP.PAD + 1]
         cs[i, CS.START] = cp[i, CP.PAD]
         cs[i, CS.START + 1] = cp[i, CP.PAD + 1]
+        cs[i, CS.BEARING] = cp[i, CP.HEAD0]
 
 
 @kernel
@@ -185,16 +193,30 @@ def consume_sample(
     for j in range(n):
         if int(cp[j, CP.ROLE]) == ROLE_LEADER:
             continue
-        xf, yf, bearing, flags = follower_reference(
-            px,
-            py,
-            cp[j, CP.ALPHA],
-            cp[j, CP.DLF],
-            int(cp[j, CP.GEOM]),
-            cp[j, CP.RHOMIN],
-            cp[j, CP.RHOMAX],
-            cs[j, CS.BEARING],
-        )
+        geometry = int(cp[j, CP.GEOM])
+        if geometry >= GEOMETRY_HEADING:  # an offset from the leader (its course: own estimate)
+            dx, dy, _, _, _, _ = shape_offset(cp, j, CP.SH, int(cp[j, CP.NSH]), t)
+            xf, yf, bearing, flags = offset_reference(
+                px,
+                py,
+                cs[i, CS.OWN + CH.OUT1],
+                cs[i, CS.OWN + CH.OUT1 + 1],
+                dx,
+                dy,
+                geometry,
+                cs[j, CS.BEARING],
+            )
+        else:
+            xf, yf, bearing, flags = follower_reference(
+                px,
+                py,
+                cp[j, CP.ALPHA],
+                cp[j, CP.DLF],
+                geometry,
+                cp[j, CP.RHOMIN],
+                cp[j, CP.RHOMAX],
+                cs[j, CS.BEARING],
+            )
         if flags != 0 and (int(cs[j, CS.FFLAGS]) & flags) != flags:
             cs[j, CS.FFLAGS] = float(int(cs[j, CS.FFLAGS]) | flags)
             log_event(ev, evn, t, j, EV_FORMATION_FLAG, float(flags))
@@ -309,9 +331,16 @@ def control_tick(
             tax, tay, taz = 0.0, 0.0, 0.0
             if ff == FF_PLAN:
                 lx, ly, lz, lvx, lvy, lvz, lax, lay, laz = plan(tp, t - mp[MP.T_FORM])
-                _, _, tax, tay = follower_reference_derivatives(
-                    lx, ly, lvx, lvy, lax, lay, cp[i, CP.ALPHA], cp[i, CP.DLF], int(cp[i, CP.GEOM])
-                )
+                geometry = int(cp[i, CP.GEOM])
+                if geometry >= GEOMETRY_HEADING:
+                    dx, dy, ddx, ddy, adx, ady = shape_offset(cp, i, CP.SH, int(cp[i, CP.NSH]), t)
+                    _, _, tax, tay = offset_reference_derivatives(
+                        lvx, lvy, lax, lay, dx, dy, ddx, ddy, adx, ady, geometry, cs[i, CS.BEARING]
+                    )
+                else:
+                    _, _, tax, tay = follower_reference_derivatives(
+                        lx, ly, lvx, lvy, lax, lay, cp[i, CP.ALPHA], cp[i, CP.DLF], geometry
+                    )
             elif ff == FF_DIFFERENCED:
                 tax, tay = cs[i, CS.ADIFF], cs[i, CS.ADIFF + 1]
             if cs[i, CS.REF + CH.OK] < 0.5:  # no leader sample yet: hold the pad column

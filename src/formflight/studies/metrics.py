@@ -13,7 +13,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..ground.formation import FollowerSpec, formation_errors, reference_path
+from ..ground.formation import FormationPlan, formation_errors
 from ..ground.mission import PH_LANDED
 from ..ground.safety import RULE_NAMES
 from ..log import LF, FlightLog
@@ -116,10 +116,6 @@ def command_spectrum(
     return _welch_pair(a, fs, int(min(len(t), 512)))
 
 
-def _specs(meta: dict) -> list[FollowerSpec]:
-    return [FollowerSpec(f["name"], f["angle_deg"], f["distance_m"]) for f in meta["followers"]]
-
-
 def safety_counts(log: FlightLog) -> dict:
     """How often each safety rule began to hold in a simulation (its ``safety`` events,
     :mod:`formflight.ground.safety`): per rule, ``onsets`` (vehicle-onsets over the run),
@@ -155,15 +151,19 @@ def compute_metrics(
     cols = ("x", "y", "z") if position == "true" else ("x_meas", "y_meas", "z_meas")
     pos = log.data[:, :, LF[cols[0]] : LF[cols[2]] + 1]
     names = log.names
-    specs = _specs(meta)
-    d_lc = meta["d_lc"]
+    fplan = FormationPlan.from_meta(meta)
+    d_lc = fplan.d_lc
     followers: dict[str, dict] = {}
     pl = pos[mask, 0, :]
-    for k, spec in enumerate(specs, start=1):
+    vl = log.data[mask, 0, LF["vx"] : LF["vy"] + 1]  # the leader's true velocity (heading geometry)
+    refs = fplan.references(pl[:, :2], vl, log.t[mask] - meta["t_form"])
+    for k, spec in enumerate(fplan.followers, start=1):
         pf = pos[mask, k, :]
-        ref = reference_path(pl[:, :2], spec, d_lc, "atan2", meta["rho_min"], meta["rho_max"])
-        err = np.linalg.norm(pf[:, :2] - ref, axis=1)
-        e_d, e_a = formation_errors(pl, pf, spec.alpha_rad, d_lc + spec.distance_m)
+        err = np.linalg.norm(pf[:, :2] - refs[k - 1], axis=1)
+        if fplan.offset:  # the polar errors of eq 14 mean nothing for an offset
+            e_d = e_a = np.full(len(err), math.nan)
+        else:
+            e_d, e_a = formation_errors(pl, pf, spec.alpha_rad, d_lc + spec.distance_m)
         others = [j for j in range(len(names)) if j != k]
         sep = min(float(np.min(np.linalg.norm(pos[:, k, :] - pos[:, j, :], axis=1))) for j in others)
         followers[spec.name] = {

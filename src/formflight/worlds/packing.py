@@ -15,7 +15,7 @@ import numpy as np
 
 from ..ground.control import CP, FF_NAMES, ROLE_FOLLOWER, ROLE_LEADER, SMC_NAMES, TARGET_NAMES
 from ..ground.estimation import FILTER_NAMES
-from ..ground.formation import GEOMETRY_NAMES
+from ..ground.formation import GEOMETRY_NAMES, SH
 from ..ground.mission import LAND_FINAL_SPEED_M_S, LAND_FINAL_Z_M, MP
 from ..ground.safety import ON_LOSS_NAMES, SF
 from ..vehicle.airframe import VehicleParams, pack_vehicles
@@ -124,6 +124,8 @@ def setup(sc: Scenario) -> Setup:
     cp = np.zeros((n, CP.SIZE))
     pads = sc.pads()
     w = sc.weights
+    tables = sc.shape_tables()
+    heading0 = sc.initial_heading if sc.formation.geometry == "heading" else 0.0
     for i in range(n):
         if i == 0:
             role = dict(ROLE=ROLE_LEADER, HEIGHT=sc.leader_height)
@@ -131,10 +133,17 @@ def setup(sc: Scenario) -> Setup:
             f = sc.followers[i - 1]
             role = dict(
                 ROLE=ROLE_FOLLOWER,
-                ALPHA=math.radians(f.angle_deg),
-                DLF=sc.d_lc + f.distance_m,
+                ALPHA=math.radians(f.angle_deg or 0.0),
+                DLF=sc.d_lc + (f.distance_m or 0.0),
                 HEIGHT=sc.follower_height(i - 1),
+                HEAD0=heading0,
             )
+            if tables:  # the shape schedule, its times on the simulation clock
+                table = tables[i - 1].copy()
+                table[1:, 0] += mp[MP.T_FORM]
+                rows = cp[i, CP.span("SH")][: SH.SIZE * len(table)].reshape(len(table), SH.SIZE)
+                SH.pack(rows, T=table[:, 0], DUR=table[:, 1], OFF=table[:, 2:4])
+                role["NSH"] = len(table)
         CP.pack(
             cp[i],
             KP=c.kp,
@@ -194,14 +203,8 @@ def run_meta(sc: Scenario, info: RunInfo) -> dict:
         "t_land": info.t_land,
         "settle_s": info.settle_s,
         "ramp_s": info.ramp_s,
-        "d_lc": sc.d_lc,
-        "geometry": sc.formation.geometry,
-        "rho_min": sc.formation.rho_min_m,
-        "rho_max": sc.formation.rho_max_m,
+        **sc.formation_plan.to_meta(),  # d_lc, geometry, rho_min, rho_max, followers, shapes, heading0_rad
         "min_separation_m": sc.formation.min_separation_m,
-        "followers": [
-            {"name": f.name, "angle_deg": f.angle_deg, "distance_m": f.distance_m} for f in sc.followers
-        ],
         "arena": {"x": list(sc.arena.x_m), "y": list(sc.arena.y_m), "z": list(sc.arena.z_m)},
     }
 

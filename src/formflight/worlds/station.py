@@ -484,13 +484,8 @@ class GroundStation:
         sc = self.sc
         # the flight's geofence (the one fence test's box, safety.py): xmin, xmax, ymin, ymax, zmax
         fence = tuple(float(v) for v in self._safety_row()[SF.FENCE : SF.FENCE + 5])
-        path = sc.sample_leader_path(720)
-        from ..ground.formation import reference_path
-
-        pts = [path[:, :2]] + [
-            reference_path(path[:, :2], f, sc.d_lc, "atan2", sc.formation.rho_min_m, sc.formation.rho_max_m)
-            for f in sc.follower_specs
-        ]
+        _, lead, refs = sc.planned_references(720)
+        pts = [lead[:, :2], *refs]
         for name, xy in zip(self.names, pts, strict=True):
             bad = (
                 (xy[:, 0] < fence[0]) | (xy[:, 0] > fence[1]) | (xy[:, 1] < fence[2]) | (xy[:, 1] > fence[3])
