@@ -607,6 +607,18 @@ def test_refusals_before_takeoff(tmp_path):
         rc, out, err = fly(scen=moved)
         assert rc == 2 and "refused before take-off: follower1 is at (" in err
         assert "not on its pad (0.00, -1.60) m" in err and "leader" not in err
+        # a plan allowed to cross (through the leader) is flown only with the avoidance filter
+        cross = {
+            "formation": {
+                "geometry": "world",
+                "planned_separation": "allow",
+                "changes": [{"t_s": 0.5, "offsets_m": [[0.0, -1.0]], "transition_s": 3.0}],
+            },
+            "followers": [{"name": "follower1", "offset_m": [0.0, 1.0]}],
+        }
+        rc, out, err = fly(scen=write_scenario(tmp_path, cross, "cross", base=FAULTS))
+        assert rc == 2 and "the planned references of leader-follower1 come 0.00 m apart" in err
+        assert 'control.avoidance is "off"' in err and "Traceback" not in err
         # a mocap server that never answers: motioncapture blocks forever in connect(), in
         # its own process, so the station still times out, says so and exits
         rc, out, err = fly("--preflight-timeout", "3", mocap="optitrack://127.0.0.1:9?interface=127.0.0.1")

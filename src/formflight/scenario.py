@@ -179,6 +179,10 @@ class Formation(_Section):
     shape: Shape | None = None
     spacing_m: float = Field(1.0, gt=0, le=10)
     changes: list[FormationChange] = Field(default_factory=list)
+    #: ``check`` (default): the loader refuses planned references closer than
+    #: min_separation_m; ``allow``: plans may cross (for the avoidance filter to resolve, or to
+    #: study a crossing without it: ``fly`` then requires ``control.avoidance = "cbf"``)
+    planned_separation: Literal["check", "allow"] = "check"
     d_lc_m: float | None = Field(None, gt=0, le=10)
     rho_min_m: float = Field(0.2, ge=0, le=10)
     rho_max_m: float = Field(3.0, gt=0, le=20)
@@ -211,6 +215,13 @@ class Control(_Section):
     filter_target: Literal["both", "reference"] = "both"
     weights: Vec3 | None = None
     feedforward: Literal["plan", "none", "differenced"] = "plan"
+    #: collision avoidance on every commanded acceleration (formflight.ground.avoidance):
+    #: ``off`` or ``cbf`` (a control-barrier-function filter keeping avoidance_distance_m)
+    avoidance: Literal["off", "cbf"] = "off"
+    #: the distance the filter keeps [m] (default: formation.min_separation_m)
+    avoidance_distance_m: float | None = Field(None, gt=0, le=10)
+    avoidance_k0: float = Field(4.0, gt=0, le=100)  # the barrier's gains [1/s^2], [1/s]
+    avoidance_k1: float = Field(4.0, gt=0, le=100)
 
 
 class Mocap(_Section):
@@ -659,7 +670,7 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
                 f"the arena x {ar.x_m}, y {ar.y_m} m with a {m} m margin",
                 source,
             )
-    if sc.followers:
+    if sc.followers and sc.formation.planned_separation == "check":
         d, pair, when = closest_pair([lead[:, :2], *refs], names, tau)
         if d < sc.formation.min_separation_m:
             raise ScenarioError(

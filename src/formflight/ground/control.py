@@ -53,6 +53,7 @@ CP = layout(
         ("PAD", 2),  # take-off pad [m; world]
         ("HEAD0", 1),  # heading geometry: the heading held until the leader first moves [rad]
         ("NSH", 1), ("SH", (SH, MAX_SHAPES)),  # offset geometries: the shape schedule, its entries
+        ("AVOID", 1), ("AVOID_D", 1), ("AVOID_K", 2),  # collision avoidance (AVOID_*), distance [m], k0, k1
     ],
 )
 # fmt: on

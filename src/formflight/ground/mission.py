@@ -12,6 +12,7 @@ Controller state is one float64 row per vehicle (``CS_*`` offsets); parameters a
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 from .._jit import inline_kernel, kernel, stage_kernel
@@ -20,6 +21,7 @@ from ..events import EV_FORMATION_FLAG, EV_PHASE, log_event
 from ..layout import layout
 from ..log import LOG
 from ..vehicle.dynamics import quat_to_euler
+from .avoidance import AVOID_CBF, AVOID_HOLD_I_M_S2, AVOID_MIN_Z_M, MAX_OTHERS, cbf_filter
 from .control import (
     CP,
     FF_DIFFERENCED,
@@ -73,6 +75,9 @@ CS = layout(
         ("SAFETY", 1),  # bits of the safety rules that held at the last tick (formflight.ground.safety)
         ("SAFETY_NOW", 1),  # the safety tick's scratch: this tick's bits
         ("SAFETY_JUDGED", 1),  # ... and whether the pose is judged (fresh, not landed)
+        ("AVOIDING", 1),  # -1: not avoided (on the floor); 0: avoided; 1: avoided and filtering
+        ("CBF_LAM", MAX_OTHERS),  # the avoidance filter's scratch (formflight.ground.avoidance)
+        ("CBF_DU", 1),  # how much the avoidance filter changed the last command [m/s^2]
     ],
 )
 # fmt: on
@@ -155,6 +160,7 @@ def init_controller(cs: np.ndarray, cp: np.ndarray, mp: np.ndarray) -> None:
         cs[i, CS.START] = cp[i, CP.PAD]
         cs[i, CS.START + 1] = cp[i, CP.PAD + 1]
         cs[i, CS.BEARING] = cp[i, CP.HEAD0]
+        cs[i, CS.AVOIDING] = -1.0
 
 
 @kernel
@@ -312,6 +318,7 @@ def control_tick(
             cs[i, CS.CMD + CMD.Q + 3] = 0.0
             cs[i, CS.CMD + CMD.THRUST] = mp[MP.IDLE_FRAC] * mass * g if ph == PH_ARMED else 0.0
             cs[i, CS.CMD + CMD.ARMED] = 1.0 if ph == PH_ARMED else 0.0
+            cs[i, CS.AVOIDING] = -1.0
             for a in range(3):
                 cs[i, CS.ACC + a] = 0.0
                 cs[i, CS.RV + a] = 0.0
@@ -396,6 +403,7 @@ def control_tick(
                 log_event(ev, evn, t, i, EV_PHASE, float(PH_LANDED))
                 cs[i, CS.CMD + CMD.THRUST] = 0.0
                 cs[i, CS.CMD + CMD.ARMED] = 0.0
+                cs[i, CS.AVOIDING] = -1.0
                 continue
         cs[i, CS.R], cs[i, CS.R + 1], cs[i, CS.R + 2] = rx, ry, rz
         cs[i, CS.RV], cs[i, CS.RV + 1], cs[i, CS.RV + 2] = rvx, rvy, rvz
@@ -422,8 +430,31 @@ def control_tick(
             ray,
             raz,
             sliding,
-            integrate and pz > 0.02,
+            # the integrators hold while the avoidance filter overrides the command: the
+            # detour's error is not the law's to integrate (it would wind up, then overshoot)
+            integrate and pz > 0.02 and cs[i, CS.CBF_DU] < AVOID_HOLD_I_M_S2,
         )
+        # the leader keeps its path (everyone's references come from it): the followers give
+        # way to it in full and share the avoidance between themselves
+        filters = int(cp[i, CP.AVOID]) == AVOID_CBF and not leader
+        cs[i, CS.AVOIDING] = (1.0 if filters else 0.0) if pz > AVOID_MIN_Z_M else -1.0
+        if filters and pz > AVOID_MIN_Z_M:  # keep apart from the others (before the limits)
+            nx, ny, nz = ax, ay, az
+            ax, ay, az, _ = cbf_filter(
+                cs,
+                CS.OWN + CH.P,
+                CS.OWN + CH.OUT1,
+                CS.AVOIDING,
+                CS.CBF_LAM,
+                i,
+                ax,
+                ay,
+                az,
+                cp[i, CP.AVOID_D],
+                cp[i, CP.AVOID_K],
+                cp[i, CP.AVOID_K + 1],
+            )
+            cs[i, CS.CBF_DU] = math.sqrt((ax - nx) ** 2 + (ay - ny) ** 2 + (az - nz) ** 2)
         qw, qx, qy, qz, thrust, ax, ay, az = acceleration_to_attitude(
             ax, ay, az, cp[i, CP.YAW], mass, g, cp[i, CP.TILT], cp[i, CP.AZMIN], cp[i, CP.AZMAX]
         )

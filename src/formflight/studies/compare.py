@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from ..scenario import Scenario, Variant, with_overrides
+from ..scenario import Scenario, ScenarioError, Variant, with_overrides
 from ..worlds.batch import RunResult, simulate_batch
 from .metrics import column_value, flatten_metrics
 
@@ -67,6 +67,8 @@ class CompareResult:
     seeds: list[int]
     runs: dict[str, list[RunResult]]
     summary: list[dict] = field(default_factory=list)
+    #: built-in variants that do not apply to the scenario: (name, why)
+    skipped: list[tuple[str, str]] = field(default_factory=list)
 
 
 def run_compare(
@@ -76,15 +78,31 @@ def run_compare(
     progress: Callable[[int, int], None] | None = None,
     variants: Sequence[Variant] | None = None,
 ) -> CompareResult:
-    """Run every variant over the same seeds (same noise per seed across variants)."""
-    variants = list(variants) if variants is not None else variant_table(sc)
-    scen = [variant_scenario(sc, v) for v in variants]
+    """Run every variant over the same seeds (same noise per seed across variants).
+
+    A built-in variant whose overrides make no valid scenario of ``sc`` (``paper-geometry``
+    on followers placed by offsets) is skipped and listed in ``skipped`` with the reason; a
+    variant the scenario or the caller names must apply, or its ScenarioError is raised."""
+    own = {v.name for v in sc.variants}
+    skipped: list[tuple[str, str]] = []
+    chosen: list[Variant] = []
+    scen = []
+    for v in list(variants) if variants is not None else variant_table(sc):
+        try:
+            scen.append(variant_scenario(sc, v))
+        except ScenarioError as exc:
+            if variants is not None or v.name in own:
+                raise
+            skipped.append((v.name, str(exc)))
+            continue
+        chosen.append(v)
+    variants = chosen
     runs = [(s, seed) for s in scen for seed in seeds]
     res = simulate_batch(runs, workers=workers, keep_logs=True, progress=progress)
     by: dict[str, list[RunResult]] = {}
     for k, v in enumerate(variants):
         by[v.name] = res[k * len(seeds) : (k + 1) * len(seeds)]
-    out = CompareResult(variants, list(seeds), by)
+    out = CompareResult(variants, list(seeds), by, skipped=skipped)
     for v in variants:
         flats = [flatten_metrics(r.metrics) for r in by[v.name] if r.metrics is not None]
         keys = sorted(set().union(*flats)) if flats else []
@@ -149,6 +167,7 @@ def compare_markdown(cr: CompareResult, scenario: str) -> str:
         "",
     ]
     lines += [f"- **{e['name']}**: {e['description']}" for e in cr.summary]
+    lines += [f"- not run on this scenario: **{name}** ({why})" for name, why in cr.skipped]
     return "\n".join(lines) + "\n"
 
 

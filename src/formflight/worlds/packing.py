@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..ground.avoidance import AVOIDANCE_NAMES
 from ..ground.control import CP, FF_NAMES, ROLE_FOLLOWER, ROLE_LEADER, SMC_NAMES, TARGET_NAMES
 from ..ground.estimation import FILTER_NAMES
 from ..ground.formation import GEOMETRY_NAMES, SH
@@ -174,6 +175,9 @@ def setup(sc: Scenario) -> Setup:
             RHOMIN=sc.formation.rho_min_m,
             RHOMAX=sc.formation.rho_max_m,
             PAD=pads[i],
+            AVOID=AVOIDANCE_NAMES[c.avoidance],
+            AVOID_D=c.avoidance_distance_m or sc.formation.min_separation_m,
+            AVOID_K=(c.avoidance_k0, c.avoidance_k1),
             **role,
         )
 

@@ -484,8 +484,19 @@ class GroundStation:
         sc = self.sc
         # the flight's geofence (the one fence test's box, safety.py): xmin, xmax, ymin, ymax, zmax
         fence = tuple(float(v) for v in self._safety_row()[SF.FENCE : SF.FENCE + 5])
-        _, lead, refs = sc.planned_references(720)
+        tau, lead, refs = sc.planned_references(720)
         pts = [lead[:, :2], *refs]
+        if sc.control.avoidance == "off" and len(pts) > 1:
+            from ..ground.formation import closest_pair
+
+            d, pair, when = closest_pair(pts, self.names, tau)
+            if d < sc.formation.min_separation_m:  # a plan allowed to cross, and nothing to part them
+                raise UserError(
+                    f"refused before take-off: the planned references of {pair} come {d:.2f} m apart "
+                    f"at t = {when:.1f} s of the formation phase (formation.planned_separation = "
+                    f"'allow'), closer than formation.min_separation_m = {sc.formation.min_separation_m} "
+                    'm, and control.avoidance is "off": set it to "cbf" to fly this plan'
+                )
         for name, xy in zip(self.names, pts, strict=True):
             bad = (
                 (xy[:, 0] < fence[0]) | (xy[:, 0] > fence[1]) | (xy[:, 1] < fence[2]) | (xy[:, 1] > fence[3])
