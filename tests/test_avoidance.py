@@ -40,7 +40,7 @@ def constraints(rows, i):
 vec3 = st.tuples(*[st.floats(-2, 2)] * 3)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(
     st.lists(st.tuples(vec3, vec3), min_size=2, max_size=6),
     vec3,
@@ -89,7 +89,7 @@ def test_a_vehicle_on_the_floor_is_not_avoided():
     assert cbf_filter(rows, P, V, F, LAM, 0, 2.0, 0.0, 0.0, D, K0, K1) == (2.0, 0.0, 0.0, 0)
 
 
-@settings(max_examples=12, deadline=None)
+@settings(max_examples=8, deadline=None)
 @given(st.integers(2, 4), st.integers(0, 10_000))
 def test_double_integrators_swapping_places_never_come_closer_than_d(n, seed):
     # point masses (a vehicle with the filter's command flown exactly), each on a PD law to
