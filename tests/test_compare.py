@@ -27,6 +27,7 @@ EXPECTED = [
     "smc-sign",
     "smc-smooth",
     "feedforward",
+    "feedforward-estimated",
     "improved",
     "paper-geometry",
 ]
@@ -50,6 +51,28 @@ def test_variant_table_has_the_named_variants_and_valid_overrides(paper):
         "none",
         "off",
     )
+
+
+def test_variants_that_do_not_apply_are_skipped_with_the_reason():
+    from formflight.scenario import load_scenario
+    from formflight.studies.compare import compare_markdown, run_compare
+
+    sc = load_scenario("wedge_switch")
+    cr = run_compare(
+        sc.model_copy(
+            update={
+                "duration_s": 12.0,
+                "settle_s": 2.0,
+                "formation": sc.formation.model_copy(update={"changes": []}),
+            }
+        ),
+        seeds=[0],
+        variants=None,
+    )
+    assert [n for n, _ in cr.skipped] == ["paper-geometry"]
+    assert "followers[0].angle_deg" in cr.skipped[0][1]
+    assert "not run on this scenario: **paper-geometry**" in compare_markdown(cr, "wedge_switch")
+    assert "improved" in cr.runs
 
 
 def test_scenario_can_add_and_replace_variants(paper):

@@ -214,7 +214,13 @@ class Control(_Section):
     velocity_filter: Literal["recursive", "fir", "none"] = "recursive"
     filter_target: Literal["both", "reference"] = "both"
     weights: Vec3 | None = None
-    feedforward: Literal["plan", "none", "differenced"] = "plan"
+    #: the followers' feed-forward: the leader's ``plan``, its motion ``estimated`` from
+    #: mocap by a Kalman filter (all a follower of a leader it does not fly can know),
+    #: the reference velocity ``differenced``, or ``none``
+    feedforward: Literal["plan", "none", "differenced", "estimated"] = "plan"
+    #: ``estimated``: the filter's white-jerk spectral density [m^2/s^5] (its measurement
+    #: noise is mocap.noise_m)
+    leader_jerk_psd_m2_s5: float = Field(1.0, gt=0, le=1e6)
     #: collision avoidance on every commanded acceleration (formflight.ground.avoidance):
     #: ``off`` or ``cbf`` (a control-barrier-function filter keeping avoidance_distance_m)
     avoidance: Literal["off", "cbf"] = "off"

@@ -54,14 +54,16 @@ CP = layout(
         ("HEAD0", 1),  # heading geometry: the heading held until the leader first moves [rad]
         ("NSH", 1), ("SH", (SH, MAX_SHAPES)),  # offset geometries: the shape schedule, its entries
         ("AVOID", 1), ("AVOID_D", 1), ("AVOID_K", 2),  # collision avoidance (AVOID_*), distance [m], k0, k1
+        # FF_ESTIMATED: the leader filter's white-jerk density [m^2/s^5], mocap variance [m^2]
+        ("KFQ", 1), ("KFR", 1),
     ],
 )
 # fmt: on
 
 SMC_OFF, SMC_SMOOTH, SMC_SAT, SMC_SIGN = 0, 1, 2, 3
 SMC_NAMES = {"off": SMC_OFF, "smooth": SMC_SMOOTH, "sat": SMC_SAT, "sign": SMC_SIGN}
-FF_NONE, FF_PLAN, FF_DIFFERENCED = 0, 1, 2
-FF_NAMES = {"none": FF_NONE, "plan": FF_PLAN, "differenced": FF_DIFFERENCED}
+FF_NONE, FF_PLAN, FF_DIFFERENCED, FF_ESTIMATED = 0, 1, 2, 3
+FF_NAMES = {"none": FF_NONE, "plan": FF_PLAN, "differenced": FF_DIFFERENCED, "estimated": FF_ESTIMATED}
 TARGET_BOTH, TARGET_REFERENCE = 0, 1
 TARGET_NAMES = {"both": TARGET_BOTH, "reference": TARGET_REFERENCE}
 ROLE_LEADER, ROLE_FOLLOWER = 0, 1

@@ -1,4 +1,5 @@
-"""Velocity from discrete mocap positions: differencing and the eq-12 weighted filter.
+"""Velocity from discrete mocap positions: differencing and the eq-12 weighted filter; and,
+beyond the paper, a Kalman filter of a leader's motion for followers that do not know its plan.
 
 The paper's eq 12, ``v_r(k) = l1 v(k-2) + l2 v(k-1) + l3 v(k)``, is read two ways (see
 docs/control.md):
@@ -50,6 +51,25 @@ CH = layout(
     ],
 )
 # fmt: on
+
+
+#: a constant-acceleration Kalman filter of a vehicle's motion (beyond the paper: the
+#: followers' estimate of a leader whose plan they do not know), three axes
+# fmt: off
+KF = layout(
+    "KFLayout",
+    "Kalman filter (constant acceleration)",
+    [
+        ("X", 9),  # per axis a: p, v, a at 3a, 3a+1, 3a+2 [m, m/s, m/s^2]
+        ("P", 18),  # per axis a: covariance P00 P01 P02 P11 P12 P22 at 6a .. 6a+5
+        ("T", 1),  # time of the last update [s]
+        ("OK", 1),  # 1 once a position has been seen
+    ],
+)
+# fmt: on
+#: the filter's prior on a new track: velocity and acceleration variances [(m/s)^2, (m/s^2)^2]
+KF_V0_VAR = 1.0
+KF_A0_VAR = 4.0
 
 
 def validate_weights(weights: Sequence[float], mode: str = "fir") -> tuple[float, float, float]:
@@ -136,6 +156,97 @@ def channel_push(
         st[i, off + CH.OUT1 + a] = y
         st[i, off + CH.P + a] = p0[a]
     st[i, off + CH.T] = t
+
+
+@inline_kernel
+def kf_push(
+    st: np.ndarray, i: int, off: int, t: float, px: float, py: float, pz: float, q: float, r: float
+) -> None:
+    """Feed one position sample [m] taken at t [s] to the Kalman filter at ``off`` of row i.
+
+    Model per axis (white jerk of spectral density ``q`` [m^2/s^5]; position measured with
+    variance ``r`` [m^2], the mocap's noise)::
+
+        x = (p, v, a),  x(k+1) = F x(k) + w,  F = [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]]
+        Q = q [[dt^5/20, dt^4/8, dt^3/6], [., dt^3/3, dt^2/2], [., ., dt]],  z = p + n
+
+    ``dt`` is the true spacing of the samples (dropouts and rates that do not divide each
+    other are handled). The first sample starts the track at rest with variances r,
+    :data:`KF_V0_VAR`, :data:`KF_A0_VAR`.
+    """
+    if st[i, off + KF.OK] < 0.5:
+        z0 = (float(px), float(py), float(pz))
+        for a in range(3):
+            x, c = off + KF.X + 3 * a, off + KF.P + 6 * a
+            st[i, x] = z0[a]
+            st[i, x + 1] = 0.0
+            st[i, x + 2] = 0.0
+            st[i, c] = r
+            st[i, c + 1] = 0.0
+            st[i, c + 2] = 0.0
+            st[i, c + 3] = KF_V0_VAR
+            st[i, c + 4] = 0.0
+            st[i, c + 5] = KF_A0_VAR
+        st[i, off + KF.T] = t
+        st[i, off + KF.OK] = 1.0
+        return
+    dt = t - st[i, off + KF.T]
+    if dt <= 0.0:
+        return
+    h = 0.5 * dt * dt
+    z = (float(px), float(py), float(pz))
+    for a in range(3):
+        x, c = off + KF.X + 3 * a, off + KF.P + 6 * a
+        p, v, acc = st[i, x], st[i, x + 1], st[i, x + 2]
+        p00, p01, p02 = st[i, c], st[i, c + 1], st[i, c + 2]
+        p11, p12, p22 = st[i, c + 3], st[i, c + 4], st[i, c + 5]
+        # predict: x = F x, P = F P F' + Q
+        p, v = p + v * dt + acc * h, v + acc * dt
+        a00 = p00 + dt * p01 + h * p02
+        a01 = p01 + dt * p11 + h * p12
+        a02 = p02 + dt * p12 + h * p22
+        a11 = p11 + dt * p12
+        a12 = p12 + dt * p22
+        dt3 = dt * dt * dt
+        n00 = a00 + dt * a01 + h * a02 + q * dt3 * dt * dt / 20.0
+        n01 = a01 + dt * a02 + q * dt3 * dt / 8.0
+        n02 = a02 + q * dt3 / 6.0
+        n11 = a11 + dt * a12 + q * dt3 / 3.0
+        n12 = a12 + q * h
+        n22 = p22 + q * dt
+        # update with the measured position
+        s = n00 + r
+        k0, k1, k2 = n00 / s, n01 / s, n02 / s
+        y = z[a] - p
+        st[i, x] = p + k0 * y
+        st[i, x + 1] = v + k1 * y
+        st[i, x + 2] = acc + k2 * y
+        st[i, c] = n00 - k0 * n00
+        st[i, c + 1] = n01 - k0 * n01
+        st[i, c + 2] = n02 - k0 * n02
+        st[i, c + 3] = n11 - k1 * n01
+        st[i, c + 4] = n12 - k1 * n02
+        st[i, c + 5] = n22 - k2 * n02
+    st[i, off + KF.T] = t
+
+
+@inline_kernel
+def kf_state(
+    st: np.ndarray, i: int, off: int, t: float
+) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """The filter's estimate propagated to time t [s] (constant acceleration from its last
+    update): (px, py, pz, vx, vy, vz, ax, ay, az) [m, m/s, m/s^2]; zeros before any sample."""
+    if st[i, off + KF.OK] < 0.5:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    d = max(t - st[i, off + KF.T], 0.0)
+    x = off + KF.X
+    ax, ay, az = st[i, x + 2], st[i, x + 5], st[i, x + 8]
+    vx, vy, vz = st[i, x + 1] + ax * d, st[i, x + 4] + ay * d, st[i, x + 7] + az * d
+    h = 0.5 * d * d
+    px = st[i, x] + st[i, x + 1] * d + ax * h
+    py = st[i, x + 3] + st[i, x + 4] * d + ay * h
+    pz = st[i, x + 6] + st[i, x + 7] * d + az * h
+    return px, py, pz, vx, vy, vz, ax, ay, az
 
 
 def filter_impulse_response(mode: str, weights: Sequence[float], n: int = 400) -> np.ndarray:

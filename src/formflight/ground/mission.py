@@ -25,6 +25,7 @@ from .avoidance import AVOID_CBF, AVOID_HOLD_I_M_S2, AVOID_MIN_Z_M, MAX_OTHERS, 
 from .control import (
     CP,
     FF_DIFFERENCED,
+    FF_ESTIMATED,
     FF_NONE,
     FF_PLAN,
     PL,
@@ -34,7 +35,7 @@ from .control import (
     position_control,
     reset_position_memory,
 )
-from .estimation import CH, FILTER_NONE, channel_push
+from .estimation import CH, FILTER_NONE, KF, channel_push, kf_push, kf_state
 from .formation import (
     GEOMETRY_HEADING,
     follower_reference,
@@ -78,6 +79,7 @@ CS = layout(
         ("AVOIDING", 1),  # -1: not avoided (on the floor); 0: avoided; 1: avoided and filtering
         ("CBF_LAM", MAX_OTHERS),  # the avoidance filter's scratch (formflight.ground.avoidance)
         ("CBF_DU", 1),  # how much the avoidance filter changed the last command [m/s^2]
+        ("LKF", KF),  # the leader's row: the Kalman filter of its motion (FF_ESTIMATED)
     ],
 )
 # fmt: on
@@ -195,6 +197,8 @@ def consume_sample(
     cs[i, CS.NSAMP] += 1.0
     if int(cp[i, CP.ROLE]) != ROLE_LEADER:
         return
+    if int(cp[i, CP.FF]) == FF_ESTIMATED:  # the followers' estimate of the leader's motion
+        kf_push(cs, i, CS.LKF, t, px, py, pz, cp[i, CP.KFQ], cp[i, CP.KFR])
     n = cs.shape[0]
     for j in range(n):
         if int(cp[j, CP.ROLE]) == ROLE_LEADER:
@@ -336,8 +340,13 @@ def control_tick(
             tx, ty, tz = cs[i, CS.REF + CH.P], cs[i, CS.REF + CH.P + 1], h
             tvx, tvy, tvz = cs[i, CS.REF + CH.OUT1], cs[i, CS.REF + CH.OUT1 + 1], 0.0
             tax, tay, taz = 0.0, 0.0, 0.0
-            if ff == FF_PLAN:
-                lx, ly, lz, lvx, lvy, lvz, lax, lay, laz = plan(tp, t - mp[MP.T_FORM])
+            if ff == FF_PLAN or ff == FF_ESTIMATED:
+                # the leader's motion: its plan, or (a plan the followers do not know) the
+                # Kalman filter of its mocap samples, on the leader's row (vehicle 0)
+                if ff == FF_PLAN:
+                    lx, ly, lz, lvx, lvy, lvz, lax, lay, laz = plan(tp, t - mp[MP.T_FORM])
+                else:
+                    lx, ly, lz, lvx, lvy, lvz, lax, lay, laz = kf_state(cs, 0, CS.LKF, t)
                 geometry = int(cp[i, CP.GEOM])
                 if geometry >= GEOMETRY_HEADING:
                     dx, dy, ddx, ddy, adx, ady = shape_offset(cp, i, CP.SH, int(cp[i, CP.NSH]), t)

@@ -178,6 +178,8 @@ def setup(sc: Scenario) -> Setup:
             AVOID=AVOIDANCE_NAMES[c.avoidance],
             AVOID_D=c.avoidance_distance_m or sc.formation.min_separation_m,
             AVOID_K=(c.avoidance_k0, c.avoidance_k1),
+            KFQ=c.leader_jerk_psd_m2_s5,
+            KFR=max(sc.mocap.noise_m, 1e-4) ** 2,  # a floor: a noise-free mocap still has quantisation
             **role,
         )
 
