@@ -209,3 +209,16 @@ def test_explicit_offsets_and_a_shape_outside_the_arena():
     assert sc.shape_tables()[1][0].tolist() == [0.0, 0.0, -0.9, -0.9]
     e = err(shapes_dict(spacing_m=1.2))  # the line reaches 0.5 + 2.4 m
     assert e.key == "formation" and "outside the arena" in e.allowed
+
+
+def test_an_external_leader_flies_a_hidden_path_and_needs_an_estimate():
+    d = paper_dict()
+    d["leader"]["path"].update(kind="external", flies="circle")
+    e = err(d)
+    assert e.key == "control.feedforward" and "hidden from its followers" in e.allowed
+    d["control"] = {"feedforward": "estimated"}
+    sc = scenario_from_dict(d)
+    assert sc.leader.path.external and sc.leader.path.shape == "circle"
+    plain = scenario_from_dict(paper_dict())
+    assert sc.pack_path().tolist() == plain.pack_path().tolist()  # flies the path it names
+    assert sc.d_lc == plain.d_lc

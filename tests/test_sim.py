@@ -168,3 +168,18 @@ def test_wedge_switch_flies_each_shape_on_schedule():
         for f in range(4):
             ref = log.data[k, f + 1, LF["x_ref"] : LF["y_ref"] + 1]
             assert np.allclose(ref - lead, tables[f][entry, 2:], atol=0.02), (tau, f)
+
+
+def test_external_leader_followers_fly_on_the_estimated_motion():
+    sc = load_scenario("external_leader")
+    res = simulate(sc)
+    m = compute_metrics(res.log)
+    assert m["flight"]["all_landed_disarmed"] and res.log.meta["leader_external"]
+    assert m["formation"]["rms_error_m"] < 0.02
+    # without a feed-forward (all the plan-free alternatives but the estimate) it is worse
+    none = compute_metrics(simulate(with_overrides(sc, {"control.feedforward": "none"})).log)
+    assert none["formation"]["rms_error_m"] > 1.5 * m["formation"]["rms_error_m"]
+    # the followers' feed-forward is live: the estimated leader acceleration, not zero
+    mask = (res.log.t > res.info.t_form + 5) & (res.log.t < res.info.t_land - 5)
+    aff = res.log.data[mask, 1, LF["ax_ff"] : LF["ay_ff"] + 1]
+    assert np.sqrt(np.mean(np.sum(aff**2, axis=1))) > 0.05

@@ -147,6 +147,32 @@ def test_nominal_flight_matches_the_simulator(tmp_path, sim_short_px4):
 # ---- other nominal flights (short) -------------------------------------------------------
 
 
+@group_b
+def test_an_external_leader_flies_its_own_mission(tmp_path):
+    # leader.path.kind = "external": the station takes the leader off and lands it, but in
+    # formation switches it to its own mission (PX4 AUTO.MISSION; the lab's mission is the
+    # scenario's circle) and sends it nothing; the follower flies on the leader's motion
+    # estimated from mocap
+    overrides = {
+        "leader.path.kind": "external",
+        "leader.path.flies": "circle",
+        "control.feedforward": "estimated",
+    }
+    scen = write_scenario(tmp_path, overrides, "external", base=FAULTS)
+    rc, out, err, lab_out = fly_in_lab(tmp_path, scen=scen)
+    assert rc == 0, out + err + lab_out
+    assert "leader: mission started" in lab_out and "follower1: mission started" not in lab_out
+    ph = phases(events(tmp_path), "leader")
+    assert ph[:4] == ["armed", "takeoff", "join", "formation"] and ph[-2:] == ["land", "landed"]
+    sent = meta(tmp_path)["messages_sent"]
+    # 4 s of formation at the link's 50 Hz never sent to the leader (and never received)
+    assert sent["follower1"]["setpoint"] - sent["leader"]["setpoint"] > 0.8 * 50 * 4
+    assert received(lab_out, "follower1")[0] - received(lab_out, "leader")[0] > 0.8 * 50 * 4
+    log = read_log(tmp_path / "log")
+    assert not [e for e in log.events if e[2] in ("taken_by_autopilot", "land")]
+    within_twice(tmp_path, simulated(scen))
+
+
 @group_c
 def test_three_followers_change_shape(tmp_path):
     # N followers at offsets from the leader (world frame), changing from a line abreast to

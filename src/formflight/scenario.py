@@ -121,9 +121,14 @@ class Disturbance(_Section):
 
 
 class Path_(_Section):
-    """Leader path (formation phase)."""
+    """Leader path (formation phase). ``kind = "external"``: a leader the station does not
+    fly in formation (a pilot's, or one on its own mission): its followers know only its
+    mocap pose; in ``simulate`` and ``sitl`` it flies the path ``flies`` (with the keys
+    below), hidden from the followers' feed-forward."""
 
-    kind: Literal["circle", "figure8", "waypoints"] = "circle"
+    kind: Literal["circle", "figure8", "waypoints", "external"] = "circle"
+    #: an external leader's own path in simulate and sitl (its mission in the lab)
+    flies: Literal["circle", "figure8", "waypoints"] = "circle"
     center_m: Vec2 = (0.0, 0.0)
     radius_m: float = Field(1.0, gt=0, le=10)
     angular_speed_rad_s: float = Field(0.5, ge=-5, le=5)
@@ -133,6 +138,15 @@ class Path_(_Section):
     height_m: float = Field(1.0, gt=0, le=10)
     ramp_s: float = Field(3.0, ge=0, le=60)
     waypoints: list[tuple[float, float, float, float]] = Field(default_factory=list)
+
+    @property
+    def shape(self) -> str:
+        """The path the leader flies: ``kind``, or ``flies`` for an external leader."""
+        return self.flies if self.kind == "external" else self.kind
+
+    @property
+    def external(self) -> bool:
+        return self.kind == "external"
 
 
 class Leader(_Section):
@@ -429,7 +443,7 @@ class Scenario(_Section):
         if self.formation.d_lc_m is not None:
             return self.formation.d_lc_m
         p = self.leader.path
-        if p.kind == "circle" and p.center_m == (0.0, 0.0):
+        if p.shape == "circle" and p.center_m == (0.0, 0.0):
             return p.radius_m
         xy = self.sample_leader_path(400)[:, :2]
         return float(np.mean(np.hypot(xy[:, 0], xy[:, 1])))
@@ -437,7 +451,7 @@ class Scenario(_Section):
     def pack_path(self) -> np.ndarray:
         """The leader path in the packed layout of :mod:`formflight.ground.trajectory`."""
         p = self.leader.path
-        if p.kind == "circle":
+        if p.shape == "circle":
             return pack_circle(
                 p.center_m,
                 p.radius_m,
@@ -447,7 +461,7 @@ class Scenario(_Section):
                 p.ramp_s,
                 math.radians(p.start_angle_deg),
             )
-        if p.kind == "figure8":
+        if p.shape == "figure8":
             return pack_figure8(
                 p.center_m,
                 p.half_width_m,
@@ -468,12 +482,12 @@ class Scenario(_Section):
     @property
     def ramp_s(self) -> float:
         """The leader path's ramp-up/down time [s] (waypoint legs start and end at rest: 0)."""
-        return self.leader.path.ramp_s if self.leader.path.kind != "waypoints" else 0.0
+        return self.leader.path.ramp_s if self.leader.path.shape != "waypoints" else 0.0
 
     @property
     def leader_height(self) -> float:
         p = self.leader.path
-        if p.kind == "waypoints":
+        if p.shape == "waypoints":
             return float(p.waypoints[0][3])
         return p.height_m
 
@@ -585,9 +599,9 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
                 source,
             )
     p = sc.leader.path
-    if p.kind == "circle" and p.angular_speed_rad_s == 0.0:
+    if p.shape == "circle" and p.angular_speed_rad_s == 0.0:
         raise ScenarioError("leader.path.angular_speed_rad_s", 0.0, "must not be 0 for a circle", source)
-    if p.kind == "waypoints":
+    if p.shape == "waypoints":
         wp = p.waypoints
         if len(wp) < 1:
             raise ScenarioError("leader.path.waypoints", wp, "needs at least one [t, x, y, z]", source)
@@ -600,6 +614,14 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
             raise ScenarioError(
                 "leader.path.waypoints", ts[-1], f"last time must be <= duration_s = {sc.duration_s}", source
             )
+    if p.external and c.feedforward == "plan":
+        raise ScenarioError(
+            "control.feedforward",
+            "plan",
+            "leader.path.kind = 'external': the leader's plan is hidden from its followers; use "
+            "'estimated' (its motion from mocap), 'differenced' or 'none'",
+            source,
+        )
     if sc.formation.rho_min_m >= sc.formation.rho_max_m:
         raise ScenarioError(
             "formation.rho_min_m",

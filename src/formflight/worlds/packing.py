@@ -211,6 +211,7 @@ def run_meta(sc: Scenario, info: RunInfo) -> dict:
         "ramp_s": info.ramp_s,
         **sc.formation_plan.to_meta(),  # d_lc, geometry, rho_min, rho_max, followers, shapes, heading0_rad
         "min_separation_m": sc.formation.min_separation_m,
+        "leader_external": sc.leader.path.external,
         "arena": {"x": list(sc.arena.x_m), "y": list(sc.arena.y_m), "z": list(sc.arena.z_m)},
     }
 

@@ -117,6 +117,10 @@ TAKEOFF_TOLERANCE_M = 0.10
 #: a vehicle reported out of the command mode (or disarmed) in flight for this long is left
 #: to its autopilot: every heartbeat in it said so (two, at 1 Hz)
 TAKEN_CONFIRM_S = 1.5
+#: an external leader's planned mode changes (to its mission when the formation begins, back
+#: to the command mode for the landing) are given this long to show in its heartbeats [s]
+#: before it counts as taken (PX4 takes OFFBOARD only over a setpoint stream 0.8 s old)
+MODE_SWITCH_S = 5.0
 TAKEOFF_RETRY_S = 0.5  # ArduPilot GUIDED: MAV_CMD_NAV_TAKEOFF repeated until accepted
 
 
@@ -411,6 +415,10 @@ class GroundStation:
         self.confirmed: set[str] = set()  # seen armed and in the command mode by telemetry
         self.taken: set[str] = set()  # confirmed, then reported out of the mode in flight
         self.taken_since: dict[str, float] = {}  # first report of being out of the mode [s]
+        #: a leader the station does not fly in formation (leader.path.kind = "external"):
+        #: it flies its own mission then, the station sends it nothing
+        self.external = sc.leader.path.external
+        self.switch_started = -math.inf  # when the external leader's expected mode last changed [s]
         self.aborted = ""  # why the flight was aborted ("" if it was not)
         self.bad_estimate_since: dict[str, float] = {}  # host time an estimate began to disagree
         self.hold_s = 0.0  # how long the schedule waited for arming confirmations [s]
@@ -929,13 +937,16 @@ class GroundStation:
                     ph = int(self.cs[i, CS.PHASE])
                     if ph != phases[i]:
                         self._event(t, name, "phase", PHASE_NAMES[ph])
+                        if i == 0 and self.external and PH_FORMATION in (ph, phases[i]):
+                            self.switch_started = t  # to its mission, or back from it
                         phases[i] = ph
                         self._check_progress(i, name, ph, t)
                     # arm/offboard and disarm by state, repeated until telemetry agrees
                     v = self.vehicles[name]
                     if name in self.lost or name in self.killed:
                         continue
-                    in_mode = v.tm.armed and v.in_command_mode()
+                    mission = self._flies_itself(i, ph)
+                    in_mode = v.tm.armed and (v.in_mission_mode() if mission else v.in_command_mode())
                     if in_mode:
                         self.confirmed.add(name)
                     if (
@@ -954,6 +965,16 @@ class GroundStation:
                     elif ph == PH_LAND and not v.tm.armed and self.cs[i, CS.OWN + CH.P + 2] < 0.2:
                         pass  # touched down and disarmed by its own land detector: landed
                     elif ph not in (0, PH_LANDED) and name in self.confirmed:
+                        if (
+                            i == 0
+                            and self.external
+                            and not in_mode
+                            and t - self.switch_started < MODE_SWITCH_S
+                        ):
+                            # the external leader's planned switch, repeated until it shows
+                            v.set_mission() if mission else v.set_offboard()
+                            last_cmd[i] = t
+                            continue
                         self._check_taken(i, name, t, in_mode)
                     elif ph not in (0, PH_LANDED) and not in_mode:
                         v.arm(True)
@@ -1150,6 +1171,8 @@ class GroundStation:
         ph = int(cs[i, CS.PHASE])
         if self.autopilot_takeoff and ph in (0, 1, PH_TAKEOFF, PH_LANDED):
             return
+        if self._flies_itself(i, ph) and v.in_mission_mode():
+            return  # an external leader on its own mission: nothing from the station
         if self.command == "attitude" or ph in (0, 1, PH_LANDED):
             v.send_attitude(
                 cs[i, CS.CMD + CMD.Q : CS.CMD + CMD.Q + 4],
@@ -1161,6 +1184,12 @@ class GroundStation:
             v.send_velocity_acceleration(
                 cs[i, CS.R : CS.R + 3], cs[i, CS.RV : CS.RV + 3], cs[i, CS.RA : CS.RA + 3]
             )
+
+    def _flies_itself(self, i: int, ph: int) -> bool:
+        """Whether vehicle i is an external leader in formation: on its own mission (PX4
+        AUTO.MISSION, ArduCopter AUTO), not commanded by the station. It takes off, joins and
+        lands with the others under the station's commands."""
+        return self.external and i == 0 and ph == PH_FORMATION
 
     def _supervise(self, t: float) -> None:
         s, sf = self.safety, self._safety_row()

@@ -41,6 +41,9 @@ MAV_CMD_TAKEOFF = 22  # MAV_CMD_NAV_TAKEOFF
 PX4_AUTO_TAKEOFF = (4 << 16) | (2 << 24)  # PX4 custom mode: main AUTO, sub TAKEOFF
 PX4_AUTO_LAND = (4 << 16) | (6 << 24)  # main AUTO, sub LAND (px4_custom_mode.h)
 PX4_AUTO_RTL = (4 << 16) | (5 << 24)  # main AUTO, sub RTL
+PX4_AUTO, PX4_SUB_MISSION = 4, 4  # main AUTO, sub MISSION (px4_custom_mode.h)
+PX4_AUTO_MISSION = (PX4_AUTO << 16) | (PX4_SUB_MISSION << 24)
+APM_AUTO = 3  # ArduCopter's mission mode (mode.h, Mode::Number::AUTO)
 FORCE_DISARM = 21196
 PX4_OFFBOARD = 6  # PX4 custom main mode
 APM_GUIDED, APM_GUIDED_NOGPS, APM_LAND, APM_RTL = 4, 20, 9, 6
@@ -413,6 +416,20 @@ class MavlinkVehicle:
     def set_offboard(self) -> None:
         """Switch to :attr:`command_mode` (MAV_CMD_DO_SET_MODE)."""
         self._command(MAV_CMD_SET_MODE, 1.0, float(self.command_mode), what=f"mode {self.mode_name}")
+
+    def set_mission(self) -> None:
+        """Switch to the autopilot's own mission (PX4 AUTO.MISSION, ArduCopter AUTO): for a
+        leader that flies on its own while the station flies its followers."""
+        if self.dialect == "px4":
+            self._command(MAV_CMD_SET_MODE, 1.0, float(PX4_AUTO), float(PX4_SUB_MISSION), what="mode MISSION")
+        else:
+            self._command(MAV_CMD_SET_MODE, 1.0, float(APM_AUTO), what="mode AUTO")
+
+    def in_mission_mode(self) -> bool:
+        """Whether the last HEARTBEAT says the vehicle flies its own mission."""
+        if self.dialect == "px4":
+            return self.tm.custom_mode == PX4_AUTO_MISSION
+        return self.tm.custom_mode == APM_AUTO
 
     def land(self) -> None:
         """The autopilot's own landing (no position control from the station needed)."""

@@ -10,10 +10,17 @@ import numpy as np
 
 from ...ground.control import CP
 from ...interfaces.link import tuning
-from ...interfaces.link.mavlink import APM_GUIDED, APM_GUIDED_NOGPS, APM_LAND, APM_RTL, MAV_CMD_SET_MODE
+from ...interfaces.link.mavlink import (
+    APM_AUTO,
+    APM_GUIDED,
+    APM_GUIDED_NOGPS,
+    APM_LAND,
+    APM_RTL,
+    MAV_CMD_SET_MODE,
+)
 from ...vehicle.dynamics import X
 from .firmware import Firmware
-from .vehicle import MODE_LAND, MODE_MANUAL, MODE_OFFBOARD, MODE_RTL, MODE_TAKEOFF, SitlVehicle
+from .vehicle import MODE_LAND, MODE_MANUAL, MODE_MISSION, MODE_OFFBOARD, MODE_RTL, MODE_TAKEOFF, SitlVehicle
 
 #: ArduPilot's REQUEST_DATA_STREAM group of each stream (MAV_DATA_STREAM: POSITION, EXTRA1,
 #: EXTENDED_STATUS; ``GCS_Mavlink.cpp``)
@@ -81,9 +88,11 @@ class ArduPilot(Firmware):
         STATUSTEXT ("PreArm: ..." for arming)."""
         return "PreArm: refused (fault)" if arm else ""
 
-    def set_mode(self, v: SitlVehicle, want: int, t: float) -> bool | None:
+    def set_mode(self, v: SitlVehicle, want: int, t: float, sub: int = 0) -> bool | None:
         """GUIDED needs a position estimate (``mode.cpp``, Mode::requires_position);
-        GUIDED_NOGPS does not; LAND is a mode."""
+        GUIDED_NOGPS does not; LAND is a mode; AUTO (``mode.h``: 3) flies the mission."""
+        if want == APM_AUTO:
+            return self.enter_mission(v, t)
         if want == APM_GUIDED and self.no_position(v, t):
             warning = self.mu.mavlink.MAV_SEVERITY_WARNING
             self.refuse(v, MAV_CMD_SET_MODE, "Mode change failed: GUIDED requires position", warning)
@@ -193,6 +202,7 @@ class ArduPilot(Firmware):
             MODE_TAKEOFF: APM_GUIDED,
             MODE_LAND: APM_LAND,
             MODE_RTL: APM_RTL,
+            MODE_MISSION: APM_AUTO,
         }.get(v.mode, 0)
         return custom, int(self.mu.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
 

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 import numpy as np
 
 from ...ground.control import CP, acceleration_to_attitude
+from ...ground.trajectory import plan
 from ...interfaces.link import failsafe, tuning
 from ...interfaces.link.frames import (
     enu_to_ned,
@@ -44,6 +45,7 @@ from ..loop import push_setpoint
 from .vehicle import (
     MODE_LAND,
     MODE_MANUAL,
+    MODE_MISSION,
     MODE_OFFBOARD,
     MODE_RTL,
     MODE_TAKEOFF,
@@ -150,9 +152,21 @@ class Firmware(ABC):
         return ""
 
     @abstractmethod
-    def set_mode(self, v: SitlVehicle, want: int, t: float) -> bool | None:
-        """MAV_CMD_DO_SET_MODE to custom mode ``want``: True/False accepted/refused (the
-        lab answers), None when the firmware has answered itself."""
+    def set_mode(self, v: SitlVehicle, want: int, t: float, sub: int = 0) -> bool | None:
+        """MAV_CMD_DO_SET_MODE to custom mode ``want`` (PX4: the main mode, ``sub`` its sub
+        mode): True/False accepted/refused (the lab answers), None when the firmware has
+        answered itself."""
+
+    def enter_mission(self, v: SitlVehicle, t: float) -> bool:
+        """The mission mode, accepted in flight only (both firmwares refuse a mission that
+        would start from the floor without a take-off item: the lab's missions have none):
+        the vehicle flies the scenario's leader path from lab time ``t`` [s]."""
+        if not v.armed or self.on_floor(v):
+            return False
+        if v.mode != MODE_MISSION:
+            v.mode, v.mode_since = MODE_MISSION, t
+            self.say(v, "mission started (the scenario's leader path)")
+        return True
 
     @abstractmethod
     def takeoff_allowed(self, v: SitlVehicle, h: float) -> bool:
@@ -367,7 +381,7 @@ class Firmware(ABC):
                     v.armed, v.mode = False, MODE_MANUAL
             self.ack(v, cmd, ok)
         elif cmd == MAV_CMD_SET_MODE:
-            res = self.set_mode(v, int(m.param2), t)
+            res = self.set_mode(v, int(m.param2), t, int(m.param3))
             if res is not None:
                 self.ack(v, cmd, res)
         elif cmd == MAV_CMD_LAND:
@@ -450,6 +464,23 @@ class Firmware(ABC):
                 level = (1.0, 0.0, 0.0, 0.0)
                 push_setpoint(lab.lring, lab.lcount, i, t, level, self.climb_force(i, -speed, level), True)
                 return
+        if v.mode == MODE_MISSION:  # the path as its own plan: targets with their feed-forward
+            px, py, pz, vx, vy, vz, ax, ay, az = plan(lab.st.tp, t - v.mode_since)
+            v.target = np.array((px, py, pz))
+            ax, ay, az = loop.acceleration(
+                x[i, X.P : X.P + 3],
+                x[i, X.V : X.V + 3],
+                v.target,
+                np.array((vx, vy, vz)),
+                np.array((ax, ay, az)),
+                dt,
+                bool(x[i, X.GROUND] < 0.5),
+            )
+            qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(
+                ax, ay, az, 0.0, mass, g, tilt, az_min, az_max
+            )
+            push_setpoint(lab.lring, lab.lcount, i, t, (qw, qx, qy, qz), thrust, True)
+            return
         target = v.target  # always set in LAND, TAKEOFF and RTL (on entry)
         if target is not None and v.mode in (MODE_LAND, MODE_TAKEOFF, MODE_OFFBOARD, MODE_RTL):
             fv = v.vel if v.mode == MODE_OFFBOARD else _ZERO3

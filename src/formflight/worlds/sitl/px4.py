@@ -6,9 +6,17 @@ import math
 from typing import Any, ClassVar
 
 from ...ground.control import CP
-from ...interfaces.link.mavlink import PX4_AUTO_LAND, PX4_AUTO_RTL, PX4_AUTO_TAKEOFF, PX4_OFFBOARD
+from ...interfaces.link.mavlink import (
+    PX4_AUTO,
+    PX4_AUTO_LAND,
+    PX4_AUTO_MISSION,
+    PX4_AUTO_RTL,
+    PX4_AUTO_TAKEOFF,
+    PX4_OFFBOARD,
+    PX4_SUB_MISSION,
+)
 from .firmware import Firmware
-from .vehicle import MODE_LAND, MODE_OFFBOARD, MODE_RTL, MODE_TAKEOFF, SitlVehicle
+from .vehicle import MODE_LAND, MODE_MISSION, MODE_OFFBOARD, MODE_RTL, MODE_TAKEOFF, SitlVehicle
 
 
 class Px4(Firmware):
@@ -69,9 +77,12 @@ class Px4(Firmware):
         (``Commander.cpp``, HealthAndArmingChecks)."""
         return "Arming denied: Resolve system health failures first" if self.no_position(v, t) else ""
 
-    def set_mode(self, v: SitlVehicle, want: int, t: float) -> bool | None:
+    def set_mode(self, v: SitlVehicle, want: int, t: float, sub: int = 0) -> bool | None:
         """OFFBOARD only over a setpoint stream already running: at least 3 setpoints in the
-        last second, the first 0.8 s ago (``Commander.cpp``, COM_OF_LOSS_T's stream check)."""
+        last second, the first 0.8 s ago (``Commander.cpp``, COM_OF_LOSS_T's stream check);
+        AUTO.MISSION in flight (``px4_custom_mode.h``: main 4, sub 4)."""
+        if want == PX4_AUTO and sub == PX4_SUB_MISSION:
+            return self.enter_mission(v, t)
         if want != PX4_OFFBOARD:
             return False
         v.nogps = False
@@ -138,5 +149,6 @@ class Px4(Firmware):
             MODE_TAKEOFF: PX4_AUTO_TAKEOFF,
             MODE_LAND: PX4_AUTO_LAND,
             MODE_RTL: PX4_AUTO_RTL,
+            MODE_MISSION: PX4_AUTO_MISSION,
         }.get(v.mode, 0)
         return custom, int(self.mu.mavlink.MAV_AUTOPILOT_PX4)

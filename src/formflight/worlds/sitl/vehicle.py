@@ -12,6 +12,10 @@ import numpy as np
 
 MODE_MANUAL, MODE_OFFBOARD, MODE_LAND, MODE_TAKEOFF = "manual", "offboard", "land", "takeoff"
 MODE_RTL = "rtl"
+#: the autopilot's own mission (PX4 AUTO.MISSION, ArduCopter AUTO): the lab's stand-in for a
+#: mission uploaded ahead of the flight is the scenario's leader path (an external leader's
+#: ``leader.path.flies``), flown from the moment the mode is entered
+MODE_MISSION = "mission"
 
 
 @dataclass
