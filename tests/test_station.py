@@ -13,6 +13,7 @@ import re
 import signal
 import socket
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -170,6 +171,20 @@ def test_an_external_leader_flies_its_own_mission(tmp_path):
     assert received(lab_out, "follower1")[0] - received(lab_out, "leader")[0] > 0.8 * 50 * 4
     log = read_log(tmp_path / "log")
     assert not [e for e in log.events if e[2] in ("taken_by_autopilot", "land")]
+    within_twice(tmp_path, simulated(scen))
+
+
+@group_a
+def test_a_users_law_flies_the_follower(tmp_path):
+    # control.law: the example's consensus law (examples/consensus_law.py), imported by the
+    # station from its file, flies the follower in formation, as it does in the simulator
+    law = str(Path(__file__).parents[1] / "examples" / "consensus_law.py") + ":consensus"
+    scen = write_scenario(tmp_path, {"control.law": law}, "law", base=FAULTS)
+    rc, out, err, lab_out = fly_in_lab(tmp_path, scen=scen)
+    assert rc == 0, out + err + lab_out
+    log = read_log(tmp_path / "log")
+    form = (log.t > log.meta["t_form"] + 0.5) & (log.t < log.meta["t_land"] - 0.5)
+    assert form.sum() > 400 and np.all(log.data[form, 1, LF["sigma_x"]] == 0.0)  # not the station's law
     within_twice(tmp_path, simulated(scen))
 
 

@@ -235,6 +235,10 @@ class Control(_Section):
     #: ``estimated``: the filter's white-jerk spectral density [m^2/s^5] (its measurement
     #: noise is mocap.noise_m)
     leader_jerk_psd_m2_s5: float = Field(1.0, gt=0, le=1e6)
+    #: your own law for the followers in formation, by import path: "package.module:function"
+    #: or "path/to/file.py:function", decorated with formflight.ground.law.formation_law
+    #: (docs/control.md); None: the station's own law
+    law: str | None = None
     #: collision avoidance on every commanded acceleration (formflight.ground.avoidance):
     #: ``off`` or ``cbf`` (a control-barrier-function filter keeping avoidance_distance_m)
     avoidance: Literal["off", "cbf"] = "off"
@@ -614,6 +618,13 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
             raise ScenarioError(
                 "leader.path.waypoints", ts[-1], f"last time must be <= duration_s = {sc.duration_s}", source
             )
+    if c.law is not None:
+        from .ground.law import load_law
+
+        try:
+            load_law(c.law)
+        except ValueError as exc:
+            raise ScenarioError("control.law", c.law, str(exc), source) from None
     if p.external and c.feedforward == "plan":
         raise ScenarioError(
             "control.feedforward",

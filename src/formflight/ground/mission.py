@@ -80,6 +80,7 @@ CS = layout(
         ("CBF_LAM", MAX_OTHERS),  # the avoidance filter's scratch (formflight.ground.avoidance)
         ("CBF_DU", 1),  # how much the avoidance filter changed the last command [m/s^2]
         ("LKF", KF),  # the leader's row: the Kalman filter of its motion (FF_ESTIMATED)
+        ("LAW", 8),  # a user's formation law's own memory (formflight.ground.law)
     ],
 )
 # fmt: on

@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numba import typeof, types
@@ -33,6 +33,7 @@ from .. import precompile
 from .._jit import inline_kernel, kernel, stage_kernel
 from ..command import CMD
 from ..events import EV_ARENA_EXIT, log_event
+from ..ground.law import LAW_SIGNATURE, law_command, law_flies, no_law
 from ..ground.mission import CS, consume_sample, control_tick, controller_log_row
 from ..ground.safety import RULE_ARENA, SF, act, fence_rule, judge, log_onsets, safety_params
 from ..interfaces.link.simulated import LC, LR, send
@@ -54,6 +55,7 @@ if TYPE_CHECKING:
     AutopilotFn = Callable[[_A, _A, _A, _A, _A, _A, _A, float, float], int]
     WriteLogFn = Callable[[_A, _A, _A, _A, _A, int, float], None]
     SafetyFn = Callable[[_A, _A, float], int]
+    LawFn = Callable[[_A, _A, int, float, float], tuple[float, float, float]]
 
 
 @dataclass
@@ -94,14 +96,17 @@ class World:
     mp: np.ndarray
     tp: np.ndarray
     sf: np.ndarray
+    #: a user's formation law (``control.law``, :mod:`formflight.ground.law`); the placeholder
+    #: when the scenario names none (then ``gp[GP.LAW]`` is 0 and it is never called)
+    law: Any = no_law
 
     def advance(self, t_stop: float) -> None:
         """Run the compiled loop until simulated time ``t_stop`` [s]."""
-        compiled_advance(self)(t_stop, *stages(), *(getattr(self, f) for f in WORLD_FIELDS))
+        compiled_advance(self)(t_stop, *stages(), self.law, *(getattr(self, f) for f in WORLD_FIELDS))
 
 
-#: the World's arrays in the order :func:`advance` takes them (after the stages)
-WORLD_FIELDS = tuple(World.__dataclass_fields__)
+#: the World's arrays in the order :func:`advance` takes them (after the stages and the law)
+WORLD_FIELDS = tuple(f for f in World.__dataclass_fields__ if f != "law")
 
 
 def new_world(
@@ -119,6 +124,7 @@ def new_world(
     lloss: np.ndarray,
     mocap_ring: int,
     log_len: int,
+    law: Any = no_law,
 ) -> World:
     """A simulated run: the run's ``state`` (:func:`formflight.worlds.state.new_state`), its
     parameters and randomness, and what only the simulator has: the mocap ring of
@@ -149,6 +155,7 @@ def new_world(
         mp=mp,
         tp=tp,
         sf=sf,
+        law=law,
     )
 
 
@@ -275,6 +282,7 @@ def advance(
     autopilot: AutopilotFn,
     write_log: WriteLogFn,
     safety: SafetyFn,
+    law: LawFn,
     x: np.ndarray,
     vp: np.ndarray,
     cp: np.ndarray,
@@ -337,6 +345,11 @@ def advance(
             if safety(cs, sf, t):  # the safety rules, before control as in the station
                 log_onsets(cs, t, ev, evn)
             control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
+            if gp[GP.LAW] > 0.5:  # a user's law flies the followers in formation
+                for i in range(n):
+                    if law_flies(cs, cp, i):
+                        ax, ay, az = law(cs, cp, i, t, 1.0 / fc)
+                        law_command(cs, cp, i, ax, ay, az)
             for i in range(n):  # the truth leaving the arena: the one fence test, on the true state
                 rule, _ = fence_rule(sft, x[i, X.P], x[i, X.P + 1], x[i, X.P + 2])
                 out = rule == RULE_ARENA
@@ -513,9 +526,10 @@ def signatures(w: World) -> dict[str, tuple]:
 
 def advance_signature(w: World) -> tuple:
     """Argument types of :func:`advance` for world ``w``: the stages as
-    function pointers of their signatures, then the world's arrays."""
+    function pointers of their signatures, the law's, then the world's arrays."""
     fns = tuple(types.FunctionType(sig) for _, sig in signatures(w).values())
-    return (types.float64, *fns, *(typeof(getattr(w, f)) for f in WORLD_FIELDS))
+    law = types.FunctionType(LAW_SIGNATURE)
+    return (types.float64, *fns, law, *(typeof(getattr(w, f)) for f in WORLD_FIELDS))
 
 
 def compile_part(w: World, names: tuple[str, ...]) -> None:
@@ -524,6 +538,7 @@ def compile_part(w: World, names: tuple[str, ...]) -> None:
     sigs = signatures(w)
     for name in names:
         if name == "advance":
+            no_law.compile(LAW_SIGNATURE)  # the placeholder law it is called with
             advance.compile(advance_signature(w))
             continue
         fn, sig = sigs[name]

@@ -48,6 +48,7 @@ from ..command import CMD
 from ..errors import UserError
 from ..ground.control import CP
 from ..ground.estimation import CH
+from ..ground.law import law_command, law_flies, load_law
 from ..ground.mission import (
     CS,
     MP,
@@ -298,6 +299,8 @@ def warm_kernels(st: Any) -> None:
     consume_sample(cs, st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
     control_tick(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
     controller_log_row(cs, 0, 0.0, np.zeros(len(LOG_FIELDS)))  # the flight log's row
+    law_flies(cs, st.cp, 0)  # a user's law's wrapper (the law itself compiles on import)
+    law_command(cs, st.cp, 0, 0.0, 0.0, 0.0)
     # the supervisor's rules (formflight.ground.safety), with the argument types the station uses
     airborne(0)
     mocap_lost(st.sf[SF.T_ARM], st.sf[SF.MOCAP_S], 0.0, 0.0)
@@ -418,6 +421,8 @@ class GroundStation:
         #: a leader the station does not fly in formation (leader.path.kind = "external"):
         #: it flies its own mission then, the station sends it nothing
         self.external = sc.leader.path.external
+        #: a user's formation law (control.law, formflight.ground.law), or None
+        self.law = load_law(sc.control.law) if sc.control.law else None
         self.switch_started = -math.inf  # when the external leader's expected mode last changed [s]
         self.aborted = ""  # why the flight was aborted ("" if it was not)
         self.bad_estimate_since: dict[str, float] = {}  # host time an estimate began to disagree
@@ -919,6 +924,10 @@ class GroundStation:
                             self._land(j, t, f"aborted: {self.aborted}")
                 t_mission = t - self.hold_s
                 control_tick(self.cs, cp, tp, mp, t_mission, dt, self.ev, self.evn)
+                if self.law is not None:  # a user's law flies the followers in formation
+                    for i in range(len(self.names)):
+                        if law_flies(self.cs, cp, i):
+                            law_command(self.cs, cp, i, *self.law(self.cs, cp, i, t_mission, dt))
                 frame_host = self.newest_host
                 if self.newest_host is not None:  # frame arrival -> command ready
                     now = time.monotonic()

@@ -1,0 +1,158 @@
+"""Your own law (beyond the paper): a position-control law for the followers in formation,
+written by the user as a Python function, compiled by numba with a declared signature over
+the named state, chosen in the scenario by import path, and flown unchanged by the
+simulator (``simulate``, ``compare``, ``sweep``) and the ground station (``fly``, also
+against ``sitl``).
+
+The contract (``docs/control.md``, "Your own law"; ``examples/consensus_law.py``)::
+
+    from formflight.ground.law import formation_law, CS, CP, CH
+
+    @formation_law
+    def my_law(cs, cp, i, t, dt):   # -> (ax, ay, az) [m/s^2; world, z up]
+        ...
+
+- ``cs`` (N, CS.SIZE): every vehicle's controller state, read by name. The reference this
+  tick (``CS.R``, ``CS.RV``, ``CS.RA``: position, velocity, feed-forward acceleration, chosen
+  by the station for vehicle i's phase and geometry), the own estimates
+  (``CS.OWN + CH.P``, ``CS.OWN + CH.OUT1``: position, velocity), the same for every other
+  vehicle, and ``CS.LAW``: :data:`LAW_SLOTS` floats of vehicle i's own memory for the law.
+- ``cp`` (N, CP.SIZE): the parameters (gains, mass, role, ...); ``i``: the follower;
+  ``t`` [s] the station's clock; ``dt`` [s] the control period.
+- It returns vehicle i's commanded acceleration. The station then applies the scenario's
+  avoidance filter, the tilt and thrust limits and the attitude mapping, exactly as for its
+  own law, and sends it.
+
+It flies the followers in the formation phase only; take-off, join, landing and every
+forced phase of the safety rules keep the station's own law (PID + sliding mode), as does
+the leader. A law must not allocate (it runs 200 times a second per follower) and must
+return finite numbers; the safety rules stay the last line behind it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import importlib.util
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from numba import njit, types
+
+from .._jit import _OPTIONS, inline_kernel, kernel, stage_kernel
+from ..command import CMD
+from .avoidance import AVOID_CBF, AVOID_MIN_Z_M, cbf_filter
+from .control import CP, ROLE_LEADER, acceleration_to_attitude
+from .estimation import CH
+from .mission import CS, PH_FORMATION
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    import numpy as np
+
+__all__ = ["CH", "CP", "CS", "LAW_SIGNATURE", "formation_law", "load_law"]
+
+_ROWS = types.Array(types.float64, 2, "C")
+#: a law's numba signature: (cs, cp, i, t, dt) -> (ax, ay, az)
+LAW_SIGNATURE = types.UniTuple(types.float64, 3)(_ROWS, _ROWS, types.int64, types.float64, types.float64)
+#: the slots of ``CS.LAW`` (a law's own memory per vehicle, zero at the start)
+LAW_SLOTS = CS.widths["LAW"]
+
+
+def formation_law(fn: Callable[..., tuple[float, float, float]]) -> Any:
+    """Decorator: compile ``fn`` as a formation law (:data:`LAW_SIGNATURE`, cached on disk
+    like formflight's own kernels) and mark it as one."""
+    compiled = njit(LAW_SIGNATURE, **_OPTIONS)(fn)
+    compiled.formflight_law = True
+    return compiled
+
+
+@stage_kernel
+def no_law(cs: np.ndarray, cp: np.ndarray, i: int, t: float, dt: float) -> tuple[float, float, float]:
+    """The placeholder a world carries when the scenario names no law (never called)."""
+    return 0.0, 0.0, 0.0
+
+
+@inline_kernel
+def law_flies(cs: np.ndarray, cp: np.ndarray, i: int) -> bool:
+    """Whether a user's law flies vehicle i now: a follower, in the formation phase."""
+    return int(cp[i, CP.ROLE]) != ROLE_LEADER and int(cs[i, CS.PHASE]) == PH_FORMATION
+
+
+@kernel
+def law_command(cs: np.ndarray, cp: np.ndarray, i: int, ax: float, ay: float, az: float) -> None:
+    """Vehicle i's command from a law's acceleration [m/s^2; world]: the avoidance filter
+    (when the scenario has it), the limits and the attitude mapping of
+    :func:`formflight.ground.control.acceleration_to_attitude`, into ``CS.ACC`` and
+    ``CS.CMD`` (what the link sends)."""
+    pz = cs[i, CS.OWN + CH.P + 2]
+    if int(cp[i, CP.AVOID]) == AVOID_CBF and pz > AVOID_MIN_Z_M:
+        ax, ay, az, _ = cbf_filter(
+            cs,
+            CS.OWN + CH.P,
+            CS.OWN + CH.OUT1,
+            CS.AVOIDING,
+            CS.CBF_LAM,
+            i,
+            ax,
+            ay,
+            az,
+            cp[i, CP.AVOID_D],
+            cp[i, CP.AVOID_K],
+            cp[i, CP.AVOID_K + 1],
+        )
+    mass, g, tilt = cp[i, CP.MASS], cp[i, CP.G], cp[i, CP.TILT]
+    qw, qx, qy, qz, thrust, ax, ay, az = acceleration_to_attitude(
+        ax, ay, az, cp[i, CP.YAW], mass, g, tilt, cp[i, CP.AZMIN], cp[i, CP.AZMAX]
+    )
+    cs[i, CS.ACC], cs[i, CS.ACC + 1], cs[i, CS.ACC + 2] = ax, ay, az
+    cs[i, CS.SIGMA], cs[i, CS.SIGMA + 1] = 0.0, 0.0
+    cs[i, CS.CMD + CMD.Q] = qw
+    cs[i, CS.CMD + CMD.Q + 1] = qx
+    cs[i, CS.CMD + CMD.Q + 2] = qy
+    cs[i, CS.CMD + CMD.Q + 3] = qz
+    cs[i, CS.CMD + CMD.THRUST] = thrust
+    cs[i, CS.CMD + CMD.ARMED] = 1.0
+
+
+def load_law(spec: str) -> Any:
+    """The law named by ``spec``: ``"package.module:function"`` (importable) or
+    ``"path/to/file.py:function"`` (a file; relative paths from the working folder).
+
+    Raises:
+        ValueError: naming what is wrong (the form, the file, the module, the function, or a
+            function that is not a :func:`formation_law`).
+    """
+    where, sep, name = spec.rpartition(":")
+    if not sep or not where or not name.isidentifier():
+        raise ValueError("must be 'module:function' or 'path/to/file.py:function'")
+    if where.endswith(".py"):
+        path = Path(where).expanduser().resolve()
+        if not path.is_file():
+            raise ValueError(f"no such file {path}")
+        key = "formflight_law_" + hashlib.sha1(str(path).encode()).hexdigest()[:12]
+        module = sys.modules.get(key)
+        if module is None:
+            spec_ = importlib.util.spec_from_file_location(key, path)
+            if spec_ is None or spec_.loader is None:
+                raise ValueError(f"cannot import {path}")
+            module = importlib.util.module_from_spec(spec_)
+            sys.modules[key] = module
+            try:
+                spec_.loader.exec_module(module)
+            except Exception as exc:
+                del sys.modules[key]
+                raise ValueError(f"importing {path} failed: {type(exc).__name__}: {exc}") from None
+    else:
+        try:
+            module = importlib.import_module(where)
+        except Exception as exc:
+            raise ValueError(f"importing {where} failed: {type(exc).__name__}: {exc}") from None
+    fn = getattr(module, name, None)
+    if fn is None:
+        raise ValueError(f"{where} has no {name}")
+    if not getattr(fn, "formflight_law", False):
+        raise ValueError(f"{name} is not decorated with formflight.ground.law.formation_law")
+    return fn
