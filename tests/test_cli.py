@@ -165,7 +165,7 @@ def test_plot_from_a_log(tmp_path, capsys):
 def test_compare_command(tmp_path, capsys):
     assert main(["compare", "--seeds", "1", "--duration", "20", "--out", str(tmp_path / "c")]) == 0
     data = json.loads((tmp_path / "c" / "compare.json").read_text())
-    assert len(data["variants"]) == 11
+    assert len(data["variants"]) == 12
     for v in data["variants"]:
         rms = v["formation.rms_error_m"]
         assert not v["failed"] and math.isfinite(rms["mean"]) and rms["mean"] > 0

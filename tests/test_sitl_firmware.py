@@ -137,3 +137,25 @@ def test_ardupilot_reports_its_learned_hover_throttle():
         assert lb.vehicles[0].params["MOT_THST_HOVER"] == 0.42
     finally:
         lb.close()
+
+
+def test_the_mission_mode_flies_the_scenarios_path_in_flight_only(lab):
+    # an external leader's mission (PX4 AUTO.MISSION, main 4 sub 4; ArduCopter AUTO, 3):
+    # refused on the floor, accepted in flight, reported in the heartbeat, and flown as the
+    # scenario's path from the moment it was entered
+    from formflight.ground.trajectory import plan
+    from formflight.interfaces.link.mavlink import APM_AUTO, PX4_AUTO, PX4_AUTO_MISSION, PX4_SUB_MISSION
+    from formflight.vehicle.dynamics import X
+    from formflight.worlds.sitl.vehicle import MODE_MISSION
+
+    fw, v = lab.firmware, lab.vehicles[0]
+    want, sub, custom = (
+        (PX4_AUTO, PX4_SUB_MISSION, PX4_AUTO_MISSION) if lab.dialect == "px4" else (APM_AUTO, 0, APM_AUTO)
+    )
+    v.armed = True
+    assert fw.set_mode(v, want, 10.0, sub) is False  # on the floor
+    lab.x[0, X.GROUND], lab.x[0, X.P + 2] = 0.0, 1.0
+    assert fw.set_mode(v, want, 10.0, sub) is True and v.mode == MODE_MISSION
+    assert fw.heartbeat_mode(v)[0] == custom
+    fw.onboard(v, 13.0, 0.002)
+    assert np.allclose(v.target, plan(lab.st.tp, 3.0)[:3])  # 3 s into the mission

@@ -181,7 +181,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
                     f"--vehicles = {args.vehicles}: scenario {sc.name!r} places its followers by "
                     "offset_m; with --vehicles it needs formation.shape"
                 )
-            fol = [{"name": f"follower{k}"} for k in range(1, args.vehicles)]
+            fol: list[dict[str, object]] = [{"name": f"follower{k}"} for k in range(1, args.vehicles)]
         else:  # evenly spaced on eq 14
             d = sc.followers[0].distance_m if sc.followers else sc.d_lc
             fol = [

@@ -42,10 +42,10 @@ from numba import njit, types
 
 from .._jit import _OPTIONS, inline_kernel, kernel, stage_kernel
 from ..command import CMD
-from .avoidance import AVOID_CBF, AVOID_MIN_Z_M, cbf_filter
+from .avoidance import AVOID_CBF, AVOID_MIN_Z_M
 from .control import CP, ROLE_LEADER, acceleration_to_attitude
 from .estimation import CH
-from .mission import CS, PH_FORMATION
+from .mission import CS, PH_FORMATION, keep_apart
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -65,7 +65,7 @@ def formation_law(fn: Callable[..., tuple[float, float, float]]) -> Any:
     """Decorator: compile ``fn`` as a formation law (:data:`LAW_SIGNATURE`, cached on disk
     like formflight's own kernels) and mark it as one."""
     compiled = njit(LAW_SIGNATURE, **_OPTIONS)(fn)
-    compiled.formflight_law = True
+    compiled.formflight_law = True  # type: ignore[attr-defined]  # a mark load_law looks for
     return compiled
 
 
@@ -89,20 +89,7 @@ def law_command(cs: np.ndarray, cp: np.ndarray, i: int, ax: float, ay: float, az
     ``CS.CMD`` (what the link sends)."""
     pz = cs[i, CS.OWN + CH.P + 2]
     if int(cp[i, CP.AVOID]) == AVOID_CBF and pz > AVOID_MIN_Z_M:
-        ax, ay, az, _ = cbf_filter(
-            cs,
-            CS.OWN + CH.P,
-            CS.OWN + CH.OUT1,
-            CS.AVOIDING,
-            CS.CBF_LAM,
-            i,
-            ax,
-            ay,
-            az,
-            cp[i, CP.AVOID_D],
-            cp[i, CP.AVOID_K],
-            cp[i, CP.AVOID_K + 1],
-        )
+        ax, ay, az = keep_apart(cs, cp, i, ax, ay, az)
     mass, g, tilt = cp[i, CP.MASS], cp[i, CP.G], cp[i, CP.TILT]
     qw, qx, qy, qz, thrust, ax, ay, az = acceleration_to_attitude(
         ax, ay, az, cp[i, CP.YAW], mass, g, tilt, cp[i, CP.AZMIN], cp[i, CP.AZMAX]

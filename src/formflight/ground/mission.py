@@ -257,6 +257,30 @@ def consume_sample(
 
 
 @inline_kernel
+def keep_apart(
+    cs: np.ndarray, cp: np.ndarray, i: int, ax: float, ay: float, az: float
+) -> tuple[float, float, float]:
+    """Vehicle i's acceleration [m/s^2; world] through the avoidance filter
+    (:func:`formflight.ground.avoidance.cbf_filter`) on the station's estimates of every
+    vehicle, with vehicle i's distance and gains."""
+    fx, fy, fz, _ = cbf_filter(
+        cs,
+        CS.OWN + CH.P,
+        CS.OWN + CH.OUT1,
+        CS.AVOIDING,
+        CS.CBF_LAM,
+        i,
+        ax,
+        ay,
+        az,
+        cp[i, CP.AVOID_D],
+        cp[i, CP.AVOID_K],
+        cp[i, CP.AVOID_K + 1],
+    )
+    return fx, fy, fz
+
+
+@inline_kernel
 def phase_at(mp: np.ndarray, t: float) -> int:
     """Scheduled phase at time t [s] (LANDED is reached from LAND by touchdown, not time)."""
     if t < mp[MP.T_ARM]:
@@ -450,20 +474,7 @@ def control_tick(
         cs[i, CS.AVOIDING] = (1.0 if filters else 0.0) if pz > AVOID_MIN_Z_M else -1.0
         if filters and pz > AVOID_MIN_Z_M:  # keep apart from the others (before the limits)
             nx, ny, nz = ax, ay, az
-            ax, ay, az, _ = cbf_filter(
-                cs,
-                CS.OWN + CH.P,
-                CS.OWN + CH.OUT1,
-                CS.AVOIDING,
-                CS.CBF_LAM,
-                i,
-                ax,
-                ay,
-                az,
-                cp[i, CP.AVOID_D],
-                cp[i, CP.AVOID_K],
-                cp[i, CP.AVOID_K + 1],
-            )
+            ax, ay, az = keep_apart(cs, cp, i, ax, ay, az)
             cs[i, CS.CBF_DU] = math.sqrt((ax - nx) ** 2 + (ay - ny) ** 2 + (az - nz) ** 2)
         qw, qx, qy, qz, thrust, ax, ay, az = acceleration_to_attitude(
             ax, ay, az, cp[i, CP.YAW], mass, g, cp[i, CP.TILT], cp[i, CP.AZMIN], cp[i, CP.AZMAX]
