@@ -166,9 +166,10 @@ def test_an_external_leader_flies_its_own_mission(tmp_path):
     ph = phases(events(tmp_path), "leader")
     assert ph[:4] == ["armed", "takeoff", "join", "formation"] and ph[-2:] == ["land", "landed"]
     sent = meta(tmp_path)["messages_sent"]
-    # 4 s of formation at the link's 50 Hz never sent to the leader (and never received)
-    assert sent["follower1"]["setpoint"] - sent["leader"]["setpoint"] > 0.8 * 50 * 4
-    assert received(lab_out, "follower1")[0] - received(lab_out, "leader")[0] > 0.8 * 50 * 4
+    # of 4 s of formation at the link's 50 Hz, nothing is sent to the leader once its
+    # heartbeat (1 Hz) says it flies its mission: at least 2.5 s of setpoints fewer
+    assert sent["follower1"]["setpoint"] - sent["leader"]["setpoint"] > 2.5 * 50
+    assert received(lab_out, "follower1")[0] - received(lab_out, "leader")[0] > 2.5 * 50
     log = read_log(tmp_path / "log")
     assert not [e for e in log.events if e[2] in ("taken_by_autopilot", "land")]
     within_twice(tmp_path, simulated(scen))
@@ -192,10 +193,12 @@ def test_a_users_law_flies_the_follower(tmp_path):
 def test_three_followers_change_shape(tmp_path):
     # N followers at offsets from the leader (world frame), changing from a line abreast to
     # a wedge a second into formation: the station flies the same shape schedule as the
-    # simulator (formflight.ground.formation), vehicle for vehicle
+    # simulator (formflight.ground.formation), vehicle for vehicle, with the avoidance
+    # filter on (formflight.ground.avoidance: the same compiled law as in the simulator)
     followers = [{"name": f"follower{k}"} for k in (1, 2, 3)]
     overrides = {
         "followers": followers,
+        "control.avoidance": "cbf",
         "leader.path.radius_m": 0.5,
         "formation": {
             "geometry": "world",
