@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .._jit import inline_kernel
+from .._jit import inline_kernel, kernel
 from ..layout import layout
 from .trajectory import min_jerk
 
@@ -201,7 +201,7 @@ def follower_reference_derivatives(
     return out_vx, out_vy, out_ax, out_ay
 
 
-@inline_kernel
+@kernel
 def shape_offset(
     rows: np.ndarray, i: int, base: int, n: int, t: float
 ) -> tuple[float, float, float, float, float, float]:
@@ -230,7 +230,7 @@ def shape_offset(
     return dx, dy, vx, vy, ax, ay
 
 
-@inline_kernel
+@kernel
 def offset_reference(
     xl: float,
     yl: float,
@@ -264,7 +264,7 @@ def offset_reference(
     return xl + c * dx - sn * dy, yl + sn * dx + c * dy, heading, flags
 
 
-@inline_kernel
+@kernel
 def offset_reference_derivatives(
     vx: float,
     vy: float,

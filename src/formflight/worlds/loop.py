@@ -481,9 +481,9 @@ def push_setpoint(
 
 #: which stages each process compiles; the split balances the measured compile times
 #: (this process also compiles what loading a scenario and building a world need)
-HELPER_PART = ("control_tick", "_integrate", "_safety", "send", "_write_log")
+HELPER_PART = ("control_tick", "_integrate", "_safety")
 
-MAIN_PART = ("_consume_mocap", "autopilot_tick", "capture_frame", "advance")
+MAIN_PART = ("_consume_mocap", "autopilot_tick", "capture_frame", "send", "_write_log", "advance")
 
 #: dtype and number of dimensions of every :class:`World` array: all the
 #: helper needs to know to compile for any scenario (tests check it against built worlds)
