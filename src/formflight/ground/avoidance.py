@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-from .._jit import inline_kernel, kernel
+from .._jit import inline_kernel
 
 if TYPE_CHECKING:
     import numpy as np
@@ -68,7 +68,7 @@ def barrier(
     return nx, ny, nz, -((vx * vx + vy * vy + vz * vz - nv * nv) / r + k1 * nv + k0 * (r - d))
 
 
-@kernel
+@inline_kernel
 def cbf_filter(
     rows: np.ndarray,
     pcol: int,

@@ -158,7 +158,7 @@ def channel_push(
     st[i, off + CH.T] = t
 
 
-@kernel
+@inline_kernel
 def kf_push(
     st: np.ndarray, i: int, off: int, t: float, px: float, py: float, pz: float, q: float, r: float
 ) -> None:
@@ -230,7 +230,7 @@ def kf_push(
     st[i, off + KF.T] = t
 
 
-@kernel
+@inline_kernel
 def kf_state(
     st: np.ndarray, i: int, off: int, t: float
 ) -> tuple[float, float, float, float, float, float, float, float, float]:
