@@ -149,15 +149,18 @@ def test_nominal_flight_matches_the_simulator(tmp_path, sim_short_px4):
 
 
 @group_b
-def test_an_external_leader_flies_its_own_mission(tmp_path):
+def test_an_external_leader_on_its_own_mission_and_a_users_law(tmp_path):
     # leader.path.kind = "external": the station takes the leader off and lands it, but in
     # formation switches it to its own mission (PX4 AUTO.MISSION; the lab's mission is the
     # scenario's circle) and sends it nothing; the follower flies on the leader's motion
-    # estimated from mocap
+    # estimated from mocap, with a user's law (control.law: the example's consensus law,
+    # imported by the station from its file) in place of the station's own
+    law = str(Path(__file__).parents[1] / "examples" / "consensus_law.py") + ":consensus"
     overrides = {
         "leader.path.kind": "external",
         "leader.path.flies": "circle",
         "control.feedforward": "estimated",
+        "control.law": law,
     }
     scen = write_scenario(tmp_path, overrides, "external", base=FAULTS)
     rc, out, err, lab_out = fly_in_lab(tmp_path, scen=scen)
@@ -172,20 +175,9 @@ def test_an_external_leader_flies_its_own_mission(tmp_path):
     assert received(lab_out, "follower1")[0] - received(lab_out, "leader")[0] > 2.5 * 50
     log = read_log(tmp_path / "log")
     assert not [e for e in log.events if e[2] in ("taken_by_autopilot", "land")]
-    within_twice(tmp_path, simulated(scen))
-
-
-@group_a
-def test_a_users_law_flies_the_follower(tmp_path):
-    # control.law: the example's consensus law (examples/consensus_law.py), imported by the
-    # station from its file, flies the follower in formation, as it does in the simulator
-    law = str(Path(__file__).parents[1] / "examples" / "consensus_law.py") + ":consensus"
-    scen = write_scenario(tmp_path, {"control.law": law}, "law", base=FAULTS)
-    rc, out, err, lab_out = fly_in_lab(tmp_path, scen=scen)
-    assert rc == 0, out + err + lab_out
-    log = read_log(tmp_path / "log")
+    # the law flew the follower: the station's own law's sliding variable is not computed
     form = (log.t > log.meta["t_form"] + 0.5) & (log.t < log.meta["t_land"] - 0.5)
-    assert form.sum() > 400 and np.all(log.data[form, 1, LF["sigma_x"]] == 0.0)  # not the station's law
+    assert form.sum() > 400 and np.all(log.data[form, 1, LF["sigma_x"]] == 0.0)
     within_twice(tmp_path, simulated(scen))
 
 

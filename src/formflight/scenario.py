@@ -678,7 +678,9 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
             source,
         )
     _check_formation(sc, source)
-    tau, lead, refs = sc.planned_references(max(720, int(sc.duration_s * 20)))
+    # a sample every 0.05 s where shapes change (a transition is seconds long), else 720
+    n = min(40000, max(720, int(sc.duration_s / 0.05))) if sc.formation.changes else 720
+    tau, lead, refs = sc.planned_references(n)
     eq14 = not sc.formation_plan.offset
     kind = "eq-14' " if eq14 else ""
     for k, (f, ref) in enumerate(zip(sc.followers, refs, strict=True)):
