@@ -41,11 +41,10 @@ from typing import TYPE_CHECKING, Any
 from numba import njit, types
 
 from .._jit import _OPTIONS, inline_kernel, kernel, stage_kernel
-from ..command import CMD
 from .avoidance import AVOID_CBF, AVOID_MIN_Z_M
 from .control import CP, ROLE_LEADER, acceleration_to_attitude
 from .estimation import CH
-from .mission import CS, PH_FORMATION, keep_apart
+from .mission import CS, PH_FORMATION, keep_apart, write_command
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -94,14 +93,7 @@ def law_command(cs: np.ndarray, cp: np.ndarray, i: int, ax: float, ay: float, az
     qw, qx, qy, qz, thrust, ax, ay, az = acceleration_to_attitude(
         ax, ay, az, cp[i, CP.YAW], mass, g, tilt, cp[i, CP.AZMIN], cp[i, CP.AZMAX]
     )
-    cs[i, CS.ACC], cs[i, CS.ACC + 1], cs[i, CS.ACC + 2] = ax, ay, az
-    cs[i, CS.SIGMA], cs[i, CS.SIGMA + 1] = 0.0, 0.0
-    cs[i, CS.CMD + CMD.Q] = qw
-    cs[i, CS.CMD + CMD.Q + 1] = qx
-    cs[i, CS.CMD + CMD.Q + 2] = qy
-    cs[i, CS.CMD + CMD.Q + 3] = qz
-    cs[i, CS.CMD + CMD.THRUST] = thrust
-    cs[i, CS.CMD + CMD.ARMED] = 1.0
+    write_command(cs, i, ax, ay, az, 0.0, 0.0, qw, qx, qy, qz, thrust)  # (a law has no sliding variable)
 
 
 def load_law(spec: str) -> Any:

@@ -257,6 +257,34 @@ def consume_sample(
 
 
 @inline_kernel
+def write_command(
+    cs: np.ndarray,
+    i: int,
+    ax: float,
+    ay: float,
+    az: float,
+    sgx: float,
+    sgy: float,
+    qw: float,
+    qx: float,
+    qy: float,
+    qz: float,
+    thrust: float,
+) -> None:
+    """Vehicle i's command of this tick into its state: the commanded acceleration [m/s^2]
+    after the limits, the sliding variables [m/s], and the attitude command (quaternion,
+    thrust [N], armed) the link sends."""
+    cs[i, CS.ACC], cs[i, CS.ACC + 1], cs[i, CS.ACC + 2] = ax, ay, az
+    cs[i, CS.SIGMA], cs[i, CS.SIGMA + 1] = sgx, sgy
+    cs[i, CS.CMD + CMD.Q] = qw
+    cs[i, CS.CMD + CMD.Q + 1] = qx
+    cs[i, CS.CMD + CMD.Q + 2] = qy
+    cs[i, CS.CMD + CMD.Q + 3] = qz
+    cs[i, CS.CMD + CMD.THRUST] = thrust
+    cs[i, CS.CMD + CMD.ARMED] = 1.0
+
+
+@inline_kernel
 def keep_apart(
     cs: np.ndarray, cp: np.ndarray, i: int, ax: float, ay: float, az: float
 ) -> tuple[float, float, float]:
@@ -479,11 +507,4 @@ def control_tick(
         qw, qx, qy, qz, thrust, ax, ay, az = acceleration_to_attitude(
             ax, ay, az, cp[i, CP.YAW], mass, g, cp[i, CP.TILT], cp[i, CP.AZMIN], cp[i, CP.AZMAX]
         )
-        cs[i, CS.ACC], cs[i, CS.ACC + 1], cs[i, CS.ACC + 2] = ax, ay, az
-        cs[i, CS.SIGMA], cs[i, CS.SIGMA + 1] = sgx, sgy
-        cs[i, CS.CMD + CMD.Q] = qw
-        cs[i, CS.CMD + CMD.Q + 1] = qx
-        cs[i, CS.CMD + CMD.Q + 2] = qy
-        cs[i, CS.CMD + CMD.Q + 3] = qz
-        cs[i, CS.CMD + CMD.THRUST] = thrust
-        cs[i, CS.CMD + CMD.ARMED] = 1.0
+        write_command(cs, i, ax, ay, az, sgx, sgy, qw, qx, qy, qz, thrust)
