@@ -3,7 +3,8 @@ mocap samples in -> estimation -> formation reference -> flight phase -> control
 
 Flight sequence (all vehicles on one schedule, as in a real lab session): PREFLIGHT (on the
 pad, disarmed) -> ARMED (idle) -> TAKEOFF (climb, min-jerk) -> JOIN (blend from the pad
-column to the formation reference) -> FORMATION (leader on its path; followers on eq 14')
+column to the formation reference) -> FORMATION (leader on its path; followers on eq 14' or
+at their offsets from it, formflight.ground.formation)
 -> LAND (hold xy, descend) -> LANDED (disarmed once on the floor).
 
 Controller state is one float64 row per vehicle (``CS_*`` offsets); parameters are the
