@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from formflight import precompile
-from formflight.ground.law import LAW_SIGNATURE
 from formflight.scenario import load_scenario, with_overrides
 from formflight.worlds import loop
 from formflight.worlds.sim import simulate
@@ -79,12 +78,10 @@ def test_signatures_cover_every_kernel_split_between_the_processes():
     assert not set(loop.HELPER_PART) & set(loop.MAIN_PART)
     # advance takes every stage as a function pointer of exactly the signature compiled
     sig = loop.advance_signature(w)
-    # ... then the law's pointer (formflight.ground.law), then the arrays
-    assert len(sig) == 1 + len(loop.signatures(w)) + 1 + len(loop.WORLD_FIELDS)
+    assert len(sig) == 1 + len(loop.signatures(w)) + len(loop.WORLD_FIELDS)
     for (fn, stage_sig), ptr in zip(loop.signatures(w).values(), sig[1:], strict=False):
         assert ptr.signature == stage_sig
         assert fn.overloads[stage_sig.args].signature == stage_sig, fn.__name__
-    assert sig[1 + len(loop.signatures(w))].signature == LAW_SIGNATURE
     # the helper's stand-in world has exactly the types of real worlds (any scenario)
     stand_in = loop.type_world()
     for sc in (load_scenario("paper"), load_scenario("three_followers")):

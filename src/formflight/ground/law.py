@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 from numba import njit, types
 
-from .._jit import _OPTIONS, inline_kernel, kernel, stage_kernel
+from .._jit import _OPTIONS, inline_kernel, kernel
 from .avoidance import AVOID_CBF, AVOID_MIN_Z_M
 from .control import CP, ROLE_LEADER, acceleration_to_attitude
 from .estimation import CH
@@ -66,12 +66,6 @@ def formation_law(fn: Callable[..., tuple[float, float, float]]) -> Any:
     compiled = njit(LAW_SIGNATURE, **_OPTIONS)(fn)
     compiled.formflight_law = True  # type: ignore[attr-defined]  # a mark load_law looks for
     return compiled
-
-
-@stage_kernel
-def no_law(cs: np.ndarray, cp: np.ndarray, i: int, t: float, dt: float) -> tuple[float, float, float]:
-    """The placeholder a world carries when the scenario names no law (never called)."""
-    return 0.0, 0.0, 0.0
 
 
 @inline_kernel

@@ -27,13 +27,13 @@ from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numba import typeof, types
+from numba import njit, typeof, types
 
 from .. import precompile
 from .._jit import inline_kernel, kernel, stage_kernel
 from ..command import CMD
 from ..events import EV_ARENA_EXIT, log_event
-from ..ground.law import LAW_SIGNATURE, law_command, law_flies, no_law
+from ..ground.law import law_command, law_flies
 from ..ground.mission import CS, consume_sample, control_tick, controller_log_row
 from ..ground.safety import RULE_ARENA, SF, act, fence_rule, judge, log_onsets, safety_params
 from ..interfaces.link.simulated import LC, LR, send
@@ -55,7 +55,6 @@ if TYPE_CHECKING:
     AutopilotFn = Callable[[_A, _A, _A, _A, _A, _A, _A, float, float], int]
     WriteLogFn = Callable[[_A, _A, _A, _A, _A, int, float], None]
     SafetyFn = Callable[[_A, _A, float], int]
-    LawFn = Callable[[_A, _A, int, float, float], tuple[float, float, float]]
 
 
 @dataclass
@@ -96,16 +95,16 @@ class World:
     mp: np.ndarray
     tp: np.ndarray
     sf: np.ndarray
-    #: a user's formation law (``control.law``, :mod:`formflight.ground.law`); the placeholder
-    #: when the scenario names none (then ``gp[GP.LAW]`` is 0 and it is never called)
-    law: Any = no_law
+    #: a user's formation law (``control.law``, :mod:`formflight.ground.law`), or None: the
+    #: station's own law. A law's world runs the control stage :func:`control_with_law`
+    law: Any = None
 
     def advance(self, t_stop: float) -> None:
         """Run the compiled loop until simulated time ``t_stop`` [s]."""
-        compiled_advance(self)(t_stop, *stages(), self.law, *(getattr(self, f) for f in WORLD_FIELDS))
+        compiled_advance(self)(t_stop, *stages(self.law), *(getattr(self, f) for f in WORLD_FIELDS))
 
 
-#: the World's arrays in the order :func:`advance` takes them (after the stages and the law)
+#: the World's arrays in the order :func:`advance` takes them (after the stages)
 WORLD_FIELDS = tuple(f for f in World.__dataclass_fields__ if f != "law")
 
 
@@ -124,7 +123,7 @@ def new_world(
     lloss: np.ndarray,
     mocap_ring: int,
     log_len: int,
-    law: Any = no_law,
+    law: Any = None,
 ) -> World:
     """A simulated run: the run's ``state`` (:func:`formflight.worlds.state.new_state`), its
     parameters and randomness, and what only the simulator has: the mocap ring of
@@ -282,7 +281,6 @@ def advance(
     autopilot: AutopilotFn,
     write_log: WriteLogFn,
     safety: SafetyFn,
-    law: LawFn,
     x: np.ndarray,
     vp: np.ndarray,
     cp: np.ndarray,
@@ -345,11 +343,6 @@ def advance(
             if safety(cs, sf, t):  # the safety rules, before control as in the station
                 log_onsets(cs, t, ev, evn)
             control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
-            if gp[GP.LAW] > 0.5:  # a user's law flies the followers in formation
-                for i in range(n):
-                    if law_flies(cs, cp, i):
-                        ax, ay, az = law(cs, cp, i, t, 1.0 / fc)
-                        law_command(cs, cp, i, ax, ay, az)
             for i in range(n):  # the truth leaving the arena: the one fence test, on the true state
                 rule, _ = fence_rule(sft, x[i, X.P], x[i, X.P + 1], x[i, X.P + 2])
                 out = rule == RULE_ARENA
@@ -393,21 +386,61 @@ def _safety(cs: np.ndarray, sf: np.ndarray, t: float) -> int:
     return 1 if changed else 0
 
 
-def stages() -> tuple[
-    IntegrateFn, CaptureFn, ConsumeFn, ControlFn, SendFn, AutopilotFn, WriteLogFn, SafetyFn
-]:
+def stages(
+    law: Any = None,
+) -> tuple[IntegrateFn, CaptureFn, ConsumeFn, ControlFn, SendFn, AutopilotFn, WriteLogFn, SafetyFn]:
     """The loop's stages in the order :func:`advance` takes them: physics, mocap capture,
-    mocap delivery, control, link, autopilot, log, safety."""
+    mocap delivery, control, link, autopilot, log, safety. With a user's ``law`` the control
+    stage is :func:`control_with_law` of it (the same signature: the loop is the same)."""
     return (
         _integrate,
         capture_frame,
         _consume_mocap,
-        control_tick,
+        control_tick if law is None else control_with_law(law),
         send,
         autopilot_tick,
         _write_log,
         _safety,
     )
+
+
+#: per law (by id): its control stage, and the law itself (kept alive with its id)
+_with_law: dict[int, tuple[Any, Any]] = {}
+_with_law_lock = threading.Lock()
+
+
+def control_with_law(law: Any) -> Any:
+    """The control stage of a world with a user's formation law (:mod:`formflight.ground.law`):
+    the station's control tick, then the law for the followers in formation, through the same
+    filter and limits (``law_command``). Compiled once per law and process, for the control
+    stage's signature, so :func:`advance` takes it as it takes :func:`control_tick` (an extra
+    pointer argument of the loop, measured, cost the paper scenario 1-2 %). Not cached on
+    disk: it holds the law."""
+    with _with_law_lock:
+        known = _with_law.get(id(law))
+        if known is not None:
+            return known[0]
+
+        def control(
+            cs: np.ndarray,
+            cp: np.ndarray,
+            tp: np.ndarray,
+            mp: np.ndarray,
+            t: float,
+            dt: float,
+            ev: np.ndarray,
+            evn: np.ndarray,
+        ) -> None:
+            control_tick(cs, cp, tp, mp, t, dt, ev, evn)
+            for i in range(cs.shape[0]):
+                if law_flies(cs, cp, i):
+                    ax, ay, az = law(cs, cp, i, t, dt)
+                    law_command(cs, cp, i, ax, ay, az)
+
+        stage = njit(nogil=True, error_model="numpy")(control)  # the kernels' options, uncached
+        stage.compile(signatures(type_world())["control_tick"][1])  # type: ignore[arg-type]
+        _with_law[id(law)] = (stage, law)
+        return stage
 
 
 def timed_advance(world: World, t_stop: float) -> float:
@@ -526,10 +559,9 @@ def signatures(w: World) -> dict[str, tuple]:
 
 def advance_signature(w: World) -> tuple:
     """Argument types of :func:`advance` for world ``w``: the stages as
-    function pointers of their signatures, the law's, then the world's arrays."""
+    function pointers of their signatures, then the world's arrays."""
     fns = tuple(types.FunctionType(sig) for _, sig in signatures(w).values())
-    law = types.FunctionType(LAW_SIGNATURE)
-    return (types.float64, *fns, law, *(typeof(getattr(w, f)) for f in WORLD_FIELDS))
+    return (types.float64, *fns, *(typeof(getattr(w, f)) for f in WORLD_FIELDS))
 
 
 def compile_part(w: World, names: tuple[str, ...]) -> None:
@@ -538,7 +570,6 @@ def compile_part(w: World, names: tuple[str, ...]) -> None:
     sigs = signatures(w)
     for name in names:
         if name == "advance":
-            no_law.compile(LAW_SIGNATURE)  # the placeholder law it is called with
             advance.compile(advance_signature(w))
             continue
         fn, sig = sigs[name]

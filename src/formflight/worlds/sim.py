@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..events import EV_PHASE, EV_SAFETY, EVENT_NAMES
-from ..ground.law import load_law, no_law
+from ..ground.law import load_law
 from ..ground.mission import PHASE_NAMES
 from ..ground.safety import RULE_NAMES
 from ..interfaces.link.simulated import generate_loss
@@ -107,7 +107,7 @@ def build_world(sc: Scenario, seed: int | None = None, log_hz: float | None = No
         lloss=lloss,
         mocap_ring=mocap_ring(mcfg, sc.rates.control_hz),
         log_len=log_len,
-        law=load_law(sc.control.law) if sc.control.law else no_law,
+        law=load_law(sc.control.law) if sc.control.law else None,
     )
     info = run_info(sc, st, seed)
     return world, info

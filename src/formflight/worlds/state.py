@@ -51,7 +51,6 @@ GP = layout(
         ("FM", 1), ("FC", 1), ("FL", 1), ("FA", 1), ("FLOG", 1),  # mocap, control, link, onboard, log [Hz]
         ("MLAT", 1), ("LLAT", 1),  # mocap and link latency [s]
         ("MODEL", 1),  # MODEL_FULL or MODEL_PAPER
-        ("LAW", 1),  # 1: a user's formation law flies the followers in formation (control.law)
     ],
 )
 # fmt: on
@@ -149,5 +148,4 @@ def world_params(
         MLAT=mocap_latency_s,
         LLAT=link_latency_s,
         MODEL=st.model,
-        LAW=1.0 if sc.control.law else 0.0,
     )
