@@ -159,6 +159,12 @@ def channel_push(
 
 
 @inline_kernel
+def ca_propagate(p: float, v: float, a: float, d: float) -> tuple[float, float]:
+    """Position [m] and velocity [m/s] after ``d`` [s] at constant acceleration ``a``."""
+    return p + v * d + a * (0.5 * d * d), v + a * d
+
+
+@inline_kernel
 def kf_push(
     st: np.ndarray, i: int, off: int, t: float, px: float, py: float, pz: float, q: float, r: float
 ) -> None:
@@ -201,7 +207,7 @@ def kf_push(
         p00, p01, p02 = st[i, c], st[i, c + 1], st[i, c + 2]
         p11, p12, p22 = st[i, c + 3], st[i, c + 4], st[i, c + 5]
         # predict: x = F x, P = F P F' + Q
-        p, v = p + v * dt + acc * h, v + acc * dt
+        p, v = ca_propagate(p, v, acc, dt)
         a00 = p00 + dt * p01 + h * p02
         a01 = p01 + dt * p11 + h * p12
         a02 = p02 + dt * p12 + h * p22
@@ -241,11 +247,9 @@ def kf_state(
     d = max(t - st[i, off + KF.T], 0.0)
     x = off + KF.X
     ax, ay, az = st[i, x + 2], st[i, x + 5], st[i, x + 8]
-    vx, vy, vz = st[i, x + 1] + ax * d, st[i, x + 4] + ay * d, st[i, x + 7] + az * d
-    h = 0.5 * d * d
-    px = st[i, x] + st[i, x + 1] * d + ax * h
-    py = st[i, x + 3] + st[i, x + 4] * d + ay * h
-    pz = st[i, x + 6] + st[i, x + 7] * d + az * h
+    px, vx = ca_propagate(st[i, x], st[i, x + 1], ax, d)
+    py, vy = ca_propagate(st[i, x + 3], st[i, x + 4], ay, d)
+    pz, vz = ca_propagate(st[i, x + 6], st[i, x + 7], az, d)
     return px, py, pz, vx, vy, vz, ax, ay, az
 
 

@@ -981,7 +981,10 @@ class GroundStation:
                             and t - self.switch_started < MODE_SWITCH_S
                         ):
                             # the external leader's planned switch, repeated until it shows
-                            v.set_mission() if mission else v.set_offboard()
+                            if mission:
+                                v.set_mission()
+                            else:
+                                v.set_offboard()
                             last_cmd[i] = t
                             continue
                         self._check_taken(i, name, t, in_mode)

@@ -464,27 +464,15 @@ class Firmware(ABC):
                 level = (1.0, 0.0, 0.0, 0.0)
                 push_setpoint(lab.lring, lab.lcount, i, t, level, self.climb_force(i, -speed, level), True)
                 return
-        if v.mode == MODE_MISSION:  # the path as its own plan: targets with their feed-forward
+        fv = fa = _ZERO3
+        if v.mode == MODE_MISSION:  # the path as its own plan: a target with its feed-forward
             px, py, pz, vx, vy, vz, ax, ay, az = plan(lab.st.tp, t - v.mode_since)
             v.target = np.array((px, py, pz))
-            ax, ay, az = loop.acceleration(
-                x[i, X.P : X.P + 3],
-                x[i, X.V : X.V + 3],
-                v.target,
-                np.array((vx, vy, vz)),
-                np.array((ax, ay, az)),
-                dt,
-                bool(x[i, X.GROUND] < 0.5),
-            )
-            qw, qx, qy, qz, thrust, *_ = acceleration_to_attitude(
-                ax, ay, az, 0.0, mass, g, tilt, az_min, az_max
-            )
-            push_setpoint(lab.lring, lab.lcount, i, t, (qw, qx, qy, qz), thrust, True)
-            return
-        target = v.target  # always set in LAND, TAKEOFF and RTL (on entry)
-        if target is not None and v.mode in (MODE_LAND, MODE_TAKEOFF, MODE_OFFBOARD, MODE_RTL):
-            fv = v.vel if v.mode == MODE_OFFBOARD else _ZERO3
-            fa = v.accel if v.mode == MODE_OFFBOARD else _ZERO3
+            fv, fa = np.array((vx, vy, vz)), np.array((ax, ay, az))
+        elif v.mode == MODE_OFFBOARD:
+            fv, fa = v.vel, v.accel
+        target = v.target  # always set in LAND, TAKEOFF, RTL and MISSION (on entry)
+        if target is not None and v.mode in (MODE_LAND, MODE_TAKEOFF, MODE_OFFBOARD, MODE_RTL, MODE_MISSION):
             if v.mode in (MODE_TAKEOFF, MODE_RTL) and target[2] < v.climb_to:
                 # a jerk-free climb: up to the climb speed, braking so as to stop at the height
                 vmax, amax = self.climb_limits(v)
