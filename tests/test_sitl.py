@@ -404,10 +404,13 @@ def test_px4_lands_blind_when_vision_stops():
         v = link(lb)
         stop = threading.Event()
 
+        sent = [0]
+
         def vision() -> None:
             while not stop.is_set():
                 p = lb.x[0, :3].copy()
                 v.send_vision(p, (1.0, 0.0, 0.0, 0.0), time.monotonic())
+                sent[0] += 1
                 stop.wait(1 / 30)
 
         sender = threading.Thread(target=vision, daemon=True)
@@ -419,6 +422,9 @@ def test_px4_lands_blind_when_vision_stops():
         assert wait(lambda: (v.poll(), v.tm.position is not None and v.tm.position[2] > 0.9)[1])
         stop.set()
         sender.join(5)
+        # every estimate sent has arrived (loopback) before the count is taken: one still in
+        # the socket would otherwise arrive after it
+        assert wait(lambda: lb.vehicles[0].vision == sent[0])
         n = lb.vehicles[0].vision
         assert not lb.vehicles[0].blind
         v.land()  # from 1 m at MPC_LAND_SPEED = 0.7 m/s: longer than the 1 s vision timeout
