@@ -4,10 +4,10 @@ guarantee in closed loop, and the crossing scenario with the filter on and off."
 import math
 
 import numpy as np
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
-from formflight.ground.avoidance import MAX_OTHERS, barrier, cbf_filter
+from formflight.ground.avoidance import SCRATCH, barrier, cbf_filter, exact_projection
 from formflight.scenario import load_scenario, with_overrides
 from formflight.studies.metrics import compute_metrics
 from formflight.worlds.sim import simulate
@@ -17,7 +17,7 @@ D, K0, K1 = 0.8, 4.0, 4.0
 
 
 def rows_of(p, v, flags):
-    rows = np.zeros((len(p), LAM + MAX_OTHERS))
+    rows = np.zeros((len(p), LAM + SCRATCH))
     rows[:, P : P + 3] = p
     rows[:, V : V + 3] = v
     rows[:, F] = flags
@@ -38,44 +38,79 @@ def constraints(rows, i):
 
 
 vec3 = st.tuples(*[st.floats(-2, 2)] * 3)
+#: vehicles in one horizontal plane: their constraints' normals are dependent (three in a
+#: plane), which makes Hildreth's ascent slow and hands the programme to the exact solver
+planar = st.tuples(st.floats(-2, 2), st.floats(-2, 2), st.just(1.0))
 
 
-@settings(max_examples=80, deadline=None)
-@given(
-    st.lists(st.tuples(vec3, vec3), min_size=2, max_size=6),
-    vec3,
-    st.lists(st.sampled_from([-1.0, 0.0, 1.0]), min_size=6, max_size=6),
+def assert_solves_the_programme(rows, u_nom, result):
+    """KKT of min |u - u_nom|^2 s.t. a.u >= c (a certificate of the optimum of a convex
+    programme): stationarity, dual feasibility, complementary slackness and primal
+    feasibility; or, for a result of -1, no command satisfies every pair."""
+    ux, uy, uz, active = result
+    u = np.array([ux, uy, uz])
+    cons = constraints(rows, 0)
+    lam = rows[0, LAM : LAM + len(cons)]
+    slack = np.array([a @ u - c for a, c in cons]) if cons else np.zeros(0)
+    if active >= 0:
+        assert np.all(lam >= 0) and active == int(np.sum(lam > 0))
+        assert np.allclose(
+            u - np.asarray(u_nom),
+            sum((lk * a for lk, (a, _) in zip(lam, cons, strict=True)), np.zeros(3)),
+            atol=1e-8,
+        )
+        assert np.all(slack >= -1e-8) and np.all(np.abs(lam * slack) < 1e-8)
+    else:
+        from scipy.optimize import linprog
+
+        A = -np.array([a for a, _ in cons])
+        b = -np.array([c for _, c in cons])
+        assert linprog(np.zeros(3), A_ub=A, b_ub=b, bounds=[(None, None)] * 3).status == 2
+
+
+states_anywhere_or_in_a_plane = st.one_of(
+    st.lists(st.tuples(vec3, vec3), min_size=2, max_size=7),
+    st.lists(st.tuples(planar, planar), min_size=3, max_size=7),
 )
-def test_the_filter_solves_its_quadratic_programme(states, u_nom, flags):
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(
+    states_anywhere_or_in_a_plane,
+    vec3,
+    st.lists(st.sampled_from([-1.0, 0.0, 1.0]), min_size=7, max_size=7),
+)
+def test_both_solvers_solve_the_quadratic_programme(states, u_nom, flags):
+    # the filter (Hildreth's sweeps, the exact solver when they do not converge) and the
+    # exact solver alone, on the same programme: each gives its optimum, or says that none
+    # exists only when no command satisfies every pair
     p = np.array([s[0] for s in states])
     v = np.array([s[1] for s in states])
     n = len(p)
     d = np.linalg.norm(p[:, None] - p[None], axis=2) + np.eye(n) * 9
     assume(d.min() > 0.05)
     rows = rows_of(p, v, flags[:n])
-    ux, uy, uz, active = cbf_filter(rows, P, V, F, LAM, 0, *u_nom, D, K0, K1)
-    u = np.array([ux, uy, uz])
-    cons = constraints(rows, 0)
-    lam = rows[0, LAM : LAM + len(cons)]
-    # KKT of min |u - u_nom|^2 s.t. a.u >= c: stationarity, dual feasibility, complementary
-    # slackness; and primal feasibility whenever the half-spaces meet (always checked: a
-    # solution satisfying KKT exists exactly then, and the solver stops only on feasibility
-    # or after its sweeps)
-    assert np.all(lam >= 0) and active in (-1, int(np.sum(lam > 0)))
-    assert np.allclose(
-        u - np.asarray(u_nom),
-        sum((lk * a for lk, (a, _) in zip(lam, cons, strict=True)), np.zeros(3)),
-        atol=1e-9,
-    )
-    slack = np.array([a @ u - c for a, c in cons]) if cons else np.zeros(0)
-    if active >= 0:
-        assert np.all(slack >= -1e-6) and np.all(np.abs(lam * slack) < 1e-6)
-    else:  # infeasible: the solver gave up; only when no command satisfies every pair
-        from scipy.optimize import linprog
+    filtered = cbf_filter(rows, P, V, F, LAM, 0, *u_nom, D, K0, K1)
+    assert_solves_the_programme(rows, u_nom, filtered)
+    # (the filter left vehicle 0's half-spaces in its scratch)
+    exact = exact_projection(rows[0, LAM : LAM + SCRATCH], float(np.sum(rows[1:, F] >= 0)), *u_nom, *u_nom)
+    assert_solves_the_programme(rows, u_nom, exact)
+    assert (exact[3] < 0) == (filtered[3] < 0)
+    if exact[3] >= 0:  # the optimum is unique (a projection onto a convex set)
+        assert np.allclose(exact[:3], filtered[:3], atol=1e-7)
 
-        A = -np.array([a for a, _ in cons])
-        b = -np.array([c for _, c in cons])
-        assert linprog(np.zeros(3), A_ub=A, b_ub=b, bounds=[(None, None)] * 3).status == 2
+
+def test_dependent_constraints_that_stalled_the_sweeps():
+    # four vehicles in one plane, crossing (the case of the swapping test below, seed 2936,
+    # rounded): vehicle 0 has three constraints with normals in a plane, two active at the
+    # optimum and a third whose dual variable falls slowly. The sweeps once stopped on "no
+    # constraint violated in this sweep" while that variable was still falling, and flew a
+    # command 0.44 m/s^2 short of one constraint: the pair closed below D
+    p = [(0.2881, -0.103, 1.0), (0.659, 0.6059, 1.0), (-0.1137, 0.8132, 1.0), (-0.4846, 0.1044, 1.0)]
+    v = [(0.0137, 0.0948, 0.0), (0.0286, 0.087, 0.0), (0.0243, 0.0708, 0.0), (0.0094, 0.0786, 0.0)]
+    rows = rows_of(p, v, np.ones(4))
+    u_nom = (-3.8211, 5.487, 0.0)
+    assert_solves_the_programme(rows, u_nom, cbf_filter(rows, P, V, F, LAM, 0, *u_nom, D, K0, K1))
 
 
 def test_far_apart_and_at_rest_the_command_is_untouched():
@@ -89,11 +124,11 @@ def test_a_vehicle_on_the_floor_is_not_avoided():
     assert cbf_filter(rows, P, V, F, LAM, 0, 2.0, 0.0, 0.0, D, K0, K1) == (2.0, 0.0, 0.0, 0)
 
 
-# derandomized: the same examples in every run. Two and three vehicles only: with four, a
-# feasible case was found that comes 2.5 cm below D (n = 4, seed 2936: 0.775 m, at
-# dt = 0.004 s and 0.001 s alike, never squeezed); not understood yet (docs/control.md)
+# derandomized: the same examples in every run; the example is the case that found the
+# sweeps' wrong stopping rule (it came 2.5 cm below D with four vehicles)
 @settings(max_examples=8, deadline=None, derandomize=True)
-@given(st.integers(2, 3), st.integers(0, 10_000))
+@given(st.integers(2, 5), st.integers(0, 10_000))
+@example(4, 2936)
 def test_double_integrators_swapping_places_never_come_closer_than_d(n, seed):
     # point masses (a vehicle with the filter's command flown exactly), each on a PD law to
     # a goal across the others' paths, each filtering its own command: the guarantee of the

@@ -22,7 +22,7 @@ from ..events import EV_FORMATION_FLAG, EV_PHASE, log_event
 from ..layout import layout
 from ..log import LOG
 from ..vehicle.dynamics import quat_to_euler
-from .avoidance import AVOID_CBF, AVOID_HOLD_I_M_S2, AVOID_MIN_Z_M, MAX_OTHERS, cbf_filter
+from .avoidance import AVOID_CBF, AVOID_HOLD_I_M_S2, AVOID_MIN_Z_M, SCRATCH, cbf_filter
 from .control import (
     CP,
     FF_DIFFERENCED,
@@ -78,7 +78,7 @@ CS = layout(
         ("SAFETY_NOW", 1),  # the safety tick's scratch: this tick's bits
         ("SAFETY_JUDGED", 1),  # ... and whether the pose is judged (fresh, not landed)
         ("AVOIDING", 1),  # -1: not avoided (on the floor); 0: avoided; 1: avoided and filtering
-        ("CBF_LAM", MAX_OTHERS),  # the avoidance filter's scratch (formflight.ground.avoidance)
+        ("CBF", SCRATCH),  # the avoidance filter's scratch (formflight.ground.avoidance)
         ("CBF_DU", 1),  # how much the avoidance filter changed the last command [m/s^2]
         ("LKF", KF),  # the leader's row: the Kalman filter of its motion (FF_ESTIMATED)
         ("LAW", 8),  # a user's formation law's own memory (formflight.ground.law)
@@ -297,7 +297,7 @@ def keep_apart(
         CS.OWN + CH.P,
         CS.OWN + CH.OUT1,
         CS.AVOIDING,
-        CS.CBF_LAM,
+        CS.CBF,
         i,
         ax,
         ay,
