@@ -229,3 +229,19 @@ def test_simulate_with_a_firmwares_attitude_gain(tmp_path, capsys):
     got = json.loads((tmp_path / "metrics.json").read_text())["formation"]["rms_error_m"]
     assert got == simulated(FAULTS, "px4")["formation"]["rms_error_m"]  # what sitl's vehicles fly
     assert got > 2 * simulated(FAULTS)["formation"]["rms_error_m"]  # slower than the scenario's 12 1/s
+
+
+def test_the_summary_fits_a_circle_only_to_a_path_that_is_one(tmp_path):
+    # crossing: the leader flies a 0.4 m circle, its followers change places across it
+    from formflight.cli import summary_tables
+    from formflight.scenario import load_scenario
+    from formflight.studies.metrics import compute_metrics
+    from formflight.worlds.sim import simulate
+
+    m = compute_metrics(simulate(load_scenario("crossing")).log)
+    assert m["circles"]["leader"]["fit_rms_m"] < 0.02
+    assert all(m["circles"][f"follower{k}"]["fit_rms_m"] > 0.1 for k in range(1, 5))
+    rows = {t.title: [list(c.cells) for c in t.columns] for t in summary_tables(m)}["paths and chattering"]
+    names, centres, radii = rows[0], rows[1], rows[2]
+    assert centres[names.index("leader")] != "no circle" and abs(float(radii[names.index("leader")]) - 0.4) < 0.01
+    assert all(centres[k] == "no circle" and radii[k] == "-" for k, n in enumerate(names) if n != "leader")

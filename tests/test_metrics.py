@@ -66,6 +66,7 @@ def test_paper_metrics_schema(paper_run):
         circ = m["circles"][name]
         assert len(circ["center_m"]) == 2 and math.hypot(*circ["center_m"]) < 0.05
         assert abs(circ["radius_m"] - 1.0) < 0.05  # both fly the 1 m circle (eq 14')
+        assert circ["fit_rms_m"] < 0.02  # ... and stay on it
         v = m["flight"]["vehicles"][name]
         assert v["landed"] and v["disarmed"] and v["final_position_m"][2] == pytest.approx(0.0, abs=0.05)
     fl = m["flight"]

@@ -20,6 +20,10 @@ from .ui import console, err_console, progress
 if TYPE_CHECKING:
     from .worlds.station import GroundStation
 
+#: the summary prints a vehicle's fitted circle only when its path stays within this
+#: fraction of the radius of it (RMS); otherwise it says "no circle"
+NOT_A_CIRCLE = 0.1
+
 
 def _fmt(v: float, unit: str = "", digits: int = 3) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
@@ -55,10 +59,11 @@ def summary_tables(metrics: dict) -> list[Table]:
     for name, circ in metrics["circles"].items():
         ch = metrics["chattering"][name]
         c = circ["center_m"]
+        circle = circ["fit_rms_m"] <= NOT_A_CIRCLE * circ["radius_m"]  # (False for NaN)
         v.add_row(
             name,
-            f"{100 * c[0]:+.1f},{100 * c[1]:+.1f}",
-            f"{circ['radius_m']:.3f}",
+            f"{100 * c[0]:+.1f},{100 * c[1]:+.1f}" if circle else "no circle",
+            f"{circ['radius_m']:.3f}" if circle else "-",
             _fmt(ch["accel_tv_per_s"]),
             _fmt(ch["accel_band_rms"]),
             _fmt(ch["spectral_peak_hz"]),
