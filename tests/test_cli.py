@@ -243,5 +243,6 @@ def test_the_summary_fits_a_circle_only_to_a_path_that_is_one(tmp_path):
     assert all(m["circles"][f"follower{k}"]["fit_rms_m"] > 0.1 for k in range(1, 5))
     rows = {t.title: [list(c.cells) for c in t.columns] for t in summary_tables(m)}["paths and chattering"]
     names, centres, radii = rows[0], rows[1], rows[2]
-    assert centres[names.index("leader")] != "no circle" and abs(float(radii[names.index("leader")]) - 0.4) < 0.01
+    lead = names.index("leader")
+    assert centres[lead] != "no circle" and abs(float(radii[lead]) - 0.4) < 0.01
     assert all(centres[k] == "no circle" and radii[k] == "-" for k, n in enumerate(names) if n != "leader")

@@ -2,6 +2,7 @@
 station's law for the followers in formation, through the same limits."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from formflight.scenario import ScenarioError, load_scenario, with_overrides
 from formflight.studies.metrics import compute_metrics
 from formflight.worlds.sim import simulate
 
-EXAMPLE = str((__import__("pathlib").Path(__file__).parents[1] / "examples" / "consensus_law.py").resolve())
+EXAMPLE = str((Path(__file__).parents[1] / "examples" / "consensus_law.py").resolve())
 
 PUSH = """
 from formflight.ground.law import formation_law
@@ -44,8 +45,11 @@ def test_a_law_is_found_by_path_or_module_and_refused_clearly(tmp_path):
     assert exc.value.key == "control.law" and "not decorated" in exc.value.allowed
 
 
-def test_the_example_consensus_law_flies_three_followers():
-    sc = with_overrides(load_scenario("three_followers"), {"control.law": f"{EXAMPLE}:consensus"})
+def test_the_example_consensus_law_flies_three_followers(tmp_path, monkeypatch):
+    # the example scenario names its law by a path relative to itself: found from anywhere
+    monkeypatch.chdir(tmp_path)
+    sc = load_scenario(str(Path(EXAMPLE).with_name("consensus.toml")))
+    assert sc.control.law == f"{EXAMPLE}:consensus"
     res = simulate(sc)
     m = compute_metrics(res.log)
     assert m["flight"]["all_landed_disarmed"] and m["formation"]["rms_error_m"] < 0.03
@@ -71,3 +75,17 @@ def test_a_laws_command_goes_through_the_limits(tmp_path):
     # 100 m/s^2 asked; the tilt limit (25 deg) leaves |a_xy| <= (g + a_z) tan 25 deg
     assert math.isclose(ax, (sc.vehicle.gravity_m_s2 + az) * math.tan(math.radians(25.0)), rel_tol=1e-9)
     assert res.log.data[k, 0, LF["ax_cmd"]] < 5.0  # the leader keeps the station's law
+
+
+def test_a_scenario_files_relative_law_path_is_read_from_its_folder(tmp_path, monkeypatch):
+    (tmp_path / "lab").mkdir()
+    (tmp_path / "lab" / "laws.py").write_text(PUSH)
+    (tmp_path / "lab" / "s.toml").write_text('[control]\nlaw = "laws.py:push"\n')
+    (tmp_path / "lab" / "bad.toml").write_text('[control]\nlaw = "gone.py:push"\n')
+    monkeypatch.chdir(tmp_path)
+    assert load_scenario("lab/s.toml").control.law == f"{(tmp_path / 'lab' / 'laws.py').resolve()}:push"
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("lab/bad.toml")
+    assert (
+        exc.value.key == "control.law" and str((tmp_path / "lab" / "gone.py").resolve()) in exc.value.allowed
+    )

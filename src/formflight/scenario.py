@@ -848,7 +848,21 @@ def load_scenario(name_or_path: str | Path = "paper") -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError("(file)", source, f"is not valid TOML: {exc}", source) from None
+    if p.is_file():
+        _law_beside(data, p.parent)
     return scenario_from_dict(data, source)
+
+
+def _law_beside(data: dict, folder: Path) -> None:
+    """A scenario file's ``control.law = "file.py:function"`` with a relative path names a
+    file beside the scenario (as a sweep spec's scenario does): made absolute here, so that
+    the run's metadata, a sweep's workers and the station all find the same file."""
+    control = data.get("control")
+    law = control.get("law") if isinstance(control, dict) else None
+    if isinstance(control, dict) and isinstance(law, str):
+        where, sep, name = law.rpartition(":")
+        if sep and where.endswith(".py") and not Path(where).expanduser().is_absolute():
+            control["law"] = f"{(folder / where).resolve()}:{name}"
 
 
 def set_dotted(data: dict, key: str, value: Any) -> None:

@@ -92,7 +92,8 @@ def law_command(cs: np.ndarray, cp: np.ndarray, i: int, ax: float, ay: float, az
 
 def load_law(spec: str) -> Any:
     """The law named by ``spec``: ``"package.module:function"`` (importable) or
-    ``"path/to/file.py:function"`` (a file; relative paths from the working folder).
+    ``"path/to/file.py:function"`` (a file; relative paths from the working folder, or
+    from a scenario file's folder when the scenario file names it: ``load_scenario``).
 
     Raises:
         ValueError: naming what is wrong (the form, the file, the module, the function, or a
