@@ -32,9 +32,11 @@ EVENT_TIMEOUT_S = 120.0
 
 #: the flights' mocap-loss timeout [s]: the default 0.1 s is 20 frames of a lab's own mocap
 #: PC; here three simulated labs share two cores with the rest of the suite, and the
-#: simulated mocap path (lab process, NatNet, the station's reader process) can pause for a
-#: tenth of a second (the station's own loop does not: see docs/performance.md)
-MOCAP_TIMEOUT_S = 0.3
+#: simulated mocap path (lab process, NatNet, the station's reader process) can pause: for a
+#: tenth of a second usually, and on 2026-12-17 for 0.30-0.31 s in 2 of 11 runs of one
+#: flight (the base commit's and the new alike), which landed everyone at 0.3 s. The faults
+#: these flights inject stop mocap for good, so a longer wait still sees them
+MOCAP_TIMEOUT_S = 0.6
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")  # the lab's lines are readable as they are printed
 
 

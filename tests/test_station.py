@@ -186,7 +186,10 @@ def test_three_followers_change_shape(tmp_path):
     # N followers at offsets from the leader (world frame), changing from a line abreast to
     # a wedge a second into formation: the station flies the same shape schedule as the
     # simulator (formflight.ground.formation), vehicle for vehicle, with the avoidance
-    # filter on (formflight.ground.avoidance: the same compiled law as in the simulator)
+    # filter on (formflight.ground.avoidance: the same compiled law as in the simulator).
+    # The line is 1 m abreast, 0.2 m more than the filter's distance: at 0.85 m the filter
+    # acted on the estimates' noise on every fifth tick, more on loopback than in the
+    # simulator, and the flight's error was up to 2.3x the prediction (docs/control.md)
     followers = [{"name": f"follower{k}"} for k in (1, 2, 3)]
     overrides = {
         "followers": followers,
@@ -195,7 +198,7 @@ def test_three_followers_change_shape(tmp_path):
         "formation": {
             "geometry": "world",
             "shape": "line",
-            "spacing_m": 0.85,
+            "spacing_m": 1.0,
             "changes": [{"t_s": 0.5, "shape": "wedge", "spacing_m": 1.2, "transition_s": 2.5}],
         },
     }
@@ -597,9 +600,15 @@ def test_separation_violated_lands_all(tmp_path):
 
 @group_a
 def test_nan_and_jumping_mocap_poses(tmp_path):
-    # follower1 is streamed as NaN; half a second later the leader's pose jumps 2 m
+    # follower1 is streamed as NaN; half a second later the leader's pose jumps 2 m. At a
+    # timeout of 0.3 s (the flights' usual one is longer): 0.44 s after the last accepted
+    # pose a 2 m jump is within what 2 g could do (interfaces/mocap/plausibility.py), so a
+    # longer wait accepts the jumped pose before it would call the leader lost
     rc, out, err, lab_out = fly_in_lab(
-        tmp_path, ("--fault", "mocap-nan:follower1:5.5", "--fault", "mocap-jump:leader:6"), scen=FAULTS
+        tmp_path,
+        ("--fault", "mocap-nan:follower1:5.5", "--fault", "mocap-jump:leader:6"),
+        ("--mocap-timeout", "0.3"),
+        scen=FAULTS,
     )
     assert rc == 1 and "Traceback" not in err
     ev = events(tmp_path)
