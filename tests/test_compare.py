@@ -10,6 +10,7 @@ from formflight.studies.compare import (
     builtin_variants,
     compare_markdown,
     run_compare,
+    same_flights,
     variant_scenario,
     variant_table,
     write_compare,
@@ -114,6 +115,16 @@ def test_compare_writes_json_markdown_and_plots(paper, tmp_path):
     # filtering both velocities cuts command activity (a claim the simulation must show)
     tv = {v["name"]: v["followers_worst.accel_tv_per_s"]["mean"] for v in data["variants"]}
     assert tv["filter-both"] < 0.5 * tv["baseline"]
+
+
+def test_a_variant_that_changes_nothing_is_named_as_such(paper):
+    base = next(v for v in builtin_variants() if v.name == "baseline")
+    other = next(v for v in builtin_variants() if v.name == "improved")
+    again = base.model_copy(update={"name": "baseline-again"})
+    cr = run_compare(short(paper), [1], variants=[base, other, again])
+    assert same_flights(cr.summary) == [("baseline-again", "baseline")]
+    md = compare_markdown(cr, "paper")
+    assert "**baseline-again** flew exactly as **baseline**" in md and "**improved** flew" not in md
 
 
 def test_compare_markdown_marks_best(paper):

@@ -167,8 +167,35 @@ def compare_markdown(cr: CompareResult, scenario: str) -> str:
         "",
     ]
     lines += [f"- **{e['name']}**: {e['description']}" for e in cr.summary]
+    lines += [
+        f"- **{name}** flew exactly as **{same}** (every metric's mean and spread over the seeds "
+        "equal): what it changes does not reach this scenario's flight (a law of your own, for "
+        "instance, may not read the parameters it sets)"
+        for name, same in same_flights(cr.summary)
+    ]
     lines += [f"- not run on this scenario: **{name}** ({why})" for name, why in cr.skipped]
     return "\n".join(lines) + "\n"
+
+
+def same_flights(summary: list[dict]) -> list[tuple[str, str]]:
+    """(variant, the first variant before it) pairs whose metrics are all equal, the timing
+    (wall-clock) figures aside: variants that changed nothing of the flight."""
+
+    def flight(e: dict) -> dict:
+        return {
+            k: v for k, v in e.items() if isinstance(v, dict) and not k.startswith("timing.") and k != "seeds"
+        }
+
+    out = []
+    for k, e in enumerate(summary):
+        if e["failed"]:
+            continue
+        mine = flight(e)
+        for other in summary[:k]:
+            if not other["failed"] and flight(other) == mine and mine:
+                out.append((e["name"], other["name"]))
+                break
+    return out
 
 
 def write_compare(cr: CompareResult, out: Path, scenario: str) -> list[Path]:
