@@ -231,7 +231,7 @@ def test_simulate_with_a_firmwares_attitude_gain(tmp_path, capsys):
     assert got > 2 * simulated(FAULTS)["formation"]["rms_error_m"]  # slower than the scenario's 12 1/s
 
 
-def test_the_summary_fits_a_circle_only_to_a_path_that_is_one(tmp_path):
+def test_the_summary_fits_a_circle_only_to_a_path_that_is_one():
     # crossing: the leader flies a 0.4 m circle, its followers change places across it
     from formflight.cli import summary_tables
     from formflight.scenario import load_scenario

@@ -188,8 +188,8 @@ def test_three_followers_change_shape(tmp_path):
     # simulator (formflight.ground.formation), vehicle for vehicle, with the avoidance
     # filter on (formflight.ground.avoidance: the same compiled law as in the simulator).
     # The line is 1 m abreast, 0.2 m more than the filter's distance: at 0.85 m the filter
-    # acted on the estimates' noise on every fifth tick, more on loopback than in the
-    # simulator, and the flight's error was up to 2.3x the prediction (docs/control.md)
+    # acted on the estimates' noise on about every fifth tick (in the simulator and on
+    # loopback alike), and the flight's error was up to 2.3x the prediction (docs/control.md)
     followers = [{"name": f"follower{k}"} for k in (1, 2, 3)]
     overrides = {
         "followers": followers,
