@@ -41,7 +41,6 @@ from typing import TYPE_CHECKING, Any
 from numba import njit, types
 
 from .._jit import _OPTIONS, inline_kernel, kernel
-from .avoidance import AVOID_CBF, AVOID_MIN_Z_M
 from .control import CP, ROLE_LEADER, acceleration_to_attitude
 from .estimation import CH
 from .mission import CS, PH_FORMATION, keep_apart, write_command
@@ -79,9 +78,10 @@ def law_command(cs: np.ndarray, cp: np.ndarray, i: int, ax: float, ay: float, az
     """Vehicle i's command from a law's acceleration [m/s^2; world]: the avoidance filter
     (when the scenario has it), the limits and the attitude mapping of
     :func:`formflight.ground.control.acceleration_to_attitude`, into ``CS.ACC`` and
-    ``CS.CMD`` (what the link sends)."""
-    pz = cs[i, CS.OWN + CH.P + 2]
-    if int(cp[i, CP.AVOID]) == AVOID_CBF and pz > AVOID_MIN_Z_M:
+    ``CS.CMD`` (what the link sends). Called after this tick's
+    :func:`formflight.ground.mission.control_tick`, whose ``CS.AVOIDING`` says whether
+    vehicle i filters its command now."""
+    if cs[i, CS.AVOIDING] > 0.5:
         ax, ay, az = keep_apart(cs, cp, i, ax, ay, az)
     mass, g, tilt = cp[i, CP.MASS], cp[i, CP.G], cp[i, CP.TILT]
     qw, qx, qy, qz, thrust, ax, ay, az = acceleration_to_attitude(
