@@ -1,5 +1,6 @@
-"""First-run compile on two processes: the helper's kernels are the ones the loop uses,
-nothing is compiled twice, and the results are those of the ordinary compile."""
+"""First-run compile on two processes: they share the targets (each compiled by one of
+them), the kernels are the ones the loop uses, nothing is compiled twice, and the results
+are those of the ordinary compile."""
 
 import json
 import os
@@ -20,7 +21,7 @@ from formflight.worlds.sim import simulate
 OVERRIDES = {"duration_s": 6.0, "settle_s": 1.0, "mission.takeoff_s": 2.0, "mission.join_s": 2.0}
 
 SCRIPT = r"""
-import json, sys
+import json, os, sys
 import numpy as np
 from formflight import precompile
 from formflight.worlds import loop
@@ -41,6 +42,7 @@ for name, fn in stages.items():
     out[name] = {"n_signatures": len(fn.signatures), "hits": sum(fn.stats.cache_hits.values()),
                  "misses": sum(fn.stats.cache_misses.values())}
 out["warm_before"], out["warm_after"] = warm_before, precompile.cache_is_warm()
+out["claims"] = sorted(os.listdir(os.path.join(os.environ["NUMBA_CACHE_DIR"], precompile.CLAIMS)))
 print(json.dumps(out))
 """
 
@@ -59,23 +61,28 @@ def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert (tmp_path / "cache" / precompile.STAMP).exists()
     assert out["warm_before"] is False and out["warm_after"] is True
-    for name in loop.HELPER_PART:
-        # compiled by the helper process, loaded here from the disk cache, never recompiled
-        assert out[name] == {"n_signatures": 1, "hits": 1, "misses": 0}, name
-    for name in (*loop.MAIN_PART, "sosfiltfilt"):
-        # each compiled here once (advance's stages for the one signature advance calls them
-        # through; the metrics' filter while the helper compiles its part)
+    # every target was claimed, each once (a claim is one file: exclusive creation)
+    assert out["claims"] == sorted(t.replace(":", "+") for t in precompile.TARGETS)
+    by_helper = 0
+    for name in (*loop.signatures(loop.type_world()), "advance", "sosfiltfilt"):
+        # compiled here (a miss) or by the helper and loaded here from the disk cache (a
+        # hit), never both: one signature (the one advance calls the stages through)
         assert out[name]["n_signatures"] == 1, name
+        assert (out[name]["hits"], out[name]["misses"]) in ((1, 0), (0, 1)), (name, out[name])
+        by_helper += out[name]["hits"]
+    assert by_helper >= 1  # the helper took its share (control_tick, the first, at least)
     # the same numbers as this process's ordinary compile
     here = simulate(with_overrides(load_scenario("paper"), OVERRIDES), seed=5)
     assert np.array_equal(np.load(tmp_path / "log.npy"), here.log.data)
 
 
-def test_signatures_cover_every_kernel_split_between_the_processes():
+def test_signatures_cover_every_kernel_and_the_targets_name_each_once():
     w = simulate(with_overrides(load_scenario("paper"), OVERRIDES), seed=1).world
     names = set(loop.signatures(w)) | {"advance"}
-    assert names == set(loop.HELPER_PART) | set(loop.MAIN_PART)
-    assert not set(loop.HELPER_PART) & set(loop.MAIN_PART)
+    stages = [t.rsplit(":", 1)[1] for t in precompile.TARGETS if ":compile_stage:" in t]
+    assert sorted(stages) == sorted(names)
+    assert "formflight.studies.spectral:compile_kernel" in precompile.TARGETS
+    assert len(set(precompile.TARGETS)) == len(precompile.TARGETS)
     # advance takes every stage as a function pointer of exactly the signature compiled
     sig = loop.advance_signature(w)
     assert len(sig) == 1 + len(loop.signatures(w)) + len(loop.WORLD_FIELDS)
@@ -89,6 +96,24 @@ def test_signatures_cover_every_kernel_split_between_the_processes():
         assert set(vars(stand_in)) == set(loop.WORLD_FIELDS)
         for name in vars(stand_in):
             assert numba.typeof(getattr(stand_in, name)) == numba.typeof(getattr(real, name)), name
+
+
+def test_of_processes_claiming_at_once_exactly_one_gets_each_target(tmp_path):
+    (tmp_path / precompile.CLAIMS).mkdir()
+    code = (
+        "import json, sys; from pathlib import Path; from formflight import precompile; "
+        "print(json.dumps([t for t in precompile.TARGETS if precompile.claim(Path(sys.argv[1]), t)]))"
+    )
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+        for _ in range(4)
+    ]
+    won = [json.loads(p.communicate(timeout=120)[0]) for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    assert sorted(t for w in won for t in w) == sorted(precompile.TARGETS)
+    # once claimed, a target stays claimed; without the folder (no helper) all are granted
+    assert not any(precompile.claim(tmp_path, t) for t in precompile.TARGETS)
+    assert all(precompile.claim(tmp_path / "elsewhere", t) for t in precompile.TARGETS)
 
 
 def _helpers_of(cache) -> list[int]:

@@ -118,7 +118,11 @@ kernel: _JITWrapper = njit(**_OPTIONS, no_cfunc_wrapper=True)  # type: ignore[ca
 #: per tick, whose array arguments would otherwise cost reference-count traffic per call,
 #: and small helpers with a single compiled caller, which then never compile on their own
 #: (about 40 ms each on a cold cache; helpers with several callers stay separate, as
-#: inlining types them again at every call site)
+#: inlining types them again at every call site). Large helpers that only some scenarios
+#: run (the avoidance filter, the shape offsets, the leader's Kalman filter) stay plain
+#: kernels: inlined, numba copies and types their code again inside the caller, which cost
+#: ``control_tick`` about 1.3 s (9 %) of its cold compile, for nothing in the runs that
+#: never call them
 inline_kernel: _JITWrapper = njit(**_OPTIONS, no_cfunc_wrapper=True, inline="always")  # type: ignore[call-overload]
 
 #: a stage of the simulator's loop: :func:`formflight.worlds.loop.advance` calls it through a

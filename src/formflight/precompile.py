@@ -5,13 +5,17 @@ simulator's chain of kernels takes several seconds, almost all of it numba's own
 inference and lowering (``docs/performance.md``). The loop (:func:`formflight.worlds.loop.advance`)
 calls its stages (physics, mocap capture and delivery, control, link, autopilot, log)
 through function pointers, so the loop and every stage compile independently of each
-other: on a cold cache a helper process compiles one part into the shared on-disk cache
-(:data:`HELPER_TARGETS`) while this process compiles the other and :data:`MAIN_TARGETS`,
-then loads the helper's part from the cache (:func:`ensure_compiled`; the parts:
-``formflight.worlds.loop.HELPER_PART`` and ``MAIN_PART``). This module is the mechanism
-only: it names what the helper compiles and imports none of it. The compiled code is the
-same either way: the helper is only a way to get there sooner, and if it fails for any
-reason this process compiles whatever is missing itself.
+other. On a cold cache a helper process and this one share the list :data:`TARGETS`
+(the loop, each stage, the metrics' filter), longest first: each process takes the next
+one nobody has taken (this one once it has loaded the scenario and built its world),
+*claiming* it (a file created exclusively in the cache folder) before compiling it, so
+that each is compiled once, by whichever process gets to it first, and the two finish
+within about the last target's time of each other whatever the machine
+(:func:`ensure_compiled`). This process then loads what
+the helper compiled from the disk cache. This module is the mechanism only: it names
+the targets and imports none of them. The compiled code is the same either way: the
+helper is only a way to get there sooner, and if it fails for any reason this process
+compiles whatever is missing itself.
 
 A stamp file in the cache folder (which is keyed by a hash of formflight's source, see
 ``formflight.cache``) records that the cache is complete; a file lock
@@ -52,13 +56,22 @@ USED = "formflight-last-used"  # touched by every process that loads the cache
 HELPER_TIMEOUT_S = 300.0
 PRUNE_AFTER_DAYS = 14.0  # other versions' caches unused for this long are removed
 
-#: what the helper process compiles, as ``module:function`` (named, not imported: this module
-#: is below the loop in the import order): the loop's helper part
-HELPER_TARGETS = ("formflight.worlds.loop:compile_helper_part",)
-#: what this process compiles after its own part of the loop and before it waits for the
-#: helper: the metrics' filter, which it needs only once the run is over. The split
-#: balances the measured compile times (the helper's part of the loop is the longer one)
-MAIN_TARGETS = ("formflight.studies.spectral:compile_kernel",)
+#: everything a cold cache compiles, as ``module:function[:argument]`` calls, longest first
+#: (as measured: ``docs/performance.md``): each process compiles, in this order, the targets
+#: it claims first. Named, not imported: this module is below the loop in the import order
+TARGETS = (
+    "formflight.worlds.loop:compile_stage:control_tick",
+    "formflight.worlds.loop:compile_stage:_consume_mocap",
+    "formflight.worlds.loop:compile_stage:_safety",
+    "formflight.worlds.loop:compile_stage:_integrate",
+    "formflight.worlds.loop:compile_stage:autopilot_tick",
+    "formflight.worlds.loop:compile_stage:advance",
+    "formflight.studies.spectral:compile_kernel",
+    "formflight.worlds.loop:compile_stage:_write_log",
+    "formflight.worlds.loop:compile_stage:capture_frame",
+    "formflight.worlds.loop:compile_stage:send",
+)
+CLAIMS = "formflight-claims"  # the folder of the cache that holds the targets' claims
 
 
 @dataclass
@@ -155,6 +168,10 @@ def begin() -> None:
     except OSError:  # another process's helper is compiling: ensure_compiled waits for it
         fh.close()
         return
+    # this process and its helper share the targets from here: no claim of an earlier,
+    # interrupted compile stands (what it finished is in the cache and loads at once)
+    shutil.rmtree(cache / CLAIMS, ignore_errors=True)
+    (cache / CLAIMS).mkdir(exist_ok=True)
     try:
         helper = subprocess.Popen(
             [sys.executable, "-m", "formflight.precompile"],
@@ -193,26 +210,27 @@ def cancel() -> None:
         _HELPER.thread.join()
 
 
-def ensure_compiled(compile_main: Callable[[], None], load_helper_part: Callable[[], None]) -> float | None:
-    """On a cold cache, compile this process's part (``compile_main``) while the helper
-    compiles the other, then load the helper's part from the cache (``load_helper_part``,
-    which compiles whatever it did not deliver). Returns the seconds spent, or None when
-    nothing was done (cache warm, JIT disabled, one core, or ``FORMFLIGHT_PRECOMPILE=0``).
-    Called once per process, by :func:`formflight.worlds.loop.compiled_advance`."""
+def ensure_compiled(load_all: Callable[[], None]) -> float | None:
+    """On a cold cache, compile the targets of :data:`TARGETS` that this process claims first
+    (the helper is taking them in the same order), wait for the helper, then load everything
+    (``load_all``, which compiles whatever the helper did not deliver). Returns the seconds
+    spent, or None when nothing was done (cache warm, JIT disabled, one core, or
+    ``FORMFLIGHT_PRECOMPILE=0``). Called once per process, by
+    :func:`formflight.worlds.loop.compiled_advance`."""
     cache = _cache_dir()
     if not _wanted() or cache is None or (cache / STAMP).exists():
         return None
     t0 = time.perf_counter()
-    compile_main()
-    for target in MAIN_TARGETS:
-        _run(target)
+    for target in TARGETS:
+        if claim(cache, target):
+            _run(target)
     if _HELPER.thread is not None:
         _HELPER.thread.join()
     else:  # a helper of another process may be compiling: wait until it is done
         with open(cache / (STAMP + ".lock"), "a+") as fh:
             fcntl.flock(fh, fcntl.LOCK_EX)
             fcntl.flock(fh, fcntl.LOCK_UN)
-    load_helper_part()
+    load_all()
     dt = time.perf_counter() - t0
     (cache / STAMP).write_text(f"advance and its stages compiled; last step {dt:.2f} s\n")
     from .cache import cache_base
@@ -222,16 +240,33 @@ def ensure_compiled(compile_main: Callable[[], None], load_helper_part: Callable
     return dt
 
 
+def claim(cache: Path, target: str) -> bool:
+    """Whether this process is the first to claim ``target`` of :data:`TARGETS` in the
+    ``cache`` folder (and so compiles it): a claim is a file created exclusively, so of
+    two processes asking at once exactly one gets it. Without the claims folder (no helper
+    started it) every claim is granted."""
+    try:
+        fd = os.open(cache / CLAIMS / target.replace(":", "+"), os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        return False
+    except OSError:
+        return True
+    os.close(fd)
+    return True
+
+
 def _run(target: str) -> None:
-    """Call ``module:function``."""
-    module, function = target.split(":")
-    getattr(importlib.import_module(module), function)()
+    """Call ``module:function`` or ``module:function:argument`` (a string argument)."""
+    module, function, *argument = target.split(":")
+    getattr(importlib.import_module(module), function)(*argument)
 
 
 def _helper_main() -> int:
-    """The helper process: run each of :data:`HELPER_TARGETS`."""
-    for target in HELPER_TARGETS:
-        _run(target)
+    """The helper process: compile each of :data:`TARGETS` that it claims first."""
+    cache = _cache_dir()
+    for target in TARGETS:
+        if cache is None or claim(cache, target):
+            _run(target)
     return 0
 
 

@@ -78,7 +78,7 @@ def barrier(
     return nx, ny, nz, -((vx * vx + vy * vy + vz * vz - nv * nv) / r + k1 * nv + k0 * (r - d))
 
 
-@inline_kernel
+@kernel
 def cbf_filter(
     rows: np.ndarray,
     pcol: int,

@@ -164,7 +164,7 @@ def ca_propagate(p: float, v: float, a: float, d: float) -> tuple[float, float]:
     return p + v * d + a * (0.5 * d * d), v + a * d
 
 
-@inline_kernel
+@kernel
 def kf_push(
     st: np.ndarray, i: int, off: int, t: float, px: float, py: float, pz: float, q: float, r: float
 ) -> None:
@@ -236,7 +236,7 @@ def kf_push(
     st[i, off + KF.T] = t
 
 
-@inline_kernel
+@kernel
 def kf_state(
     st: np.ndarray, i: int, off: int, t: float
 ) -> tuple[float, float, float, float, float, float, float, float, float]:

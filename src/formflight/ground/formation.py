@@ -201,7 +201,7 @@ def follower_reference_derivatives(
     return out_vx, out_vy, out_ax, out_ay
 
 
-@inline_kernel
+@kernel
 def shape_offset(
     rows: np.ndarray, i: int, base: int, n: int, t: float
 ) -> tuple[float, float, float, float, float, float]:

@@ -334,8 +334,8 @@ def _sosfiltfilt_kernel(
 
 def compile_kernel() -> None:
     """Compile (or load from the disk cache) the filter kernel for the argument types
-    :func:`sosfiltfilt` calls it with: on a cold cache the helper process of
-    :mod:`formflight.precompile` does this while the first process compiles the loop."""
+    :func:`sosfiltfilt` calls it with: on a cold cache one of the two processes of
+    :mod:`formflight.precompile` does this, as it does the loop's stages."""
     from numba import types
 
     a2 = types.Array(types.float64, 2, "C")

@@ -12,8 +12,8 @@ calling its compiled stages (:func:`stages`) through function pointers; it can b
 in chunks (progress bars, live use) because all state lives in the arrays of a
 :class:`World`.
 
-On a cold cache the loop's stages are compiled on two processes (:mod:`formflight.precompile`
-runs the helper; :data:`HELPER_PART` and :data:`MAIN_PART` say which process compiles what).
+On a cold cache the loop and its stages are compiled on two processes, each stage by
+whichever gets to it first (:mod:`formflight.precompile`; :func:`compile_stage`).
 """
 
 from __future__ import annotations
@@ -512,12 +512,6 @@ def push_setpoint(
 # compiling the loop (on two processes on a cold cache, formflight.precompile)
 # ---------------------------------------------------------------------------------------
 
-#: which stages each process compiles; the split balances the measured compile times
-#: (this process also compiles what loading a scenario and building a world need)
-HELPER_PART = ("control_tick", "_integrate", "_safety")
-
-MAIN_PART = ("_consume_mocap", "autopilot_tick", "capture_frame", "send", "_write_log", "advance")
-
 #: dtype and number of dimensions of every :class:`World` array: all the
 #: helper needs to know to compile for any scenario (tests check it against built worlds)
 WORLD_TYPES = {
@@ -595,10 +589,8 @@ def compiled_advance(w: World) -> Callable[..., None]:
                 if precompile.config.DISABLE_JIT:
                     _entry = advance
                 else:
-                    precompile.ensure_compiled(
-                        lambda: compile_part(w, MAIN_PART),
-                        lambda: compile_part(w, HELPER_PART),  # loads what the helper compiled
-                    )
+                    # loads what the helper compiled
+                    precompile.ensure_compiled(lambda: compile_part(w, (*signatures(w), "advance")))
                     _entry = advance.compile(advance_signature(w))
                     precompile.mark_used()
     return _entry
@@ -610,7 +602,8 @@ def type_world() -> SimpleNamespace:
     return SimpleNamespace(**{k: np.zeros((1,) * nd, dtype=dt) for k, (dt, nd) in WORLD_TYPES.items()})
 
 
-def compile_helper_part() -> None:
-    """What the helper process compiles (:data:`HELPER_PART`), without building a world, so
-    that it starts compiling at once (named in :data:`formflight.precompile.HELPER_TARGETS`)."""
-    compile_part(type_world(), HELPER_PART)  # type: ignore[arg-type]
+def compile_stage(name: str) -> None:
+    """Compile stage ``name`` of :func:`advance` (or ``"advance"``) for the types every world
+    has (:func:`type_world`), into the disk cache: a target of
+    :data:`formflight.precompile.TARGETS`, which either process of a cold compile may take."""
+    compile_part(type_world(), (name,))  # type: ignore[arg-type]
