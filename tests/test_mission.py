@@ -24,6 +24,8 @@ from formflight.ground.mission import (
     PH_TAKEOFF,
     consume_sample,
     control_tick,
+    control_tick_avoiding,
+    control_tick_for,
     phase_at,
 )
 from formflight.worlds.packing import setup
@@ -155,3 +157,29 @@ def test_one_log_row_for_the_controllers_fields():
         assert set(shared) <= written and not written & {"x", "vx", "roll", "armed", "ground"}
         for f in written:
             assert row[LF[f]] == world.log[k, i, LF[f]], f
+
+
+def test_the_control_tick_with_the_filters_code_flies_the_same_where_nobody_filters(paper):
+    # the two forms of the tick differ only by the filter's branch (pruned from the one
+    # without it before compiling): chosen by whether any vehicle filters, and, with no
+    # vehicle filtering, the same flight bit for bit
+    from formflight.ground.avoidance import AVOID_CBF
+    from formflight.scenario import with_overrides
+    from formflight.worlds import loop
+    from formflight.worlds.sim import build_world
+
+    sc = with_overrides(paper, {"duration_s": 6.0, "settle_s": 1.0})
+    plain, _ = build_world(sc, seed=3)
+    assert control_tick_for(plain.cp) is control_tick
+    assert loop.stages(None, loop.avoids(plain.cp))[3] is control_tick
+    cp = plain.cp.copy()
+    cp[1, CP.AVOID] = AVOID_CBF
+    assert control_tick_for(cp) is control_tick_avoiding
+    assert loop.stages(None, True)[3] is control_tick_avoiding
+    other, _ = build_world(sc, seed=3)
+    t_end = float(plain.mp[MP.T_LAND]) + 2.0
+    plain.advance(t_end)
+    arrays = (getattr(other, f) for f in loop.WORLD_FIELDS)
+    loop.compiled_advance(other)(t_end, *loop.stages(None, True), *arrays)
+    assert np.array_equal(plain.log, other.log) and np.array_equal(plain.cs, other.cs)
+    assert plain.cs[1, CS.PHASE] >= PH_LAND  # the flight went through formation to the landing

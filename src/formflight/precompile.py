@@ -210,9 +210,10 @@ def cancel() -> None:
         _HELPER.thread.join()
 
 
-def ensure_compiled(load_all: Callable[[], None]) -> float | None:
-    """On a cold cache, compile the targets of :data:`TARGETS` that this process claims first
-    (the helper is taking them in the same order), wait for the helper, then load everything
+def ensure_compiled(load_all: Callable[[], None], first: tuple[str, ...] = ()) -> float | None:
+    """On a cold cache, compile the targets ``first`` (this run's own, which the helper does
+    not know) and those of :data:`TARGETS` that this process claims first (the helper is
+    taking them in the same order), wait for the helper, then load everything
     (``load_all``, which compiles whatever the helper did not deliver). Returns the seconds
     spent, or None when nothing was done (cache warm, JIT disabled, one core, or
     ``FORMFLIGHT_PRECOMPILE=0``). Called once per process, by
@@ -221,6 +222,8 @@ def ensure_compiled(load_all: Callable[[], None]) -> float | None:
     if not _wanted() or cache is None or (cache / STAMP).exists():
         return None
     t0 = time.perf_counter()
+    for target in first:
+        _run(target)
     for target in TARGETS:
         if claim(cache, target):
             _run(target)

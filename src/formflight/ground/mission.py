@@ -14,7 +14,9 @@ Controller state is one float64 row per vehicle (``CS_*`` offsets); parameters a
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import Any
+
+import numpy as np
 
 from .._jit import inline_kernel, kernel, stage_kernel
 from ..command import CMD
@@ -46,9 +48,6 @@ from .formation import (
     shape_offset,
 )
 from .trajectory import min_jerk, plan
-
-if TYPE_CHECKING:
-    import numpy as np
 
 #: the ground station's state of one vehicle: row of an (N, CS.SIZE) float64 array
 # fmt: off
@@ -325,187 +324,215 @@ def phase_at(mp: np.ndarray, t: float) -> int:
     return PH_LAND
 
 
-@stage_kernel
-def control_tick(
-    cs: np.ndarray,
-    cp: np.ndarray,
-    tp: np.ndarray,
-    mp: np.ndarray,
-    t: float,
-    dt: float,
-    ev: np.ndarray,
-    evn: np.ndarray,
-) -> None:
-    """One ground-station control tick at time t [s] for every vehicle.
+def _control_tick_of(avoiding: bool) -> Any:
+    """The control tick (:data:`control_tick`, :data:`control_tick_avoiding`), with or without
+    the avoidance filter's code: ``avoiding`` is a constant of the compiled function, so
+    without it numba prunes the filter's branch before typing and never compiles the filter
+    (about 3 s of CPU on a cold cache that a scenario without it would spend for nothing).
+    The two compile and cache apart (numba keys a closure's cache entry by its constants)."""
 
-    Reads the estimators (own position = last valid mocap sample, velocity = channel
-    estimate), chooses each vehicle's reference by phase, runs eq 9-11 (+ eq 16-17 for
-    followers in formation) and maps the acceleration to an attitude/thrust command, left in
-    ``CS.CMD`` (the attitude command, :data:`formflight.command.CMD`) for the link to send.
-    """
-    n = cs.shape[0]
-    sched = phase_at(mp, t)
-    for i in range(n):
-        ph = int(cs[i, CS.PHASE])
-        new = ph
-        forced = int(cs[i, CS.FORCE])
-        if ph != PH_LANDED:
-            new = sched
-            if forced >= 0:
-                # the supervisor's land/hold; landing from the ground means staying there
-                new = forced if ph not in (PH_PREFLIGHT, PH_ARMED) else PH_LANDED
-            elif ph == PH_HOLD:
-                new = PH_HOLD
-        if new != ph:
-            cs[i, CS.PHASE] = new
-            cs[i, CS.PHASE_T0] = t
-            log_event(ev, evn, t, i, EV_PHASE, float(new))
-            # a blend starts from the reference in use when the phase begins
-            cs[i, CS.START] = cs[i, CS.R]
-            cs[i, CS.START + 1] = cs[i, CS.R + 1]
-            cs[i, CS.START + 2] = cs[i, CS.R + 2]
-        ph = new
-        mass, g = cp[i, CP.MASS], cp[i, CP.G]
-        px, py, pz = cs[i, CS.OWN + CH.P], cs[i, CS.OWN + CH.P + 1], cs[i, CS.OWN + CH.P + 2]
-        vx, vy, vz = cs[i, CS.OWN + CH.OUT1], cs[i, CS.OWN + CH.OUT1 + 1], cs[i, CS.OWN + CH.OUT1 + 2]
-        if ph == PH_PREFLIGHT or ph == PH_LANDED or ph == PH_ARMED:
-            reset_position_memory(cs, i, CS.PL)
-            cs[i, CS.CMD + CMD.Q] = 1.0
-            cs[i, CS.CMD + CMD.Q + 1] = 0.0
-            cs[i, CS.CMD + CMD.Q + 2] = 0.0
-            cs[i, CS.CMD + CMD.Q + 3] = 0.0
-            cs[i, CS.CMD + CMD.THRUST] = mp[MP.IDLE_FRAC] * mass * g if ph == PH_ARMED else 0.0
-            cs[i, CS.CMD + CMD.ARMED] = 1.0 if ph == PH_ARMED else 0.0
-            cs[i, CS.AVOIDING] = -1.0
-            for a in range(3):
-                cs[i, CS.ACC + a] = 0.0
-                cs[i, CS.RV + a] = 0.0
-                cs[i, CS.RA + a] = 0.0
-            continue
-        h = cp[i, CP.HEIGHT]
-        leader = int(cp[i, CP.ROLE]) == ROLE_LEADER
-        ff = int(cp[i, CP.FF])
-        # formation target of this vehicle (where it should be in FORMATION)
-        if leader:
-            tx, ty, tz, tvx, tvy, tvz, tax, tay, taz = plan(tp, t - mp[MP.T_FORM])
-            if ff == FF_NONE:
-                tax, tay, taz = 0.0, 0.0, 0.0
-        else:
-            tx, ty, tz = cs[i, CS.REF + CH.P], cs[i, CS.REF + CH.P + 1], h
-            tvx, tvy, tvz = cs[i, CS.REF + CH.OUT1], cs[i, CS.REF + CH.OUT1 + 1], 0.0
-            tax, tay, taz = 0.0, 0.0, 0.0
-            if ff == FF_PLAN or ff == FF_ESTIMATED:
-                # the leader's motion: its plan, or (a plan the followers do not know) the
-                # Kalman filter of its mocap samples, on the leader's row (vehicle 0)
-                if ff == FF_PLAN:
-                    lx, ly, lz, lvx, lvy, lvz, lax, lay, laz = plan(tp, t - mp[MP.T_FORM])
-                else:
-                    lx, ly, lz, lvx, lvy, lvz, lax, lay, laz = kf_state(cs, 0, CS.LKF, t)
-                geometry = int(cp[i, CP.GEOM])
-                if geometry >= GEOMETRY_HEADING:
-                    dx, dy, ddx, ddy, adx, ady = shape_offset(cp, i, CP.SH, int(cp[i, CP.NSH]), t)
-                    _, _, tax, tay = offset_reference_derivatives(
-                        lvx, lvy, lax, lay, dx, dy, ddx, ddy, adx, ady, geometry, cs[i, CS.BEARING]
-                    )
-                else:
-                    _, _, tax, tay = follower_reference_derivatives(
-                        lx, ly, lvx, lvy, lax, lay, cp[i, CP.ALPHA], cp[i, CP.DLF], geometry
-                    )
-            elif ff == FF_DIFFERENCED:
-                tax, tay = cs[i, CS.ADIFF], cs[i, CS.ADIFF + 1]
-            if cs[i, CS.REF + CH.OK] < 0.5:  # no leader sample yet: hold the pad column
-                tx, ty, tvx, tvy, tax, tay = cp[i, CP.PAD], cp[i, CP.PAD + 1], 0.0, 0.0, 0.0, 0.0
-        sx, sy, sz = cs[i, CS.START], cs[i, CS.START + 1], cs[i, CS.START + 2]
-        sliding = False
-        integrate = True
-        if ph == PH_TAKEOFF:
-            T = mp[MP.TO_DUR]
-            s, ds, dds = min_jerk((t - mp[MP.T_TAKEOFF]) / T)
-            rx, ry, rz = sx, sy, s * h
-            rvx, rvy, rvz = 0.0, 0.0, ds * h / T
-            rax, ray, raz = 0.0, 0.0, dds * h / (T * T)
-        elif ph == PH_JOIN:
-            T = mp[MP.JOIN_DUR]
-            s, ds, dds = min_jerk((t - mp[MP.T_JOIN]) / T)
-            ds /= T
-            dds /= T * T
-            rx = sx + s * (tx - sx)
-            ry = sy + s * (ty - sy)
-            rz = sz + s * (tz - sz)
-            rvx = ds * (tx - sx) + s * tvx
-            rvy = ds * (ty - sy) + s * tvy
-            rvz = ds * (tz - sz) + s * tvz
-            rax = dds * (tx - sx) + 2.0 * ds * tvx
-            ray = dds * (ty - sy) + 2.0 * ds * tvy
-            raz = dds * (tz - sz)
-        elif ph == PH_FORMATION:
-            rx, ry, rz, rvx, rvy, rvz, rax, ray, raz = tx, ty, tz, tvx, tvy, tvz, tax, tay, taz
-            sliding = not leader
-        elif ph == PH_HOLD:  # hover where the hold began
-            rx, ry, rz, rvx, rvy, rvz, rax, ray, raz = sx, sy, sz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        else:  # PH_LAND: hold xy where the landing began; a min-jerk descent at the
-            # landing speed to LAND_FINAL_Z_M, then a slow constant one to below the floor
-            z1 = min(sz, LAND_FINAL_Z_M)
-            T = max((sz - z1) / mp[MP.LAND_SPEED], 0.5)
-            tau = t - cs[i, CS.PHASE_T0]
-            rx, ry, rvx, rvy, rax, ray = sx, sy, 0.0, 0.0, 0.0, 0.0
-            if tau < T:
-                s, ds, dds = min_jerk(tau / T)
-                dz = z1 - sz
-                rz, rvz, raz = sz + s * dz, ds * dz / T, dds * dz / (T * T)
-            else:
-                rz, rvz, raz = z1 - LAND_FINAL_SPEED_M_S * (tau - T), -LAND_FINAL_SPEED_M_S, 0.0
-                if rz < -mp[MP.LAND_DEPTH]:
-                    rz, rvz = -mp[MP.LAND_DEPTH], 0.0
-            integrate = False
-            # landed once the reference has pressed half the landing depth below the floor
-            # (0.5 s at the final speed) with the vehicle near it: contact is then certain,
-            # and the motors never stop above the floor (a drop from 3 cm is 0.8 m/s)
-            if pz < LANDED_Z_M and rz < -0.5 * mp[MP.LAND_DEPTH]:
-                cs[i, CS.PHASE] = PH_LANDED
-                log_event(ev, evn, t, i, EV_PHASE, float(PH_LANDED))
-                cs[i, CS.CMD + CMD.THRUST] = 0.0
-                cs[i, CS.CMD + CMD.ARMED] = 0.0
+    @stage_kernel
+    def control_tick(
+        cs: np.ndarray,
+        cp: np.ndarray,
+        tp: np.ndarray,
+        mp: np.ndarray,
+        t: float,
+        dt: float,
+        ev: np.ndarray,
+        evn: np.ndarray,
+    ) -> None:
+        """One ground-station control tick at time t [s] for every vehicle.
+
+        Reads the estimators (own position = last valid mocap sample, velocity = channel
+        estimate), chooses each vehicle's reference by phase, runs eq 9-11 (+ eq 16-17 for
+        followers in formation) and maps the acceleration to an attitude/thrust command, left in
+        ``CS.CMD`` (the attitude command, :data:`formflight.command.CMD`) for the link to send.
+        """
+        n = cs.shape[0]
+        sched = phase_at(mp, t)
+        for i in range(n):
+            ph = int(cs[i, CS.PHASE])
+            new = ph
+            forced = int(cs[i, CS.FORCE])
+            if ph != PH_LANDED:
+                new = sched
+                if forced >= 0:
+                    # the supervisor's land/hold; landing from the ground means staying there
+                    new = forced if ph not in (PH_PREFLIGHT, PH_ARMED) else PH_LANDED
+                elif ph == PH_HOLD:
+                    new = PH_HOLD
+            if new != ph:
+                cs[i, CS.PHASE] = new
+                cs[i, CS.PHASE_T0] = t
+                log_event(ev, evn, t, i, EV_PHASE, float(new))
+                # a blend starts from the reference in use when the phase begins
+                cs[i, CS.START] = cs[i, CS.R]
+                cs[i, CS.START + 1] = cs[i, CS.R + 1]
+                cs[i, CS.START + 2] = cs[i, CS.R + 2]
+            ph = new
+            mass, g = cp[i, CP.MASS], cp[i, CP.G]
+            px, py, pz = cs[i, CS.OWN + CH.P], cs[i, CS.OWN + CH.P + 1], cs[i, CS.OWN + CH.P + 2]
+            vx, vy, vz = cs[i, CS.OWN + CH.OUT1], cs[i, CS.OWN + CH.OUT1 + 1], cs[i, CS.OWN + CH.OUT1 + 2]
+            if ph == PH_PREFLIGHT or ph == PH_LANDED or ph == PH_ARMED:
+                reset_position_memory(cs, i, CS.PL)
+                cs[i, CS.CMD + CMD.Q] = 1.0
+                cs[i, CS.CMD + CMD.Q + 1] = 0.0
+                cs[i, CS.CMD + CMD.Q + 2] = 0.0
+                cs[i, CS.CMD + CMD.Q + 3] = 0.0
+                cs[i, CS.CMD + CMD.THRUST] = mp[MP.IDLE_FRAC] * mass * g if ph == PH_ARMED else 0.0
+                cs[i, CS.CMD + CMD.ARMED] = 1.0 if ph == PH_ARMED else 0.0
                 cs[i, CS.AVOIDING] = -1.0
+                for a in range(3):
+                    cs[i, CS.ACC + a] = 0.0
+                    cs[i, CS.RV + a] = 0.0
+                    cs[i, CS.RA + a] = 0.0
                 continue
-        cs[i, CS.R], cs[i, CS.R + 1], cs[i, CS.R + 2] = rx, ry, rz
-        cs[i, CS.RV], cs[i, CS.RV + 1], cs[i, CS.RV + 2] = rvx, rvy, rvz
-        cs[i, CS.RA], cs[i, CS.RA + 1], cs[i, CS.RA + 2] = rax, ray, raz
-        ax, ay, az, sgx, sgy = position_control(
-            cs,
-            i,
-            CS.PL,
-            cp,
-            dt,
-            px,
-            py,
-            pz,
-            vx,
-            vy,
-            vz,
-            rx,
-            ry,
-            rz,
-            rvx,
-            rvy,
-            rvz,
-            rax,
-            ray,
-            raz,
-            sliding,
-            # the integrators hold while the avoidance filter overrides the command: the
-            # detour's error is not the law's to integrate (it would wind up, then overshoot)
-            integrate and pz > 0.02 and cs[i, CS.CBF_DU] < AVOID_HOLD_I_M_S2,
-        )
-        # the leader keeps its path (everyone's references come from it): the followers give
-        # way to it in full and share the avoidance between themselves
-        filters = int(cp[i, CP.AVOID]) == AVOID_CBF and not leader
-        cs[i, CS.AVOIDING] = (1.0 if filters else 0.0) if pz > AVOID_MIN_Z_M else -1.0
-        if filters and pz > AVOID_MIN_Z_M:  # keep apart from the others (before the limits)
-            nx, ny, nz = ax, ay, az
-            ax, ay, az = keep_apart(cs, cp, i, ax, ay, az)
-            cs[i, CS.CBF_DU] = math.sqrt((ax - nx) ** 2 + (ay - ny) ** 2 + (az - nz) ** 2)
-        qw, qx, qy, qz, thrust, ax, ay, az = acceleration_to_attitude(
-            ax, ay, az, cp[i, CP.YAW], mass, g, cp[i, CP.TILT], cp[i, CP.AZMIN], cp[i, CP.AZMAX]
-        )
-        write_command(cs, i, ax, ay, az, sgx, sgy, qw, qx, qy, qz, thrust)
+            h = cp[i, CP.HEIGHT]
+            leader = int(cp[i, CP.ROLE]) == ROLE_LEADER
+            ff = int(cp[i, CP.FF])
+            # formation target of this vehicle (where it should be in FORMATION)
+            if leader:
+                tx, ty, tz, tvx, tvy, tvz, tax, tay, taz = plan(tp, t - mp[MP.T_FORM])
+                if ff == FF_NONE:
+                    tax, tay, taz = 0.0, 0.0, 0.0
+            else:
+                tx, ty, tz = cs[i, CS.REF + CH.P], cs[i, CS.REF + CH.P + 1], h
+                tvx, tvy, tvz = cs[i, CS.REF + CH.OUT1], cs[i, CS.REF + CH.OUT1 + 1], 0.0
+                tax, tay, taz = 0.0, 0.0, 0.0
+                if ff == FF_PLAN or ff == FF_ESTIMATED:
+                    # the leader's motion: its plan, or (a plan the followers do not know) the
+                    # Kalman filter of its mocap samples, on the leader's row (vehicle 0)
+                    if ff == FF_PLAN:
+                        lx, ly, lz, lvx, lvy, lvz, lax, lay, laz = plan(tp, t - mp[MP.T_FORM])
+                    else:
+                        lx, ly, lz, lvx, lvy, lvz, lax, lay, laz = kf_state(cs, 0, CS.LKF, t)
+                    geometry = int(cp[i, CP.GEOM])
+                    if geometry >= GEOMETRY_HEADING:
+                        dx, dy, ddx, ddy, adx, ady = shape_offset(cp, i, CP.SH, int(cp[i, CP.NSH]), t)
+                        _, _, tax, tay = offset_reference_derivatives(
+                            lvx, lvy, lax, lay, dx, dy, ddx, ddy, adx, ady, geometry, cs[i, CS.BEARING]
+                        )
+                    else:
+                        _, _, tax, tay = follower_reference_derivatives(
+                            lx, ly, lvx, lvy, lax, lay, cp[i, CP.ALPHA], cp[i, CP.DLF], geometry
+                        )
+                elif ff == FF_DIFFERENCED:
+                    tax, tay = cs[i, CS.ADIFF], cs[i, CS.ADIFF + 1]
+                if cs[i, CS.REF + CH.OK] < 0.5:  # no leader sample yet: hold the pad column
+                    tx, ty, tvx, tvy, tax, tay = cp[i, CP.PAD], cp[i, CP.PAD + 1], 0.0, 0.0, 0.0, 0.0
+            sx, sy, sz = cs[i, CS.START], cs[i, CS.START + 1], cs[i, CS.START + 2]
+            sliding = False
+            integrate = True
+            if ph == PH_TAKEOFF:
+                T = mp[MP.TO_DUR]
+                s, ds, dds = min_jerk((t - mp[MP.T_TAKEOFF]) / T)
+                rx, ry, rz = sx, sy, s * h
+                rvx, rvy, rvz = 0.0, 0.0, ds * h / T
+                rax, ray, raz = 0.0, 0.0, dds * h / (T * T)
+            elif ph == PH_JOIN:
+                T = mp[MP.JOIN_DUR]
+                s, ds, dds = min_jerk((t - mp[MP.T_JOIN]) / T)
+                ds /= T
+                dds /= T * T
+                rx = sx + s * (tx - sx)
+                ry = sy + s * (ty - sy)
+                rz = sz + s * (tz - sz)
+                rvx = ds * (tx - sx) + s * tvx
+                rvy = ds * (ty - sy) + s * tvy
+                rvz = ds * (tz - sz) + s * tvz
+                rax = dds * (tx - sx) + 2.0 * ds * tvx
+                ray = dds * (ty - sy) + 2.0 * ds * tvy
+                raz = dds * (tz - sz)
+            elif ph == PH_FORMATION:
+                rx, ry, rz, rvx, rvy, rvz, rax, ray, raz = tx, ty, tz, tvx, tvy, tvz, tax, tay, taz
+                sliding = not leader
+            elif ph == PH_HOLD:  # hover where the hold began
+                rx, ry, rz, rvx, rvy, rvz, rax, ray, raz = sx, sy, sz, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+            else:  # PH_LAND: hold xy where the landing began; a min-jerk descent at the
+                # landing speed to LAND_FINAL_Z_M, then a slow constant one to below the floor
+                z1 = min(sz, LAND_FINAL_Z_M)
+                T = max((sz - z1) / mp[MP.LAND_SPEED], 0.5)
+                tau = t - cs[i, CS.PHASE_T0]
+                rx, ry, rvx, rvy, rax, ray = sx, sy, 0.0, 0.0, 0.0, 0.0
+                if tau < T:
+                    s, ds, dds = min_jerk(tau / T)
+                    dz = z1 - sz
+                    rz, rvz, raz = sz + s * dz, ds * dz / T, dds * dz / (T * T)
+                else:
+                    rz, rvz, raz = z1 - LAND_FINAL_SPEED_M_S * (tau - T), -LAND_FINAL_SPEED_M_S, 0.0
+                    if rz < -mp[MP.LAND_DEPTH]:
+                        rz, rvz = -mp[MP.LAND_DEPTH], 0.0
+                integrate = False
+                # landed once the reference has pressed half the landing depth below the floor
+                # (0.5 s at the final speed) with the vehicle near it: contact is then certain,
+                # and the motors never stop above the floor (a drop from 3 cm is 0.8 m/s)
+                if pz < LANDED_Z_M and rz < -0.5 * mp[MP.LAND_DEPTH]:
+                    cs[i, CS.PHASE] = PH_LANDED
+                    log_event(ev, evn, t, i, EV_PHASE, float(PH_LANDED))
+                    cs[i, CS.CMD + CMD.THRUST] = 0.0
+                    cs[i, CS.CMD + CMD.ARMED] = 0.0
+                    cs[i, CS.AVOIDING] = -1.0
+                    continue
+            cs[i, CS.R], cs[i, CS.R + 1], cs[i, CS.R + 2] = rx, ry, rz
+            cs[i, CS.RV], cs[i, CS.RV + 1], cs[i, CS.RV + 2] = rvx, rvy, rvz
+            cs[i, CS.RA], cs[i, CS.RA + 1], cs[i, CS.RA + 2] = rax, ray, raz
+            ax, ay, az, sgx, sgy = position_control(
+                cs,
+                i,
+                CS.PL,
+                cp,
+                dt,
+                px,
+                py,
+                pz,
+                vx,
+                vy,
+                vz,
+                rx,
+                ry,
+                rz,
+                rvx,
+                rvy,
+                rvz,
+                rax,
+                ray,
+                raz,
+                sliding,
+                # the integrators hold while the avoidance filter overrides the command: the
+                # detour's error is not the law's to integrate (it would wind up, then overshoot)
+                integrate and pz > 0.02 and cs[i, CS.CBF_DU] < AVOID_HOLD_I_M_S2,
+            )
+            # the leader keeps its path (everyone's references come from it): the followers give
+            # way to it in full and share the avoidance between themselves
+            filters = int(cp[i, CP.AVOID]) == AVOID_CBF and not leader
+            cs[i, CS.AVOIDING] = (1.0 if filters else 0.0) if pz > AVOID_MIN_Z_M else -1.0
+            if avoiding and filters and pz > AVOID_MIN_Z_M:  # keep apart (before the limits)
+                nx, ny, nz = ax, ay, az
+                ax, ay, az = keep_apart(cs, cp, i, ax, ay, az)
+                cs[i, CS.CBF_DU] = math.sqrt((ax - nx) ** 2 + (ay - ny) ** 2 + (az - nz) ** 2)
+            qw, qx, qy, qz, thrust, ax, ay, az = acceleration_to_attitude(
+                ax, ay, az, cp[i, CP.YAW], mass, g, cp[i, CP.TILT], cp[i, CP.AZMIN], cp[i, CP.AZMAX]
+            )
+            write_command(cs, i, ax, ay, az, sgx, sgy, qw, qx, qy, qz, thrust)
+
+    return control_tick
+
+
+#: the control tick of a run where no vehicle filters (``control.avoidance = "off"``)
+control_tick = _control_tick_of(False)
+#: the control tick with the avoidance filter (:func:`control_tick_for` chooses)
+control_tick_avoiding = _control_tick_of(True)
+
+
+def avoids(cp: np.ndarray) -> bool:
+    """Whether any vehicle of the packed parameters ``cp`` (N, CP.SIZE) flies with the
+    avoidance filter (``CP.AVOID``)."""
+    return bool(np.any(cp[:, CP.AVOID] == AVOID_CBF))
+
+
+def control_tick_for(cp: np.ndarray) -> Any:
+    """The control tick for the vehicles of ``cp``: :data:`control_tick_avoiding` when any
+    of them filters, else :data:`control_tick` (the same arithmetic: without the filter its
+    branch is never taken)."""
+    return control_tick_avoiding if avoids(cp) else control_tick

@@ -34,7 +34,14 @@ from .._jit import inline_kernel, kernel, stage_kernel
 from ..command import CMD
 from ..events import EV_ARENA_EXIT, log_event
 from ..ground.law import law_command, law_flies
-from ..ground.mission import CS, consume_sample, control_tick, controller_log_row
+from ..ground.mission import (
+    CS,
+    avoids,
+    consume_sample,
+    control_tick,
+    control_tick_avoiding,
+    controller_log_row,
+)
 from ..ground.safety import RULE_ARENA, SF, act, fence_rule, judge, log_onsets, safety_params
 from ..interfaces.link.simulated import LC, LR, send
 from ..interfaces.mocap.simulated import MR, capture_frame
@@ -101,7 +108,8 @@ class World:
 
     def advance(self, t_stop: float) -> None:
         """Run the compiled loop until simulated time ``t_stop`` [s]."""
-        compiled_advance(self)(t_stop, *stages(self.law), *(getattr(self, f) for f in WORLD_FIELDS))
+        run_stages = stages(self.law, avoids(self.cp))
+        compiled_advance(self)(t_stop, *run_stages, *(getattr(self, f) for f in WORLD_FIELDS))
 
 
 #: the World's arrays in the order :func:`advance` takes them (after the stages)
@@ -388,15 +396,19 @@ def _safety(cs: np.ndarray, sf: np.ndarray, t: float) -> int:
 
 def stages(
     law: Any = None,
+    avoiding: bool = False,
 ) -> tuple[IntegrateFn, CaptureFn, ConsumeFn, ControlFn, SendFn, AutopilotFn, WriteLogFn, SafetyFn]:
     """The loop's stages in the order :func:`advance` takes them: physics, mocap capture,
-    mocap delivery, control, link, autopilot, log, safety. With a user's ``law`` the control
-    stage is :func:`control_with_law` of it (the same signature: the loop is the same)."""
+    mocap delivery, control, link, autopilot, log, safety. The control stage is the control
+    tick with the avoidance filter's code when some vehicle filters (``avoiding``,
+    :func:`formflight.ground.mission.control_tick_for`); with a user's ``law`` it is
+    :func:`control_with_law` of it (the same signature: the loop is the same)."""
+    control = control_tick_avoiding if avoiding else control_tick
     return (
         _integrate,
         capture_frame,
         _consume_mocap,
-        control_tick if law is None else control_with_law(law),
+        control if law is None else control_with_law(law, avoiding),
         send,
         autopilot_tick,
         _write_log,
@@ -404,20 +416,22 @@ def stages(
     )
 
 
-#: per law (by id): its control stage, and the law itself (kept alive with its id)
-_with_law: dict[int, tuple[Any, Any]] = {}
+#: per law (by id) and filter: its control stage, and the law itself (kept alive with its id)
+_with_law: dict[tuple[int, bool], tuple[Any, Any]] = {}
 _with_law_lock = threading.Lock()
 
 
-def control_with_law(law: Any) -> Any:
+def control_with_law(law: Any, avoiding: bool = False) -> Any:
     """The control stage of a world with a user's formation law (:mod:`formflight.ground.law`):
-    the station's control tick, then the law for the followers in formation, through the same
-    filter and limits (``law_command``). Compiled once per law and process, for the control
-    stage's signature, so :func:`advance` takes it as it takes :func:`control_tick` (an extra
-    pointer argument of the loop, measured, cost the paper scenario 1-2 %). Not cached on
-    disk: it holds the law."""
+    the station's control tick (with the avoidance filter's code when ``avoiding``), then the
+    law for the followers in formation, through the same filter and limits (``law_command``).
+    Compiled once per law, filter choice and process, for the control stage's signature, so
+    :func:`advance` takes it as it takes :func:`control_tick` (an extra pointer argument of
+    the loop, measured, cost the paper scenario 1-2 %). Not cached on disk: it holds the
+    law."""
     with _with_law_lock:
-        known = _with_law.get(id(law))
+        known = _with_law.get((id(law), avoiding))
+        tick = control_tick_avoiding if avoiding else control_tick
         if known is not None:
             return known[0]
 
@@ -431,7 +445,7 @@ def control_with_law(law: Any) -> Any:
             ev: np.ndarray,
             evn: np.ndarray,
         ) -> None:
-            control_tick(cs, cp, tp, mp, t, dt, ev, evn)
+            tick(cs, cp, tp, mp, t, dt, ev, evn)
             for i in range(cs.shape[0]):
                 if law_flies(cs, cp, i):
                     ax, ay, az = law(cs, cp, i, t, dt)
@@ -439,7 +453,7 @@ def control_with_law(law: Any) -> Any:
 
         stage = njit(nogil=True, error_model="numpy")(control)  # the kernels' options, uncached
         stage.compile(signatures(type_world())["control_tick"][1])  # type: ignore[arg-type]
-        _with_law[id(law)] = (stage, law)
+        _with_law[(id(law), avoiding)] = (stage, law)
         return stage
 
 
@@ -559,12 +573,16 @@ def advance_signature(w: World) -> tuple:
 
 
 def compile_part(w: World, names: tuple[str, ...]) -> None:
-    """Compile the named stages (or ``"advance"``) for world ``w``'s argument types, into
-    the disk cache (or load them from it)."""
+    """Compile the named stages (or ``"advance"``, or ``"control_tick_avoiding"``, the control
+    stage with the avoidance filter) for world ``w``'s argument types, into the disk cache
+    (or load them from it)."""
     sigs = signatures(w)
     for name in names:
         if name == "advance":
             advance.compile(advance_signature(w))
+            continue
+        if name == "control_tick_avoiding":  # the control stage of a world that filters
+            control_tick_avoiding.compile(sigs["control_tick"][1])
             continue
         fn, sig = sigs[name]
         # the full signature (with its return type), as advance's pointer type asks for it
@@ -589,8 +607,12 @@ def compiled_advance(w: World) -> Callable[..., None]:
                 if precompile.config.DISABLE_JIT:
                     _entry = advance
                 else:
-                    # loads what the helper compiled
-                    precompile.ensure_compiled(lambda: compile_part(w, (*signatures(w), "advance")))
+                    # a world with the avoidance filter compiles its control tick first
+                    own = ("control_tick_avoiding",) if avoids(w.cp) else ()
+                    precompile.ensure_compiled(
+                        lambda: compile_part(w, (*signatures(w), "advance", *own)),  # loads the helper's
+                        tuple(f"formflight.worlds.loop:compile_stage:{name}" for name in own),
+                    )
                     _entry = advance.compile(advance_signature(w))
                     precompile.mark_used()
     return _entry

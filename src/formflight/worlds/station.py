@@ -4,7 +4,7 @@ flushed every second.
 
 Per tick (the scenario's control rate, 200 Hz by default, on the wall clock):
 drain mocap samples (host-stamped, plausibility-checked) -> ``mission.consume_sample`` ->
-supervisor -> ``mission.control_tick`` -> every link tick, SET_ATTITUDE_TARGET per vehicle
+supervisor -> ``mission.control_tick_for`` -> every link tick, SET_ATTITUDE_TARGET per vehicle
 (the paper's split: position control here, attitude on the autopilot) -> mocap forwarded as
 VISION_POSITION_ESTIMATE -> log row.
 
@@ -60,7 +60,7 @@ from ..ground.mission import (
     PH_TAKEOFF,
     PHASE_NAMES,
     consume_sample,
-    control_tick,
+    control_tick_for,
     controller_log_row,
 )
 from ..ground.safety import (
@@ -297,7 +297,7 @@ def warm_kernels(st: Any) -> None:
     state = new_state(st, events=16)
     cs, ev, evn = state.cs, state.ev, state.evn
     consume_sample(cs, st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
-    control_tick(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
+    control_tick_for(st.cp)(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
     controller_log_row(cs, 0, 0.0, np.zeros(len(LOG_FIELDS)))  # the flight log's row
     law_flies(cs, st.cp, 0)  # a user's law's wrapper (the law itself compiles on import)
     law_command(cs, st.cp, 0, 0.0, 0.0, 0.0)
@@ -839,6 +839,7 @@ class GroundStation:
             self.live_view = Live(console=console, refresh_per_second=4, transient=False)
             self.live_view.start()
         cp, mp, tp = self.st.cp, self.st.mp, self.st.tp
+        control_tick = control_tick_for(cp)  # with the avoidance filter's code if it flies
         dt = 1.0 / sc.rates.control_hz
         gc.collect()
         gc.freeze()  # start-up objects out of the cyclic collector's scans: no long pauses in flight
