@@ -11,11 +11,10 @@ one nobody has taken (this one once it has loaded the scenario and built its wor
 *claiming* it (a file created exclusively in the cache folder) before compiling it, so
 that each is compiled once, by whichever process gets to it first, and the two finish
 within about the last target's time of each other whatever the machine
-(:func:`ensure_compiled`). This process then loads what
-the helper compiled from the disk cache. This module is the mechanism only: it names
-the targets and imports none of them. The compiled code is the same either way: the
-helper is only a way to get there sooner, and if it fails for any reason this process
-compiles whatever is missing itself.
+(:func:`ensure_compiled`). This process then loads what the helper compiled from the disk
+cache. This module is the mechanism only: it names the targets and imports none of them.
+The compiled code is the same either way: the helper is only a way to get there sooner,
+and if it fails for any reason this process compiles whatever is missing itself.
 
 A stamp file in the cache folder (which is keyed by a hash of formflight's source, see
 ``formflight.cache``) records that the cache is complete; a file lock
