@@ -370,9 +370,13 @@ def test_ardupilot_disarms_itself_after_disarm_delay_on_the_floor():
     try:
         v = link(lb, dialect="ardupilot")
         v.arm(True)
-        assert wait(lambda: (v.poll(), v.tm.armed)[1])
-        assert wait(lambda: (v.poll(), not v.tm.armed)[1])  # nobody took off: it disarmed itself
-        assert not lb.vehicles[0].armed
+        # armed: the firmware accepted the command, after arming (what it recorded: on a busy
+        # host its one second on the floor can end before a heartbeat has shown it armed)
+        assert wait(lambda: (v.poll(), (400, 0) in v.tm.acks)[1])
+        assert wait(lambda: (v.poll(), not lb.vehicles[0].armed)[1])  # nobody took off: it disarmed itself
+        hb = v.tm.t_heartbeat
+        # and says so in a heartbeat received since (one sent before it may still arrive)
+        assert wait(lambda: (v.poll(), v.tm.t_heartbeat > hb and not v.tm.armed)[1])
     finally:
         lb.stop()
         th.join(5)
