@@ -22,6 +22,7 @@ from formflight.ground.mission import (
     PH_LANDED,
     PH_PREFLIGHT,
     PH_TAKEOFF,
+    avoids,
     consume_sample,
     control_tick,
     control_tick_avoiding,
@@ -170,11 +171,11 @@ def test_the_control_tick_with_the_filters_code_flies_the_same_where_nobody_filt
 
     sc = with_overrides(paper, {"duration_s": 6.0, "settle_s": 1.0})
     plain, _ = build_world(sc, seed=3)
-    assert control_tick_for(plain.cp) is control_tick
+    assert control_tick_for(avoids(plain.cp)) is control_tick
     assert loop.stages(None, loop.avoids(plain.cp))[3] is control_tick
     cp = plain.cp.copy()
     cp[1, CP.AVOID] = AVOID_CBF
-    assert control_tick_for(cp) is control_tick_avoiding
+    assert control_tick_for(avoids(cp)) is control_tick_avoiding
     assert loop.stages(None, True)[3] is control_tick_avoiding
     other, _ = build_world(sc, seed=3)
     t_end = float(plain.mp[MP.T_LAND]) + 2.0

@@ -531,8 +531,8 @@ def avoids(cp: np.ndarray) -> bool:
     return bool(np.any(cp[:, CP.AVOID] == AVOID_CBF))
 
 
-def control_tick_for(cp: np.ndarray) -> Any:
-    """The control tick for the vehicles of ``cp``: :data:`control_tick_avoiding` when any
-    of them filters, else :data:`control_tick` (the same arithmetic: without the filter its
-    branch is never taken)."""
-    return control_tick_avoiding if avoids(cp) else control_tick
+def control_tick_for(avoiding: bool) -> Any:
+    """The control tick for a run where some vehicle filters (``avoiding``, :func:`avoids`):
+    :data:`control_tick_avoiding`, else :data:`control_tick` (the same arithmetic: without
+    the filter its branch is never taken)."""
+    return control_tick_avoiding if avoiding else control_tick

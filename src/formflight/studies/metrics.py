@@ -199,14 +199,12 @@ def compute_metrics(
     circles = {}
     for k, name in enumerate(names):
         xy = pos[mask, k, :2]
-        (cx, cy), r = fit_circle(xy) if mask.sum() >= 3 else ((math.nan, math.nan), math.nan)
-        # how far the path is from that circle (an offset follower's, or a waypoint path's,
-        # is no circle: its fit means nothing, and the summary says so)
-        fit_rms = (
-            float(np.sqrt(np.mean((np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) - r) ** 2)))
-            if mask.sum() >= 3
-            else math.nan
-        )
+        (cx, cy), r, fit_rms = (math.nan, math.nan), math.nan, math.nan
+        if len(xy) >= 3:
+            (cx, cy), r = fit_circle(xy)
+            # how far the path is from that circle (an offset follower's, or a waypoint
+            # path's, is no circle: its fit means nothing, and the summary says so)
+            fit_rms = float(np.sqrt(np.mean((np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) - r) ** 2)))
         circles[name] = {"center_m": [cx, cy], "radius_m": r, "fit_rms_m": fit_rms}
     chat = {name: chattering(log, k, mask) for k, name in enumerate(names)}
 

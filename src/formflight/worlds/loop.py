@@ -38,8 +38,8 @@ from ..ground.mission import (
     CS,
     avoids,
     consume_sample,
-    control_tick,
     control_tick_avoiding,
+    control_tick_for,
     controller_log_row,
 )
 from ..ground.safety import RULE_ARENA, SF, act, fence_rule, judge, log_onsets, safety_params
@@ -403,12 +403,11 @@ def stages(
     tick with the avoidance filter's code when some vehicle filters (``avoiding``,
     :func:`formflight.ground.mission.control_tick_for`); with a user's ``law`` it is
     :func:`control_with_law` of it (the same signature: the loop is the same)."""
-    control = control_tick_avoiding if avoiding else control_tick
     return (
         _integrate,
         capture_frame,
         _consume_mocap,
-        control if law is None else control_with_law(law, avoiding),
+        control_tick_for(avoiding) if law is None else control_with_law(law, avoiding),
         send,
         autopilot_tick,
         _write_log,
@@ -431,7 +430,7 @@ def control_with_law(law: Any, avoiding: bool = False) -> Any:
     law."""
     with _with_law_lock:
         known = _with_law.get((id(law), avoiding))
-        tick = control_tick_avoiding if avoiding else control_tick
+        tick = control_tick_for(avoiding)
         if known is not None:
             return known[0]
 

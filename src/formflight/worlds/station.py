@@ -59,6 +59,7 @@ from ..ground.mission import (
     PH_LANDED,
     PH_TAKEOFF,
     PHASE_NAMES,
+    avoids,
     consume_sample,
     control_tick_for,
     controller_log_row,
@@ -297,7 +298,7 @@ def warm_kernels(st: Any) -> None:
     state = new_state(st, events=16)
     cs, ev, evn = state.cs, state.ev, state.evn
     consume_sample(cs, st.cp, 0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, ev, evn)
-    control_tick_for(st.cp)(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
+    control_tick_for(avoids(st.cp))(cs, st.cp, st.tp, st.mp, 0.0, 0.005, ev, evn)
     controller_log_row(cs, 0, 0.0, np.zeros(len(LOG_FIELDS)))  # the flight log's row
     law_flies(cs, st.cp, 0)  # a user's law's wrapper (the law itself compiles on import)
     law_command(cs, st.cp, 0, 0.0, 0.0, 0.0)
@@ -839,7 +840,7 @@ class GroundStation:
             self.live_view = Live(console=console, refresh_per_second=4, transient=False)
             self.live_view.start()
         cp, mp, tp = self.st.cp, self.st.mp, self.st.tp
-        control_tick = control_tick_for(cp)  # with the avoidance filter's code if it flies
+        control_tick = control_tick_for(avoids(cp))  # with the avoidance filter's code if it flies
         dt = 1.0 / sc.rates.control_hz
         gc.collect()
         gc.freeze()  # start-up objects out of the cyclic collector's scans: no long pauses in flight
