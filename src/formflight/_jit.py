@@ -19,8 +19,9 @@ from . import cache
 
 cache.configure()  # before numba compiles or loads anything
 
+from llvmlite import ir as llvm_ir  # noqa: E402
 from numba import njit  # noqa: E402
-from numba.core import ir  # noqa: E402
+from numba.core import callconv, ir  # noqa: E402
 from numba.core.rewrites import Rewrite, register_rewrite  # noqa: E402
 
 from .layout import _LayoutMethods  # noqa: E402
@@ -101,6 +102,33 @@ class _FoldLayoutOffsets(Rewrite):
             )
         ]
         return self.block
+
+
+_propagate = callconv.CPUCallConv.return_status_propagate
+
+
+def _return_status_propagate(self: Any, builder: Any, status: Any) -> None:
+    """numba's propagation of a callee's exception (``CPUCallConv.return_status_propagate``),
+    with its store of the exception marked ``numba_exception_output`` as numba marks the
+    store of its own ``raise``.
+
+    numba's reference-count pruning (``fanout_raise``) drops an array's increment and
+    decrements when every path without the decrement raises; it knows a raising path by
+    that mark. Unmarked, every call of a compiled function that could raise (any call
+    numba does not inline) kept the reference counts of all the caller's arrays, paid at
+    every call: in the mocap delivery stage, about 5 % of the paper loop. Only the mark is
+    added (nothing else of numba's code changes): on the raising path nothing is
+    decremented, with or without pruning, as for numba's own ``raise``."""
+    block = builder.block
+    start = len(block.instructions)
+    _propagate(self, builder, status)
+    excinfo = self._get_excinfo_argument(builder.function)
+    for inst in block.instructions[start:]:
+        if isinstance(inst, llvm_ir.StoreInstr) and inst.operands[1] is excinfo:
+            inst.set_metadata("numba_exception_output", builder.module.add_metadata([llvm_ir.IntType(1)(1)]))
+
+
+callconv.CPUCallConv.return_status_propagate = _return_status_propagate
 
 
 class _Options(TypedDict):

@@ -38,9 +38,10 @@ EVENT_NAMES = {
 def log_event(ev: np.ndarray, evn: np.ndarray, t: float, vehicle: int, code: float, value: float) -> None:
     """Append (t, vehicle, code, value) to the event table; counts overflow but never fails."""
     k = evn[0]
+    evn[0] = k + 1  # first: each array's last use then ends a block of its own, which
+    # lets numba drop their reference counts in every compiled caller (docs/performance.md)
     if k < ev.shape[0]:
         ev[k, EVR.T] = t
         ev[k, EVR.VEHICLE] = vehicle
         ev[k, EVR.CODE] = code
         ev[k, EVR.VALUE] = value
-    evn[0] = k + 1

@@ -164,6 +164,14 @@ def ca_propagate(p: float, v: float, a: float, d: float) -> tuple[float, float]:
     return p + v * d + a * (0.5 * d * d), v + a * d
 
 
+@inline_kernel
+def _axis(a: int, x: float, y: float, z: float) -> float:
+    """x, y or z for axis a = 0, 1, 2, without indexing a tuple by a run-time index (which
+    numba bounds-checks: a function that can raise makes its callers keep the reference
+    counts of their arrays, docs/performance.md)."""
+    return x if a == 0 else (y if a == 1 else z)
+
+
 @kernel
 def kf_push(
     st: np.ndarray, i: int, off: int, t: float, px: float, py: float, pz: float, q: float, r: float
@@ -181,10 +189,9 @@ def kf_push(
     :data:`KF_V0_VAR`, :data:`KF_A0_VAR`.
     """
     if st[i, off + KF.OK] < 0.5:
-        z0 = (float(px), float(py), float(pz))
         for a in range(3):
             x, c = off + KF.X + 3 * a, off + KF.P + 6 * a
-            st[i, x] = z0[a]
+            st[i, x] = _axis(a, px, py, pz)
             st[i, x + 1] = 0.0
             st[i, x + 2] = 0.0
             st[i, c] = r
@@ -200,7 +207,6 @@ def kf_push(
     if dt <= 0.0:
         return
     h = 0.5 * dt * dt
-    z = (float(px), float(py), float(pz))
     for a in range(3):
         x, c = off + KF.X + 3 * a, off + KF.P + 6 * a
         p, v, acc = st[i, x], st[i, x + 1], st[i, x + 2]
@@ -223,7 +229,7 @@ def kf_push(
         # update with the measured position
         s = n00 + r
         k0, k1, k2 = n00 / s, n01 / s, n02 / s
-        y = z[a] - p
+        y = _axis(a, px, py, pz) - p
         st[i, x] = p + k0 * y
         st[i, x + 1] = v + k1 * y
         st[i, x + 2] = acc + k2 * y

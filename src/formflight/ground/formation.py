@@ -216,11 +216,12 @@ def shape_offset(
     """
     dx, dy = rows[i, base + SH.OFF], rows[i, base + SH.OFF + 1]
     vx, vy, ax, ay = 0.0, 0.0, 0.0, 0.0
-    for k in range(1, n):
+    k = 1
+    # no ``break`` (see formflight.interfaces.link.simulated.receive)
+    while k < n and not t < rows[i, base + SH.SIZE * k + SH.T]:
         e = base + SH.SIZE * k
         t0 = rows[i, e + SH.T]
-        if t < t0:
-            break
+        k += 1
         dur = rows[i, e + SH.DUR]
         s, ds, dds = min_jerk((t - t0) / dur)
         ex, ey = rows[i, e + SH.OFF] - dx, rows[i, e + SH.OFF + 1] - dy

@@ -310,16 +310,21 @@ def keep_apart(
 
 @inline_kernel
 def phase_at(mp: np.ndarray, t: float) -> int:
-    """Scheduled phase at time t [s] (LANDED is reached from LAND by touchdown, not time)."""
-    if t < mp[MP.T_ARM]:
+    """Scheduled phase at time t [s] (LANDED is reached from LAND by touchdown, not time).
+
+    The times are read before the first branch, so that the array's last use ends that
+    block and numba drops its reference counts in the callers (docs/performance.md)."""
+    t_arm, t_takeoff, t_join = mp[MP.T_ARM], mp[MP.T_TAKEOFF], mp[MP.T_JOIN]
+    t_form, t_land = mp[MP.T_FORM], mp[MP.T_LAND]
+    if t < t_arm:
         return PH_PREFLIGHT
-    if t < mp[MP.T_TAKEOFF]:
+    if t < t_takeoff:
         return PH_ARMED
-    if t < mp[MP.T_JOIN]:
+    if t < t_join:
         return PH_TAKEOFF
-    if t < mp[MP.T_FORM]:
+    if t < t_form:
         return PH_JOIN
-    if t < mp[MP.T_LAND]:
+    if t < t_land:
         return PH_FORMATION
     return PH_LAND
 

@@ -159,7 +159,7 @@ def mix(
     )
 
 
-@kernel
+@inline_kernel
 def allocate(
     u1: float, u2: float, u3: float, u4: float, arm: float, km: float, fmin: float, fmax: float
 ) -> tuple[float, float, float, float]:

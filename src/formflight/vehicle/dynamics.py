@@ -135,19 +135,30 @@ def step_vehicle(
         model: MODEL_FULL or MODEL_PAPER.
         fx_ext, fy_ext, fz_ext: extra world-frame force this step [N] (gusts).
     """
+    # every parameter is read here, before the first branch (the motor loop unrolled): the
+    # inlined copies of ``vp`` and ``fcmd`` then die in the block they were made in, and
+    # numba drops their reference counts, which were otherwise paid at every physics step
+    # (docs/performance.md, "Reference counts in the loop")
     m = vp[i, VP.MASS]
     g = vp[i, VP.G]
+    arm, km = vp[i, VP.L], vp[i, VP.KM]
+    drag_xy, drag_z = vp[i, VP.DRAG_XY], vp[i, VP.DRAG_Z]
+    fdx, fdy, fdz = vp[i, VP.FD], vp[i, VP.FD + 1], vp[i, VP.FD + 2]
+    jxx, jyy, jzz = vp[i, VP.JXX], vp[i, VP.JYY], vp[i, VP.JZZ]
+    tdx, tdy, tdz = vp[i, VP.TD], vp[i, VP.TD + 1], vp[i, VP.TD + 2]
     # motors: first-order lag, exact discretisation
-    for k in range(4):
-        x[i, X.F + k] += alpha * (fcmd[i, k] - x[i, X.F + k])
-    u1, u2, u3, u4 = mix(x[i, X.F], x[i, X.F + 1], x[i, X.F + 2], x[i, X.F + 3], vp[i, VP.L], vp[i, VP.KM])
+    x[i, X.F] += alpha * (fcmd[i, 0] - x[i, X.F])
+    x[i, X.F + 1] += alpha * (fcmd[i, 1] - x[i, X.F + 1])
+    x[i, X.F + 2] += alpha * (fcmd[i, 2] - x[i, X.F + 2])
+    x[i, X.F + 3] += alpha * (fcmd[i, 3] - x[i, X.F + 3])
+    u1, u2, u3, u4 = mix(x[i, X.F], x[i, X.F + 1], x[i, X.F + 2], x[i, X.F + 3], arm, km)
     qw, qx, qy, qz = x[i, X.Q], x[i, X.Q + 1], x[i, X.Q + 2], x[i, X.Q + 3]
     bx, by, bz = quat_body_z(qw, qx, qy, qz)
     vx, vy, vz = x[i, X.V], x[i, X.V + 1], x[i, X.V + 2]
     # translational (world frame), eq 1 / eq 6 rows 1-3
-    fx = u1 * bx - vp[i, VP.DRAG_XY] * vx + vp[i, VP.FD] + fx_ext
-    fy = u1 * by - vp[i, VP.DRAG_XY] * vy + vp[i, VP.FD + 1] + fy_ext
-    fz = u1 * bz - vp[i, VP.DRAG_Z] * vz + vp[i, VP.FD + 2] + fz_ext - m * g
+    fx = u1 * bx - drag_xy * vx + fdx + fx_ext
+    fy = u1 * by - drag_xy * vy + fdy + fy_ext
+    fz = u1 * bz - drag_z * vz + fdz + fz_ext - m * g
     ax, ay, az = fx / m, fy / m, fz / m
 
     on_ground = x[i, X.GROUND] > 0.5
@@ -169,10 +180,9 @@ def step_vehicle(
     x[i, X.V + 1] = vy + h * ay
     x[i, X.V + 2] = vz + h * az
 
-    jxx, jyy, jzz = vp[i, VP.JXX], vp[i, VP.JYY], vp[i, VP.JZZ]
-    tx = u2 + vp[i, VP.TD]
-    ty = u3 + vp[i, VP.TD + 1]
-    tz = u4 + vp[i, VP.TD + 2]
+    tx = u2 + tdx
+    ty = u3 + tdy
+    tz = u4 + tdz
     wx, wy, wz = x[i, X.W], x[i, X.W + 1], x[i, X.W + 2]
     if model == MODEL_FULL:
         # J w' = tau - w x (J w)

@@ -230,11 +230,10 @@ def _consume_mocap(
     """Deliver to the ground station every frame of body i that has arrived by t."""
     r = mring.shape[1]
     k = int(cs[i, CS.MNEXT])
-    while k < k_written:
+    # no ``break`` (see formflight.interfaces.link.simulated.receive)
+    while k < k_written and not mring[i, k % r, MR.T] + latency > t + 1e-12:
         slot = k % r
         ts = mring[i, slot, MR.T]
-        if ts + latency > t + 1e-12:
-            break
         if mring[i, slot, MR.VALID] > 0.5:
             consume_sample(
                 cs,

@@ -83,14 +83,16 @@ def send(
 def receive(lring: np.ndarray, lcount: np.ndarray, i: int, t: float) -> int:
     """Index into ``lring[i]`` of the newest packet arrived by t [s], or -1 if none is new.
 
-    ``lcount[i]``: :data:`LC`; packets arrive in order (constant latency).
+    ``lcount[i]``: :data:`LC`; packets arrive in order (constant latency). No ``break``:
+    an early exit from the loop leaves reference counts on the arrays of every caller
+    that numba cannot remove (``docs/performance.md``).
     """
     r = lring.shape[1]
     newest = -1
-    while lcount[i, LC.RECEIVED] < lcount[i, LC.SENT]:
-        slot = lcount[i, LC.RECEIVED] % r
-        if lring[i, slot, LR.T] > t + 1e-12:
-            break
-        newest = slot
-        lcount[i, LC.RECEIVED] += 1
+    k = lcount[i, LC.RECEIVED]
+    sent = lcount[i, LC.SENT]
+    while k < sent and not lring[i, k % r, LR.T] > t + 1e-12:
+        newest = k % r
+        k += 1
+    lcount[i, LC.RECEIVED] = k
     return newest
