@@ -128,7 +128,7 @@ def _return_status_propagate(self: Any, builder: Any, status: Any) -> None:
             inst.set_metadata("numba_exception_output", builder.module.add_metadata([llvm_ir.IntType(1)(1)]))
 
 
-callconv.CPUCallConv.return_status_propagate = _return_status_propagate
+callconv.CPUCallConv.return_status_propagate = _return_status_propagate  # type: ignore[method-assign]
 
 
 class _Options(TypedDict):
