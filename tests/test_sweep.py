@@ -1,6 +1,7 @@
 """formflight.studies.sweep: sweep specs, expansion, resuming, failures, Dask."""
 
 import csv
+import json
 
 import pytest
 
@@ -143,3 +144,34 @@ def test_sweep_on_dask_matches_local(tmp_path):
     assert _strip(read_csv(tmp_path / "local" / "results.csv")) == _strip(
         read_csv(tmp_path / "dask" / "results.csv")
     )
+
+
+def _flight(row: dict) -> str:
+    """A run's metrics without its timing, comparable (NaN included)."""
+    kept = {k: v for k, v in row["metrics"].items() if not k.startswith("timing.")}
+    return json.dumps(kept, sort_keys=True)
+
+
+def test_a_chunk_builds_each_point_once_and_its_runs_stay_independent(tmp_path, monkeypatch):
+    """Seeds of one point share the scenario built once for their chunk; each run's metrics
+    are what the run alone gives, and a point whose values are refused fails all its runs."""
+    from formflight.scenario import load_scenario
+    from formflight.studies import sweep
+
+    spec = sweep.SweepSpec(
+        scenario="paper", seeds=2, overrides={"duration_s": 12.0, "settle_s": 2.0}, source="test"
+    )
+    base = load_scenario("paper")
+    built = []
+    real = sweep.point_scenario
+    monkeypatch.setattr(sweep, "point_scenario", lambda *a: built.append(a[2]) or real(*a))
+    good, bad = {"control.k_smc": 0.5}, {"control.k_smc": -1.0}
+    jobs = [("a", good, 1), ("b", good, 2), ("c", bad, 1), ("d", bad, 2)]
+    rows = sweep._run_chunk(base, spec, jobs)
+    assert built == [good, bad]
+    alone = [sweep._run_chunk(base, spec, [j])[0] for j in jobs[:2]]
+    for r, a in zip(rows[:2], alone, strict=True):
+        assert _flight(r) == _flight(a)
+    assert _flight(rows[0]) != _flight(rows[1])  # two seeds, two flights
+    assert [r["status"] for r in rows[2:]] == ["failed", "failed"]
+    assert "control.k_smc" in rows[2]["reason"]

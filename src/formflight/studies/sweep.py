@@ -181,12 +181,11 @@ def run_id(params: dict[str, Any], seed: int) -> str:
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
-def _run_task(base: Scenario, spec: SweepSpec, params: dict[str, Any], seed: int) -> dict:
-    """One sweep run -> a flat result row (runs anywhere: thread, process, Dask worker)."""
-    try:
-        sc = point_scenario(base, spec, params)
-    except ScenarioError as exc:
-        return {"status": "failed", "reason": str(exc), "metrics": {}}
+def _run_task(sc: Scenario | ScenarioError, seed: int) -> dict:
+    """One sweep run of a point's scenario (or the error that point's values gave) -> a
+    flat result row (runs anywhere: thread, process, Dask worker)."""
+    if isinstance(sc, ScenarioError):
+        return {"status": "failed", "reason": str(sc), "metrics": {}}
     r = run_one(sc, seed)
     return {
         "status": r.status,
@@ -196,7 +195,19 @@ def _run_task(base: Scenario, spec: SweepSpec, params: dict[str, Any], seed: int
 
 
 def _run_chunk(base: Scenario, spec: SweepSpec, jobs: list[tuple[str, dict, int]]) -> list[dict]:
-    return [{"run_id": rid, "params": p, "seed": s, **_run_task(base, spec, p, s)} for rid, p, s in jobs]
+    """The runs of a chunk; each point's scenario is built and checked once per chunk, not
+    once per seed (about 8 ms of each run of a seeds-only sweep)."""
+    points: dict[str, Scenario | ScenarioError] = {}
+    rows = []
+    for rid, p, s in jobs:
+        key = json.dumps(p, sort_keys=True, default=str)
+        if key not in points:
+            try:
+                points[key] = point_scenario(base, spec, p)
+            except ScenarioError as exc:
+                points[key] = exc
+        rows.append({"run_id": rid, "params": p, "seed": s, **_run_task(points[key], s)})
+    return rows
 
 
 @dataclass
