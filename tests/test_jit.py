@@ -2,8 +2,8 @@
 
 numba increments and decrements the reference count of an array (an atomic operation on
 its meminfo) where a compiled function copies or releases it, and removes the pairs it can
-prove redundant. The pairs it cannot remove cost every call: in the paper loop they were
-31 % of the time before the stages were written to avoid them (docs/performance.md). These
+prove redundant. The pairs it cannot remove cost every call: in a profile of repeated paper
+runs they were 31 % of the samples before the stages were written to avoid them. These
 tests compile fresh copies of the stages (the disk cache keeps no LLVM IR) and read the IR.
 """
 
