@@ -9,6 +9,7 @@ from formflight.ground.trajectory import (
     pack_figure8,
     pack_waypoints,
     plan,
+    plan_many,
     ramped_phase,
 )
 
@@ -62,3 +63,20 @@ def test_ramped_phase_is_continuous():
 def test_min_jerk_boundaries():
     assert min_jerk(0.0) == (0.0, 0.0, 0.0) and min_jerk(1.0) == (1.0, 0.0, 0.0)
     assert math.isclose(min_jerk(0.5)[0], 0.5)
+
+
+@pytest.mark.parametrize(
+    "tp",
+    [
+        pack_circle((0.1, -0.2), 1.0, 0.5, 1.0, 60, 3),
+        pack_figure8((0, 0), 1.2, 1.0, 0.4, 1.2, 60, 3),
+        pack_waypoints([0, 5, 12], [[0, 0, 1], [1, 1, 1.5], [-1, 0.5, 1]], 20),
+    ],
+)
+def test_plan_many_is_plan_at_each_time_to_the_bit(tp):
+    """The scenario's checks sample the path with plan_many: the same numbers, bit for bit,
+    as plan called at each time (before the first sample, at the knots, after the end)."""
+    tau = np.concatenate([[-1.0, 0.0, 5.0, 12.0], np.linspace(0.0, 70.0, 333)])
+    many = plan_many(tp, tau)
+    assert many.shape == (len(tau), 9)
+    assert np.array_equal(many, np.array([plan(tp, float(t)) for t in tau]))

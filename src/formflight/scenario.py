@@ -28,7 +28,7 @@ from .ground.formation import (
     closest_pair,
     shape_offsets,
 )
-from .ground.trajectory import pack_circle, pack_figure8, pack_waypoints, plan
+from .ground.trajectory import pack_circle, pack_figure8, pack_waypoints, plan, plan_many
 from .interfaces.link.simulated import LinkConfig
 from .interfaces.mocap.simulated import MocapConfig
 from .vehicle.airframe import VehicleParams
@@ -431,7 +431,7 @@ class Scenario(_Section):
         leader's plan (n, 9) [m, m/s, m/s^2], every follower's reference (n, 2) [m])."""
         tp = self.pack_path()
         tau = np.linspace(0.0, self.duration_s, n)
-        lead = np.array([plan(tp, float(t)) for t in tau])
+        lead = plan_many(tp, tau)
         return tau, lead, self.formation_plan.references(lead[:, :2], lead[:, 3:5], tau)
 
     @property
@@ -481,7 +481,7 @@ class Scenario(_Section):
     def sample_leader_path(self, n: int = 2000) -> np.ndarray:
         """Planned leader positions over the formation phase, (n, 3) [m]."""
         tp = self.pack_path()
-        return np.array([plan(tp, t)[:3] for t in np.linspace(0.0, self.duration_s, n)])
+        return np.ascontiguousarray(plan_many(tp, np.linspace(0.0, self.duration_s, n))[:, :3])
 
     @property
     def ramp_s(self) -> float:

@@ -215,3 +215,17 @@ def plan(tp: np.ndarray, tau: float) -> tuple[float, float, float, float, float,
         -2 * b * s2 * ds * ds + b * c2 * dds,
         0.0,
     )
+
+
+@kernel
+def plan_many(tp: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """:func:`plan` at each time of ``tau`` (n,) [s] -> (n, 9) [SI, world], one row per time:
+    the same numbers as calling it n times from Python, without n calls into compiled code
+    (a scenario's checks and planned references sample the path thousands of times)."""
+    out = np.empty((tau.shape[0], 9))
+    for k in range(tau.shape[0]):
+        px, py, pz, vx, vy, vz, ax, ay, az = plan(tp, tau[k])
+        out[k, 0], out[k, 1], out[k, 2] = px, py, pz
+        out[k, 3], out[k, 4], out[k, 5] = vx, vy, vz
+        out[k, 6], out[k, 7], out[k, 8] = ax, ay, az
+    return out
