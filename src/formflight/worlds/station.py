@@ -37,6 +37,7 @@ import signal
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -709,15 +710,16 @@ class GroundStation:
                     console.print(f"[bold yellow]warning:[/] {escape(name)}: {escape(advice)}")
         return []
 
-    def _estimate_problem(self, name: str, mocap_p: np.ndarray, bound_m: float) -> str:
+    def _estimate_problem(self, name: str, mocap_p: Sequence[float], bound_m: float) -> str:
         """With real mocap: how far the vehicle's own position estimate (LOCAL_POSITION_NED,
-        at most 0.5 s old) is from its mocap position ``mocap_p`` [m], if beyond ``bound_m``
-        ("" if within, or if there is nothing to compare)."""
+        at most 0.5 s old) is from its mocap position ``mocap_p`` (3,) [m], if beyond
+        ``bound_m`` ("" if within, or if there is nothing to compare). Plain floats: the
+        supervisor asks for every vehicle on every tick."""
         tm = self.vehicles[name].tm
         if self.mocap is None or tm.position is None or self.last_poll - tm.t_position > 0.5:
             return ""
-        est = np.asarray(tm.position, dtype=float)
-        off = float(np.linalg.norm(est - mocap_p))
+        est = tm.position
+        off = math.dist(est, mocap_p)
         if off <= bound_m:
             return ""
         hint = (
@@ -1206,7 +1208,8 @@ class GroundStation:
         return self.external and i == 0 and ph == PH_FORMATION
 
     def _supervise(self, t: float) -> None:
-        s, sf = self.safety, self._safety_row()
+        self._safety_row()
+        s, sft = self.safety, self._sft  # the rules' settings as floats
         now_host = self.t0 + t
         if self.estops >= 1:
             for i in range(len(self.names)):
@@ -1222,7 +1225,7 @@ class GroundStation:
             # mocap loss: this vehicle cannot be position-controlled; its autopilot lands it.
             # Only plausible poses count: a body streamed as NaN or jumping is as good as lost.
             seen = self.accepted[name]
-            if name not in self.lost and mocap_lost(sf[SF.T_ARM], sf[SF.MOCAP_S], t, now_host - seen):
+            if name not in self.lost and mocap_lost(sft[SF.T_ARM], sft[SF.MOCAP_S], t, now_host - seen):
                 self.lost.add(name)
                 self.vehicles[name].land()
                 why = f"{now_host - seen:.2f} s without a plausible pose"
@@ -1239,7 +1242,8 @@ class GroundStation:
                 self._others(i, t, f"{name} lost its link")
             if name in self.lost:
                 continue  # its autopilot is landing it; its mocap pose is no longer trusted
-            p = self.cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 3]
+            # plain floats: this runs for every vehicle on every tick
+            x, y, z = p = self.cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 3].tolist()
             # the autopilot's own estimate must agree with mocap: its position loop and its
             # failsafe landing fly on it
             bad = self._estimate_problem(name, p, ESTIMATE_FLIGHT_M)
@@ -1247,17 +1251,18 @@ class GroundStation:
                 self.bad_estimate_since.pop(name, None)
             elif now_host - self.bad_estimate_since.setdefault(name, now_host) > ESTIMATE_GRACE_S:
                 self._land(i, t, bad)
-            rule, action = fence_rule(self._sft, p[0], p[1], p[2])  # the one fence test (safety.py)
-            where = f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m"
-            if rule == RULE_ARENA and action == ACT_KILL:
-                self._kill(i, t, f"outside the arena at {where}")
-            elif rule == RULE_ARENA:
-                self._land(i, t, f"outside the arena at {where}")
-            elif rule == RULE_GEOFENCE:
-                self._land(i, t, f"geofence at {where}")
+            rule, action = fence_rule(sft, x, y, z)  # the one fence test (safety.py)
+            if rule >= 0:
+                where = f"({x:.2f}, {y:.2f}, {z:.2f}) m"
+                if rule == RULE_ARENA and action == ACT_KILL:
+                    self._kill(i, t, f"outside the arena at {where}")
+                elif rule == RULE_ARENA:
+                    self._land(i, t, f"outside the arena at {where}")
+                elif rule == RULE_GEOFENCE:
+                    self._land(i, t, f"geofence at {where}")
         # separation, all pairs (vehicles with a stale pose left out)
         judged = np.array([0.0 if n in self.lost else 1.0 for n in self.names])
-        a, b, d = separation_rule(self.cs[:, CS.OWN + CH.P : CS.OWN + CH.P + 3], judged, sf[SF.MINSEP])
+        a, b, d = separation_rule(self.cs[:, CS.OWN + CH.P : CS.OWN + CH.P + 3], judged, sft[SF.MINSEP])
         if a >= 0:
             why = f"separation {self.names[a]}-{self.names[b]} {d:.2f} m < {s.min_separation_m:.2f} m"
             for i in range(len(self.names)):
@@ -1274,7 +1279,9 @@ class GroundStation:
                 mocap_timeout_s=s.mocap_timeout_s,
                 on_loss=s.others_on_loss,
             )
-            self._sft = safety_params(self._sf)  # by value, as the compiled rules take it
+            # by value, as the compiled rules take it; Python floats (the dispatcher types
+            # them faster than numpy scalars)
+            self._sft = tuple(float(v) for v in safety_params(self._sf))
             self._sf_of = s
         return self._sf
 
