@@ -710,7 +710,7 @@ class GroundStation:
                     console.print(f"[bold yellow]warning:[/] {escape(name)}: {escape(advice)}")
         return []
 
-    def _estimate_problem(self, name: str, mocap_p: Sequence[float], bound_m: float) -> str:
+    def _estimate_problem(self, name: str, mocap_p: Sequence[float] | np.ndarray, bound_m: float) -> str:
         """With real mocap: how far the vehicle's own position estimate (LOCAL_POSITION_NED,
         at most 0.5 s old) is from its mocap position ``mocap_p`` (3,) [m], if beyond
         ``bound_m`` ("" if within, or if there is nothing to compare). Plain floats: the
