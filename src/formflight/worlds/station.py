@@ -1190,9 +1190,9 @@ class GroundStation:
         if self._flies_itself(i, ph) and v.in_mission_mode():
             return  # an external leader on its own mission: nothing from the station
         if self.command == "attitude" or ph in (0, 1, PH_LANDED):
-            v.send_attitude(
-                cs[i, CS.CMD + CMD.Q : CS.CMD + CMD.Q + 4],
-                self.hover[i] * cs[i, CS.CMD + CMD.THRUST] / self.weight[i],
+            v.send_attitude(  # plain floats (ten vehicles: ten calls every link tick)
+                cs[i, CS.CMD + CMD.Q : CS.CMD + CMD.Q + 4].tolist(),
+                float(self.hover[i] * cs[i, CS.CMD + CMD.THRUST] / self.weight[i]),
             )
         elif self.command == "acceleration":
             v.send_acceleration(cs[i, CS.ACC : CS.ACC + 3])
