@@ -66,8 +66,7 @@ def within_twice(tmp_path, sim: dict, slack_m: float = 0.02) -> float:
     (a short flight on a shared machine: the mocap path's jitter is worth a centimetre)."""
     rms = compute_metrics(read_log(tmp_path / "log"), position="meas")["formation"]["rms_error_m"]
     pred = sim["formation"]["rms_error_m"]
-    m = json.loads((tmp_path / "log" / "meta.json").read_text())
-    # on failure, say whether the station's loop was starved (ticks without a frame)
+    m = meta(tmp_path)  # on failure: was the station's loop starved (ticks without a frame)?
     assert rms <= max(2.0 * pred, pred + slack_m), (rms, pred, m["ticks"], m["missed_ticks"])
     return rms
 

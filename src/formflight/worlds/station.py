@@ -1209,7 +1209,7 @@ class GroundStation:
 
     def _supervise(self, t: float) -> None:
         self._safety_row()
-        s, sft = self.safety, self._sft  # the rules' settings as floats
+        s, sft = self.safety, self._sft  # the rules' settings (Python floats)
         now_host = self.t0 + t
         if self.estops >= 1:
             for i in range(len(self.names)):
@@ -1279,9 +1279,7 @@ class GroundStation:
                 mocap_timeout_s=s.mocap_timeout_s,
                 on_loss=s.others_on_loss,
             )
-            # by value, as the compiled rules take it; Python floats (the dispatcher types
-            # them faster than numpy scalars)
-            self._sft = tuple(float(v) for v in safety_params(self._sf))
+            self._sft = safety_params(self._sf)  # by value, as the compiled rules take it
             self._sf_of = s
         return self._sf
 
