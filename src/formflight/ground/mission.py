@@ -7,8 +7,8 @@ column to the formation reference) -> FORMATION (leader on its path; followers o
 at their offsets from it, formflight.ground.formation)
 -> LAND (hold xy, descend) -> LANDED (disarmed once on the floor).
 
-Controller state is one float64 row per vehicle (``CS_*`` offsets); parameters are the
-``CP_*`` rows of :mod:`formflight.ground.control`; schedule values are ``MP_*`` in a 1-D array.
+Controller state is one float64 row per vehicle (the layout :data:`CS`); parameters are the
+rows of :data:`formflight.ground.control.CP`; the schedule is one :data:`MP` row.
 """
 
 from __future__ import annotations

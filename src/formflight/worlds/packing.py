@@ -42,8 +42,8 @@ class RunInfo:
 
 
 def schedule(sc: Scenario) -> np.ndarray:
-    """Flight schedule (MP_* layout) from a scenario: arm, spin up, take off, join, formation
-    for ``duration_s``, land at ``land_speed_m_s``."""
+    """Flight schedule (the :data:`formflight.ground.mission.MP` layout) from a scenario:
+    arm, spin up, take off, join, formation for ``duration_s``, land at ``land_speed_m_s``."""
     m = sc.mission
     t_takeoff = m.arm_s + m.spinup_s
     t_join = t_takeoff + m.takeoff_s
