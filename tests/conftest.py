@@ -6,7 +6,7 @@ user's), so a test run never touches, or waits for, the cache of the formflight 
 installed. Checkouts of the same source share the compiled code (it is keyed by the whole
 source), and nothing deletes a folder that another run may be using (only versions unused
 for two weeks are pruned). It is set before formflight is imported, and child processes
-(the CLI, ``sitl``, ``fly``) inherit it.
+(the CLI, ``sitl``, ``fly``) inherit it, as they inherit ``FORMFLIGHT_AOT=0``.
 """
 
 from __future__ import annotations
@@ -17,6 +17,9 @@ from pathlib import Path
 _home_cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
 os.environ["FORMFLIGHT_CACHE_DIR"] = str(_home_cache / "formflight" / "numba-tests")
 os.environ.pop("NUMBA_CACHE_DIR", None)  # a user's own cache folder is not the suite's
+# the suite runs the JIT (and starts no background build of the ahead-of-time module):
+# tests/test_aot.py builds that module once and turns it on for its own runs
+os.environ["FORMFLIGHT_AOT"] = "0"
 
 import pytest  # noqa: E402
 

@@ -13,7 +13,22 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "formflight"
 #: the layers (docs/architecture.md): a package's modules may import only from the layers
 #: its rules allow; the foundation (layouts, records, logs, the compile cache, errors, the
 #: console) sits below everything, the CLI above everything
-FOUNDATION = {"layout", "command", "events", "log", "errors", "ui", "_jit", "cache", "precompile", "realtime"}
+FOUNDATION = {
+    "layout",
+    "command",
+    "events",
+    "log",
+    "errors",
+    "ui",
+    "_jit",
+    "_numba_passes",
+    "aot",
+    "aot_build",
+    "textfmt",
+    "cache",
+    "precompile",
+    "realtime",
+}
 
 
 def _in(package: str) -> set[str]:
@@ -139,4 +154,7 @@ def test_nothing_imports_the_cli():
 
 
 def test_the_compile_machinery_imports_nothing_it_compiles():
-    assert _reachable("precompile") <= {"cache", "__init__"}
+    """The helper process's module and the ahead-of-time module's loader name what they
+    compile or load (strings), so that importing them imports no kernel (and no numba)."""
+    assert _reachable("precompile") <= {"cache", "aot", "__init__"}
+    assert _reachable("aot") <= {"cache", "__init__"}

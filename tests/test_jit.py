@@ -15,7 +15,7 @@ import pytest
 from numba import njit
 from numba.core import callconv
 
-from formflight import _jit
+from formflight import _numba_passes
 from formflight.scenario import load_scenario, with_overrides
 from formflight.vehicle.autopilot import autopilot_tick
 from formflight.worlds import loop
@@ -68,12 +68,12 @@ def test_the_loops_frequent_stages_keep_no_reference_counts(stage_signatures, st
 
 def test_a_call_that_can_raise_leaves_no_reference_counts_in_the_caller(stage_signatures):
     """Mocap delivery calls ``consume_sample``, which numba does not inline and which could
-    raise: the mark on numba's exception propagation (``_jit._return_status_propagate``)
+    raise: the mark on numba's exception propagation (``_numba_passes._return_status_propagate``)
     lets its pruning drop the delivery's pairs. With numba's own method restored they stay
     (so the test above can fail), and both copies deliver the same."""
     d, sig = stage_signatures["consume"]
     original = callconv.CPUCallConv.return_status_propagate
-    callconv.CPUCallConv.return_status_propagate = _jit._propagate
+    callconv.CPUCallConv.return_status_propagate = _numba_passes._propagate
     try:
         unmarked = njit(**OPTIONS)(d.py_func)
         unmarked.compile(sig)

@@ -1,6 +1,6 @@
-"""The decorators every compiled function uses.
+"""The decorators every compiled function uses, and which compiled code a call runs.
 
-``cache=True``: compiled code is kept on disk (the folder: :mod:`formflight.cache`).
+Options: ``cache=True``: compiled code is kept on disk (the folder: :mod:`formflight.cache`).
 ``nogil=True``: batches run on threads in parallel. ``error_model="numpy"``: float division
 follows IEEE (no Python ZeroDivisionError check before every division), which removes a
 branch per division from the hot loops; valid states never divide by zero, and the pure
@@ -8,127 +8,32 @@ Python path (``NUMBA_DISABLE_JIT=1``) gives the same numbers. No fastmath: resul
 bit-comparable with that path. ``no_cfunc_wrapper=True``: no C-callable wrapper (only
 needed to call a function through a pointer), which saves about 8 ms of compile per
 function on a cold cache.
+
+Two ways to run a kernel:
+
+- **JIT** (numba, the default when :mod:`formflight.aot` has no module for this source):
+  the decorators are numba's, numba is imported with this module and the kernels are
+  numba's dispatchers, compiled on first use or loaded from the disk cache.
+- **ahead of time**: with a module built (:mod:`formflight.aot`), numba is *not* imported.
+  Each decorator gives a :class:`Kernel`, which a call from Python runs in the module when
+  it exports that kernel and the arguments have its exact types. Anything else (a kernel
+  it does not export, other argument types, a user's formation law) calls
+  :func:`activate` first: numba is imported, every :class:`Kernel` gets its dispatcher and
+  the modules' names are pointed at the dispatchers, after which everything runs on the
+  JIT exactly as in the first mode. Compiled code that names a :class:`Kernel` the swap
+  missed sees its dispatcher (``_numba_type_``).
 """
 
 from __future__ import annotations
 
-import operator
-from typing import TYPE_CHECKING, Any, Literal, TypedDict
+import sys
+import threading
+from collections.abc import Callable
+from typing import Any, Literal, TypedDict
 
-from . import cache
+from . import aot, cache
 
 cache.configure()  # before numba compiles or loads anything
-
-from llvmlite import ir as llvm_ir  # noqa: E402
-from numba import njit  # noqa: E402
-from numba.core import callconv, ir  # noqa: E402
-from numba.core.rewrites import Rewrite, register_rewrite  # noqa: E402
-
-from .layout import _LayoutMethods  # noqa: E402
-
-if TYPE_CHECKING:
-    from numba.core.decorators import _JITWrapper
-
-
-@register_rewrite("before-inference")
-class _FoldLayoutOffsets(Rewrite):
-    """``LAYOUT.FIELD`` in a compiled function -> the constant offset, before typing, and the
-    sums of such constants (``CS.REF + CH.OUT1 + 1``) -> one constant.
-
-    numba would otherwise type each access as an attribute of a constant named tuple, lower
-    it as a value extracted from a constant struct and type every addition of two offsets:
-    the same machine code once LLVM has folded it, but typing and lowering work: a cold
-    compile of the simulator in one process took 12.4-12.5 s without the rewrite against
-    11.2-12.0 s with it (two interleaved pairs). With it the IR is what literal offsets gave
-    (the layouts: :mod:`formflight.layout`)."""
-
-    def match(self, func_ir: Any, block: Any, typemap: Any, calltypes: Any) -> bool:
-        self.func_ir = func_ir
-        self.block = block
-        self.layouts = {}
-        for inst in block.body:
-            if isinstance(inst, ir.Assign) and isinstance(inst.value, ir.Expr) and inst.value.op == "getattr":
-                try:
-                    base = func_ir.get_definition(inst.value.value)
-                except KeyError:
-                    continue
-                if isinstance(base, (ir.Global, ir.FreeVar)) and isinstance(base.value, _LayoutMethods):
-                    self.layouts[inst.value.value.name] = base.value
-        return bool(self.layouts)
-
-    def apply(self) -> Any:
-        consts: dict[str, int] = {}  # variables of this block that hold a known int
-        touched: set[str] = set(self.layouts)  # variables whose only reads may be folded away
-        for inst in self.block.body:
-            if not isinstance(inst, ir.Assign):
-                continue
-            v = inst.value
-            if isinstance(v, ir.Const) and type(v.value) is int:
-                consts[inst.target.name] = v.value
-            elif isinstance(v, ir.Expr) and v.op == "getattr" and v.value.name in self.layouts:
-                off = getattr(self.layouts[v.value.name], v.attr, None)
-                if type(off) is int:
-                    inst.value = ir.Const(off, v.loc)
-                    consts[inst.target.name] = off
-            elif (
-                isinstance(v, ir.Expr)
-                and v.op in ("binop", "inplace_binop")
-                and v.fn in (operator.add, operator.sub)
-                and v.lhs.name in consts
-                and v.rhs.name in consts
-                and (v.lhs.name in touched or v.rhs.name in touched)
-            ):
-                a, b = consts[v.lhs.name], consts[v.rhs.name]
-                inst.value = ir.Const(a + b if v.fn is operator.add else a - b, v.loc)
-                consts[inst.target.name] = inst.value.value
-                touched |= {v.lhs.name, v.rhs.name, inst.target.name}
-        # the loads of the layouts and the partial sums are dead now: drop them, so that
-        # they are neither typed nor lowered (numba's temporaries, "$...", are assigned once)
-        used = {
-            var.name
-            for blk in self.func_ir.blocks.values()
-            for i in blk.body
-            for var in i.list_vars()
-            if not (isinstance(i, ir.Assign) and i.target.name == var.name)
-        }
-        self.block.body = [
-            i
-            for i in self.block.body
-            if not (
-                isinstance(i, ir.Assign)
-                and i.target.name in touched
-                and i.target.name.startswith("$")
-                and i.target.name not in used
-            )
-        ]
-        return self.block
-
-
-_propagate = callconv.CPUCallConv.return_status_propagate
-
-
-def _return_status_propagate(self: Any, builder: Any, status: Any) -> None:
-    """numba's propagation of a callee's exception (``CPUCallConv.return_status_propagate``),
-    with its store of the exception marked ``numba_exception_output`` as numba marks the
-    store of its own ``raise``.
-
-    numba's reference-count pruning (``fanout_raise``) drops an array's increment and
-    decrements when every path without the decrement raises; it knows a raising path by
-    that mark. Unmarked, every call of a compiled function that could raise (any call
-    numba does not inline) kept the reference counts of all the caller's arrays, paid at
-    every call: in the mocap delivery stage, about 5 % of the paper loop. Only the mark is
-    added (nothing else of numba's code changes): on the raising path nothing is
-    decremented, with or without pruning, as for numba's own ``raise``."""
-    block = builder.block
-    start = len(block.instructions)
-    _propagate(self, builder, status)
-    excinfo = self._get_excinfo_argument(builder.function)
-    for inst in block.instructions[start:]:
-        if isinstance(inst, llvm_ir.StoreInstr) and inst.operands[1] is excinfo:
-            inst.set_metadata("numba_exception_output", builder.module.add_metadata([llvm_ir.IntType(1)(1)]))
-
-
-callconv.CPUCallConv.return_status_propagate = _return_status_propagate  # type: ignore[method-assign]
 
 
 class _Options(TypedDict):
@@ -139,8 +44,109 @@ class _Options(TypedDict):
 
 _OPTIONS: _Options = {"cache": True, "nogil": True, "error_model": "numpy"}
 
-# numba's stubs do not list the (real) ``no_cfunc_wrapper`` option of njit
-kernel: _JITWrapper = njit(**_OPTIONS, no_cfunc_wrapper=True)  # type: ignore[call-overload]
+_njit: Any = None  # numba.njit, once numba is imported for formflight (activate)
+_registry: list[Kernel] = []
+_lock = threading.RLock()
+
+
+class Kernel:
+    """A compiled function of formflight while numba is not imported (ahead-of-time mode):
+    a call from Python runs the ahead-of-time module's export of it when there is one and
+    the arguments fit it (:func:`formflight.aot.export_for`), else its numba dispatcher
+    (importing numba: :func:`activate`). Every other attribute is the dispatcher's."""
+
+    def __init__(self, py_func: Callable[..., Any], options: dict[str, Any]) -> None:
+        self.py_func = py_func
+        self.options = options
+        self._dispatcher: Any = None
+        self.__name__ = py_func.__name__
+        self.__qualname__ = py_func.__qualname__
+        self.__module__ = py_func.__module__
+        self.__doc__ = py_func.__doc__
+        self._aot = aot.export_for(f"{py_func.__module__}:{py_func.__qualname__}")
+
+    def __call__(self, *args: Any) -> Any:
+        if self._aot is not None:
+            fn, fits = self._aot
+            if fits(args):
+                return fn(*args)
+        return self.jit()(*args)
+
+    def jit(self) -> Any:
+        """The numba dispatcher (numba imported and set up on the first call)."""
+        if self._dispatcher is None:
+            activate()
+        return self._dispatcher
+
+    @property
+    def _numba_type_(self) -> Any:  # numba's typeof of this object: its dispatcher's type
+        return self.jit()._numba_type_
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.jit(), name)
+
+    def __repr__(self) -> str:
+        return f"<formflight kernel {self.__module__}.{self.__qualname__}>"
+
+
+def active() -> bool:
+    """Whether numba is imported and set up for formflight (the JIT mode)."""
+    return _njit is not None
+
+
+def activate() -> None:
+    """Import numba, install :mod:`formflight._numba_passes`, give every :class:`Kernel` its
+    dispatcher and point formflight's module-level names at the dispatchers."""
+    global _njit
+    with _lock:
+        if _njit is not None:
+            return
+        from numba import njit
+
+        from . import _numba_passes  # noqa: F401  (registers the rewrite, marks propagation)
+
+        for k in _registry:
+            k._dispatcher = njit(**k.options)(k.py_func)
+        by_id = {id(k): k._dispatcher for k in _registry}
+        for name, mod in list(sys.modules.items()):
+            if name == "formflight" or name.startswith("formflight."):
+                space = vars(mod)
+                for attr, value in list(space.items()):
+                    if type(value) is Kernel:
+                        space[attr] = by_id[id(value)]
+        _njit = njit
+
+
+def dispatcher(fn: Any) -> Any:
+    """The numba dispatcher of ``fn``: a :class:`Kernel`, a dispatcher, or a kernel's Python
+    function (looked up among the kernels); numba imported first."""
+    activate()
+    if type(fn) is Kernel:
+        return fn.jit()
+    for k in _registry:
+        if k.py_func is fn:
+            return k.jit()
+    return fn if hasattr(fn, "py_func") else _njit(**_OPTIONS)(fn)
+
+
+def _decorator(**extra: Any) -> Callable[[Callable[..., Any]], Any]:
+    options = {**_OPTIONS, **extra}
+
+    def decorate(fn: Callable[..., Any]) -> Any:
+        with _lock:
+            if _njit is not None:
+                return _njit(**options)(fn)
+            k = Kernel(fn, options)
+            _registry.append(k)
+            return k
+
+    return decorate
+
+
+# numba's own ``no_cfunc_wrapper`` option (not in its type stubs)
+kernel = _decorator(no_cfunc_wrapper=True)
 
 #: the same, inlined into its callers at numba-IR level: small helpers called per vehicle
 #: per tick, whose array arguments would otherwise cost reference-count traffic per call,
@@ -151,9 +157,12 @@ kernel: _JITWrapper = njit(**_OPTIONS, no_cfunc_wrapper=True)  # type: ignore[ca
 #: kernels: inlined, numba copies and types their code again inside the caller, which cost
 #: ``control_tick`` about 1.3 s (9 %) of its cold compile, for nothing in the runs that
 #: never call them
-inline_kernel: _JITWrapper = njit(**_OPTIONS, no_cfunc_wrapper=True, inline="always")  # type: ignore[call-overload]
+inline_kernel = _decorator(no_cfunc_wrapper=True, inline="always")
 
 #: a stage of the simulator's loop: :func:`formflight.worlds.loop.advance` calls it through a
 #: function pointer (its C-callable wrapper), so that each stage and the loop itself
 #: compile independently, on two processes on a cold cache (``formflight.precompile``)
-stage_kernel: _JITWrapper = njit(**_OPTIONS)
+stage_kernel = _decorator()
+
+if aot.load() is None:  # no ahead-of-time module: numba now, and the decorators are numba's
+    activate()

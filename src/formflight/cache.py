@@ -8,6 +8,7 @@ never hash the sources. A user's own ``NUMBA_CACHE_DIR`` wins.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import sys
@@ -28,6 +29,18 @@ def cache_base() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "formflight" / "numba"
 
 
+@functools.cache
+def source_hash() -> str:
+    """A hash (hex) of formflight's version and every source file: what its compiled code
+    was compiled from (the JIT cache's folder, :mod:`formflight.aot`'s module)."""
+    src = Path(__file__).resolve().parent
+    h = hashlib.sha1(__version__.encode())
+    for p in sorted(src.rglob("*.py")):
+        h.update(p.relative_to(src).as_posix().encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
 def configure() -> None:
     """Point numba's on-disk cache at a folder keyed by a hash of formflight's sources.
 
@@ -46,12 +59,7 @@ def configure() -> None:
         _configured = True
         return
     _configured = True
-    src = Path(__file__).resolve().parent
-    h = hashlib.sha1(__version__.encode())
-    for p in sorted(src.rglob("*.py")):
-        h.update(p.relative_to(src).as_posix().encode())
-        h.update(p.read_bytes())
-    target = cache_base() / h.hexdigest()[:16]
+    target = cache_base() / source_hash()[:16]
     try:
         target.mkdir(parents=True, exist_ok=True)
     except OSError:

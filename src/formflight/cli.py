@@ -123,6 +123,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     metrics = compute_metrics(res.log, res.wall_s, res.sim_s)
     metrics["timing"]["physics_steps"] = res.physics_steps
     metrics["timing"]["compile_or_load_s"] = res.prepare_s
+    # which compiled code ran: formflight.aot's module alone, or numba's JIT (its cache)
+    metrics["timing"]["compiled_code"] = "numba JIT" if "numba" in sys.modules else "ahead-of-time module"
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     writing = start_write_log(res.log, out)  # the CSVs are written while the figures are drawn
     figures = []

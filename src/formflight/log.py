@@ -165,9 +165,21 @@ def start_write_log(log: FlightLog, out_dir: Path, background: bool = True) -> L
 
 
 def _write_vehicle_csv(log: FlightLog, k: int, path: Path) -> None:
+    """One vehicle's CSV: t ``%.4f``, the first field ``%d``, the others ``%.7g``. With the
+    ahead-of-time module, formatted in compiled code (:mod:`formflight.textfmt`: the same
+    characters), else by ``numpy.savetxt``."""
+    from . import textfmt  # (compiled code: not imported by what only reads logs)
+
     header = "t," + ",".join(LOG_FIELDS)
-    fmt = ["%.4f", "%d"] + ["%.7g"] * (LOG.SIZE - 1)
     table = np.column_stack([log.t, log.data[:, k, :]])
+    run = textfmt.ahead_of_time()
+    if run is not None:
+        kinds = np.array([textfmt.FIXED4, textfmt.INTEGER] + [textfmt.GENERAL7] * (LOG.SIZE - 1))
+        with path.open("wb") as fh:
+            fh.write(header.encode() + b"\n")
+            fh.write(textfmt.csv_rows(table, kinds, run))
+        return
+    fmt = ["%.4f", "%d"] + ["%.7g"] * (LOG.SIZE - 1)
     np.savetxt(path, table, delimiter=",", header=header, comments="", fmt=fmt)
 
 

@@ -37,18 +37,32 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from . import aot
 from . import cache as _cache
 
 _cache.configure()  # before numba reads its settings
-
-from numba import config as _numba_config  # noqa: E402
 
 try:
     import fcntl
 except ImportError:  # not POSIX: no cross-process lock, so no helper (serial compile)
     fcntl = None  # type: ignore[assignment]
 
-config: Any = _numba_config  # numba's settings (DISABLE_JIT, CACHE_DIR: not in its type stubs)
+
+class _Settings:
+    """The two numba settings this module reads, from the environment numba reads them
+    from, so that reading them imports no numba (a command that runs the ahead-of-time
+    module never imports it: :mod:`formflight.aot`)."""
+
+    @property
+    def DISABLE_JIT(self) -> bool:  # noqa: N802 (numba's name)
+        return os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
+
+    @property
+    def CACHE_DIR(self) -> str:  # noqa: N802
+        return os.environ.get("NUMBA_CACHE_DIR", "")
+
+
+config: Any = _Settings()
 
 STAMP = "formflight-compiled"
 USED = "formflight-last-used"  # touched by every process that loads the cache
@@ -134,10 +148,14 @@ def _wanted() -> bool:
 
 
 def cache_is_warm() -> bool:
-    """Whether the simulator's compiled code is already on disk (or the JIT is off): the
-    CLI says it is compiling when it is not."""
+    """Whether the simulator's compiled code is already on disk (the JIT cache or the
+    ahead-of-time module), or the JIT is off: the CLI says it is compiling when it is not."""
     cache = _cache_dir()
-    return bool(config.DISABLE_JIT) or (cache is not None and (cache / STAMP).exists())
+    return (
+        bool(config.DISABLE_JIT)
+        or (aot.enabled() and aot.module_path().exists())
+        or (cache is not None and (cache / STAMP).exists())
+    )
 
 
 def _helper_env() -> dict[str, str]:
@@ -153,8 +171,8 @@ def begin() -> None:
 
     The lock file is held only while the helper runs, by a thread that waits for it, so
     no process ever waits on another that could be waiting on it."""
-    if _HELPER.begun or not _wanted():
-        return
+    if _HELPER.begun or not _wanted() or aot.load() is not None:
+        return  # (with the ahead-of-time module, what needs the JIT compiles in-process)
     _HELPER.begun = True
     cache = _cache_dir()
     assert cache is not None

@@ -38,8 +38,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from numba import njit, types
-
+from .. import _jit
 from .._jit import _OPTIONS, inline_kernel, kernel
 from .control import CP, ROLE_LEADER, acceleration_to_attitude
 from .estimation import CH
@@ -50,20 +49,37 @@ if TYPE_CHECKING:
 
     import numpy as np
 
-__all__ = ["CH", "CP", "CS", "LAW_SIGNATURE", "formation_law", "load_law"]
+__all__ = ["CH", "CP", "CS", "formation_law", "law_signature", "load_law"]
 
-_ROWS = types.Array(types.float64, 2, "C")
-#: a law's numba signature: (cs, cp, i, t, dt) -> (ax, ay, az)
-LAW_SIGNATURE = types.UniTuple(types.float64, 3)(_ROWS, _ROWS, types.int64, types.float64, types.float64)
 #: the slots of ``CS.LAW`` (a law's own memory per vehicle, zero at the start)
 LAW_SLOTS = CS.widths["LAW"]
 
 
+def law_signature() -> Any:
+    """A law's numba signature (``LAW_SIGNATURE``): (cs, cp, i, t, dt) -> (ax, ay, az), the
+    rows C-contiguous float64 (N, CS.SIZE) and (N, CP.SIZE), i int64, t and dt float64
+    [s]. A function, so that importing this module imports no numba (laws run on the JIT:
+    :mod:`formflight._jit`)."""
+    from numba import types
+
+    rows = types.Array(types.float64, 2, "C")
+    return types.UniTuple(types.float64, 3)(rows, rows, types.int64, types.float64, types.float64)
+
+
+def __getattr__(name: str) -> Any:
+    if name == "LAW_SIGNATURE":  # the name laws' authors know, built on first use
+        return law_signature()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def formation_law(fn: Callable[..., tuple[float, float, float]]) -> Any:
-    """Decorator: compile ``fn`` as a formation law (:data:`LAW_SIGNATURE`, cached on disk
+    """Decorator: compile ``fn`` as a formation law (``LAW_SIGNATURE``, cached on disk
     like formflight's own kernels) and mark it as one."""
-    compiled = njit(LAW_SIGNATURE, **_OPTIONS)(fn)
-    compiled.formflight_law = True  # type: ignore[attr-defined]  # a mark load_law looks for
+    _jit.activate()
+    from numba import njit
+
+    compiled = njit(law_signature(), **_OPTIONS)(fn)
+    compiled.formflight_law = True  # a mark load_law looks for
     return compiled
 
 

@@ -27,9 +27,8 @@ from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numba import njit, typeof, types
 
-from .. import precompile
+from .. import _jit, aot, precompile
 from .._jit import inline_kernel, kernel, stage_kernel
 from ..command import CMD
 from ..events import EV_ARENA_EXIT, log_event
@@ -107,9 +106,17 @@ class World:
     law: Any = None
 
     def advance(self, t_stop: float) -> None:
-        """Run the compiled loop until simulated time ``t_stop`` [s]."""
-        run_stages = stages(self.law, avoids(self.cp))
-        compiled_advance(self)(t_stop, *run_stages, *(getattr(self, f) for f in WORLD_FIELDS))
+        """Run the compiled loop until simulated time ``t_stop`` [s]: the ahead-of-time
+        module's loop when there is one for this world (:func:`ahead_of_time`), else the
+        JIT's."""
+        arrays = tuple(getattr(self, f) for f in WORLD_FIELDS)
+        if self.law is None:
+            fast = ahead_of_time(avoids(self.cp))
+            if fast is not None and fast[1](arrays):
+                fast[0](float(t_stop), *arrays)
+                return
+        run_stages = _jit_stages(self.law, avoids(self.cp))
+        compiled_advance(self)(t_stop, *run_stages, *arrays)
 
 
 #: the World's arrays in the order :func:`advance` takes them (after the stages)
@@ -414,6 +421,12 @@ def stages(
     )
 
 
+def _jit_stages(law: Any = None, avoiding: bool = False) -> tuple:
+    """:func:`stages` as numba dispatchers (numba imported): what the JIT's loop takes."""
+    _jit.activate()
+    return tuple(_jit.dispatcher(s) for s in stages(law, avoiding))
+
+
 #: per law (by id) and filter: its control stage, and the law itself (kept alive with its id)
 _with_law: dict[tuple[int, bool], tuple[Any, Any]] = {}
 _with_law_lock = threading.Lock()
@@ -427,9 +440,10 @@ def control_with_law(law: Any, avoiding: bool = False) -> Any:
     :func:`advance` takes it as it takes :func:`control_tick` (an extra pointer argument of
     the loop, measured, cost the paper scenario 1-2 %). Not cached on disk: it holds the
     law."""
+    _jit.activate()  # a user's law compiles on the JIT
     with _with_law_lock:
         known = _with_law.get((id(law), avoiding))
-        tick = control_tick_for(avoiding)
+        tick = _jit.dispatcher(control_tick_for(avoiding))
         if known is not None:
             return known[0]
 
@@ -448,6 +462,8 @@ def control_with_law(law: Any, avoiding: bool = False) -> Any:
                 if law_flies(cs, cp, i):
                     ax, ay, az = law(cs, cp, i, t, dt)
                     law_command(cs, cp, i, ax, ay, az)
+
+        from numba import njit
 
         stage = njit(nogil=True, error_model="numpy")(control)  # the kernels' options, uncached
         stage.compile(signatures(type_world())["control_tick"][1])  # type: ignore[arg-type]
@@ -541,6 +557,8 @@ def signatures(w: World) -> dict[str, tuple]:
     """Each stage of :func:`advance` (in the order it takes them), with the
     signature it is called with (the arrays of world ``w``; floats; int64 indices and
     counters) as a ``(function, numba signature)`` pair."""
+    from numba import typeof, types
+
     t = typeof
     f8, i8, none = types.float64, types.int64, types.none
     args = {
@@ -557,7 +575,7 @@ def signatures(w: World) -> dict[str, tuple]:
         "_safety": (i8, (t(w.cs), t(w.sf), f8)),
     }
     out = {}
-    for fn in stages():
+    for fn in _jit_stages():
         ret, a = args[fn.__name__]
         out[fn.__name__] = (fn, ret(*a))
     return out
@@ -566,6 +584,8 @@ def signatures(w: World) -> dict[str, tuple]:
 def advance_signature(w: World) -> tuple:
     """Argument types of :func:`advance` for world ``w``: the stages as
     function pointers of their signatures, then the world's arrays."""
+    from numba import typeof, types
+
     fns = tuple(types.FunctionType(sig) for _, sig in signatures(w).values())
     return (types.float64, *fns, *(typeof(getattr(w, f)) for f in WORLD_FIELDS))
 
@@ -611,9 +631,58 @@ def compiled_advance(w: World) -> Callable[..., None]:
                         lambda: compile_part(w, (*signatures(w), "advance", *own)),  # loads the helper's
                         tuple(f"formflight.worlds.loop:compile_stage:{name}" for name in own),
                     )
-                    _entry = advance.compile(advance_signature(w))
+                    _entry = _jit.dispatcher(advance).compile(advance_signature(w))
                     precompile.mark_used()
+                    aot.start_background_build()  # the next commands may need no numba at all
     return _entry
+
+
+#: the types of the ahead-of-time loop's arguments (numba's notation): the world's arrays
+#: (:data:`WORLD_TYPES`, all C-contiguous) after ``t_stop``
+def _aot_types() -> tuple[str, ...]:
+    return (
+        "f8",
+        *(
+            f"{WORLD_TYPES[f][0]}[{', '.join([':'] * (WORLD_TYPES[f][1] - 1) + ['::1'])}]"
+            for f in WORLD_FIELDS
+        ),
+    )
+
+
+_aot_loops: dict[bool, Any] = {}
+
+
+def ahead_of_time(avoiding: bool) -> tuple[Callable[..., None], Callable[[tuple], bool]] | None:
+    """The ahead-of-time module's loop (:mod:`formflight.aot`) for a world without a user's
+    law, with (``avoiding``) or without the avoidance filter, and the test that a world's
+    arrays fit its types; None without the module. It is :func:`advance` with the stages of
+    :func:`stages` called directly (:func:`direct_advance`): the same arithmetic, in the
+    same order (``tests/test_aot.py`` checks every array bit for bit)."""
+    if avoiding not in _aot_loops:
+        found = aot.loop("advance_avoiding" if avoiding else "advance", _aot_types())
+        if found is not None:
+            fn, fits = found
+            found = (fn, lambda arrays: fits((0.0, *arrays)))
+        _aot_loops[avoiding] = found
+        if found is not None:
+            precompile.mark_used()
+    return _aot_loops[avoiding]
+
+
+def direct_advance(kind: str) -> tuple[Callable[..., None], tuple[str, ...], str]:
+    """For :mod:`formflight.aot`'s build: a function of ``t_stop`` and the world's arrays
+    that calls :func:`advance` with the stages of :func:`stages` (``kind``: ``"plain"`` or
+    ``"avoiding"``, the control tick with the avoidance filter) passed as compiled functions,
+    which numba then calls directly; its argument types; its return type."""
+    stage_fns = _jit_stages(None, kind == "avoiding")
+    names = ", ".join(WORLD_FIELDS)
+    ns: dict[str, Any] = {
+        "advance": _jit.dispatcher(advance),
+        **{f"s{i}": f for i, f in enumerate(stage_fns)},
+    }
+    stage_args = ", ".join(f"s{i}" for i in range(len(stage_fns)))
+    exec(f"def run(t_stop, {names}):\n    advance(t_stop, {stage_args}, {names})\n", ns)
+    return ns["run"], _aot_types(), "void"
 
 
 def type_world() -> SimpleNamespace:
