@@ -99,7 +99,13 @@ def person(repeats: int) -> dict:
     cache (one ``formflight simulate`` first), and their ratios."""
     with tempfile.TemporaryDirectory() as cwd:
         cli = [sys.executable, "-m", "formflight.cli"]
+        # a warm cache: the JIT's and the ahead-of-time module (formflight.aot), as `formflight
+        # warm` leaves them; and formflight's bytecode written, as `pip install .` leaves it
+        # (a checkout run with PYTHONDONTWRITEBYTECODE=1 would compile every module each run)
+        subprocess.run([*cli, "warm"], cwd=cwd, capture_output=True, check=True)
+        subprocess.run([sys.executable, "-m", "compileall", "-q", str(_package())], check=True)
         subprocess.run([*cli, "simulate", "--no-plots"], cwd=cwd, capture_output=True, check=True)
+        ran_on = json.loads((Path(cwd) / "out" / "metrics.json").read_text())["timing"]["compiled_code"]
         floor_env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(cwd) / "floor_cache"))
         # a user's install (`pip install .`, no test extras) has no scipy, and numba then skips
         # importing scipy.linalg for its BLAS check: the same commands with scipy unimportable
@@ -110,7 +116,12 @@ def person(repeats: int) -> dict:
             (Path(cwd) / f"{k}.py").write_text(code)
             _wall([sys.executable, f"{k}.py"], cwd, floor_env)  # fills its cache
         user = {f"{k} (user install)": argv for k, (argv, _) in PERSON.items() if k.startswith("simulate")}
-        times: dict[str, list[float]] = {"import_numba": [], **{k: [] for k in (*PERSON, *FLOORS, *user)}}
+        jit = {f"{k} (JIT cache)": argv for k, (argv, _) in PERSON.items() if k.startswith("simulate")}
+        jit_env = dict(os.environ, FORMFLIGHT_AOT="0")
+        times: dict[str, list[float]] = {
+            "import_numba": [],
+            **{k: [] for k in (*PERSON, *FLOORS, *user, *jit)},
+        }
         for _ in range(repeats):
             times["import_numba"].append(_wall([sys.executable, "-c", "import numba"], cwd))
             for k, (argv, _) in PERSON.items():
@@ -119,6 +130,8 @@ def person(repeats: int) -> dict:
                 times[k].append(_wall([sys.executable, f"{k}.py"], cwd, floor_env))
             for k, argv in user.items():
                 times[k].append(_wall([*cli, *argv], cwd, user_env))
+            for k, argv in jit.items():
+                times[k].append(_wall([*cli, *argv], cwd, jit_env))
     base = statistics.median(times["import_numba"])
     out = {
         "repeats": repeats,
@@ -128,6 +141,8 @@ def person(repeats: int) -> dict:
         "targets": {},
         "floors": {k: round(statistics.median(times[k]) / base, 2) for k in FLOORS},
         "user_install": {k: round(statistics.median(times[k]) / base, 2) for k in user},
+        "jit_cache": {k: round(statistics.median(times[k]) / base, 2) for k in jit},
+        "compiled_code": ran_on,
     }
     print(f"python -c 'import numba': {base:.2f} s (median of {repeats})")
     for k in FLOORS:
@@ -145,7 +160,17 @@ def person(repeats: int) -> dict:
     for k, argv in user.items():
         med = statistics.median(times[k])
         print(f"  formflight {' '.join(argv):<22} {med:5.2f} s = {med / base:4.2f}x (user install: no scipy)")
+    for k, argv in jit.items():
+        med = statistics.median(times[k])
+        print(f"  formflight {' '.join(argv):<22} {med:5.2f} s = {med / base:4.2f}x (JIT: FORMFLIGHT_AOT=0)")
+    print(f"  (the simulate runs above ran on: {ran_on})")
     return out
+
+
+def _package() -> Path:
+    import formflight
+
+    return Path(formflight.__file__).resolve().parent
 
 
 def main() -> None:

@@ -41,7 +41,7 @@ def module():
     path = aot.module_path()
     if not path.exists():
         r = subprocess.run(
-            [sys.executable, "-m", "formflight.aot_build", "build", "--retry"],
+            [sys.executable, "-m", "formflight.aot_build", "build", "--retry", "--into", str(aot.folder())],
             env=aot._builder_env(),
             capture_output=True,
             text=True,

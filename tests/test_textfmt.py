@@ -84,7 +84,8 @@ def test_the_edges_ties_and_specials_give_pythons_text():
     exponent form, subnormals, the largest double, and not-a-number and infinities in
     the %g columns (Python formats the rows that hold them)."""
     vals = np.array(EDGES + [-v for v in EDGES] + [math.nan, math.inf, -math.inf])
-    table = np.column_stack([np.abs(vals) % 1e12, np.zeros_like(vals), vals, vals * 10, vals / 10])
+    with np.errstate(invalid="ignore", over="ignore"):  # inf % x, the largest double * 10
+        table = np.column_stack([np.abs(vals) % 1e12, np.zeros_like(vals), vals, vals * 10, vals / 10])
     formats = ["%.4f", "%d", "%.7g", "%.7g", "%.7g"]
     assert compiled_text(table, formats) == python_text(table, formats)
 

@@ -271,7 +271,7 @@ def build(timeout_s: float = 1800.0) -> tuple[bool, str]:
         return True, "already built"
     t0 = time.perf_counter()
     r = subprocess.run(
-        [sys.executable, "-m", "formflight.aot_build", "build", "--retry"],
+        [sys.executable, "-m", "formflight.aot_build", "build", "--retry", "--into", str(folder())],
         env=_builder_env(),
         stdin=subprocess.DEVNULL,
         capture_output=True,
@@ -297,7 +297,7 @@ def start_background_build() -> bool:
         return False
     try:
         p = subprocess.Popen(
-            [sys.executable, "-m", "formflight.aot_build", "build", "--background"],
+            [sys.executable, "-m", "formflight.aot_build", "build", "--background", "--into", str(folder())],
             env=_builder_env(),
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,

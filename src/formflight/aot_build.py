@@ -76,8 +76,15 @@ def _build_main(argv: list[str]) -> int:
     ap.add_argument("action", choices=["build"])
     ap.add_argument("--background", action="store_true", help="lowest CPU priority; leave if busy")
     ap.add_argument("--retry", action="store_true", help="build again after a failed build")
+    ap.add_argument(
+        "--into",
+        help="the folder the caller expects (formflight.aot.folder()): refused if the sources differ",
+    )
     args = ap.parse_args(argv)
     d = folder()
+    if args.into and Path(args.into) != d:  # the sources changed since the caller looked
+        print(f"formflight changed since {args.into} was asked for (now {d}): not built", file=sys.stderr)
+        return 1
     d.mkdir(parents=True, exist_ok=True)
     if args.background:
         with contextlib.suppress(OSError):

@@ -9,7 +9,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from rich.markup import escape
 from rich.table import Table
@@ -89,6 +89,20 @@ def output_dir(path: str, option: str = "--out") -> Path:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    drawing = None
+    if not args.no_plots:  # a process that imports matplotlib while this one simulates
+        from .studies import drawing as _drawing
+
+        drawing = _drawing.start()
+    try:
+        return _simulate(args, drawing)
+    except BaseException:
+        if drawing is not None:
+            drawing.cancel()
+        raise
+
+
+def _simulate(args: argparse.Namespace, drawing: Any) -> int:
     from .precompile import begin, cache_is_warm
 
     if not cache_is_warm():
@@ -126,13 +140,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     # which compiled code ran: formflight.aot's module alone, or numba's JIT (its cache)
     metrics["timing"]["compiled_code"] = "numba JIT" if "numba" in sys.modules else "ahead-of-time module"
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    if drawing is not None:
+        drawing.draw(res.log, out)  # first: the figures take longest
     writing = start_write_log(res.log, out)  # the CSVs are written while the figures are drawn
     figures = []
-    if not args.no_plots:
-        from .studies.plots import paper_figures  # matplotlib: imported only when plotting
+    if not args.no_plots and drawing is None:
+        from .studies.drawing import figures as draw_here  # matplotlib: imported only when plotting
 
-        figures = paper_figures(res.log, out)
-    files = writing.wait() + figures
+        figures = draw_here(res.log, out)
+    files = writing.wait() + (drawing.wait() if drawing is not None else figures)
     for table in summary_tables(metrics):
         console.print(table)
     fl = metrics["flight"]
@@ -490,7 +506,8 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser(
         "warm",
         help="compile everything ahead of time (simulator, ground station, simulated lab) into the "
-        "cache, so that no later command compiles: before a lab session, or after installing",
+        "cache, and build the ahead-of-time module, so that no later command compiles: before a lab "
+        "session, or after installing",
     )
     w.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
     w.set_defaults(func=_cmd_warm)
@@ -536,6 +553,15 @@ def _cmd_warm(args: argparse.Namespace) -> int:
         console.print(f"simulated lab skipped: {escape(str(exc))}")
     state = "compiled" if cold else "already cached (loaded)"
     console.print(f"{', '.join(done)}: {state} in {time.perf_counter() - t0:.1f} s")
+    from . import aot
+
+    if aot.enabled() and not aot.module_path().exists():
+        console.print("building the ahead-of-time module (simulate without numba; once per version) ...")
+    ok, how = aot.build()
+    if ok:
+        console.print(f"ahead-of-time module: {how} ({aot.module_path().parent})")
+    else:
+        console.print(f"ahead-of-time module: not built: {escape(how)}; commands run on the JIT cache")
     return 0
 
 

@@ -1,0 +1,176 @@
+"""The paper's figures drawn beside the simulation, in other processes (issue 13).
+
+Importing matplotlib costs about as much as importing numba, and drawing the three figures
+about twice that, all in one process after the run. :func:`start` forks a drawing process
+*before* the run (Linux, and only while this process has no other thread, as
+:func:`formflight.log.start_write_log` forks its CSV writers): it imports
+:mod:`formflight.studies.plots` (matplotlib) while this process loads the scenario and
+simulates, then :meth:`Drawing.draw` hands it the log (a pickle in a temporary file of the
+output folder, so that neither side waits on the other's pipe) and it draws the three
+figures on three processes (itself and two forks of itself, each with matplotlib already
+imported). The code that draws is :func:`formflight.studies.plots.paper_figures`'s, figure
+by figure, so the PNG files are the same bytes (``tests/test_drawing.py``).
+
+Anywhere else, :func:`start` returns None and the caller draws in-process
+(:func:`figures`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import pickle
+import signal
+import sys
+import tempfile
+import threading
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from ..log import FlightLog
+
+#: the figures of :func:`formflight.studies.plots.paper_figures`, in its order: (file, axis
+#: or None for the XY trajectory)
+FIGURES = (("trajectory.png", None), ("x_position.png", "x"), ("y_position.png", "y"))
+
+
+def _draw_one(log: FlightLog, out_dir: Path, name: str, axis: str | None, position: str) -> Path:
+    from .plots import plot_axis, plot_trajectory
+
+    if axis is None:
+        return plot_trajectory(log, out_dir / name, position)
+    return plot_axis(log, axis, out_dir / name, position)
+
+
+def figures(log: FlightLog, out_dir: Path, position: str = "true") -> list[Path]:
+    """The paper's figures drawn here (:func:`formflight.studies.plots.paper_figures`)."""
+    from .plots import paper_figures
+
+    return paper_figures(log, out_dir, position)
+
+
+@dataclass
+class Drawing:
+    """A drawing process started by :func:`start`: :meth:`draw` once, then :meth:`wait`
+    (or :meth:`cancel`)."""
+
+    pid: int
+    to_child: int  # a pipe: the path of the log's pickle, then closed
+    from_child: int  # a pipe: the child's result (JSON), then closed
+    sent: bool = False
+
+    def draw(self, log: FlightLog, out_dir: Path, position: str = "true") -> None:
+        """Give the process the log and the folder: it draws from now on."""
+        out_dir.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".figures-", suffix=".pickle", dir=out_dir)
+        with os.fdopen(fd, "wb") as fh:
+            pickle.dump((log, str(out_dir), position), fh, protocol=pickle.HIGHEST_PROTOCOL)
+        os.write(self.to_child, tmp.encode())
+        os.close(self.to_child)
+        self.sent = True
+
+    def wait(self) -> list[Path]:
+        """The figures' paths once drawn; OSError if the drawing process failed (its
+        traceback went to stderr)."""
+        data = _read_all(self.from_child)
+        os.close(self.from_child)
+        _, status = os.waitpid(self.pid, 0)
+        try:
+            result = json.loads(data or b"{}")
+        except ValueError:
+            result = {}
+        if os.waitstatus_to_exitcode(status) != 0 or "paths" not in result:
+            raise OSError(f"drawing the figures failed: {result.get('error', 'see the error above')}")
+        return [Path(p) for p in result["paths"]]
+
+    def cancel(self) -> None:
+        """End the process without figures (the command failed before its run was done)."""
+        with contextlib.suppress(OSError):
+            os.kill(self.pid, signal.SIGKILL)
+        for fd in (self.from_child,) if self.sent else (self.to_child, self.from_child):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(self.pid, 0)
+
+
+def start() -> Drawing | None:
+    """Fork the drawing process (it imports matplotlib now), or None where forking is not
+    safe or possible (not Linux, or another thread runs)."""
+    if sys.platform != "linux" or threading.active_count() != 1:
+        return None
+    r_path, w_path = os.pipe()
+    r_res, w_res = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the drawing process: never returns
+        os.close(w_path)
+        os.close(r_res)
+        code = 1
+        try:
+            code = _child(r_path, w_res)
+        except BaseException:
+            traceback.print_exc()
+        finally:
+            os._exit(code)
+    os.close(r_path)
+    os.close(w_res)
+    return Drawing(pid, w_path, r_res)
+
+
+def _read_all(fd: int) -> bytes:
+    chunks: list[bytes] = []
+    while True:
+        b = os.read(fd, 65536)
+        if not b:
+            return b"".join(chunks)
+        chunks.append(b)
+
+
+def _child(r_path: int, w_res: int) -> int:
+    """Import matplotlib, wait for the log, draw the first figure here and each other on a
+    fork of this process; report the paths (or the error) on ``w_res``."""
+    from . import plots  # noqa: F401  (matplotlib, while the parent simulates)
+
+    tmp = _read_all(r_path).decode()
+    os.close(r_path)
+    if not tmp:  # cancelled
+        os.close(w_res)
+        return 0
+    try:
+        with open(tmp, "rb") as fh:
+            log, out, position = pickle.load(fh)
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+    out_dir = Path(out)
+    forks = []
+    for name, axis in FIGURES[1:]:
+        pid = os.fork()
+        if pid == 0:
+            code = 1
+            try:
+                _draw_one(log, out_dir, name, axis, position)
+                code = 0
+            except BaseException:
+                traceback.print_exc()
+            finally:
+                os._exit(code)
+        forks.append(pid)
+    error = None
+    try:
+        _draw_one(log, out_dir, *FIGURES[0], position)
+    except Exception as exc:
+        traceback.print_exc()
+        error = f"{FIGURES[0][0]}: {exc}"
+    for pid, (name, _) in zip(forks, FIGURES[1:], strict=True):
+        _, status = os.waitpid(pid, 0)
+        if os.waitstatus_to_exitcode(status) != 0 and error is None:
+            error = f"{name}: see the error above"
+    result = {"error": error} if error else {"paths": [str(out_dir / name) for name, _ in FIGURES]}
+    os.write(w_res, json.dumps(result).encode())
+    os.close(w_res)
+    return 0 if error is None else 1
