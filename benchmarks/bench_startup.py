@@ -12,12 +12,18 @@ folder), then a second fresh process on the same (now warm) cache:
   ``simulate`` separately (the helper process starts when the first world is built).
 
 Both with the default two-process compile (``formflight.precompile``) and with
-``FORMFLIGHT_PRECOMPILE=0`` (one process).
+``FORMFLIGHT_PRECOMPILE=0`` (one process), on the JIT alone (``FORMFLIGHT_AOT=0``). Then a
+new user's first run with the defaults (:func:`first_run_with_aot`): the JIT compiles, the
+ahead-of-time module (``formflight.aot``) builds in the background behind it, and the
+second run uses it.
 
 First, what a person waits for on a warm cache (:data:`PERSON`): ``--help``, a usage error,
 ``simulate --no-plots`` and ``simulate`` (the paper scenario with its figures), each as a
 ratio to ``python -c "import numba"`` timed in the same run, interleaved, so that the ratios
-hold on any machine. Writes benchmarks/results/startup.json (``--skip-cold``:
+hold on any machine. "Warm" is what ``formflight warm`` leaves (the JIT cache and the
+ahead-of-time module), with formflight's bytecode written as an install leaves it; the
+same commands are also timed on the JIT alone (``FORMFLIGHT_AOT=0``) and as a user's
+install without scipy. Writes benchmarks/results/startup.json (``--skip-cold``:
 startup_person.json).
 """
 
@@ -51,7 +57,53 @@ print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "first_simulate_s": t3
 
 
 def _env(cache: str, precompile: bool) -> dict:
-    return dict(os.environ, NUMBA_CACHE_DIR=cache, FORMFLIGHT_PRECOMPILE="1" if precompile else "0")
+    """The JIT alone (``FORMFLIGHT_AOT=0``: no ahead-of-time module is loaded nor built),
+    compiling into the empty ``cache``."""
+    return dict(
+        os.environ,
+        NUMBA_CACHE_DIR=cache,
+        FORMFLIGHT_PRECOMPILE="1" if precompile else "0",
+        FORMFLIGHT_AOT="0",
+    )
+
+
+def first_run_with_aot(base: str, out: str) -> dict:
+    """What a new user gets: an empty cache base (``FORMFLIGHT_CACHE_DIR``), the default
+    settings. The first run compiles on the JIT and starts the background build of the
+    ahead-of-time module; this waits for it (polling its file), then times a second run."""
+    env = dict(os.environ, FORMFLIGHT_CACHE_DIR=base)
+    env.pop("NUMBA_CACHE_DIR", None)
+    env.pop("FORMFLIGHT_AOT", None)
+    cmd = [sys.executable, "-m", "formflight.cli", "simulate", "--duration", "20", "--no-plots", "--out", out]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    first = time.perf_counter() - t0
+    where = subprocess.run(
+        [sys.executable, "-c", "from formflight import aot; print(aot.module_path())"],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    module = Path(where)
+    deadline = time.perf_counter() + 900.0
+    while not module.exists() and not (module.parent / "failed.txt").exists():
+        if time.perf_counter() > deadline:
+            raise RuntimeError("the background build did not finish in 15 min")
+        time.sleep(0.5)
+    waited = time.perf_counter() - t0 - first
+    info = json.loads((module.parent / "build.json").read_text()) if module.exists() else {}
+    t1 = time.perf_counter()
+    subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    second = time.perf_counter() - t1
+    ran_on = json.loads((Path(out) / "metrics.json").read_text())["timing"]["compiled_code"]
+    return {
+        "first_s": first,
+        "build_done_after_s": waited,
+        "build_s": info.get("built_s"),
+        "second_s": second,
+        "second_ran_on": ran_on,
+    }
 
 
 def run_cli(cache: str, precompile: bool, out: str) -> float:
@@ -222,6 +274,17 @@ def main() -> None:
         f"first-run compile: {results['two_processes']['cli_compile_s']:.2f} s with the helper process "
         f"(default), {results['one_process']['cli_compile_s']:.2f} s in one process"
     )
+    aot_runs = []
+    for _ in range(args.repeats):
+        with tempfile.TemporaryDirectory() as base, tempfile.TemporaryDirectory() as out:
+            aot_runs.append(first_run_with_aot(base, out))
+    results["with_aot_build"] = aot_runs
+    for r in aot_runs:
+        print(
+            f"  new user: first run {r['first_s']:.2f} s (the JIT; the ahead-of-time build starts behind "
+            f"it), module built {r['build_s']} s later (done {r['build_done_after_s']:.1f} s after the "
+            f"first run), second run {r['second_s']:.2f} s on the {r['second_ran_on']}"
+        )
     p = write_json("startup", {**results, "compile_s": results["two_processes"]["cli_compile_s"]})
     print(f"wrote {p}")
 
