@@ -282,8 +282,8 @@ def main() -> None:
     for r in aot_runs:
         print(
             f"  new user: first run {r['first_s']:.2f} s (the JIT; the ahead-of-time build starts behind "
-            f"it), module built {r['build_s']} s later (done {r['build_done_after_s']:.1f} s after the "
-            f"first run), second run {r['second_s']:.2f} s on the {r['second_ran_on']}"
+            f"it), module built in {r['build_s']} s (done {r['build_done_after_s']:.1f} s after the "
+            f"first run ended), second run {r['second_s']:.2f} s on the {r['second_ran_on']}"
         )
     p = write_json("startup", {**results, "compile_s": results["two_processes"]["cli_compile_s"]})
     print(f"wrote {p}")

@@ -227,3 +227,33 @@ def test_the_modules_folder_is_keyed_by_the_source(monkeypatch):
     here = aot.folder()
     monkeypatch.setattr(aot.cache, "source_hash", lambda: "0" * 40)
     assert aot.folder() != here and aot.folder().name == here.name
+
+
+STATION = r"""
+import sys
+from formflight import _jit
+from formflight.scenario import load_scenario
+from formflight.worlds import station
+from formflight.worlds.packing import setup
+assert "numba" not in sys.modules and not _jit.active()
+assert type(station.consume_sample) is _jit.Kernel
+station.warm_kernels(setup(load_scenario("paper")))  # none of these is exported
+assert _jit.active() and "numba" in sys.modules
+assert type(station.consume_sample).__name__ == "CPUDispatcher", type(station.consume_sample)
+print("ok")
+"""
+
+
+def test_the_ground_stations_kernels_switch_to_the_jit(module):
+    """With the module on, the station's controller (not exported) imports numba at its
+    warm-up, before any vehicle is contacted, and from then on its names are numba's
+    dispatchers (no per-call detour through the lazy kernels)."""
+    r = subprocess.run(
+        [sys.executable, "-c", STATION],
+        env=_env(True),
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-3000:]

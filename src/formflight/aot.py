@@ -23,8 +23,8 @@ base folder, so that a new version, a numpy or numba upgrade or another machine 
 folder never loads a module built for something else.
 
 When: ``formflight warm`` builds it in the foreground; any command that runs the JIT while
-it is missing starts the build in the background (a detached process at the lowest CPU
-priority, about 20 s of one core; once per folder: a failed build leaves ``failed.txt``
+it is missing starts the build in the background as it exits (a detached process at the
+lowest CPU priority, about 20 s of one core; once per folder: a failed build leaves ``failed.txt``
 and is retried only by ``formflight warm``). ``FORMFLIGHT_AOT=0`` turns it off (no module
 loaded, no build started); the test suite sets it (``tests/conftest.py``) except in
 ``tests/test_aot.py``. A build needs a C compiler (``cc``) and Python's headers; without
@@ -287,6 +287,17 @@ def build(timeout_s: float = 1800.0) -> tuple[bool, str]:
 
 
 _started: list[subprocess.Popen] = []
+_at_exit: list[bool] = []
+
+
+def build_when_done() -> None:
+    """Start the background build (:func:`start_background_build`) when this process exits,
+    so that it takes no CPU from the command that ran the JIT (once per process)."""
+    if not _at_exit and enabled():
+        import atexit
+
+        _at_exit.append(True)
+        atexit.register(start_background_build)
 
 
 def start_background_build() -> bool:

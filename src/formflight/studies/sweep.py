@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import aot
 from ..scenario import Scenario, ScenarioError, load_scenario, with_overrides
 from ..worlds.batch import run_one
 from .metrics import column_value, flatten_metrics
@@ -236,6 +237,8 @@ def run_sweep(
     cluster. ``stop_after`` ends after that many new runs (used to test resuming).
     """
     out.mkdir(parents=True, exist_ok=True)
+    if scheduler is None:  # local workers: without the ahead-of-time module, build it after
+        aot.build_when_done()
     base = load_scenario(spec.scenario)
     points = expand_points(spec)
     jobs = [(run_id(p, spec.seed0 + s), p, spec.seed0 + s) for p in points for s in range(spec.seeds)]

@@ -633,7 +633,7 @@ def compiled_advance(w: World) -> Callable[..., None]:
                     )
                     _entry = _jit.dispatcher(advance).compile(advance_signature(w))
                     precompile.mark_used()
-                    aot.start_background_build()  # the next commands may need no numba at all
+                    aot.build_when_done()  # the next commands may need no numba at all
     return _entry
 
 
