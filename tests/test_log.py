@@ -60,7 +60,7 @@ def test_background_writers_write_the_same_files(paper_run, tmp_path):
     res, _ = paper_run
     write_log(res.log, tmp_path / "here")
     (pids, names), _ = _background(tmp_path / "here" / "log.npz", tmp_path / "forked")
-    assert int(pids) == len(res.log.names)  # one writer process per vehicle's CSV
+    assert int(pids) == len(res.log.names) + 1  # one writer per vehicle's CSV, one for the rest
     assert set(names.split(",")) == {p.name for p in (tmp_path / "here").iterdir()}
     for p in (tmp_path / "here").iterdir():
         assert (tmp_path / "forked" / p.name).read_bytes() == p.read_bytes(), p.name

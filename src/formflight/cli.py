@@ -91,6 +91,8 @@ def output_dir(path: str, option: str = "--out") -> Path:
 def cmd_simulate(args: argparse.Namespace) -> int:
     drawing = None
     if not args.no_plots:  # a process that imports matplotlib while this one simulates
+        import numpy  # noqa: F401  (both need it: imported once, before the fork)
+
         from .studies import drawing as _drawing
 
         drawing = _drawing.start()
@@ -134,15 +136,15 @@ def _simulate(args: argparse.Namespace, drawing: Any) -> int:
         res = simulate(
             sc, log_hz=args.log_hz, progress=lambda done, total: prog.update(task, completed=done / total)
         )
+    if drawing is not None:
+        drawing.draw(res.log, out)  # first: the figures take longest
+    writing = start_write_log(res.log, out)  # the CSVs are written while the metrics are computed
     metrics = compute_metrics(res.log, res.wall_s, res.sim_s)
     metrics["timing"]["physics_steps"] = res.physics_steps
     metrics["timing"]["compile_or_load_s"] = res.prepare_s
     # which compiled code ran: formflight.aot's module alone, or numba's JIT (its cache)
     metrics["timing"]["compiled_code"] = "numba JIT" if "numba" in sys.modules else "ahead-of-time module"
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    if drawing is not None:
-        drawing.draw(res.log, out)  # first: the figures take longest
-    writing = start_write_log(res.log, out)  # the CSVs are written while the figures are drawn
     figures = []
     if not args.no_plots and drawing is None:
         from .studies.drawing import figures as draw_here  # matplotlib: imported only when plotting

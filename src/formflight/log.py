@@ -12,11 +12,13 @@ row per vehicle per log tick, plus an event table. On disk (``write_log``):
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import os
 import sys
 import threading
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -101,16 +103,16 @@ class LogWrite:
     """A log being written (:func:`start_write_log`): :meth:`wait` for its files."""
 
     paths: list[Path]
-    pids: dict[int, Path] = field(default_factory=dict)  # writer process -> the file it writes
+    pids: dict[int, tuple[Path, ...]] = field(default_factory=dict)  # writer process -> its files
 
     def wait(self) -> list[Path]:
         """Wait until every file is written; return the paths. Raises OSError naming the
         files whose writer failed (its traceback went to stderr)."""
-        failed = []
-        for pid, path in self.pids.items():
+        failed: list[str] = []
+        for pid, paths in self.pids.items():
             _, status = os.waitpid(pid, 0)
             if os.waitstatus_to_exitcode(status) != 0:
-                failed.append(path.name)
+                failed.extend(p.name for p in paths)
         self.pids = {}
         if failed:
             raise OSError(f"writing {', '.join(failed)} failed (see the error above)")
@@ -121,37 +123,46 @@ def start_write_log(log: FlightLog, out_dir: Path, background: bool = True) -> L
     """Start writing the files of :func:`write_log`; the caller goes on (metrics, figures)
     and calls :meth:`LogWrite.wait` before it reports them.
 
-    The CSV rows are formatted at about 0.15 s per vehicle of a paper run (numpy formats
-    each value with ``%.7g`` under the interpreter lock), so with ``background`` on Linux
-    each vehicle's CSV is written by a forked child process, in parallel with each other
-    and with the caller. Elsewhere (no ``fork``, or other threads running, which a fork
-    could copy mid-operation) everything is written here before this returns."""
+    The CSV rows of a paper run take about 0.06 s per vehicle to format (0.14 s with
+    ``numpy.savetxt``, without the ahead-of-time module), and ``log.npz`` some 10 MB to
+    write, so with ``background`` on Linux each vehicle's CSV, and ``log.npz`` with
+    ``events.csv``, is written by a forked child process, in parallel with each other and
+    with the caller. Elsewhere (no ``fork``, or other threads running, which a fork could
+    copy mid-operation) everything is written here before this returns."""
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_paths = [out_dir / f"log_{name}.csv" for name in log.names]
-    pids: dict[int, Path] = {}
+    ev_path = out_dir / "events.csv"
+    npz_path = out_dir / "log.npz"
+    jobs: list[tuple[tuple[Path, ...], Callable[[], None]]] = [
+        ((path,), functools.partial(_write_vehicle_csv, log, k, path)) for k, path in enumerate(csv_paths)
+    ]
+    jobs.append(((npz_path, ev_path), functools.partial(_write_arrays_and_events, log, npz_path, ev_path)))
+    pids: dict[int, tuple[Path, ...]] = {}
     forking = background and sys.platform == "linux" and threading.active_count() == 1
-    for k, path in enumerate(csv_paths):
+    for paths, job in jobs:
         pid = os.fork() if forking else -1
-        if pid == 0:  # the child: write one file, exit without running the parent's atexit
+        if pid == 0:  # the child: write its files, exit without running the parent's atexit
             code = 1
             try:
-                _write_vehicle_csv(log, k, path)
+                job()
                 code = 0
             except BaseException:
                 traceback.print_exc()
             finally:
                 os._exit(code)
         if pid > 0:
-            pids[pid] = path
+            pids[pid] = paths
         else:
-            _write_vehicle_csv(log, k, path)
-    ev_path = out_dir / "events.csv"
+            job()
+    return LogWrite([*csv_paths, ev_path, npz_path], pids)
+
+
+def _write_arrays_and_events(log: FlightLog, npz_path: Path, ev_path: Path) -> None:
     with ev_path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["t", "vehicle", "event", "value"])
         for t, v, e, val in log.events:
             w.writerow([f"{t:.4f}", v, e, val])
-    npz_path = out_dir / "log.npz"
     np.savez(
         npz_path,
         t=log.t,
@@ -161,7 +172,6 @@ def start_write_log(log: FlightLog, out_dir: Path, background: bool = True) -> L
         meta=json.dumps(log.meta),
         events=json.dumps(log.events),
     )
-    return LogWrite([*csv_paths, ev_path, npz_path], pids)
 
 
 def _write_vehicle_csv(log: FlightLog, k: int, path: Path) -> None:

@@ -1,22 +1,33 @@
 """The paper's figures (VII: XY paths; VIII, IX: x(t), y(t)) and comparison plots.
 
 Line styles follow the paper: leader solid, follower dashed, follower reference dotted.
-Matplotlib with the Agg backend, PNG files.
+Matplotlib's object API on the Agg canvas (no pyplot), PNG files.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from ..log import LF, FlightLog
 
-COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+COLORS = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
+
+
+def _figure(
+    figsize: tuple[float, float], rows: int = 1, cols: int = 1, sharey: bool = False
+) -> tuple[Figure, Any]:
+    """A figure on the Agg canvas and its axes, as ``pyplot.subplots`` gives them, without
+    pyplot (its import and its figure registry: nothing to close; the files are the same
+    bytes)."""
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(rows, cols, sharey=sharey, squeeze=True)
 
 
 def _flight_mask(log: FlightLog) -> np.ndarray:
@@ -32,7 +43,7 @@ def _pos(log: FlightLog, k: int, position: str) -> np.ndarray:
 def plot_trajectory(log: FlightLog, path: Path, position: str = "true") -> Path:
     """Figure VII: XY paths over the formation phase, with the arena outline."""
     mask = _flight_mask(log)
-    fig, ax = plt.subplots(figsize=(6.4, 6.0))
+    fig, ax = _figure((6.4, 6.0))
     ar = log.meta["arena"]
     ax.plot(
         [ar["x"][0], ar["x"][1], ar["x"][1], ar["x"][0], ar["x"][0]],
@@ -61,14 +72,13 @@ def plot_trajectory(log: FlightLog, path: Path, position: str = "true") -> Path:
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 
 def plot_axis(log: FlightLog, axis: str, path: Path, position: str = "true") -> Path:
     """Figures VIII / IX: x(t) or y(t) of every vehicle and each follower's reference."""
     a = {"x": 0, "y": 1}[axis]
-    fig, ax = plt.subplots(figsize=(8.0, 4.0))
+    fig, ax = _figure((8.0, 4.0))
     t = log.t
     for k, name in enumerate(log.names):
         c = COLORS[k % len(COLORS)]
@@ -90,7 +100,6 @@ def plot_axis(log: FlightLog, axis: str, path: Path, position: str = "true") -> 
     ax.grid(True, alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 
@@ -109,7 +118,7 @@ def bar_chart(
 ) -> Path:
     """Grouped horizontal bars: one panel per metric, mean with std error bars per name."""
     k = len(series)
-    fig, axes = plt.subplots(1, k, figsize=(3.6 * k, 0.45 * len(names) + 1.6), sharey=True)
+    fig, axes = _figure((3.6 * k, 0.45 * len(names) + 1.6), 1, k, sharey=True)
     axes = np.atleast_1d(axes)
     y = np.arange(len(names))
     for ax, (label, (mean, std)) in zip(axes, series.items(), strict=True):
@@ -124,13 +133,12 @@ def bar_chart(
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 
 def spectra_plot(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str) -> Path:
     """Overlaid PSDs (log-log) of the commanded acceleration."""
-    fig, ax = plt.subplots(figsize=(7.0, 4.2))
+    fig, ax = _figure((7.0, 4.2))
     for k, (name, (f, p)) in enumerate(curves.items()):
         sel = f > 0
         ax.loglog(f[sel], p[sel], color=COLORS[k % len(COLORS)], lw=1.1, label=name)
@@ -142,7 +150,6 @@ def spectra_plot(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, t
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 
@@ -155,7 +162,7 @@ def line_plot(
     title: str,
 ) -> Path:
     """Metric against one swept axis: mean with std band per series."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = _figure((6.4, 4.0))
     for k, (name, (m, s)) in enumerate(ys.items()):
         c = COLORS[k % len(COLORS)]
         ax.plot(x, m, "o-", color=c, label=name)
@@ -168,7 +175,6 @@ def line_plot(
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 
@@ -176,7 +182,7 @@ def heat_map(
     xv: np.ndarray, yv: np.ndarray, z: np.ndarray, xlabel: str, ylabel: str, zlabel: str, path: Path
 ) -> Path:
     """Metric over two swept axes (z has shape (len(yv), len(xv)))."""
-    fig, ax = plt.subplots(figsize=(6.4, 5.0))
+    fig, ax = _figure((6.4, 5.0))
     im = ax.imshow(z, origin="lower", aspect="auto", cmap="viridis")
     ax.set_xticks(range(len(xv)))
     ax.set_xticklabels([f"{v:.3g}" for v in xv], fontsize=8)
@@ -190,5 +196,4 @@ def heat_map(
     fig.colorbar(im, ax=ax, label=zlabel)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
