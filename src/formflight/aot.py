@@ -269,6 +269,7 @@ def build(timeout_s: float = 1800.0) -> tuple[bool, str]:
         return False, "off (FORMFLIGHT_AOT=0 or NUMBA_DISABLE_JIT=1)"
     if module_path().exists():
         return True, "already built"
+    running = status() == "building"  # a background build: this waits for it
     t0 = time.perf_counter()
     r = subprocess.run(
         [sys.executable, "-m", "formflight.aot_build", "build", "--retry", "--into", str(folder())],
@@ -280,7 +281,8 @@ def build(timeout_s: float = 1800.0) -> tuple[bool, str]:
         check=False,
     )
     if module_path().exists():
-        return True, f"built in {time.perf_counter() - t0:.1f} s"
+        how = "finished by the background build after" if running else "built in"
+        return True, f"{how} {time.perf_counter() - t0:.1f} s"
     fail = folder() / FAILED
     why = fail.read_text().strip() if fail.exists() else (r.stderr.strip().splitlines() or ["no output"])[-1]
     return False, why

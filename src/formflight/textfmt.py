@@ -30,24 +30,28 @@ _PYTHON = {FIXED4: "%.4f", INTEGER: "%d", GENERAL7: "%.7g"}
 _WIDTH = 16
 
 _POW10 = np.array([10.0**k for k in range(23)])  # exact: every power of ten up to 1e22 is a double
+_IPOW10 = np.array([10**k for k in range(19)], dtype=np.uint64)
+_LOG10_2 = 0.30102999566398120
 
 
 @inline_kernel
 def _digits(out: np.ndarray, pos: int, n: int, width: int) -> int:
     """Write the integer ``n`` >= 0 with exactly ``width`` digits (zeros in front)."""
+    u = np.uint64(n)  # unsigned: a division by 10 without Python's floor correction
+    ten = np.uint64(10)
     for j in range(width - 1, -1, -1):
-        out[pos + j] = 48 + n % 10
-        n //= 10
+        q = u // ten
+        out[pos + j] = 48 + (u - q * ten)
+        u = q
     return pos + width
 
 
 @inline_kernel
 def _int_text(out: np.ndarray, pos: int, n: int) -> int:
     """Write the integer ``n`` >= 0 with no zeros in front."""
+    u = np.uint64(n)
     w = 1
-    m = n
-    while m >= 10:
-        m //= 10
+    while w < 19 and u >= _IPOW10[w]:
         w += 1
     return _digits(out, pos, n, w)
 
@@ -86,9 +90,10 @@ def _general7(out: np.ndarray, pos: int, x: float) -> int:
     if a == 0.0:
         out[pos] = 48
         return pos + 1
-    e = int(math.floor(math.log10(a)))
+    # the decimal exponent from the binary one: at most one off, which the loop corrects
+    e = int(math.floor((math.frexp(a)[1] - 1) * _LOG10_2))
     n = -1
-    for _ in range(3):  # log10 may be one off near a power of ten: correct and retry
+    for _ in range(3):
         y = _scaled(a, 6 - e)
         if y < 0.0:
             return -1
@@ -107,9 +112,12 @@ def _general7(out: np.ndarray, pos: int, x: float) -> int:
         e += 1
     # the seven digits, then what %g keeps of them (no trailing zeros, no lone point)
     keep = 7
-    while keep > 1 and n % 10 == 0:
-        n //= 10
+    u = np.uint64(n)
+    ten = np.uint64(10)
+    while keep > 1 and u % ten == 0:
+        u //= ten
         keep -= 1
+    n = int(u)
     if -4 <= e < 7:
         if e >= 0:
             if keep <= e + 1:  # an integer: its digits and the zeros up to the point
@@ -118,10 +126,11 @@ def _general7(out: np.ndarray, pos: int, x: float) -> int:
                     out[pos] = 48
                     pos += 1
                 return pos
-            head = n // 10 ** (keep - e - 1)
+            scale = int(_IPOW10[keep - e - 1])
+            head = n // scale
             pos = _int_text(out, pos, head)
             out[pos] = 46  # '.'
-            return _digits(out, pos + 1, n - head * 10 ** (keep - e - 1), keep - e - 1)
+            return _digits(out, pos + 1, n - head * scale, keep - e - 1)
         out[pos] = 48
         out[pos + 1] = 46
         pos += 2
@@ -129,12 +138,13 @@ def _general7(out: np.ndarray, pos: int, x: float) -> int:
             out[pos] = 48
             pos += 1
         return _digits(out, pos, n, keep)
-    lead = n // 10 ** (keep - 1)
+    scale = int(_IPOW10[keep - 1])
+    lead = n // scale
     out[pos] = 48 + lead
     pos += 1
     if keep > 1:
         out[pos] = 46
-        pos = _digits(out, pos + 1, n - lead * 10 ** (keep - 1), keep - 1)
+        pos = _digits(out, pos + 1, n - lead * scale, keep - 1)
     out[pos] = 101  # 'e'
     out[pos + 1] = 45 if e < 0 else 43
     pos += 2
