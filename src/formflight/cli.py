@@ -150,8 +150,7 @@ def _simulate(args: argparse.Namespace, drawing: Any) -> int:
         from .studies.drawing import figures as draw_here  # matplotlib: imported only when plotting
 
         figures = draw_here(res.log, out)
-    files = writing.wait() + (drawing.wait() if drawing is not None else figures)
-    for table in summary_tables(metrics):
+    for table in summary_tables(metrics):  # while the log files and the figures are written
         console.print(table)
     fl = metrics["flight"]
     console.print(
@@ -160,6 +159,7 @@ def _simulate(args: argparse.Namespace, drawing: Any) -> int:
         f"all landed and disarmed: {'yes' if fl['all_landed_disarmed'] else 'NO'}"
         + (f"; left the arena: {', '.join(fl['left_arena'])}" if fl["left_arena"] else "")
     )
+    files = writing.wait() + (drawing.wait() if drawing is not None else figures)
     console.print(f"wrote {out / 'metrics.json'} and {len(files)} more files to {out}/")
     return 0
 

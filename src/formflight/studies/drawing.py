@@ -5,10 +5,10 @@ about twice that, all in one process after the run. :func:`start` forks a drawin
 *before* the run (Linux, and only while this process has no other thread, as
 :func:`formflight.log.start_write_log` forks its CSV writers): it imports
 :mod:`formflight.studies.plots` (matplotlib) while this process loads the scenario and
-simulates, then :meth:`Drawing.draw` hands it the log (a pickle in a temporary file of the
-output folder, so that neither side waits on the other's pipe) and it draws the three
-figures on three processes (itself and two forks of itself, each with matplotlib already
-imported). The code that draws is :func:`formflight.studies.plots.paper_figures`'s, figure
+simulates, and forks a worker per figure after the first (matplotlib already imported).
+Then :meth:`Drawing.draw` hands over the log (a pickle in a temporary file of the output
+folder, so that neither side waits on the other's pipe) and the three figures are drawn at
+once, on three processes. The code that draws is :func:`formflight.studies.plots.paper_figures`'s, figure
 by figure, so the PNG files are the same bytes (``tests/test_drawing.py``).
 
 Anywhere else, :func:`start` returns None and the caller draws in-process
@@ -131,46 +131,63 @@ def _read_all(fd: int) -> bytes:
 
 
 def _child(r_path: int, w_res: int) -> int:
-    """Import matplotlib, wait for the log, draw the first figure here and each other on a
-    fork of this process; report the paths (or the error) on ``w_res``."""
+    """Import matplotlib, fork one worker per figure after the first (each then waits for
+    the log, so all three start drawing the moment it comes), draw the first figure here;
+    report the paths (or the error) on ``w_res``."""
     from . import plots  # noqa: F401  (matplotlib, while the parent simulates)
 
-    tmp = _read_all(r_path).decode()
-    os.close(r_path)
-    if not tmp:  # cancelled
-        os.close(w_res)
-        return 0
-    try:
-        with open(tmp, "rb") as fh:
-            log, out, position = pickle.load(fh)
-    finally:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-    out_dir = Path(out)
-    forks = []
+    workers = []
     for name, axis in FIGURES[1:]:
+        r, w = os.pipe()
         pid = os.fork()
-        if pid == 0:
+        if pid == 0:  # a figure's worker: never returns
+            os.close(w)
+            for _, earlier in workers:  # the other workers' pipes: theirs to end, not ours
+                os.close(earlier)
             code = 1
             try:
-                _draw_one(log, out_dir, name, axis, position)
-                code = 0
+                tmp = _read_all(r).decode()
+                code = 0 if not tmp else _draw_from(tmp, name, axis)
             except BaseException:
                 traceback.print_exc()
             finally:
                 os._exit(code)
-        forks.append(pid)
+        os.close(r)
+        workers.append((pid, w))
+    tmp = _read_all(r_path).decode()
+    os.close(r_path)
+    for _, w in workers:  # the log's path to every worker (or, cancelled, nothing: they end)
+        if tmp:
+            os.write(w, tmp.encode())
+        os.close(w)
+    if not tmp:
+        for pid, _ in workers:
+            os.waitpid(pid, 0)
+        os.close(w_res)
+        return 0
     error = None
-    try:
-        _draw_one(log, out_dir, *FIGURES[0], position)
-    except Exception as exc:
-        traceback.print_exc()
-        error = f"{FIGURES[0][0]}: {exc}"
-    for pid, (name, _) in zip(forks, FIGURES[1:], strict=True):
+    if _draw_from(tmp, *FIGURES[0]) != 0:
+        error = f"{FIGURES[0][0]}: see the error above"
+    for (pid, _), (name, _) in zip(workers, FIGURES[1:], strict=True):
         _, status = os.waitpid(pid, 0)
         if os.waitstatus_to_exitcode(status) != 0 and error is None:
             error = f"{name}: see the error above"
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
+    out_dir = Path(tmp).parent
     result = {"error": error} if error else {"paths": [str(out_dir / name) for name, _ in FIGURES]}
     os.write(w_res, json.dumps(result).encode())
     os.close(w_res)
     return 0 if error is None else 1
+
+
+def _draw_from(tmp: str, name: str, axis: str | None) -> int:
+    """Draw figure ``name`` from the log's pickle ``tmp``: 0, or 1 (the traceback to stderr)."""
+    try:
+        with open(tmp, "rb") as fh:
+            log, out, position = pickle.load(fh)
+        _draw_one(log, Path(out), name, axis, position)
+    except Exception:
+        traceback.print_exc()
+        return 1
+    return 0
