@@ -47,6 +47,9 @@ def module():
             text=True,
             timeout=1200,
             check=False,
+            # at the lowest priority, as a user's background build: the real-time flights of
+            # the other workers keep their share of the two cores
+            preexec_fn=lambda: os.nice(19),
         )
         failed = aot.folder() / aot.FAILED
         assert path.exists(), (failed.read_text() if failed.exists() else "") + r.stderr[-3000:]
@@ -129,26 +132,12 @@ def test_arguments_that_do_not_fit_an_export_are_refused_by_its_check(monkeypatc
         assert not fits(bad), bad
 
 
-def _simulate(tmp_path, on: bool, *extra: str) -> dict:
-    out = tmp_path / ("aot" if on else "jit")
+def _simulate(tmp_path, on: bool, scenario: str = "paper", duration: str = "15", name: str = "") -> dict:
+    """``formflight simulate`` with the module on or off, into ``tmp_path / name``; its metrics."""
+    out = tmp_path / (name or ("aot" if on else "jit"))
+    cmd = [sys.executable, "-m", "formflight.cli", "simulate", scenario, "--no-plots", "--duration", duration]
     r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "formflight.cli",
-            "simulate",
-            "--no-plots",
-            "--duration",
-            "15",
-            "--out",
-            str(out),
-            *extra,
-        ],
-        env=_env(on),
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
+        [*cmd, "--out", str(out)], env=_env(on), capture_output=True, text=True, timeout=600, check=False
     )
     assert r.returncode == 0, r.stderr[-3000:]
     return json.loads((out / "metrics.json").read_text())
@@ -174,30 +163,7 @@ def test_what_the_module_lacks_runs_on_the_jit_in_the_same_process(module, tmp_p
     numba mid-run, points the kernels at numba's dispatchers and flies: the same metrics as
     with the module off."""
     law = os.path.join(os.path.dirname(__file__), "..", "examples", "consensus.toml")
-    r = {}
-    for on in (True, False):
-        out = tmp_path / f"law-{on}"
-        p = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "formflight.cli",
-                "simulate",
-                law,
-                "--no-plots",
-                "--duration",
-                "25",
-                "--out",
-                str(out),
-            ],
-            env=_env(on),
-            capture_output=True,
-            text=True,
-            timeout=600,
-            check=False,
-        )
-        assert p.returncode == 0, p.stderr[-3000:]
-        r[on] = json.loads((out / "metrics.json").read_text())
+    r = {on: _simulate(tmp_path, on, law, "25", f"law-{on}") for on in (True, False)}
     assert r[True]["timing"]["compiled_code"] == "numba JIT"
     r[True].pop("timing")
     r[False].pop("timing")

@@ -136,7 +136,7 @@ def _child(r_path: int, w_res: int) -> int:
     report the paths (or the error) on ``w_res``."""
     from . import plots  # noqa: F401  (matplotlib, while the parent simulates)
 
-    workers = []
+    workers: list[tuple[int, int]] = []
     for name, axis in FIGURES[1:]:
         r, w = os.pipe()
         pid = os.fork()
