@@ -30,6 +30,14 @@ from formflight.worlds.sim import build_world
 pytestmark = pytest.mark.xdist_group("aot")  # one worker builds it and runs these
 
 
+def _lowest_priority() -> None:
+    """These runs' processes (the build, the CLI runs) at the lowest CPU priority: the suite's
+    real-time flights on the other workers keep their share of the two cores (their
+    simulated mocap pauses when starved, and a pause longer than the flights' mocap timeout
+    lands everyone: ``tests/lab.py``)."""
+    os.nice(19)
+
+
 def _env(on: bool) -> dict[str, str]:
     return dict(os.environ, FORMFLIGHT_AOT="1" if on else "0")
 
@@ -47,9 +55,7 @@ def module():
             text=True,
             timeout=1200,
             check=False,
-            # at the lowest priority, as a user's background build: the real-time flights of
-            # the other workers keep their share of the two cores
-            preexec_fn=lambda: os.nice(19),
+            preexec_fn=_lowest_priority,
         )
         failed = aot.folder() / aot.FAILED
         assert path.exists(), (failed.read_text() if failed.exists() else "") + r.stderr[-3000:]
@@ -137,7 +143,13 @@ def _simulate(tmp_path, on: bool, scenario: str = "paper", duration: str = "15",
     out = tmp_path / (name or ("aot" if on else "jit"))
     cmd = [sys.executable, "-m", "formflight.cli", "simulate", scenario, "--no-plots", "--duration", duration]
     r = subprocess.run(
-        [*cmd, "--out", str(out)], env=_env(on), capture_output=True, text=True, timeout=600, check=False
+        [*cmd, "--out", str(out)],
+        env=_env(on),
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+        preexec_fn=_lowest_priority,
     )
     assert r.returncode == 0, r.stderr[-3000:]
     return json.loads((out / "metrics.json").read_text())
@@ -221,5 +233,6 @@ def test_the_ground_stations_kernels_switch_to_the_jit(module):
         text=True,
         timeout=600,
         check=False,
+        preexec_fn=_lowest_priority,
     )
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-3000:]

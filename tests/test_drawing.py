@@ -7,6 +7,7 @@ worker has some): each case runs in a fresh interpreter."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +15,8 @@ from pathlib import Path
 import pytest
 
 from formflight.studies.plots import paper_figures
+
+pytestmark = pytest.mark.xdist_group("aot")  # one worker for the CPU-heavy start-up tests
 
 SCRIPT = r"""
 import json, sys
@@ -57,6 +60,7 @@ def _run(log_dir, out_dir, mode):
         text=True,
         timeout=300,
         check=False,
+        preexec_fn=lambda: os.nice(19),  # beside the suite's real-time flights (tests/test_aot.py)
     )
     assert r.returncode == 0, r.stderr[-3000:]
     return json.loads(r.stdout.strip().splitlines()[-1]), r.stderr

@@ -412,7 +412,11 @@ def test_station_side_link_loss(tmp_path):
     ev = events(tmp_path)
     lost = [e for e in ev if e[2] == "link_lost"]
     assert [e[1] for e in lost] == ["follower1"]
-    assert any(e[1] == "leader" and e[2] == "land" and "follower1 lost its link" in str(e[3]) for e in ev)
+    # (if not: what landed the leader first is in the events, e.g. a mocap pause on a starved
+    # machine longer than the flights' mocap timeout, tests/lab.py)
+    assert any(e[1] == "leader" and e[2] == "land" and "follower1 lost its link" in str(e[3]) for e in ev), [
+        e for e in ev if e[2] != "phase" or e[3] in ("land", "landed")
+    ]
     assert phases(ev, "leader")[-1] == "landed" and "leader: disarmed" in lab_out
     # the silent vehicle's own setpoint-loss failsafe landed it
     assert "follower1: failsafe land (setpoints lost)" in lab_out
