@@ -46,7 +46,7 @@ def _compile(out_dir: Path) -> Path:
     for name, (target, args, ret) in EXPORTS.items():
         mod, qual = target.split(":")
         k = getattr(importlib.import_module(mod), qual)
-        cc.export(name, f"{ret}({', '.join(args)})")(_forwarder(k.py_func, len(args)))
+        cc.export(name, f"{ret}({', '.join(args)})")(_forwarder(k, len(args)))
     for name, spec in LOOPS.items():
         mod, fn, arg = spec.split(":")
         func, args, ret = getattr(importlib.import_module(mod), fn)(arg)
@@ -55,18 +55,19 @@ def _compile(out_dir: Path) -> Path:
     return out_dir / (MODULE + _suffix())
 
 
-def _forwarder(py_func: Callable[..., Any], n: int) -> Callable[..., Any]:
-    """A function of ``n`` arguments that calls the kernel of ``py_func`` (what pycc exports:
-    a plain function, compiled with the kernel as its callee)."""
+def _forwarder(kernel: Any, n: int) -> Callable[..., Any]:
+    """A function of ``n`` arguments that calls ``kernel`` (its own dispatcher, with its own
+    options): what pycc exports is a plain function, compiled with the kernel as its callee."""
     names = ", ".join(f"a{i}" for i in range(n))
-    ns: dict[str, Any] = {"k": _jit.dispatcher(py_func)}
+    ns: dict[str, Any] = {"k": _jit.dispatcher(kernel)}
     exec(f"def forward({names}):\n    return k({names})\n", ns)
     return ns["forward"]
 
 
 def _build_main(argv: list[str]) -> int:
-    """``python -m formflight.aot build [--background] [--retry]``: build into :func:`folder`,
-    under its lock (a second builder waits, or with ``--background`` leaves)."""
+    """``python -m formflight.aot_build build [--background] [--retry] [--into DIR]``: build into
+    :func:`formflight.aot.folder`, under its lock (a second builder waits, or with
+    ``--background`` leaves)."""
     import argparse
     import fcntl
     import shutil
