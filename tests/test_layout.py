@@ -259,14 +259,14 @@ def test_no_hand_numbered_offsets_remain() -> None:
 
 
 def test_offsets_reach_the_compiler_as_constants():
-    """formflight._jit's rewrite folds ``LAYOUT.FIELD`` and sums of offsets to constants
+    """formflight._numba_passes's rewrite folds ``LAYOUT.FIELD`` and sums of offsets to constants
     before typing: the typed IR holds no named tuple and no attribute access."""
     import contextlib
     import io
 
     from numba import njit
 
-    import formflight._jit  # noqa: F401  # registers the rewrite for every compile
+    import formflight._numba_passes  # noqa: F401  # registers the rewrite for every compile
 
     cs = LAYOUTS["CS"]
     ch = LAYOUTS["CH"]
