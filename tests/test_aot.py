@@ -38,6 +38,12 @@ def _lowest_priority() -> None:
     os.nice(19)
 
 
+def _run(cmd: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        cmd, env=env, capture_output=True, text=True, timeout=1200, check=False, preexec_fn=_lowest_priority
+    )
+
+
 def _env(on: bool) -> dict[str, str]:
     return dict(os.environ, FORMFLIGHT_AOT="1" if on else "0")
 
@@ -48,15 +54,8 @@ def module():
     process itself runs the JIT: both are in reach)."""
     path = aot.module_path()
     if not path.exists():
-        r = subprocess.run(
-            [sys.executable, "-m", "formflight.aot_build", "build", "--retry", "--into", str(aot.folder())],
-            env=aot._builder_env(),
-            capture_output=True,
-            text=True,
-            timeout=1200,
-            check=False,
-            preexec_fn=_lowest_priority,
-        )
+        cmd = [sys.executable, "-m", "formflight.aot_build", "build", "--retry", "--into", str(aot.folder())]
+        r = _run(cmd, aot._builder_env())
         failed = aot.folder() / aot.FAILED
         assert path.exists(), (failed.read_text() if failed.exists() else "") + r.stderr[-3000:]
     spec = importlib.util.spec_from_file_location(aot.MODULE, path)
@@ -142,15 +141,7 @@ def _simulate(tmp_path, on: bool, scenario: str = "paper", duration: str = "15",
     """``formflight simulate`` with the module on or off, into ``tmp_path / name``; its metrics."""
     out = tmp_path / (name or ("aot" if on else "jit"))
     cmd = [sys.executable, "-m", "formflight.cli", "simulate", scenario, "--no-plots", "--duration", duration]
-    r = subprocess.run(
-        [*cmd, "--out", str(out)],
-        env=_env(on),
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-        preexec_fn=_lowest_priority,
-    )
+    r = _run([*cmd, "--out", str(out)], _env(on))
     assert r.returncode == 0, r.stderr[-3000:]
     return json.loads((out / "metrics.json").read_text())
 
@@ -226,13 +217,5 @@ def test_the_ground_stations_kernels_switch_to_the_jit(module):
     """With the module on, the station's controller (not exported) imports numba at its
     warm-up, before any vehicle is contacted, and from then on its names are numba's
     dispatchers (no per-call detour through the lazy kernels)."""
-    r = subprocess.run(
-        [sys.executable, "-c", STATION],
-        env=_env(True),
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-        preexec_fn=_lowest_priority,
-    )
+    r = _run([sys.executable, "-c", STATION], _env(True))
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-3000:]

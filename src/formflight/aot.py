@@ -33,6 +33,7 @@ them formflight runs on the JIT cache as before.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.machinery
 import importlib.util
@@ -87,10 +88,8 @@ LOOPS = {
 def enabled() -> bool:
     """Whether this process may load (or start building) the module: not with
     ``FORMFLIGHT_AOT=0`` nor with the JIT off (``NUMBA_DISABLE_JIT=1``: plain Python)."""
-    return os.environ.get("FORMFLIGHT_AOT", "1") != "0" and os.environ.get("NUMBA_DISABLE_JIT", "0") in (
-        "",
-        "0",
-    )
+    jit_off = os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
+    return os.environ.get("FORMFLIGHT_AOT", "1") != "0" and not jit_off
 
 
 def _machine() -> str:
@@ -119,15 +118,23 @@ def _numba_stamp() -> str:
     return f"{spec.origin}:{st.st_size}:{st.st_mtime_ns}"
 
 
-def folder() -> Path:
-    """This source's, numpy's, numba's, Python's and this CPU's module folder."""
+@functools.cache
+def _build_key() -> str:
+    """A hash of what the module's code depends on besides formflight's source, all fixed
+    for this process: the CPU, numpy, numba, Python and its extension suffix."""
     import numpy
 
     h = hashlib.sha1()
     for part in (_machine(), numpy.__version__, _numba_stamp(), sys.version, _suffix()):
         h.update(part.encode())
         h.update(b"\0")
-    return cache.cache_base() / cache.source_hash()[:16] / f"aot-{h.hexdigest()[:12]}"
+    return h.hexdigest()[:12]
+
+
+def folder() -> Path:
+    """This source's, numpy's, numba's, Python's and this CPU's module folder (under the
+    cache base, which the environment sets: read at every call)."""
+    return cache.cache_base() / cache.source_hash()[:16] / f"aot-{_build_key()}"
 
 
 def _suffix() -> str:
@@ -204,25 +211,25 @@ def _checker(types_: Sequence[str]) -> Callable[[tuple], bool]:
     return fits
 
 
-def export_for(target: str) -> tuple[Callable[..., Any], Callable[[tuple], bool]] | None:
-    """The compiled module's function for the kernel ``module:qualname`` and the test of its
-    arguments, or None (no module, or the kernel is not exported)."""
-    mod = load()
-    if mod is None:
-        return None
-    for name, (t, args, _) in EXPORTS.items():
-        if t == target and hasattr(mod, name):
-            return getattr(mod, name), _checker(args)
-    return None
+#: an export and the test of a call's arguments (:func:`function`)
+Export = tuple[Callable[..., Any], Callable[[tuple], bool]]
 
 
-def loop(name: str, arg_types: Sequence[str]) -> tuple[Callable[..., Any], Callable[[tuple], bool]] | None:
-    """The compiled loop ``name`` of :data:`LOOPS` and the test of its arguments (whose types
-    the loop's module gives), or None."""
+def function(name: str, arg_types: Sequence[str]) -> Export | None:
+    """The module's function ``name`` (of :data:`EXPORTS` or :data:`LOOPS`) and the test that
+    a call's arguments have the types ``arg_types``, or None (no module, or no such export)."""
     mod = load()
     if mod is None or not hasattr(mod, name):
         return None
     return getattr(mod, name), _checker(arg_types)
+
+
+def export_for(target: str) -> Export | None:
+    """:func:`function` for the kernel ``module:qualname`` of :data:`EXPORTS`, or None."""
+    for name, (t, args, _) in EXPORTS.items():
+        if t == target:
+            return function(name, args)
+    return None
 
 
 # ---------------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from rich.markup import escape
 from rich.table import Table
@@ -18,6 +18,7 @@ from .errors import UserError
 from .ui import console, err_console, progress
 
 if TYPE_CHECKING:
+    from .studies.drawing import DrawHere, Drawing
     from .worlds.station import GroundStation
 
 #: the summary prints a vehicle's fitted circle only when its path stays within this
@@ -93,9 +94,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if not args.no_plots:  # a process that imports matplotlib while this one simulates
         import numpy  # noqa: F401  (both need it: imported once, before the fork)
 
-        from .studies import drawing as _drawing
+        from .studies.drawing import start
 
-        drawing = _drawing.start()
+        drawing = start()
     try:
         return _simulate(args, drawing)
     except BaseException:
@@ -104,7 +105,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise
 
 
-def _simulate(args: argparse.Namespace, drawing: Any) -> int:
+def _simulate(args: argparse.Namespace, drawing: Drawing | DrawHere | None) -> int:
     from .precompile import begin, cache_is_warm
 
     if not cache_is_warm():
@@ -145,11 +146,6 @@ def _simulate(args: argparse.Namespace, drawing: Any) -> int:
     # which compiled code ran: formflight.aot's module alone, or numba's JIT (its cache)
     metrics["timing"]["compiled_code"] = "numba JIT" if "numba" in sys.modules else "ahead-of-time module"
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    figures = []
-    if not args.no_plots and drawing is None:
-        from .studies.drawing import figures as draw_here  # matplotlib: imported only when plotting
-
-        figures = draw_here(res.log, out)
     for table in summary_tables(metrics):  # while the log files and the figures are written
         console.print(table)
     fl = metrics["flight"]
@@ -159,7 +155,7 @@ def _simulate(args: argparse.Namespace, drawing: Any) -> int:
         f"all landed and disarmed: {'yes' if fl['all_landed_disarmed'] else 'NO'}"
         + (f"; left the arena: {', '.join(fl['left_arena'])}" if fl["left_arena"] else "")
     )
-    files = writing.wait() + (drawing.wait() if drawing is not None else figures)
+    files = writing.wait() + (drawing.wait() if drawing is not None else [])
     console.print(f"wrote {out / 'metrics.json'} and {len(files)} more files to {out}/")
     return 0
 
@@ -557,7 +553,7 @@ def _cmd_warm(args: argparse.Namespace) -> int:
     console.print(f"{', '.join(done)}: {state} in {time.perf_counter() - t0:.1f} s")
     from . import aot
 
-    if aot.enabled() and not aot.module_path().exists():
+    if aot.status() not in ("built", "off"):
         console.print("building the ahead-of-time module (simulate without numba; once per version) ...")
     ok, how = aot.build()
     if ok:

@@ -153,7 +153,7 @@ def cache_is_warm() -> bool:
     cache = _cache_dir()
     return (
         bool(config.DISABLE_JIT)
-        or (aot.enabled() and aot.module_path().exists())
+        or aot.status() == "built"
         or (cache is not None and (cache / STAMP).exists())
     )
 

@@ -26,31 +26,31 @@ import sys
 import tempfile
 import threading
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from ..log import FlightLog
 
-#: the figures of :func:`formflight.studies.plots.paper_figures`, in its order: (file, axis
-#: or None for the XY trajectory)
-FIGURES = (("trajectory.png", None), ("x_position.png", "x"), ("y_position.png", "y"))
 
+@dataclass
+class DrawHere:
+    """The figures drawn in this process, where :func:`start` cannot fork: :meth:`draw`
+    draws them (:func:`formflight.studies.plots.paper_figures`), :meth:`wait` returns them."""
 
-def _draw_one(log: FlightLog, out_dir: Path, name: str, axis: str | None, position: str) -> Path:
-    from .plots import plot_axis, plot_trajectory
+    paths: list[Path] = field(default_factory=list)
 
-    if axis is None:
-        return plot_trajectory(log, out_dir / name, position)
-    return plot_axis(log, axis, out_dir / name, position)
+    def draw(self, log: FlightLog, out_dir: Path, position: str = "true") -> None:
+        from .plots import paper_figures  # matplotlib: imported only when drawing
 
+        self.paths = paper_figures(log, out_dir, position)
 
-def figures(log: FlightLog, out_dir: Path, position: str = "true") -> list[Path]:
-    """The paper's figures drawn here (:func:`formflight.studies.plots.paper_figures`)."""
-    from .plots import paper_figures
+    def wait(self) -> list[Path]:
+        return self.paths
 
-    return paper_figures(log, out_dir, position)
+    def cancel(self) -> None:
+        """Nothing runs: nothing to end."""
 
 
 @dataclass
@@ -98,11 +98,11 @@ class Drawing:
             os.waitpid(self.pid, 0)
 
 
-def start() -> Drawing | None:
-    """Fork the drawing process (it imports matplotlib now), or None where forking is not
-    safe or possible (not Linux, or another thread runs)."""
+def start() -> Drawing | DrawHere:
+    """Fork the drawing process (it imports matplotlib now); where forking is not safe or
+    possible (not Linux, or another thread runs), a :class:`DrawHere` instead."""
     if sys.platform != "linux" or threading.active_count() != 1:
-        return None
+        return DrawHere()
     r_path, w_path = os.pipe()
     r_res, w_res = os.pipe()
     pid = os.fork()
@@ -134,10 +134,10 @@ def _child(r_path: int, w_res: int) -> int:
     """Import matplotlib, fork one worker per figure after the first (each then waits for
     the log, so all three start drawing the moment it comes), draw the first figure here;
     report the paths (or the error) on ``w_res``."""
-    from . import plots  # noqa: F401  (matplotlib, while the parent simulates)
+    from .plots import PAPER_FIGURES  # matplotlib, while the parent simulates
 
     workers: list[tuple[int, int]] = []
-    for name, axis in FIGURES[1:]:
+    for name, axis in PAPER_FIGURES[1:]:
         r, w = os.pipe()
         pid = os.fork()
         if pid == 0:  # a figure's worker: never returns
@@ -166,16 +166,16 @@ def _child(r_path: int, w_res: int) -> int:
         os.close(w_res)
         return 0
     error = None
-    if _draw_from(tmp, *FIGURES[0]) != 0:
-        error = f"{FIGURES[0][0]}: see the error above"
-    for (pid, _), (name, _) in zip(workers, FIGURES[1:], strict=True):
+    if _draw_from(tmp, *PAPER_FIGURES[0]) != 0:
+        error = f"{PAPER_FIGURES[0][0]}: see the error above"
+    for (pid, _), (name, _) in zip(workers, PAPER_FIGURES[1:], strict=True):
         _, status = os.waitpid(pid, 0)
         if os.waitstatus_to_exitcode(status) != 0 and error is None:
             error = f"{name}: see the error above"
     with contextlib.suppress(OSError):
         os.unlink(tmp)
     out_dir = Path(tmp).parent
-    result = {"error": error} if error else {"paths": [str(out_dir / name) for name, _ in FIGURES]}
+    result = {"error": error} if error else {"paths": [str(out_dir / name) for name, _ in PAPER_FIGURES]}
     os.write(w_res, json.dumps(result).encode())
     os.close(w_res)
     return 0 if error is None else 1
@@ -186,7 +186,9 @@ def _draw_from(tmp: str, name: str, axis: str | None) -> int:
     try:
         with open(tmp, "rb") as fh:
             log, out, position = pickle.load(fh)
-        _draw_one(log, Path(out), name, axis, position)
+        from .plots import paper_figure
+
+        paper_figure(log, Path(out), name, axis, position)
     except Exception:
         traceback.print_exc()
         return 1

@@ -103,14 +103,21 @@ def plot_axis(log: FlightLog, axis: str, path: Path, position: str = "true") -> 
     return path
 
 
+#: the paper's figures, in order: (file, axis of the x(t)/y(t) plot, or None for the XY paths)
+PAPER_FIGURES = (("trajectory.png", None), ("x_position.png", "x"), ("y_position.png", "y"))
+
+
+def paper_figure(log: FlightLog, out_dir: Path, name: str, axis: str | None, position: str = "true") -> Path:
+    """Write one of :data:`PAPER_FIGURES` into ``out_dir``."""
+    if axis is None:
+        return plot_trajectory(log, out_dir / name, position)
+    return plot_axis(log, axis, out_dir / name, position)
+
+
 def paper_figures(log: FlightLog, out_dir: Path, position: str = "true") -> list[Path]:
     """Write trajectory.png, x_position.png and y_position.png into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    return [
-        plot_trajectory(log, out_dir / "trajectory.png", position),
-        plot_axis(log, "x", out_dir / "x_position.png", position),
-        plot_axis(log, "y", out_dir / "y_position.png", position),
-    ]
+    return [paper_figure(log, out_dir, name, axis, position) for name, axis in PAPER_FIGURES]
 
 
 def bar_chart(

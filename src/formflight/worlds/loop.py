@@ -110,13 +110,13 @@ class World:
         module's loop when there is one for this world (:func:`ahead_of_time`), else the
         JIT's."""
         arrays = tuple(getattr(self, f) for f in WORLD_FIELDS)
+        avoiding = avoids(self.cp)
         if self.law is None:
-            fast = ahead_of_time(avoids(self.cp))
+            fast = ahead_of_time(avoiding)
             if fast is not None and fast[1](arrays):
                 fast[0](float(t_stop), *arrays)
                 return
-        run_stages = _jit_stages(self.law, avoids(self.cp))
-        compiled_advance(self)(t_stop, *run_stages, *arrays)
+        compiled_advance(self)(t_stop, *_jit_stages(self.law, avoiding), *arrays)
 
 
 #: the World's arrays in the order :func:`advance` takes them (after the stages)
@@ -423,7 +423,6 @@ def stages(
 
 def _jit_stages(law: Any = None, avoiding: bool = False) -> tuple:
     """:func:`stages` as numba dispatchers (numba imported): what the JIT's loop takes."""
-    _jit.activate()
     return tuple(_jit.dispatcher(s) for s in stages(law, avoiding))
 
 
@@ -440,10 +439,9 @@ def control_with_law(law: Any, avoiding: bool = False) -> Any:
     :func:`advance` takes it as it takes :func:`control_tick` (an extra pointer argument of
     the loop, measured, cost the paper scenario 1-2 %). Not cached on disk: it holds the
     law."""
-    _jit.activate()  # a user's law compiles on the JIT
     with _with_law_lock:
         known = _with_law.get((id(law), avoiding))
-        tick = _jit.dispatcher(control_tick_for(avoiding))
+        tick = _jit.dispatcher(control_tick_for(avoiding))  # a user's law compiles on the JIT
         if known is not None:
             return known[0]
 
@@ -637,34 +635,26 @@ def compiled_advance(w: World) -> Callable[..., None]:
     return _entry
 
 
-#: the types of the ahead-of-time loop's arguments (numba's notation): the world's arrays
-#: (:data:`WORLD_TYPES`, all C-contiguous) after ``t_stop``
-def _aot_types() -> tuple[str, ...]:
-    return (
-        "f8",
-        *(
-            f"{WORLD_TYPES[f][0]}[{', '.join([':'] * (WORLD_TYPES[f][1] - 1) + ['::1'])}]"
-            for f in WORLD_FIELDS
-        ),
+def _array_types() -> tuple[str, ...]:
+    """The world's arrays (:data:`WORLD_FIELDS`) in numba's notation, all C-contiguous: what
+    the ahead-of-time loop takes after ``t_stop``."""
+    return tuple(
+        f"{WORLD_TYPES[f][0]}[{', '.join([':'] * (WORLD_TYPES[f][1] - 1) + ['::1'])}]" for f in WORLD_FIELDS
     )
 
 
 _aot_loops: dict[bool, Any] = {}
 
 
-def ahead_of_time(avoiding: bool) -> tuple[Callable[..., None], Callable[[tuple], bool]] | None:
+def ahead_of_time(avoiding: bool) -> aot.Export | None:
     """The ahead-of-time module's loop (:mod:`formflight.aot`) for a world without a user's
     law, with (``avoiding``) or without the avoidance filter, and the test that a world's
     arrays fit its types; None without the module. It is :func:`advance` with the stages of
     :func:`stages` called directly (:func:`direct_advance`): the same arithmetic, in the
     same order (``tests/test_aot.py`` checks every array bit for bit)."""
     if avoiding not in _aot_loops:
-        found = aot.loop("advance_avoiding" if avoiding else "advance", _aot_types())
-        if found is not None:
-            fn, fits = found
-            found = (fn, lambda arrays: fits((0.0, *arrays)))
-        _aot_loops[avoiding] = found
-        if found is not None:
+        _aot_loops[avoiding] = aot.function("advance_avoiding" if avoiding else "advance", _array_types())
+        if _aot_loops[avoiding] is not None:
             precompile.mark_used()
     return _aot_loops[avoiding]
 
@@ -682,7 +672,7 @@ def direct_advance(kind: str) -> tuple[Callable[..., None], tuple[str, ...], str
     }
     stage_args = ", ".join(f"s{i}" for i in range(len(stage_fns)))
     exec(f"def run(t_stop, {names}):\n    advance(t_stop, {stage_args}, {names})\n", ns)
-    return ns["run"], _aot_types(), "void"
+    return ns["run"], ("f8", *_array_types()), "void"
 
 
 def type_world() -> SimpleNamespace:

@@ -1208,8 +1208,7 @@ class GroundStation:
         return self.external and i == 0 and ph == PH_FORMATION
 
     def _supervise(self, t: float) -> None:
-        self._safety_row()
-        s, sft = self.safety, self._sft  # the rules' settings (Python floats)
+        s, sft = self.safety, self._safety_settings()
         now_host = self.t0 + t
         if self.estops >= 1:
             for i in range(len(self.names)):
@@ -1282,6 +1281,12 @@ class GroundStation:
             self._sft = safety_params(self._sf)  # by value, as the compiled rules take it
             self._sf_of = s
         return self._sf
+
+    def _safety_settings(self) -> tuple[float, ...]:
+        """:meth:`_safety_row` by value, as Python floats (``safety_params``): what the rules
+        take on every tick."""
+        self._safety_row()
+        return self._sft
 
     def _others(self, i: int, t: float, cause: str) -> None:
         act = self.safety.others_on_loss
