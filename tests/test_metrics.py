@@ -114,3 +114,66 @@ def test_chattering_metrics_equal_scipy_signal_bit_for_bit(paper_run, monkeypatc
     theirs = [chattering(log, k, mask) for k in range(2)]
     assert ours == theirs
     assert all(math.isfinite(v) for c in ours for v in c.values())
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 60), st.integers(0, 60), st.integers(0, 60), st.booleans(), st.integers(0, 2**32 - 1))
+def test_window_rows_select_what_the_mask_selects(n_before, n_in, n_after, scatter, seed):
+    """A window's rows come as a slice copy when they are one run: the same values, shape,
+    dtype and C-contiguous layout as boolean indexing (which the metrics' numpy calls see)."""
+    from formflight.studies.metrics import _rows, _sel
+
+    rng = np.random.default_rng(seed)
+    n = n_before + n_in + n_after
+    mask = np.zeros(n, dtype=bool)
+    mask[n_before : n_before + n_in] = True
+    if scatter and n:
+        mask[rng.integers(0, n, 3)] = True
+    data = rng.standard_normal((n, 3, 7))
+    rows = _rows(mask)
+    assert isinstance(rows, slice) or scatter  # one run of rows is always a slice
+    for a in (data[:, 1, 2:5], data[:, 0, :], data[:, 2, 6], data):
+        got, want = _sel(a, rows), a[mask]
+        assert got.shape == want.shape and got.dtype == want.dtype
+        assert got.flags.c_contiguous and np.array_equal(got, want)
+        assert not np.shares_memory(got, a)
+
+
+def test_metrics_of_a_window_as_slice_or_as_mask_are_the_same(paper_run, monkeypatch):
+    """Every metric, to the last bit, whether the settled window's rows are read as a slice
+    (the fast path) or through the boolean mask."""
+    import json
+
+    import formflight.studies.metrics as metrics
+
+    log = paper_run[0].log
+    fast = [json.dumps(compute_metrics(log, position=p), sort_keys=True) for p in ("true", "meas")]
+    assert isinstance(metrics._rows(metrics.settled_window(log)), slice)
+    monkeypatch.setattr(metrics, "_rows", lambda mask: mask)
+    slow = [json.dumps(compute_metrics(log, position=p), sort_keys=True) for p in ("true", "meas")]
+    assert fast == slow
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(0.3, 3.0), st.floats(0.3, 3.0), st.booleans())
+def test_arena_exits_are_the_first_sample_outside(seed, half_x, top_z, lost):
+    """When each vehicle first left the arena, from its extremes first: the same as testing
+    every sample; a lost (NaN) position is never outside."""
+    from formflight.studies.metrics import _arena_exits
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(400) * 0.01
+    pos = np.cumsum(rng.normal(0, 0.08, (400, 3, 3)), axis=0)
+    if lost:
+        pos[rng.integers(0, 400, 40), rng.integers(0, 3, 40)] = np.nan
+    ar = {"x": [-half_x, half_x], "y": [-1.5, 1.0], "z": [0.0, top_z]}
+    log = FlightLog(names=["a", "b", "c"], t=t, data=np.zeros((400, 3, LOG.SIZE)))
+    out = (
+        (pos[:, :, 0] < ar["x"][0])
+        | (pos[:, :, 0] > ar["x"][1])
+        | (pos[:, :, 1] < ar["y"][0])
+        | (pos[:, :, 1] > ar["y"][1])
+        | (pos[:, :, 2] > ar["z"][1])
+    )
+    want = {log.names[k]: float(t[np.argmax(out[:, k])]) for k in range(3) if out[:, k].any()}
+    assert _arena_exits(log, pos, ar) == want

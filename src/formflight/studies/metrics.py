@@ -44,6 +44,25 @@ def settled_window(log: FlightLog) -> np.ndarray:
     return (log.t >= t0) & (log.t <= t1)
 
 
+def _rows(mask: np.ndarray) -> slice | np.ndarray:
+    """The rows a boolean mask (T,) selects, as a slice when they are one run (a log's
+    times increase, so a time window is one), else the mask itself."""
+    idx = np.flatnonzero(mask)
+    if len(idx) == 0:
+        return slice(0, 0)
+    if idx[-1] - idx[0] + 1 == len(idx):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return mask
+
+
+def _sel(a: np.ndarray, rows: slice | np.ndarray) -> np.ndarray:
+    """``a[rows]`` as a new C-contiguous array: the values and the memory layout that
+    boolean indexing gives, which the metrics' numpy calls see (a view would be cheaper
+    still, but numpy's loops may take another path for strided data), for the price of a
+    slice copy instead of a boolean gather (about 0.5 ms per field of a paper run)."""
+    return np.array(a[rows], order="C") if isinstance(rows, slice) else a[rows]
+
+
 @lru_cache(maxsize=16)
 def _highpass(fc_hz: float, fs_hz: float) -> np.ndarray:
     return butter_highpass_sos(4, fc_hz, fs_hz)
@@ -67,7 +86,8 @@ def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, floa
     - ``tilt_hf_rms_deg``: RMS tilt content above 2 Hz (4th-order Butterworth, zero phase) [deg];
     - ``rate_hf_rms_rad_s``: the same for body rates p, q [rad/s].
     """
-    t = log.t[mask]
+    rows = _rows(mask)
+    t = _sel(log.t, rows)
     if len(t) < 64:
         return {
             "accel_tv_per_s": math.nan,
@@ -77,7 +97,7 @@ def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, floa
             "rate_hf_rms_rad_s": math.nan,
         }
     fs = 1.0 / float(np.median(np.diff(t)))
-    a = log.data[mask, vehicle, LF["ax_cmd"] : LF["ay_cmd"] + 1]
+    a = _sel(log.data[:, vehicle, LF["ax_cmd"] : LF["ay_cmd"] + 1], rows)
     span = float(t[-1] - t[0])
     tv = float(np.sum(np.linalg.norm(np.diff(a, axis=0), axis=1)) / span)
     nper = int(min(len(t), max(64, 2 ** int(math.log2(max(8.0, 4.0 * fs))))))
@@ -88,9 +108,8 @@ def chattering(log: FlightLog, vehicle: int, mask: np.ndarray) -> dict[str, floa
     peak = float(f[above][np.argmax(p[above])]) if above.any() else math.nan
     if fs > 2.5 * TILT_HP_HZ:
         cols = [LF["roll"], LF["pitch"], LF["p"], LF["q"]]
-        # the four columns first, then the window: the same values as taking the window of
-        # all the fields first, without copying the other 40 fields
-        hf = sosfiltfilt(_highpass(TILT_HP_HZ, fs), log.data[:, vehicle, cols][mask])
+        # the window's rows of the four columns only (the other 40 fields are not copied)
+        hf = sosfiltfilt(_highpass(TILT_HP_HZ, fs), log.data[rows, vehicle][:, cols])
         tilt = float(math.degrees(math.sqrt(np.mean(hf[:, 0] ** 2 + hf[:, 1] ** 2))))
         rate = float(math.sqrt(np.mean(hf[:, 2] ** 2 + hf[:, 3] ** 2)))
     else:
@@ -134,6 +153,29 @@ def safety_counts(log: FlightLog) -> dict:
     return out
 
 
+def _arena_exits(log: FlightLog, pos: np.ndarray, ar: dict) -> dict[str, float]:
+    """When each vehicle first left the arena ``ar`` (``{"x": [lo, hi], "y": [lo, hi], "z":
+    [lo, hi]}`` [m]; no floor test) -> {name: t [s]}, for positions ``pos`` (T, N, 3) [m].
+    A NaN position (a lost mocap sample) is not outside."""
+    exits = {}
+    for k, name in enumerate(log.names):
+        x, y, z = pos[:, k, 0], pos[:, k, 1], pos[:, k, 2]
+        if len(x) == 0:
+            continue
+        # the extremes first (fmin/fmax skip NaN): a vehicle that never left needs no more
+        if not (
+            np.fmin.reduce(x) < ar["x"][0]
+            or np.fmax.reduce(x) > ar["x"][1]
+            or np.fmin.reduce(y) < ar["y"][0]
+            or np.fmax.reduce(y) > ar["y"][1]
+            or np.fmax.reduce(z) > ar["z"][1]
+        ):
+            continue
+        out = (x < ar["x"][0]) | (x > ar["x"][1]) | (y < ar["y"][0]) | (y > ar["y"][1]) | (z > ar["z"][1])
+        exits[name] = float(log.t[np.argmax(out)])
+    return exits
+
+
 def compute_metrics(
     log: FlightLog, wall_s: float | None = None, sim_s: float | None = None, position: str = "true"
 ) -> dict:
@@ -148,24 +190,34 @@ def compute_metrics(
     """
     meta = log.meta
     mask = settled_window(log)
+    rows = _rows(mask)
     cols = ("x", "y", "z") if position == "true" else ("x_meas", "y_meas", "z_meas")
-    pos = log.data[:, :, LF[cols[0]] : LF[cols[2]] + 1]
+    pos = np.ascontiguousarray(log.data[:, :, LF[cols[0]] : LF[cols[2]] + 1])  # (T, N, 3), read often
     names = log.names
     fplan = FormationPlan.from_meta(meta)
     d_lc = fplan.d_lc
     followers: dict[str, dict] = {}
-    pl = pos[mask, 0, :]
-    vl = log.data[mask, 0, LF["vx"] : LF["vy"] + 1]  # the leader's true velocity (heading geometry)
-    refs = fplan.references(pl[:, :2], vl, log.t[mask] - meta["t_form"])
+    pl = _sel(pos[:, 0, :], rows)
+    vl = _sel(log.data[:, 0, LF["vx"] : LF["vy"] + 1], rows)  # the leader's true velocity (heading geometry)
+    t_win = _sel(log.t, rows)
+    refs = fplan.references(pl[:, :2], vl, t_win - meta["t_form"])
+    n = len(names)
+    pair_min: dict[tuple[int, int], float] = {}  # closest approach of each pair, over the whole log
+
+    def closest(a: int, b: int) -> float:
+        key = (min(a, b), max(a, b))  # |p_a - p_b| = |p_b - p_a| exactly: one pass per pair
+        if key not in pair_min:
+            pair_min[key] = float(np.min(np.linalg.norm(pos[:, key[0], :] - pos[:, key[1], :], axis=1)))
+        return pair_min[key]
+
     for k, spec in enumerate(fplan.followers, start=1):
-        pf = pos[mask, k, :]
+        pf = _sel(pos[:, k, :], rows)
         err = np.linalg.norm(pf[:, :2] - refs[k - 1], axis=1)
         if fplan.offset:  # the polar errors of eq 14 mean nothing for an offset
             e_d = e_a = np.full(len(err), math.nan)
         else:
             e_d, e_a = formation_errors(pl, pf, spec.alpha_rad, d_lc + spec.distance_m)
-        others = [j for j in range(len(names)) if j != k]
-        sep = min(float(np.min(np.linalg.norm(pos[:, k, :] - pos[:, j, :], axis=1))) for j in others)
+        sep = min(closest(k, j) for j in range(n) if j != k)
         followers[spec.name] = {
             "rms_error_m": float(np.sqrt(np.mean(err**2))) if len(err) else math.nan,
             "max_error_m": float(np.max(err)) if len(err) else math.nan,
@@ -173,11 +225,10 @@ def compute_metrics(
             "rms_angle_error_deg": float(np.degrees(np.sqrt(np.mean(e_a**2)))) if len(e_a) else math.nan,
             "min_separation_m": sep,
         }
-    n = len(names)
     min_sep = math.inf
     for a in range(n):
         for b in range(a + 1, n):
-            min_sep = min(min_sep, float(np.min(np.linalg.norm(pos[:, a, :] - pos[:, b, :], axis=1))))
+            min_sep = min(min_sep, closest(a, b))
     if followers:
         worst = max(followers.values(), key=lambda d: d["rms_error_m"])
         formation = {
@@ -198,7 +249,7 @@ def compute_metrics(
 
     circles = {}
     for k, name in enumerate(names):
-        xy = pos[mask, k, :2]
+        xy = _sel(pos[:, k, :2], rows)
         (cx, cy), r, fit_rms = (math.nan, math.nan), math.nan, math.nan
         if len(xy) >= 3:
             (cx, cy), r = fit_circle(xy)
@@ -209,21 +260,11 @@ def compute_metrics(
     chat = {name: chattering(log, k, mask) for k, name in enumerate(names)}
 
     # leader tracking of its own plan, flight outcome
-    ref_l = log.data[mask, 0, LF["x_ref"] : LF["z_ref"] + 1]
-    lead_rms = (
-        float(np.sqrt(np.mean(np.sum((pos[mask, 0, :] - ref_l) ** 2, axis=1)))) if mask.any() else math.nan
-    )
+    ref_l = _sel(log.data[:, 0, LF["x_ref"] : LF["z_ref"] + 1], rows)
+    lead_rms = float(np.sqrt(np.mean(np.sum((pl - ref_l) ** 2, axis=1)))) if len(pl) else math.nan
     final_phase = log.data[-1, :, LF["phase"]]
     final_armed = log.data[-1, :, LF["armed"]]
-    ar = meta["arena"]
-    outside = (
-        (pos[:, :, 0] < ar["x"][0])
-        | (pos[:, :, 0] > ar["x"][1])
-        | (pos[:, :, 1] < ar["y"][0])
-        | (pos[:, :, 1] > ar["y"][1])
-        | (pos[:, :, 2] > ar["z"][1])
-    )
-    exits = {names[k]: float(log.t[np.argmax(outside[:, k])]) for k in range(n) if outside[:, k].any()}
+    exits = _arena_exits(log, pos, meta["arena"])
     flight = {
         "all_landed_disarmed": bool(np.all(final_phase == PH_LANDED) and np.all(final_armed < 0.5)),
         "vehicles": {
@@ -236,7 +277,7 @@ def compute_metrics(
         },
         "left_arena": exits,
         "leader_tracking_rms_m": lead_rms,
-        "window_s": [float(log.t[mask][0]), float(log.t[mask][-1])] if mask.any() else [math.nan, math.nan],
+        "window_s": [float(t_win[0]), float(t_win[-1])] if len(t_win) else [math.nan, math.nan],
     }
     out = {
         "scenario": meta.get("scenario", ""),

@@ -274,25 +274,40 @@ def _sosfilt_zi(sos: np.ndarray) -> np.ndarray:
     return zi
 
 
+@lru_cache(maxsize=32)
+def _zi_for(sos_bytes: bytes, n_sections: int) -> np.ndarray:
+    """:func:`_sosfilt_zi` of the sections whose float64 bytes are ``sos_bytes``, kept: the
+    metrics filter every vehicle of every run with the same two designs (the array is not
+    made read-only, which the ahead-of-time module's argument check would refuse; nothing
+    writes it)."""
+    return _sosfilt_zi(np.frombuffer(sos_bytes, dtype=np.float64).reshape(n_sections, 6))
+
+
 @inline_kernel
 def _cascade(
     sos: np.ndarray, zi: np.ndarray, st: np.ndarray, buf: np.ndarray, start: int, stop: int, step: int
 ) -> None:
-    """One pass of the cascade ``sos`` over ``buf[start:stop:step]`` in place, from the
-    states ``zi`` scaled by the pass's first sample (``st`` (ns, 2): the states). Per sample
-    and section the operations and their order are those of scipy's ``_sosfilt``."""
-    v = buf[start]
-    for s in range(sos.shape[0]):
-        st[s, 0] = zi[s, 0] * v
-        st[s, 1] = zi[s, 1] * v
-    for i in range(start, stop, step):
-        x_cur = buf[i]
+    """One pass of the cascade ``sos`` over the rows ``buf[start:stop:step]`` of every column
+    of ``buf`` (n, C) in place, from the states ``zi`` scaled by the pass's first sample of
+    the column (``st`` (C, ns, 2): the states). Per column, sample and section the
+    operations and their order are those of scipy's ``_sosfilt``; the columns advance
+    together, so their independent recursions overlap in the CPU (about 2x faster for
+    two to four columns than one column at a time, with the same results)."""
+    n_c = buf.shape[1]
+    for c in range(n_c):
+        v = buf[start, c]
         for s in range(sos.shape[0]):
-            x_new = sos[s, 0] * x_cur + st[s, 0]
-            st[s, 0] = sos[s, 1] * x_cur - sos[s, 4] * x_new + st[s, 1]
-            st[s, 1] = sos[s, 2] * x_cur - sos[s, 5] * x_new
-            x_cur = x_new
-        buf[i] = x_cur
+            st[c, s, 0] = zi[s, 0] * v
+            st[c, s, 1] = zi[s, 1] * v
+    for i in range(start, stop, step):
+        for c in range(n_c):
+            x_cur = buf[i, c]
+            for s in range(sos.shape[0]):
+                x_new = sos[s, 0] * x_cur + st[c, s, 0]
+                st[c, s, 0] = sos[s, 1] * x_cur - sos[s, 4] * x_new + st[c, s, 1]
+                st[c, s, 1] = sos[s, 2] * x_cur - sos[s, 5] * x_new
+                x_cur = x_new
+            buf[i, c] = x_cur
 
 
 @kernel
@@ -308,28 +323,26 @@ def _sosfiltfilt_kernel(
     n_c = x.shape[1]
     n_t = x.shape[0] - 2 * edge if extended else x.shape[0]
     n = n_t + 2 * edge
-    y = np.empty((n_t, n_c))
-    buf = np.empty(n)
-    st = np.empty((n_s, 2))
-    for c in range(n_c):
-        if extended:
-            for i in range(n):
-                buf[i] = x[i, c]
-        else:
-            # odd extension (scipy's odd_ext): 2 x[0] - x[edge..1], x, 2 x[-1] - x[-2..-edge-1]
-            x0 = x[0, c]
-            x1 = x[n_t - 1, c]
-            for i in range(edge):
-                buf[i] = 2.0 * x0 - x[edge - i, c]
-            for i in range(n_t):
-                buf[edge + i] = x[i, c]
-            for i in range(edge):
-                buf[edge + n_t + i] = 2.0 * x1 - x[n_t - 2 - i, c]
-        _cascade(sos, zi, st, buf, 0, n, 1)  # forward, from zi * (first sample)
-        _cascade(sos, zi, st, buf, n - 1, -1, -1)  # backward over the output, the same way
+    buf = np.empty((n, n_c))
+    st = np.empty((n_c, n_s, 2))
+    if extended:
+        for i in range(n):
+            for c in range(n_c):
+                buf[i, c] = x[i, c]
+    else:
+        # odd extension (scipy's odd_ext): 2 x[0] - x[edge..1], x, 2 x[-1] - x[-2..-edge-1]
+        for i in range(edge):
+            for c in range(n_c):
+                buf[i, c] = 2.0 * x[0, c] - x[edge - i, c]
         for i in range(n_t):
-            y[i, c] = buf[edge + i]
-    return y
+            for c in range(n_c):
+                buf[edge + i, c] = x[i, c]
+        for i in range(edge):
+            for c in range(n_c):
+                buf[edge + n_t + i, c] = 2.0 * x[n_t - 1, c] - x[n_t - 2 - i, c]
+    _cascade(sos, zi, st, buf, 0, n, 1)  # forward, from zi * (first sample)
+    _cascade(sos, zi, st, buf, n - 1, -1, -1)  # backward over the output, the same way
+    return buf[edge : edge + n_t].copy()
 
 
 def compile_kernel() -> None:
@@ -379,8 +392,9 @@ def sosfiltfilt(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
     if xa.shape[0] <= edge:
         raise ValueError(f"The length of the input vector x must be greater than padlen, which is {edge}.")
     x2 = xa.reshape(xa.shape[0], -1)
+    zi = _zi_for(sos.tobytes(), n_sections)
     if x2.dtype == np.float64:
-        y = _sosfiltfilt_kernel(sos, _sosfilt_zi(sos), np.ascontiguousarray(x2), edge, False)
+        y = _sosfiltfilt_kernel(sos, zi, np.ascontiguousarray(x2), edge, False)
     else:
         # scipy extends the signal in its own dtype (float32, integers) before filtering
         # in float64: do the same, then filter the extended signal
@@ -388,7 +402,7 @@ def sosfiltfilt(sos: np.ndarray, x: np.ndarray) -> np.ndarray:
             (2 * x2[:1] - x2[edge:0:-1], x2, 2 * x2[-1:] - x2[-2 : -(edge + 2) : -1]), axis=0
         )
         ext64 = np.ascontiguousarray(ext, dtype=np.float64)
-        y = _sosfiltfilt_kernel(sos, _sosfilt_zi(sos), ext64, edge, True)
+        y = _sosfiltfilt_kernel(sos, zi, ext64, edge, True)
     return y.reshape(xa.shape)
 
 
