@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 
 from formflight.scenario import with_overrides
@@ -37,3 +39,14 @@ def test_throughput_counts_vehicle_steps(paper):
     res = simulate_batch([(short(paper), 1)])
     tp = throughput(res, 1.0)
     assert tp["vehicle_steps"] == res[0].physics_steps * 2
+
+
+def test_runs_on_the_scratch_log_give_what_runs_on_fresh_logs_give(paper):
+    """A sweep's runs (log not kept) share one scratch log; a shorter run after a longer one
+    sees none of the longer one's rows."""
+    long_sc, short_sc = short(paper, duration_s=20.0), short(paper)
+    fresh = [run_one(sc, seed, keep_log=True).metrics for sc, seed in ((long_sc, 1), (short_sc, 2))]
+    scratch = [run_one(sc, seed).metrics for sc, seed in ((long_sc, 1), (short_sc, 2))]
+    for m in fresh + scratch:
+        m.pop("timing")
+    assert json.dumps(scratch) == json.dumps(fresh)  # to the last bit (and NaN equals NaN)

@@ -56,7 +56,9 @@ def run_one(
     """Simulate one (scenario, seed) to the end and compute its metrics, catching failures."""
     t0 = time.perf_counter()
     try:
-        world, info = build_world(sc, seed, log_hz)
+        # a log that is not kept goes on the thread's scratch log (nothing of it outlives
+        # this call: the metrics are plain numbers)
+        world, info = build_world(sc, seed, log_hz, reuse_log=not keep_log)
         t1 = time.perf_counter()
         world.advance(info.t_end)
         wall = time.perf_counter() - t1

@@ -139,10 +139,15 @@ def new_world(
     mocap_ring: int,
     log_len: int,
     law: Any = None,
+    reuse_log: bool = False,
 ) -> World:
     """A simulated run: the run's ``state`` (:func:`formflight.worlds.state.new_state`), its
     parameters and randomness, and what only the simulator has: the mocap ring of
-    ``mocap_ring`` samples per vehicle and a log of ``log_len`` rows."""
+    ``mocap_ring`` samples per vehicle and a log of ``log_len`` rows.
+
+    With ``reuse_log`` the log is this thread's scratch log (:func:`scratch_log`): for a run
+    whose log is dropped before the thread's next run (a sweep's), it saves zeroing and
+    mapping a fresh log (about 1 ms of a 60 s paper run)."""
     n = state.x.shape[0]
     return World(
         x=state.x,
@@ -160,7 +165,7 @@ def new_world(
         lloss=lloss,
         gusts=state.gusts,
         log_t=np.zeros(log_len),
-        log=_touched((log_len, n, LOG.SIZE)),
+        log=scratch_log((log_len, n, LOG.SIZE)) if reuse_log else _touched((log_len, n, LOG.SIZE)),
         ev=state.ev,
         evn=state.evn,
         clock=state.clock,
@@ -171,6 +176,22 @@ def new_world(
         sf=sf,
         law=law,
     )
+
+
+_scratch = threading.local()
+
+
+def scratch_log(shape: tuple[int, ...]) -> np.ndarray:
+    """A C-contiguous float64 array of ``shape`` on this thread's one scratch buffer (grown
+    when a run needs more): the same memory for each of the thread's runs, so the next call
+    overwrites the last one's array. Its contents are left as they are: the loop writes every
+    field of each row it logs (``tests/test_loop.py`` checks this), and a log is read only up
+    to the rows written (``clock[CLK.NLOG]``)."""
+    size = math.prod(shape)
+    buf = getattr(_scratch, "log", None)
+    if buf is None or buf.size < size:
+        buf = _scratch.log = _touched((size,))
+    return buf[:size].reshape(shape)
 
 
 def _touched(shape: tuple[int, ...]) -> np.ndarray:

@@ -56,8 +56,12 @@ def _gust_events(d: Disturbance, t_end: float, rng: np.random.Generator, max_eve
     return out
 
 
-def build_world(sc: Scenario, seed: int | None = None, log_hz: float | None = None) -> tuple[World, RunInfo]:
+def build_world(
+    sc: Scenario, seed: int | None = None, log_hz: float | None = None, reuse_log: bool = False
+) -> tuple[World, RunInfo]:
     """Turn a validated scenario into a :class:`World` ready to :meth:`World.advance`.
+    ``reuse_log``: the world's log is this thread's scratch log (see
+    :func:`formflight.worlds.loop.new_world`), for a run whose log is not kept.
 
     Randomness: one ``SeedSequence(seed)`` spawns independent streams for mocap noise,
     occlusions, link loss and gusts, so a change to one (say, the link) leaves the others'
@@ -108,6 +112,7 @@ def build_world(sc: Scenario, seed: int | None = None, log_hz: float | None = No
         mocap_ring=mocap_ring(mcfg, sc.rates.control_hz),
         log_len=log_len,
         law=load_law(sc.control.law) if sc.control.law else None,
+        reuse_log=reuse_log,
     )
     info = run_info(sc, st, seed)
     return world, info

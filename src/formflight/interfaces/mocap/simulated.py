@@ -76,8 +76,10 @@ def generate_noise(
         missing (n_frames, n_bodies) uint8: 1 where the body is occluded in that frame.
     """
     noise = rng.standard_normal((n_frames, n_bodies, MN.SIZE))
-    noise[:, :, MN.span("P")] *= cfg.noise_m
-    noise[:, :, MN.span("ROT")] *= math.radians(cfg.noise_deg)
+    scale = np.empty(MN.SIZE)  # per column, so one pass scales the whole array
+    scale[MN.span("P")] = cfg.noise_m
+    scale[MN.span("ROT")] = math.radians(cfg.noise_deg)
+    noise *= scale
     missing = np.zeros((n_frames, n_bodies), dtype=np.uint8)
     if cfg.dropout_rate_per_s > 0.0 and n_frames > 0:
         p_start = min(1.0, cfg.dropout_rate_per_s / cfg.rate_hz)
