@@ -4,6 +4,8 @@ import csv
 import json
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from formflight.scenario import ScenarioError
 from formflight.studies.sweep import expand_points, load_sweep_spec, run_sweep
@@ -175,3 +177,17 @@ def test_a_chunk_builds_each_point_once_and_its_runs_stay_independent(tmp_path, 
     assert _flight(rows[0]) != _flight(rows[1])  # two seeds, two flights
     assert [r["status"] for r in rows[2:]] == ["failed", "failed"]
     assert "control.k_smc" in rows[2]["reason"]
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 3000), st.integers(1, 16))
+def test_chunks_keep_every_run_in_order_largest_first(n, workers):
+    from formflight.studies.sweep import chunked
+
+    todo = list(range(n))
+    chunks = chunked(todo, workers)
+    assert [j for c in chunks for j in c] == todo
+    sizes = [len(c) for c in chunks]
+    assert all(1 <= s <= 16 for s in sizes) and sizes == sorted(sizes, reverse=True)
+    if n:  # the last chunks are single runs: no worker waits long for another's last chunk
+        assert sizes[-1] == 1

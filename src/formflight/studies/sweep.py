@@ -211,6 +211,19 @@ def _run_chunk(base: Scenario, spec: SweepSpec, jobs: list[tuple[str, dict, int]
     return rows
 
 
+def chunked(todo: list, n_workers: int, largest: int = 16) -> list[list]:
+    """``todo`` cut into chunks for ``n_workers``, largest first (guided scheduling): each
+    chunk is a quarter of the remaining work per worker, at most ``largest`` runs (steady
+    progress, little overhead per chunk) and at least one, so the last chunks are single
+    runs and no worker waits long at the end for another's last chunk."""
+    chunks, k = [], 0
+    while k < len(todo):
+        size = max(1, min(largest, math.ceil((len(todo) - k) / (4 * n_workers))))
+        chunks.append(todo[k : k + size])
+        k += size
+    return chunks
+
+
 @dataclass
 class SweepOutcome:
     rows: list[dict]
@@ -278,9 +291,7 @@ def run_sweep(
 
         if progress:
             progress(skipped, len(jobs))
-        n_workers = max(1, workers or os.cpu_count() or 1)
-        size = max(1, min(16, math.ceil(len(todo) / (4 * n_workers))))  # steady progress, little overhead
-        chunks = [todo[k : k + size] for k in range(0, len(todo), size)]
+        chunks = chunked(todo, max(1, workers or os.cpu_count() or 1))
         if scheduler:
             try:
                 from distributed import Client, as_completed
