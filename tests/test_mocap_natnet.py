@@ -66,3 +66,25 @@ def test_url_parsing_and_axes():
 
     with pytest.raises(UserError, match="expected vicon"):
         parse_mocap_url("webcam://x")
+
+
+def test_the_data_port_is_free_and_outside_the_range_port_0_draws_from():
+    """The data port the server names is bound later by the client: it must be one no other
+    socket bound to port 0 (the suite's links, servers and clients) can be handed first."""
+    import socket
+
+    from formflight.interfaces.mocap.natnet import _ephemeral_ports, free_udp_port
+
+    lo, hi = _ephemeral_ports()
+    held = []
+    try:
+        for _ in range(20):  # each port named is free: bind it, and the next is another
+            port = free_udp_port()
+            assert 10000 <= port < lo
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", port))
+            held.append(s)
+        assert len({s.getsockname()[1] for s in held}) == 20
+    finally:
+        for s in held:
+            s.close()

@@ -13,10 +13,12 @@ Positions in metres, z up (the lab's axes; Motive's y-up option is the client's 
 from __future__ import annotations
 
 import contextlib
+import random
 import socket
 import struct
 import threading
 from collections.abc import Sequence
+from pathlib import Path
 
 NAT_CONNECT, NAT_SERVERINFO, NAT_REQUEST_MODELDEF, NAT_MODELDEF, NAT_FRAMEOFDATA = 0, 1, 4, 5, 7
 VERSION = (3, 1, 0, 0)
@@ -57,11 +59,33 @@ def frame_of_data(
     return struct.pack("<HH", NAT_FRAMEOFDATA, len(b)) + b
 
 
+def _ephemeral_ports() -> tuple[int, int]:
+    """The range the system draws ``bind(port 0)`` ports from (Linux's
+    ``ip_local_port_range``; IANA's 49152-65535 where it cannot be read)."""
+    try:
+        lo, hi = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(lo), int(hi)
+    except (OSError, ValueError):
+        return 49152, 65535
+
+
 def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port that is free now (bound and released). The NatNet client binds the data
-    port itself, so the server can only name one; the system hands out each free port once
-    in turn, so another process taking it in between is unlikely, not impossible."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+    """A UDP port that is free now, chosen below the system's ephemeral range. The NatNet
+    client binds the data port itself, so the server can only name one; a port from the
+    ephemeral range could be handed to any other socket bound to port 0 before the client
+    binds it (a test suite binds many), while a port below the range is only ever taken by
+    a program that names it. Checked free by binding it (and releasing it)."""
+    lo = _ephemeral_ports()[0]
+    rng = random.Random()
+    for _ in range(200):
+        port = rng.randrange(10000, max(10001, lo))
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # all taken: any free port
         s.bind((host, 0))
         return int(s.getsockname()[1])
 
