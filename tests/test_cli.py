@@ -1,7 +1,7 @@
 """End-to-end: the formflight command as a user runs it.
 
-Most commands run in process (``cli.main``, the same entry point as the installed script);
-a few run as real processes, to check what only a process shows (exit status, no
+Most commands run in process (``cli.main``, which the installed script's ``cli.entry``
+runs before it exits); a few run as real processes, to check what only a process shows (exit status, no
 traceback on stderr, the script's own start-up)."""
 
 import json
@@ -246,3 +246,35 @@ def test_the_summary_fits_a_circle_only_to_a_path_that_is_one():
     lead = names.index("leader")
     assert centres[lead] != "no circle" and abs(float(radii[lead]) - 0.4) < 0.01
     assert all(centres[k] == "no circle" and radii[k] == "-" for k, n in enumerate(names) if n != "leader")
+
+
+@pytest.mark.parametrize("thread", [False, True])
+def test_the_command_exits_with_the_status_after_the_handlers_output_and_threads(tmp_path, thread):
+    """``cli.entry`` skips the interpreter's teardown only when nothing else runs: the exit
+    handlers have run, everything printed (a pipe buffers it) is out, and a thread still
+    running is waited for, as a normal exit would."""
+    flag = tmp_path / "thread.txt"
+    code = (
+        "import atexit, threading, time\n"
+        "from pathlib import Path\n"
+        "import formflight.cli as cli\n"
+        "atexit.register(lambda: print('handler ran'))\n"
+        f"flag = Path({str(flag)!r})\n"
+        f"if {thread}:\n"
+        "    threading.Thread(target=lambda: (time.sleep(0.5), flag.write_text('done'))).start()\n"
+        "def main(argv=None):\n"
+        "    print('x' * 200000)\n"
+        "    return 3\n"
+        "cli.main = main\n"
+        "cli.entry()\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 3, r.stderr
+    assert r.stdout.splitlines() == ["x" * 200000, "handler ran"]
+    assert flag.exists() == thread
+
+
+def test_help_and_usage_errors_exit_as_argparse_says():
+    assert run("--help").returncode == 0 and "usage: formflight" in run("--help").stdout
+    bad = run("simulate", "--bogus")
+    assert bad.returncode == 2 and "unrecognized arguments: --bogus" in bad.stderr

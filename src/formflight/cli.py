@@ -645,5 +645,33 @@ def main(argv: list[str] | None = None) -> int:
     return rc
 
 
+def entry() -> None:
+    """The ``formflight`` command (and ``python -m formflight.cli``): :func:`main`, then the
+    exit. With nothing left running (no thread but this one; child processes are waited by
+    the commands, or by the exit handlers), the exit handlers run, the output is flushed
+    and the process ends without the interpreter's teardown, which frees every module
+    (about 0.06-0.09 s here, 10-15 % of a cached ``simulate``). Otherwise, the usual exit."""
+    try:
+        rc = main()
+    except SystemExit as exc:  # argparse's --help and usage errors
+        if not (exc.code is None or isinstance(exc.code, int)):
+            raise
+        rc = exc.code or 0
+    import threading
+
+    if threading.active_count() == 1:
+        import atexit
+
+        atexit._run_exitfuncs()  # what the teardown would run first (and clears them)
+        if threading.active_count() == 1:  # no handler left a thread behind
+            import contextlib
+
+            for stream in (sys.stdout, sys.stderr):
+                with contextlib.suppress(OSError, ValueError):  # a closed pipe or stream
+                    stream.flush()
+            os._exit(rc)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
