@@ -30,6 +30,16 @@ def _figure(
     return fig, fig.subplots(rows, cols, sharey=sharey, squeeze=True)
 
 
+def _save(fig: Figure, path: Path) -> None:
+    """``tight_layout``, then the PNG at 120 dpi. ``tight_layout`` leaves a placeholder
+    layout engine on the figure, for which ``savefig`` draws the whole figure once more
+    (with rendering off) before drawing it: removing it saves that pass, about a sixth of
+    a figure's time, and the file is the same bytes (``tests/test_plots.py``)."""
+    fig.tight_layout()
+    fig.set_layout_engine(None)  # None, with the default rcParams: no engine at all
+    fig.savefig(path, dpi=120)
+
+
 def _flight_mask(log: FlightLog) -> np.ndarray:
     m = log.meta
     return (log.t >= m["t_form"]) & (log.t <= m["t_land"])
@@ -70,8 +80,7 @@ def plot_trajectory(log: FlightLog, path: Path, position: str = "true") -> Path:
     ax.set_title("Formation flight trajectory (cf. paper Fig. VII)")
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
     return path
 
 
@@ -98,8 +107,7 @@ def plot_axis(log: FlightLog, axis: str, path: Path, position: str = "true") -> 
     ax.set_title(f"{axis.upper()} position (cf. paper Fig. {fig_no})")
     ax.legend(loc="lower left", fontsize=8, ncol=2)
     ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
     return path
 
 
@@ -138,8 +146,7 @@ def bar_chart(
     axes[0].set_yticklabels(names, fontsize=8)
     axes[0].invert_yaxis()
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
     return path
 
 
@@ -155,8 +162,7 @@ def spectra_plot(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, t
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
     return path
 
 
@@ -180,8 +186,7 @@ def line_plot(
     ax.grid(True, alpha=0.3)
     if len(ys) > 1:
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
     return path
 
 
@@ -201,6 +206,5 @@ def heat_map(
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     fig.colorbar(im, ax=ax, label=zlabel)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
     return path
