@@ -4,7 +4,10 @@ Usage: python benchmarks/bench_montecarlo.py [--runs 1000] [--workers N]
 Runs through ``formflight sweep``'s machinery (processes, resumable results) into a temporary
 folder and reports wall time, runs per second next to the loop-only bound (what the
 compiled loops alone would allow on the same workers), the share of time outside the loop,
-and the spread of the formation error over seeds. Writes benchmarks/results/montecarlo.json.
+and the spread of the formation error over seeds. Then where a run's time goes, in one
+process (``--profile-runs`` serial runs of the same scenario, timed part by part): the world
+build (of which drawing the mocap noise, which the results depend on bit for bit), the loop,
+the metrics, the rest. Writes benchmarks/results/montecarlo.json.
 """
 
 from __future__ import annotations
@@ -21,13 +24,54 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_json
 
-from formflight.studies.sweep import SweepSpec, run_sweep
+from formflight.scenario import load_scenario
+from formflight.studies.metrics import compute_metrics, flatten_metrics
+from formflight.studies.sweep import SweepSpec, point_scenario, run_sweep
+from formflight.worlds import sim
+
+
+def profile_runs(spec: SweepSpec, n: int) -> dict[str, float]:
+    """Median milliseconds per part of ``n`` serial runs of the spec's scenario in this
+    process, as a sweep's worker runs them (``worlds.batch.run_one`` without its log):
+    the world build (``noise``: its mocap noise draw), the loop, the metrics, the rest."""
+    sc = point_scenario(load_scenario(spec.scenario), spec, {})
+    draw = sim.generate_noise
+    noise_s: list[float] = []
+
+    def timed_noise(*a, **k):  # the world build's mocap noise draw, timed
+        t = time.perf_counter()
+        out = draw(*a, **k)
+        noise_s.append(time.perf_counter() - t)
+        return out
+
+    parts: dict[str, list[float]] = {"build": [], "noise": [], "loop": [], "metrics": [], "rest": []}
+    sim.generate_noise = timed_noise
+    try:
+        for seed in range(n + 3):
+            t0 = time.perf_counter()
+            world, info = sim.build_world(sc, seed, None, reuse_log=True)
+            t1 = time.perf_counter()
+            world.advance(info.t_end)
+            t2 = time.perf_counter()
+            log = sim.log_of(world, info, sc)
+            t3 = time.perf_counter()
+            flatten_metrics(compute_metrics(log, t2 - t1, info.t_end))
+            t4 = time.perf_counter()
+            if seed >= 3:  # the first runs warm the caches
+                for key, dt in (("build", t1 - t0), ("noise", noise_s[-1]), ("loop", t2 - t1)):
+                    parts[key].append(dt)
+                parts["metrics"].append(t4 - t3)
+                parts["rest"].append(t3 - t2)
+    finally:
+        sim.generate_noise = draw
+    return {k: 1e3 * float(np.median(v)) for k, v in parts.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--profile-runs", type=int, default=60, help="serial runs timed part by part (0: none)")
     args = ap.parse_args()
     spec = SweepSpec(scenario="paper", seeds=args.runs, overrides={"duration_s": 60.0}, source="montecarlo")
     with tempfile.TemporaryDirectory() as out:
@@ -52,6 +96,16 @@ def main() -> None:
         f"formation RMS error over seeds: mean {rms.mean() * 100:.2f} cm, std {rms.std() * 100:.2f} cm, "
         f"min {rms.min() * 100:.2f}, max {rms.max() * 100:.2f} cm"
     )
+    prof = profile_runs(spec, args.profile_runs) if args.profile_runs > 0 else {}
+    if prof:
+        out_ms = prof["build"] + prof["metrics"] + prof["rest"]
+        share = 100 * out_ms / (out_ms + prof["loop"])
+        print(
+            f"one run in one process (median of {args.profile_runs}): build {prof['build']:.1f} ms "
+            f"(the mocap noise {prof['noise']:.1f} ms of it), loop {prof['loop']:.1f} ms, metrics "
+            f"{prof['metrics']:.1f} ms, log {prof['rest']:.1f} ms: {share:.0f} % outside the loop "
+            f"(20 % would leave {0.25 * prof['loop']:.1f} ms for all of it)"
+        )
     p = write_json(
         "montecarlo",
         {
@@ -63,6 +117,7 @@ def main() -> None:
             "loop_only_runs_per_s": bound,
             "outside_loop_share": outside,
             "simulated_h": sim_s / 3600,
+            "one_run_ms": prof,
             "rms_error_m": {
                 "mean": float(rms.mean()),
                 "std": float(rms.std()),
