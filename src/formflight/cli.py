@@ -659,7 +659,7 @@ def entry() -> None:
         rc = exc.code or 0
     import threading
 
-    if threading.active_count() == 1:
+    if isinstance(rc, int) and threading.active_count() == 1:
         import atexit
 
         atexit._run_exitfuncs()  # what the teardown would run first (and clears them)
