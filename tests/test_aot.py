@@ -219,3 +219,21 @@ def test_the_ground_stations_kernels_switch_to_the_jit(module):
     dispatchers (no per-call detour through the lazy kernels)."""
     r = _run([sys.executable, "-c", STATION], _env(True))
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-3000:]
+
+
+def test_the_build_compiles_with_a_cache_of_its_own():
+    """Importing the builder neither imports numba nor configures its cache: the build then
+    points numba at a folder of its own before compiling. (A build that found the JIT's
+    warm cache loaded the kernels from it, and its module flew the crossing scenario
+    differently from the JIT.)"""
+    code = (
+        "import os, sys\n"
+        "import formflight.aot_build\n"
+        "from formflight.aot import folder\n"
+        "folder()\n"
+        "print('numba' in sys.modules, os.environ.get('NUMBA_CACHE_DIR'))\n"
+    )
+    env = {k: v for k, v in _env(False).items() if k != "NUMBA_CACHE_DIR"}
+    r = _run([sys.executable, "-c", code], env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", "None"]

@@ -15,7 +15,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from . import _jit
+# formflight._jit is imported only once the build has pointed NUMBA_CACHE_DIR at its own
+# folder: importing it configures numba's cache (formflight.cache) and imports numba, and a
+# build that found the JIT's shared cache loaded the kernels compiled there instead of
+# compiling them: its module then differed from the JIT (a different crossing flight)
 from .aot import EXPORTS, FAILED, INFO, LOCK, LOOPS, MODULE, _suffix, folder, module_path
 
 
@@ -24,6 +27,8 @@ def _compile(out_dir: Path) -> Path:
     process must run the JIT, with a compile cache of its own: pycc links the kernels'
     LLVM IR, which numba's disk cache does not keep)."""
     import warnings
+
+    from . import _jit  # now, with this process's own compile cache (see the imports above)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # numba's notice that pycc will be replaced
@@ -59,6 +64,8 @@ def _forwarder(kernel: Any, n: int) -> Callable[..., Any]:
     """A function of ``n`` arguments that calls ``kernel`` (its own dispatcher, with its own
     options): what pycc exports is a plain function, compiled with the kernel as its callee."""
     names = ", ".join(f"a{i}" for i in range(n))
+    from . import _jit
+
     ns: dict[str, Any] = {"k": _jit.dispatcher(kernel)}
     exec(f"def forward({names}):\n    return k({names})\n", ns)
     return ns["forward"]
@@ -103,6 +110,8 @@ def _build_main(argv: list[str]) -> int:
         with tempfile.TemporaryDirectory(prefix="formflight-aot-") as tmp:
             os.environ["NUMBA_CACHE_DIR"] = str(Path(tmp) / "numba")  # before numba is imported
             try:
+                if "numba" in sys.modules:  # it would keep the cache folder it was imported with
+                    raise RuntimeError("numba was imported before the build's own compile cache was set")
                 built = _compile(Path(tmp) / "out")
             except Exception as exc:
                 (d / FAILED).write_text(f"{type(exc).__name__}: {exc}\n")
