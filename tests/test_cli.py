@@ -252,16 +252,19 @@ def test_the_summary_fits_a_circle_only_to_a_path_that_is_one():
 def test_the_command_exits_with_the_status_after_the_handlers_output_and_threads(tmp_path, thread):
     """``cli.entry`` skips the interpreter's teardown only when nothing else runs: the exit
     handlers have run, everything printed (a pipe buffers it) is out, and a thread still
-    running is waited for, as a normal exit would."""
+    running is waited for, as a normal exit would. The thread writes its file only once the
+    main thread has ended (a normal exit ends it, then waits for the other threads): a
+    process ended at once would leave no file."""
     flag = tmp_path / "thread.txt"
     code = (
-        "import atexit, threading, time\n"
+        "import atexit, threading\n"
         "from pathlib import Path\n"
         "import formflight.cli as cli\n"
         "atexit.register(lambda: print('handler ran'))\n"
         f"flag = Path({str(flag)!r})\n"
         f"if {thread}:\n"
-        "    threading.Thread(target=lambda: (time.sleep(0.5), flag.write_text('done'))).start()\n"
+        "    after_main = lambda: (threading.main_thread().join(), flag.write_text('done'))\n"
+        "    threading.Thread(target=after_main).start()\n"
         "def main(argv=None):\n"
         "    print('x' * 200000)\n"
         "    return 3\n"
