@@ -88,8 +88,7 @@ LOOPS = {
 def enabled() -> bool:
     """Whether this process may load (or start building) the module: not with
     ``FORMFLIGHT_AOT=0`` nor with the JIT off (``NUMBA_DISABLE_JIT=1``: plain Python)."""
-    jit_off = os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
-    return os.environ.get("FORMFLIGHT_AOT", "1") != "0" and not jit_off
+    return os.environ.get("FORMFLIGHT_AOT", "1") != "0" and not cache.jit_disabled()
 
 
 def _machine() -> str:

@@ -29,6 +29,12 @@ def cache_base() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "formflight" / "numba"
 
 
+def jit_disabled() -> bool:
+    """Whether numba's JIT is off (``NUMBA_DISABLE_JIT`` set and not 0: the kernels run as
+    plain Python), read from the environment as numba reads it, without importing numba."""
+    return os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
+
+
 @functools.cache
 def source_hash() -> str:
     """A hash (hex) of formflight's version and every source file: what its compiled code

@@ -112,6 +112,7 @@ def _simulate(args: argparse.Namespace, drawing: Drawing | DrawHere | None) -> i
         console.print("first run: compiling the simulator (a few seconds; cached for later runs)")
     begin()  # on a cold cache a helper compiles while this process imports, loads and checks
 
+    from . import _jit
     from .log import start_write_log
     from .scenario import load_scenario, with_overrides
     from .studies.metrics import compute_metrics
@@ -144,7 +145,7 @@ def _simulate(args: argparse.Namespace, drawing: Drawing | DrawHere | None) -> i
     metrics["timing"]["physics_steps"] = res.physics_steps
     metrics["timing"]["compile_or_load_s"] = res.prepare_s
     # which compiled code ran: formflight.aot's module alone, or numba's JIT (its cache)
-    metrics["timing"]["compiled_code"] = "numba JIT" if "numba" in sys.modules else "ahead-of-time module"
+    metrics["timing"]["compiled_code"] = "numba JIT" if _jit.active() else "ahead-of-time module"
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     for table in summary_tables(metrics):  # while the log files and the figures are written
         console.print(table)

@@ -55,7 +55,7 @@ class _Settings:
 
     @property
     def DISABLE_JIT(self) -> bool:  # noqa: N802 (numba's name)
-        return os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
+        return _cache.jit_disabled()
 
     @property
     def CACHE_DIR(self) -> str:  # noqa: N802

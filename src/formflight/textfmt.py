@@ -204,9 +204,9 @@ def format_table(
                 pos += 1
             k = kinds[c]
             x = table[r, c]
-            if k == 2:
+            if k == GENERAL7:
                 p = _general7(out, pos, x)
-            elif k == 0:
+            elif k == FIXED4:
                 p = _fixed4(out, pos, x)
             else:
                 p = _integer(out, pos, x)

@@ -202,14 +202,12 @@ def compute_metrics(
     t_win = _sel(log.t, rows)
     refs = fplan.references(pl[:, :2], vl, t_win - meta["t_form"])
     n = len(names)
-    pair_min: dict[tuple[int, int], float] = {}  # closest approach of each pair, over the whole log
-
-    def closest(a: int, b: int) -> float:
-        key = (min(a, b), max(a, b))  # |p_a - p_b| = |p_b - p_a| exactly: one pass per pair
-        if key not in pair_min:
-            pair_min[key] = float(np.min(np.linalg.norm(pos[:, key[0], :] - pos[:, key[1], :], axis=1)))
-        return pair_min[key]
-
+    # each pair's closest approach over the whole log, once (|p_a - p_b| = |p_b - p_a| exactly)
+    closest = {
+        (a, b): float(np.min(np.linalg.norm(pos[:, a, :] - pos[:, b, :], axis=1)))
+        for a in range(n)
+        for b in range(a + 1, n)
+    }
     for k, spec in enumerate(fplan.followers, start=1):
         pf = _sel(pos[:, k, :], rows)
         err = np.linalg.norm(pf[:, :2] - refs[k - 1], axis=1)
@@ -217,7 +215,7 @@ def compute_metrics(
             e_d = e_a = np.full(len(err), math.nan)
         else:
             e_d, e_a = formation_errors(pl, pf, spec.alpha_rad, d_lc + spec.distance_m)
-        sep = min(closest(k, j) for j in range(n) if j != k)
+        sep = min(closest[min(j, k), max(j, k)] for j in range(n) if j != k)
         followers[spec.name] = {
             "rms_error_m": float(np.sqrt(np.mean(err**2))) if len(err) else math.nan,
             "max_error_m": float(np.max(err)) if len(err) else math.nan,
@@ -225,10 +223,7 @@ def compute_metrics(
             "rms_angle_error_deg": float(np.degrees(np.sqrt(np.mean(e_a**2)))) if len(e_a) else math.nan,
             "min_separation_m": sep,
         }
-    min_sep = math.inf
-    for a in range(n):
-        for b in range(a + 1, n):
-            min_sep = min(min_sep, closest(a, b))
+    min_sep = min(closest.values(), default=math.inf)
     if followers:
         worst = max(followers.values(), key=lambda d: d["rms_error_m"])
         formation = {

@@ -291,7 +291,8 @@ def run_sweep(
 
         if progress:
             progress(skipped, len(jobs))
-        chunks = chunked(todo, max(1, workers or os.cpu_count() or 1))
+        n_workers = max(1, workers or os.cpu_count() or 1)
+        chunks = chunked(todo, n_workers)
         if scheduler:
             try:
                 from distributed import Client, as_completed
@@ -307,14 +308,12 @@ def run_sweep(
                 futs = [client.submit(_run_chunk, base_f, spec, ch, pure=False) for ch in chunks]
                 for fut in as_completed(futs):
                     record(fut.result())
-        elif (workers or os.cpu_count() or 1) > 1 and len(chunks) > 1:
+        elif n_workers > 1 and len(chunks) > 1:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
             from concurrent.futures import as_completed as cf_completed
 
-            with ProcessPoolExecutor(
-                max_workers=workers or os.cpu_count(), mp_context=mp.get_context("spawn")
-            ) as pool:
+            with ProcessPoolExecutor(max_workers=n_workers, mp_context=mp.get_context("spawn")) as pool:
                 futs = [pool.submit(_run_chunk, base, spec, ch) for ch in chunks]
                 for fut in cf_completed(futs):
                     record(fut.result())

@@ -462,9 +462,9 @@ def control_with_law(law: Any, avoiding: bool = False) -> Any:
     law."""
     with _with_law_lock:
         known = _with_law.get((id(law), avoiding))
-        tick = _jit.dispatcher(control_tick_for(avoiding))  # a user's law compiles on the JIT
         if known is not None:
             return known[0]
+        tick = _jit.dispatcher(control_tick_for(avoiding))  # a user's law compiles on the JIT
 
         def control(
             cs: np.ndarray,
