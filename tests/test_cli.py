@@ -34,6 +34,8 @@ def test_simulate_paper_reproduces_the_experiment(tmp_path):
         "log_follower1.csv",
         "events.csv",
         "log.npz",
+        "run.mcap",
+        "foxglove-layout.json",
     ):
         assert (out / f).stat().st_size > 0, f
     m = json.loads((out / "metrics.json").read_text())
@@ -281,3 +283,121 @@ def test_help_and_usage_errors_exit_as_argparse_says():
     assert run("--help").returncode == 0 and "usage: formflight" in run("--help").stdout
     bad = run("simulate", "--bogus")
     assert bad.returncode == 2 and "unrecognized arguments: --bogus" in bad.stderr
+
+
+# ---- seeing a run: run.mcap, plot reading it, --animate (issue 29) ----
+
+
+def _short_scenario(tmp_path):
+    """The paper's scenario, 6 s in formation (a run of about 20 s)."""
+    from importlib import resources
+
+    text = resources.files("formflight").joinpath("scenarios", "paper.toml").read_text()
+    text = text.replace("duration_s = 60.0", "duration_s = 6.0").replace("settle_s = 10.0", "settle_s = 1.0")
+    path = tmp_path / "short.toml"
+    path.write_text(text)
+    return path
+
+
+def test_simulate_writes_the_mcap_and_plot_reads_it_back(tmp_path):
+    from formflight.studies.mcap import layout_json
+
+    out, plots, again = tmp_path / "sim", tmp_path / "plots", tmp_path / "again"
+    assert main(["simulate", str(_short_scenario(tmp_path)), "--out", str(out), "--no-plots"]) == 0
+    assert json.loads((out / "foxglove-layout.json").read_text()) == json.loads(
+        layout_json(["leader", "follower1"])
+    )
+    assert main(["plot", str(out / "run.mcap"), "--out", str(plots)]) == 0
+    assert main(["plot", str(out), "--out", str(again)]) == 0
+    simulated = json.loads((out / "metrics.json").read_text())
+    del simulated["timing"]  # (only a run has its wall-clock timing)
+    from_mcap = json.loads((plots / "metrics.json").read_text())
+    assert from_mcap == simulated == json.loads((again / "metrics.json").read_text())  # the same numbers
+    assert (plots / "trajectory.png").stat().st_size > 0
+    alone = tmp_path / "alone"  # a folder with only the run's MCAP file
+    alone.mkdir()
+    (alone / "run.mcap").write_bytes((out / "run.mcap").read_bytes())
+    assert main(["plot", str(alone), "--out", str(tmp_path / "p3")]) == 0
+    assert json.loads((tmp_path / "p3" / "metrics.json").read_text()) == from_mcap
+    assert main(["simulate", str(_short_scenario(tmp_path)), "--out", str(tmp_path / "n"), "--no-mcap"]) == 0
+    assert (
+        not (tmp_path / "n" / "run.mcap").exists() and not (tmp_path / "n" / "foxglove-layout.json").exists()
+    )
+
+
+def test_animate_from_simulate_and_from_plot(tmp_path, capsys, monkeypatch):
+    from PIL import Image
+
+    from formflight.studies import animation
+
+    monkeypatch.setattr(animation, "encoders", lambda: (None, True))  # the GIF, whatever is installed
+    out = tmp_path / "sim"
+    argv = ["simulate", str(_short_scenario(tmp_path)), "--out", str(out), "--no-plots", "--animate"]
+    assert main([*argv, "--speed", "20"]) == 0
+    said = capsys.readouterr().out
+    assert "flight.gif" in said and "20x real speed" in said and "ffmpeg is not on PATH" in said
+    with Image.open(out / "flight.gif") as gif:
+        frames = gif.n_frames
+    from formflight.log import read_log
+
+    t = read_log(out).t
+    assert frames == animation.frame_count(float(t[-1] - t[0]), animation.FPS, 20.0)
+    assert f"flight.gif: {frames} frames at {animation.FPS} fps" in said
+    assert (
+        main(["plot", str(out / "run.mcap"), "--out", str(tmp_path / "p"), "--animate", "--speed", "20"]) == 0
+    )
+    with Image.open(tmp_path / "p" / "flight.gif") as gif:
+        assert gif.n_frames == frames
+    monkeypatch.setattr(animation, "encoders", lambda: (None, False))
+    err = error_of(capsys, *argv)  # refused before the run
+    assert "no video encoder: ffmpeg is not on PATH and Pillow is not installed" in err
+    assert "--speed = 0: must be a number > 0" in error_of(
+        capsys, "plot", str(out), "--animate", "--speed", "0"
+    )
+
+
+def test_bad_inputs_a_new_user_tries_are_one_line_each(tmp_path):
+    """Each as a real process: status 2, one line on stderr beginning with error:, no traceback."""
+    empty = tmp_path / "empty.npz"
+    empty.write_bytes(b"")
+    cases = [
+        (["plot", str(empty)], f"error: LOG = '{empty}': is an empty file"),
+        (["simulate", "--log-hz", "100000"], "error: --log-hz = 100000: allowed above 0 up to 1000 Hz"),
+        (["sweep", "/dev/null"], "error: SPEC = '/dev/null': is not a regular file"),
+        (
+            [
+                "fly",
+                "--mocap",
+                "vicon://",
+                "--vehicle",
+                "leader=udp:127.0.0.1:9",
+                "--vehicle",
+                "follower1=udp:127.0.0.1:9",
+            ],
+            "error: --mocap = 'vicon://': no host (e.g. vicon://192.168.1.10); expected vicon://HOST",
+        ),
+    ]
+    for argv, message in cases:
+        r = run(*argv, "--out", str(tmp_path / "o")) if argv[0] in ("simulate", "plot") else run(*argv)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith(message), (argv, r.stderr)
+    spec = tmp_path / "spec.toml"
+    spec.write_text("\n")
+    r = run("sweep", str(spec))
+    assert r.returncode == 2 and "is empty; a sweep spec names a scenario and its axes" in r.stderr
+
+
+def test_plot_refuses_what_is_no_log_in_one_line(tmp_path, capsys):
+    import foxglove
+
+    other = tmp_path / "other.mcap"
+    ctx = foxglove.Context()
+    with foxglove.open_mcap(other, context=ctx):
+        foxglove.Channel("/x", context=ctx).log({"a": 1}, log_time=1)
+    assert "not an MCAP file of formflight" in error_of(
+        capsys, "plot", str(other), "--out", str(tmp_path / "o")
+    )
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"PK\x03\x04 not a zip")
+    assert "not a formflight log" in error_of(capsys, "plot", str(junk), "--out", str(tmp_path / "o"))
+    assert "a run.mcap" in error_of(capsys, "plot", str(tmp_path / "none"))

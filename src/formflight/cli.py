@@ -18,6 +18,9 @@ from .errors import UserError
 from .ui import console, err_console, progress
 
 if TYPE_CHECKING:
+    import numpy as np
+
+    from .log import FlightLog
     from .studies.drawing import DrawHere, Drawing
     from .worlds.station import GroundStation
 
@@ -132,6 +135,9 @@ def _simulate(args: argparse.Namespace, drawing: Drawing | DrawHere | None) -> i
         console.print(f"onboard attitude loop: {args.firmware}'s default angle gain, {gain:g} 1/s")
     if overrides:
         sc = with_overrides(sc, overrides, source="command line")
+    _check_log_hz(args.log_hz, sc.rates.physics_hz)
+    if args.animate:
+        _check_animation(args.speed)
     out = output_dir(args.out)
     with progress(f"simulating {sc.name}") as prog:
         task = prog.add_task("sim", total=1.0)
@@ -141,6 +147,11 @@ def _simulate(args: argparse.Namespace, drawing: Drawing | DrawHere | None) -> i
     if drawing is not None:
         drawing.draw(res.log, out)  # first: the figures take longest
     writing = start_write_log(res.log, out)  # the CSVs are written while the metrics are computed
+    mcap = None
+    if not args.no_mcap:  # (foxglove-sdk, in a process of its own, beside the metrics)
+        from .studies.mcap import start_write_mcap
+
+        mcap = start_write_mcap(res.log, out / "run.mcap", safety=res.world.sf)
     metrics = compute_metrics(res.log, res.wall_s, res.sim_s)
     metrics["timing"]["physics_steps"] = res.physics_steps
     metrics["timing"]["compile_or_load_s"] = res.prepare_s
@@ -157,22 +168,92 @@ def _simulate(args: argparse.Namespace, drawing: Drawing | DrawHere | None) -> i
         + (f"; left the arena: {', '.join(fl['left_arena'])}" if fl["left_arena"] else "")
     )
     files = writing.wait() + (drawing.wait() if drawing is not None else [])
+    if mcap is not None:
+        from .studies.mcap import layout_json
+
+        files.append(mcap.wait())
+        layout = out / "foxglove-layout.json"  # the layout of docs/, for this run's vehicles
+        layout.write_text(layout_json(res.log.names))
+        files.append(layout)
+    if args.animate:
+        files.append(_animate(res.log, out, args.speed, res.world.sf))
     console.print(f"wrote {out / 'metrics.json'} and {len(files)} more files to {out}/")
     return 0
 
 
-def cmd_plot(args: argparse.Namespace) -> int:
+def _check_log_hz(log_hz: float | None, physics_hz: float) -> None:
+    """``--log-hz``: above 0, at most the physics rate (a log tick is a physics step).
+
+    Raises:
+        UserError: naming the option, the value and the allowed range."""
+    if log_hz is not None and not 0 < log_hz <= physics_hz:
+        raise UserError(
+            f"--log-hz = {log_hz:g}: allowed above 0 up to {physics_hz:g} Hz, the physics rate "
+            "(rates.physics_hz): the log records at most one row per physics step"
+        )
+
+
+def _check_animation(speed: float) -> None:
+    """``--animate``: a usable ``--speed`` and an encoder, before any work is done."""
+    if not (speed > 0 and math.isfinite(speed)):
+        raise UserError(f"--speed = {speed:g}: must be a number > 0 (1: real speed, 4: four times faster)")
+    from .studies.animation import choose_writer
+
+    choose_writer()  # raises the one-line error when there is no encoder
+
+
+def _animate(log: FlightLog, out: Path, speed: float, safety: np.ndarray | None = None) -> Path:
+    """Write the animation into ``out``, say which file and why; return its path."""
+    from .studies.animation import animate
+
+    with console.status(f"drawing the animation ({speed:g}x real speed) ..."):
+        a = animate(log, out, speed=speed, safety=safety)
+    pace = "real speed" if speed == 1 else f"{speed:g}x real speed"
+    console.print(f"wrote {a.path}: {a.frames} frames at {a.fps:g} fps, {pace} ({a.reason})")
+    return a.path
+
+
+#: what ``plot`` reads, for its messages
+LOG_FORMS = "give a log.npz or its folder, a flight-log folder, or a run.mcap"
+
+
+def read_any_log(path: Path) -> FlightLog:
+    """A simulation's or a flight's log (:func:`formflight.log.read_log`) or an MCAP file of
+    ``simulate`` (:func:`formflight.studies.mcap.read_mcap`).
+
+    Raises:
+        UserError: no such file, an empty file, or not a formflight log, in one line."""
+    import zipfile
+
     from .log import read_log
+    from .studies.mcap import is_mcap, read_mcap
+
+    where = f"LOG = {str(path)!r}"
+    if not path.exists():
+        raise UserError(f"{where}: no such file or directory ({LOG_FORMS})")
+    if path.is_file() and path.stat().st_size == 0:
+        raise UserError(f"{where}: is an empty file ({LOG_FORMS})")
+    alone = path.is_dir() and not (path / "log.npz").exists() and not (path / "flight.csv").exists()
+    if alone and (path / "run.mcap").exists():
+        path = path / "run.mcap"  # a folder with only the MCAP file of a run
+    if is_mcap(path):
+        try:
+            return read_mcap(path)
+        except (OSError, ValueError, KeyError) as exc:
+            raise UserError(f"{where}: not an MCAP file of formflight: {exc}") from None
+    try:
+        return read_log(path)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise UserError(f"{where}: not a formflight log ({exc}); {LOG_FORMS}") from None
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
     from .studies.metrics import compute_metrics
     from .studies.plots import paper_figures
 
-    path = Path(args.log)
-    if not path.exists():
-        raise UserError(f"LOG = {str(path)!r}: no such file or directory (give a log.npz or its folder)")
-    try:
-        log = read_log(path)
-    except (OSError, ValueError, KeyError) as exc:
-        raise UserError(f"LOG = {str(path)!r}: not a formflight log ({exc})") from None
+    if args.animate:
+        _check_animation(args.speed)
+    log = read_any_log(Path(args.log))
     out = output_dir(args.out)
     position = log.meta.get("position", "true")
     metrics = compute_metrics(log, position=position)
@@ -181,6 +262,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
     for table in summary_tables(metrics):
         console.print(table)
     console.print(f"wrote metrics.json and the paper's figures to {out}/")
+    if args.animate:
+        _animate(log, out, args.speed)
     return 0
 
 
@@ -346,7 +429,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, help="formation-phase duration [s] (default: the scenario's)")
     s.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
     s.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
-    s.add_argument("--log-hz", type=float, help="log rate [Hz] (decimation; default: the scenario's)")
+    s.add_argument(
+        "--no-mcap",
+        action="store_true",
+        help="skip run.mcap (the run for Foxglove / Lichtblick: 3D scene, plottable topics, events) "
+        "and its foxglove-layout.json",
+    )
+    _animation_options(s)
+    s.add_argument(
+        "--log-hz",
+        type=float,
+        help="log rate [Hz], at most the physics rate (decimation; default: the scenario's)",
+    )
     s.add_argument(
         "--firmware",
         choices=["px4", "ardupilot"],
@@ -356,8 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("plot", help="figures and metrics.json from a flight or simulation log")
-    s.add_argument("log", help="log.npz or the folder that holds it")
+    s.add_argument("log", help="log.npz or the folder that holds it, a flight-log folder, or a run.mcap")
     s.add_argument("--out", default="out", help="output folder (default: out/)")
+    _animation_options(s)
     s.set_defaults(func=cmd_plot)
 
     s = sub.add_parser("sitl", help="a simulated lab on loopback: MAVLink vehicles and a NatNet mocap server")
@@ -527,6 +622,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _animation_options(s: argparse.ArgumentParser) -> None:
+    """``--animate`` and ``--speed`` (simulate and plot)."""
+    s.add_argument(
+        "--animate",
+        action="store_true",
+        help="also write the flight as a video: flight.mp4 when ffmpeg is on PATH, else flight.gif",
+    )
+    s.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="with --animate: play the run this many times faster than real time (default 1)",
+    )
+
+
 def _cmd_warm(args: argparse.Namespace) -> int:
     """``formflight warm``: compile (or find cached) every kernel simulate, fly and sitl use."""
     from .precompile import begin, cache_is_warm
@@ -591,8 +701,14 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from .studies.sweep import load_sweep_spec, run_sweep
 
     path = Path(args.spec)
+    where = f"SPEC = {str(path)!r}"
+    if not path.exists():
+        raise UserError(f"{where}: no such file")
     if not path.is_file():
-        raise UserError(f"SPEC = {str(path)!r}: no such file")
+        kind = "a folder" if path.is_dir() else "not a regular file (a device or a pipe)"
+        raise UserError(f"{where}: is {kind}; give a sweep spec, a TOML file (docs/studies.md)")
+    if not path.read_bytes().strip():
+        raise UserError(f"{where}: is empty; a sweep spec names a scenario and its axes (docs/studies.md)")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers = {args.workers}: must be >= 1")
     spec = load_sweep_spec(path)

@@ -72,12 +72,16 @@ def parse_mocap_url(url: str) -> tuple[str, dict[str, str], str]:
     Raises:
         UserError: unknown system or malformed URL, naming the allowed forms.
     """
+    forms = "expected vicon://HOST, optitrack://HOST[:PORT], qualisys://HOST, vrpn://HOST or mavlink"
     u = urlparse(url)
-    if u.scheme not in SYSTEMS or not (u.hostname or u.scheme == "mock"):
-        raise UserError(
-            f"--mocap = {url!r}: expected vicon://HOST, optitrack://HOST[:PORT], qualisys://HOST, "
-            "vrpn://HOST or mavlink"
-        )
+    if u.scheme not in SYSTEMS:
+        raise UserError(f"--mocap = {url!r}: {forms}")
+    try:
+        port = u.port  # (urllib raises ValueError for a port that is no number in 0-65535)
+    except ValueError:
+        raise UserError(f"--mocap = {url!r}: the port is not a number from 0 to 65535; {forms}") from None
+    if not (u.hostname or u.scheme == "mock"):
+        raise UserError(f"--mocap = {url!r}: no host (e.g. {u.scheme}://192.168.1.10); {forms}")
     q = {k: v[-1] for k, v in parse_qs(u.query).items()}
     axes = q.pop("axes", "z-up")
     if axes not in ("z-up", "y-up"):
@@ -87,14 +91,14 @@ def parse_mocap_url(url: str) -> tuple[str, dict[str, str], str]:
         opts = {
             "hostname": u.hostname or "",
             "interface_ip": q.get("interface", u.hostname or ""),
-            "port_command": str(u.port or 1510),
+            "port_command": str(port or 1510),
         }
     elif u.scheme == "qualisys":
-        opts = {"hostname": u.hostname or "", "port": str(u.port or 22222)}
+        opts = {"hostname": u.hostname or "", "port": str(port or 22222)}
     elif u.scheme == "mock":
         opts = {"rigid_bodies": q.get("bodies", ""), "frequency": q.get("hz", "100")}
     else:
-        opts = {"hostname": (u.hostname or "") if not u.port else f"{u.hostname}:{u.port}"}
+        opts = {"hostname": (u.hostname or "") if not port else f"{u.hostname}:{port}"}
     return SYSTEMS[u.scheme], opts, axes
 
 
@@ -217,6 +221,11 @@ class MotionCaptureSource:
         with contextlib.suppress(OSError, ValueError):
             self._proc.stdin.write((json.dumps(line) + "\n").encode())
 
+    def relay_target(self, name: str, system: int, component: int) -> None:
+        """Tell the relay which autopilot is behind ``name``'s link (for its LAND, should the
+        station die)."""
+        self._control({"target": [self.names.index(name), int(system), int(component)]})
+
     def relay_dest(self, name: str, host: str, port: int) -> None:
         """Tell the relay where ``name``'s UDP link sends (learned by a ``udpin:`` link)."""
         self._control({"dest": [self.names.index(name), host, int(port)]})
@@ -309,6 +318,23 @@ class MotionCaptureSource:
             self.wait(0.05)
             self._queue.clear()
         return dict(self.relayed)
+
+    def detach(self) -> None:
+        """Leave a relaying reader running on its own, as if the station had died: its
+        next frame finds the pipe closed and it lands every vehicle that is still armed,
+        sending vision until each is disarmed (:mod:`formflight.interfaces.mocap.relay`).
+        For a station that ends with vehicles it could not see disarmed. Without a relay,
+        the same as :meth:`close`."""
+        if not self.relaying or self._proc is None:
+            self.close()
+            return
+        self.relaying = False
+        for pipe in (self._proc.stdin, self._proc.stdout):
+            if pipe is not None:
+                with contextlib.suppress(OSError):
+                    pipe.close()
+        self._fd = -1
+        self._proc = None  # not ours to stop any more: it ends at disarm or after its linger
 
     def close(self) -> None:
         """Stop the reader process (and its relay), wherever it is blocked."""
@@ -446,6 +472,8 @@ def reader_main(spec: dict) -> int:
             for line in lines:
                 if line.get("dest"):
                     relay.set_dest(*line["dest"])
+                if line.get("target"):
+                    relay.set_target(*line["target"])
                 if line.get("stop"):
                     relay.stop()
                     next_count = 0.0  # the final counts, now
