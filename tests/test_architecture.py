@@ -124,7 +124,8 @@ def test_the_ground_law_imports_no_world_and_no_study(mod):
 
 
 def test_the_station_does_not_load_the_simulator():
-    shared = {"worlds", "worlds.packing", "worlds.state"}  # what every world packs and builds from
+    # what every world packs and builds from, and the station's own end of flight
+    shared = {"worlds", "worlds.packing", "worlds.state", "worlds.landing"}
     assert not _reachable("worlds.station") & ((WORLDS - shared) | STUDIES), sorted(
         _reachable("worlds.station")
     )

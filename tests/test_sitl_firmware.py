@@ -159,3 +159,40 @@ def test_the_mission_mode_flies_the_scenarios_path_in_flight_only(lab):
     assert fw.heartbeat_mode(v)[0] == custom
     fw.onboard(v, 13.0, 0.002)
     assert np.allclose(v.target, plan(lab.st.tp, 3.0)[:3])  # 3 s into the mission
+
+
+# ---- the emulator against the real firmwares' recorded traces -----------------------------
+def _trace(name: str) -> list[dict]:
+    import csv
+    from pathlib import Path
+
+    with (Path(__file__).parent / "data" / "firmware" / name).open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.mark.parametrize("fw", [Px4, ArduPilot])
+def test_the_emulator_encodes_parameters_as_the_firmware_did(fw):
+    """PARAM_VALUE as PX4 and ArduCopter's SITL builds sent it (tests/data/firmware/
+    param_values.csv): the same type and the same four bytes from the emulator."""
+    from formflight.interfaces.link import params
+
+    rows = [r for r in _trace("param_values.csv") if r["firmware"] == fw.dialect]
+    read = set(fw.param_types) | {"MPC_THR_HOVER", "MC_ROLL_P", "MOT_THST_HOVER", "ATC_ANG_RLL_P"}
+    checked = [r for r in rows if r["name"] in read]
+    assert len(checked) >= 4, [r["name"] for r in rows]
+    for r in checked:
+        typ = fw.param_types.get(r["name"], params.REAL32)
+        assert typ == int(r["param_type"]), r
+        assert params.raw_hex(params.encode(float(r["value"]), typ, fw.bytewise)) == r["raw_hex"], r
+    assert params.bytewise_from_capabilities(fw.capabilities, not fw.bytewise) == fw.bytewise
+
+
+@pytest.mark.parametrize("fw", [Px4, ArduPilot])
+def test_the_emulated_land_detector_takes_as_long_as_the_firmwares(fw):
+    """From the floor contact to EXTENDED_SYS_STATE ON_GROUND, as measured on each firmware
+    when the station hands a landing to its LAND (tests/data/firmware/land.csv): the
+    emulator's land detector within the spread of the measurements and 0.5 s."""
+    got = [float(r["on_ground_after_contact_s"]) for r in _trace("land.csv")
+           if r["firmware"] == fw.dialect and r["on_ground_after_contact_s"]]  # fmt: skip
+    assert len(got) >= 2
+    assert min(got) - 0.5 <= fw.land_detect_s <= max(got) + 0.5, (fw.land_detect_s, got)

@@ -84,8 +84,15 @@ def clean_flight(tmp_path, rc: int, out: str, err: str, lab_out: str, height: fl
         assert top <= height + 0.1 and abs(at_formation - height) <= 0.1, (name, top, at_formation)
         speeds = touchdowns(lab_out, name)
         assert speeds and speeds[-1] < 0.3, (name, speeds)  # the last contact is the landing
-        assert f"{name}: disarmed" in lab_out
+        assert disarmed(lab_out, name)
+        assert "disarmed" in [e[2] for e in events(tmp_path) if e[1] == name]  # the station saw it
         assert phases(events(tmp_path), name)[-1] == "landed"
+
+
+def disarmed(lab_out: str, name: str) -> bool:
+    """Whether the lab says ``name`` was disarmed: by the station's command, or by the LAND
+    the station handed it to (its land detector; never by one of its failsafes)."""
+    return f"{name}: disarmed" in lab_out or f"{name}: landed, disarmed" in lab_out
 
 
 def received(lab_out: str, name: str) -> tuple[int, int]:
@@ -225,7 +232,11 @@ def test_signed_position_mode_with_telemetry_as_mocap(tmp_path):
     key = tmp_path / "key"
     key.write_text("lab secret\n")
     # the vehicles have estimates of their own here (as with GPS): --estimator onboard
-    with Lab("--signing-key", str(key), "--estimator", "onboard", scen=FAULTS) as lab:
+    # ... and a height without the barometer (EKF2_BARO_CTRL = 0): with its own estimate as
+    # the mocap the station refuses one that fuses it (failsafe.height_problems)
+    with Lab(
+        "--signing-key", str(key), "--estimator", "onboard", "--param", "EKF2_BARO_CTRL=0", scen=FAULTS
+    ) as lab:
         fl = Flight(
             lab,
             tmp_path / "log",
@@ -417,7 +428,7 @@ def test_station_side_link_loss(tmp_path):
     assert any(e[1] == "leader" and e[2] == "land" and "follower1 lost its link" in str(e[3]) for e in ev), [
         e for e in ev if e[2] != "phase" or e[3] in ("land", "landed")
     ]
-    assert phases(ev, "leader")[-1] == "landed" and "leader: disarmed" in lab_out
+    assert phases(ev, "leader")[-1] == "landed" and disarmed(lab_out, "leader")
     # the silent vehicle's own setpoint-loss failsafe landed it
     assert "follower1: failsafe land (setpoints lost)" in lab_out
     assert "follower1: landed, disarmed" in lab_out
@@ -426,18 +437,19 @@ def test_station_side_link_loss(tmp_path):
 
 @group_b
 def test_landed_but_still_armed(tmp_path):
+    # the leader's land detector never agrees it has landed (ArduCopter after an attitude
+    # landing, measured: 11-16 s): the station never disarms on mocap alone, and ends the
+    # flight as not completed after DISARM_TIMEOUT_S, naming what the detector says
     rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "disarm-refused:leader:1"), scen=FAULTS)
     assert rc == 1, out + err
-    assert "leader did not confirm disarming (last refusal: disarm TEMPORARILY_REJECTED: " in out
+    assert "flight completed" not in out
+    assert "leader did not confirm disarming (its land detector: landing)" in out, out
     ev = events(tmp_path)
     assert [e[1] for e in ev if e[2] == "disarm_unconfirmed"] == ["leader"]
-    refused = [e for e in ev if e[2] == "refused" and e[1] == "leader"]
-    # PX4's words (the follower may be refused once or twice too, until its land detector agrees)
-    assert refused and refused[0][3] == "disarm TEMPORARILY_REJECTED: Disarming denied: not landed"
-    recorded = meta(tmp_path)["refusals"]["leader"][0][1:]
-    assert recorded == ["disarm", "TEMPORARILY_REJECTED", "Disarming denied: not landed"]
-    assert phases(ev, "leader")[-1] == "landed"
-    assert "disarms refused" in lab_out and "follower1: disarmed" in lab_out
+    assert ("follower1", "disarmed", "by the station") in [(e[1], e[2], e[3]) for e in ev]
+    # its LAND was asked (at the floor), so the relay goes on landing it after the station
+    assert any(e[1] == "leader" and e[2] == "autopilot_land" for e in ev)
+    assert disarmed(lab_out, "follower1") and not disarmed(lab_out, "leader")
 
 
 @group_c
@@ -459,23 +471,28 @@ def test_refused_arm_aborts_before_takeoff(tmp_path):
     holds = [e[3] for e in ev if e[2] == "hold_for_arming"]  # who was not confirmed yet, then
     assert len(holds) == 1 and "leader" in holds[0].split(", ")
     assert "takeoff" not in phases(ev, "leader") and "takeoff" not in phases(ev, "follower1")
-    assert phases(ev, "follower1")[-1] == "landed" and "follower1: disarmed" in lab_out
+    assert phases(ev, "follower1")[-1] == "landed" and disarmed(lab_out, "follower1")
     assert "leader: armed" not in lab_out
 
 
 @group_a
 def test_a_vehicle_stuck_on_its_pad_aborts_the_flight(tmp_path):
-    # the follower cannot leave the floor (tethered): the station says so instead of
-    # "flight completed", everyone lands, and fly exits non-zero
+    # the follower cannot leave the floor (tethered): the schedule waits at the end of the
+    # take-off (an autopilot's own take-off takes its time), then the station says so
+    # instead of "flight completed", everyone lands, and fly exits non-zero
     rc, out, err, lab_out = fly_in_lab(tmp_path, ("--fault", "stuck:follower1:0"), scen=FAULTS)
     assert rc == 1, out + err
     assert "flight completed" not in out
-    got = re.search(r"aborted: follower1 did not leave the pad: at (-?[\d.]+) m", out)
+    got = re.search(
+        r"aborted: follower1 did not reach its take-off height 1.00 m: at (-?[\d.]+) m after 8 s of waiting",
+        out,
+    )
     assert got and float(got[1]) < 0.5, out  # held near the floor (a strap of 5 cm, and bounces)
     ev = events(tmp_path)
+    assert [e[3] for e in ev if e[2] == "hold_for_takeoff"] == ["follower1"]
     assert [(e[1], e[2]) for e in ev if e[2] == "no_progress"] == [("follower1", "no_progress")]
     for name in ("leader", "follower1"):
-        assert phases(ev, name)[-1] == "landed" and f"{name}: disarmed" in lab_out
+        assert phases(ev, name)[-1] == "landed" and disarmed(lab_out, name)
 
 
 @group_c
@@ -486,30 +503,28 @@ def test_station_killed_vehicles_land_in_place(tmp_path, dialect):
         t_form = fl.wait_event("leader", "phase", "formation")[0]
         fl.signal(signal.SIGKILL)
         fl.finish()
-        # no station: each vehicle's own failsafe lands it and disarms it (PX4: setpoints
-        # lost, COM_OBL_RC_ACT = Land; ArduPilot: GUID_TIMEOUT levels it, then FS_GCS_ENABLE =
-        # Land), in place: the mocap reader's relay goes on sending vision (else: "blind")
+        # no station: the mocap reader's vision relay lands each vehicle at once, where it is,
+        # and goes on sending vision until it is disarmed (else its landing is "blind"):
+        # ArduPilot by its own LAND, PX4 flown down slowly by position targets first
+        # (its AUTO.LAND touches down at 0.35-0.38 m/s), then AUTO.LAND on the floor
         for name in ("leader", "follower1"):
-            lab.wait_for(f"{name}: failsafe land")
             lab.wait_for(f"{name}: landed, disarmed")
-        assert "blind" not in lab.output
-        # the relay saw the vehicles disarmed and ended (it outlives the station, boundedly)
+        assert "blind" not in lab.output and "failsafe" not in lab.output  # no firmware timeout
         port = lab.mocap.split("?")[0].rsplit(":", 1)[1]
         wait_until(lambda: not relay_processes(port), 120.0, "the vision relay to end")
+        lab_out = lab.stop()
     log = read_log(tmp_path / "log")  # readable up to the last flush
     assert log.t[-1] >= t_form - 1.0 and np.all(np.isfinite(log.data))
     xy = r"at \(([-\d.]+), ([-\d.]+)\) m"
     for name in ("leader", "follower1"):
         last = log.position(name)[-1, :2]  # the station's last record (flushed each second)
-        began = re.search(rf"{name}: failsafe land \([^)]*\) {xy}", lab.output)
-        down = re.search(rf"{name}: landed, disarmed {xy}", lab.output)
-        start, end = np.array([float(began[1]), float(began[2])]), np.array([float(down[1]), float(down[2])])
-        # the landing itself: in place (the firmware's position loop stops it from the
-        # formation speed, 0.5 m/s, within 0.21 m at its default gains; blind, with no
-        # horizontal hold, it would drift about 1 m on the way down)
-        assert np.hypot(*(end - start)) < 0.3, (name, start, end)
-        # before it, the failsafe's delay at formation speed (0.5 m/s) from the last record
-        assert np.hypot(*(end - last)) < 1.5, (name, last, end)
+        down = re.search(rf"{name}: landed, disarmed {xy}", lab_out)
+        end = np.array([float(down[1]), float(down[2])])
+        # within half a metre of where it was (formation speed 0.5 m/s, and up to a second
+        # between the last flushed record and the kill)
+        assert np.hypot(*(end - last)) < 0.8, (name, last, end)
+        # slowly: ArduCopter's LAND at LAND_SPEED (30 cm/s), PX4 flown down at 0.15 m/s
+        assert touchdowns(lab_out, name)[-1] <= 0.3 + 1e-6, touchdowns(lab_out, name)
 
 
 def relay_processes(mocap_port: str) -> list[int]:
@@ -543,7 +558,7 @@ def test_estop_lands_all(tmp_path):
     assert lands == {"leader", "follower1"}
     assert not [e for e in ev if e[2] == "kill"]
     for name in ("leader", "follower1"):
-        assert phases(ev, name)[-1] == "landed" and f"{name}: disarmed" in lab_out
+        assert phases(ev, name)[-1] == "landed" and disarmed(lab_out, name)
 
 
 @group_b
@@ -586,7 +601,7 @@ def test_an_estimate_that_jumps_away_from_mocap_lands(tmp_path):
     assert any(e[1] == "follower1" and e[2] == "land" and "leader landing" in e[3] for e in ev)
     assert not [e for e in ev if e[2] == "kill"]
     for name in ("leader", "follower1"):
-        assert phases(ev, name)[-1] == "landed" and f"{name}: disarmed" in lab_out
+        assert phases(ev, name)[-1] == "landed" and disarmed(lab_out, name)
 
 
 @group_b
@@ -600,7 +615,7 @@ def test_separation_violated_lands_all(tmp_path):
     assert not [e for e in ev if e[2] == "kill"]
     for name in ("leader", "follower1"):
         assert phases(ev, name)[-1] == "landed"
-        assert f"{name}: disarmed" in lab_out
+        assert disarmed(lab_out, name)
 
 
 @group_a

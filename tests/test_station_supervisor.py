@@ -20,7 +20,14 @@ from formflight.interfaces.link import tuning
 from formflight.interfaces.link.failsafe import DEFAULTS, LAB_VALUES
 from formflight.interfaces.link.mavlink import Telemetry
 from formflight.scenario import load_scenario, with_overrides
-from formflight.worlds.station import ESTIMATE_ERROR_M, MAX_REFUSALS, GroundStation, SafetyConfig, implausible
+from formflight.worlds.station import (
+    ESTIMATE_ERROR_M,
+    MAX_REFUSALS,
+    OPTIONAL_TELEMETRY_HZ,
+    GroundStation,
+    SafetyConfig,
+    implausible,
+)
 from lab import FAULTS
 
 T = 10.0  # flight time of the supervised tick [s]
@@ -70,7 +77,8 @@ def test_mocap_loss_and_what_the_others_do(tmp_path, on_loss, leader_force):
     gs._supervise(T)
     a = acts(gs)
     assert a["follower1"][0][0] == "mocap_lost" and "0.50 s without a plausible pose" in a["follower1"][0][1]
-    assert gs.lost == {"follower1"} and gs.vehicles["follower1"].sent_by_kind["command"] == 1  # its LAND
+    # its LAND: MAV_CMD_DO_SET_MODE to the LAND mode, then MAV_CMD_NAV_LAND
+    assert gs.lost == {"follower1"} and gs.vehicles["follower1"].sent_by_kind["command"] == 2
     assert int(gs.cs[0, CS.FORCE]) == leader_force
     expected = {"land": [("land", "follower1 lost mocap")], "hold": [("hold", "follower1 lost mocap")]}
     assert a["leader"] == expected.get(on_loss, [])
@@ -138,7 +146,10 @@ def test_ceiling_is_part_of_the_fence(tmp_path):
     gs = station(tmp_path)
     gs.cs[1, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (0.0, 1.0, 2.60)  # ceiling fence 2.55 m, arena 2.7 m
     gs._supervise(T)
-    assert acts(gs)["follower1"] == [("land", "geofence at (0.00, 1.00, 2.60) m")]
+    # 2.60 m is far above the follower's planned 1.0 m too: the height ceiling rule hands it
+    # to its autopilot's LAND first (test_the_height_ceiling_lands_at_once_in_every_mode)
+    assert [a[0] for a in acts(gs)["follower1"]] == ["ceiling", "land"]
+    assert acts(gs)["follower1"][1] == ("land", "geofence at (0.00, 1.00, 2.60) m")
     assert acts(gs)["leader"] == []  # a follower's landing does not land the leader
 
 
@@ -203,12 +214,20 @@ class FakeVehicle:
         # configured as the lab guide says
         self.tm.params = {**DEFAULTS[dialect], **LAB_VALUES[dialect], **tuning.DEFAULTS[dialect]}
         self.tm.params.update(tuning.LAB_VALUES[dialect])
+        # its own estimate is the station's mocap here (--mocap mavlink): a height source
+        # that does not drift (failsafe.height_problems)
+        self.tm.params.update({"EKF2_BARO_CTRL": 0.0} if dialect == "px4" else {"EK3_SRC1_POSZ": 3.0})
+        self.tm.capabilities = 16 if dialect == "px4" else 131072  # AUTOPILOT_VERSION has come
+        self.autopilot = (1, 1)
         self.requests: list[dict[str, float]] = []
         self.param_requests: list[list[str]] = []
         self.attitudes: list[tuple] = []
 
     def request_params(self, names) -> None:
         self.param_requests.append(list(names))
+
+    def request_version(self) -> None:
+        pass
 
     def poll(self) -> int:
         now = time.monotonic()
@@ -334,7 +353,8 @@ def test_preflight_asks_for_telemetry_and_names_what_never_comes(tmp_path):
     # asked once a second, for exactly what was missing
     assert len(quiet.requests) >= 2
     assert quiet.requests[0] == {"LOCAL_POSITION_NED": 50.0, "ATTITUDE_QUATERNION": 50.0, "SYS_STATUS": 2.0}
-    assert gs.vehicles["leader"].requests == []
+    # the leader streams all it must: asked only once, for its land detector (not required)
+    assert gs.vehicles["leader"].requests == [OPTIONAL_TELEMETRY_HZ]
 
 
 def test_estimates_as_mocap_widen_the_separation_rule(tmp_path):
@@ -383,13 +403,19 @@ def test_preflight_refuses_an_estimate_that_disagrees_with_mocap(tmp_path):
     gs.mocap = FakeMocap(pads)
     gs.preflight(timeout_s=30.0)  # estimates on the pads: agree with mocap, accepted
     p = pads["leader"]
-    gs.vehicles["leader"].tm.position = (p[0], p[1], 489.4)  # PX4's vision-fusion height jump
+    # PX4 SIH with its EKF origin at the site's altitude (489.4 m): only the height is off
+    gs.vehicles["leader"].tm.position = (p[0], p[1], 489.4)
     with pytest.raises(UserError) as exc:
         gs.preflight(timeout_s=30.0)
     msg = str(exc.value)
     assert f"leader's own position estimate ({p[0]:.2f}, {p[1]:.2f}, 489.40) m is 489.40 m from mocap" in msg
-    assert "(allowed 0.3 m; is vision fused? EKF2_EV_CTRL, EKF2_HGT_REF = 3 (vision))" in msg
-    assert "follower1" not in msg
+    assert "its height is +489.4 m off while x and y agree: the EKF origin's altitude" in msg
+    assert "is vision fused?" not in msg and "follower1" not in msg
+    # off in x and y too: the hint is the fusion of vision
+    gs.vehicles["leader"].tm.position = (p[0] + 2.0, p[1], 0.0)
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=30.0)
+    assert "(allowed 0.3 m; is vision fused? EKF2_EV_CTRL, EKF2_HGT_REF = 3 (vision))" in str(exc.value)
 
 
 def test_an_estimate_that_drifts_from_mocap_in_flight_lands_the_vehicle(tmp_path):
@@ -532,3 +558,126 @@ def test_every_parameter_problem_is_named_at_once(tmp_path):
     assert msg.startswith("refused before take-off: unsafe failsafe parameters")
     assert "set FS_GCS_ENABLE = 5 (Land)" in msg and "; attitude commands would be misread" in msg
     assert "set GUID_OPTIONS = 8" in msg
+
+
+# ---- safety that does not wait on the firmware (the safety issue) ------------------------------
+class Commands:
+    """Records what the station sends one vehicle, in place of its link."""
+
+    def __init__(self, v) -> None:
+        self.sent: list[str] = []
+        v.land = lambda: self.sent.append("land")
+        v.arm = lambda on=True: self.sent.append("arm" if on else "disarm")
+        v.send_neutral = lambda p, hover: self.sent.append("neutral")
+        v.land_accepted = lambda: False
+
+
+def test_the_height_ceiling_lands_at_once_in_every_mode(tmp_path):
+    for command in ("attitude", "acceleration", "position"):
+        gs = station(tmp_path)
+        gs.command = command
+        gs.confirmed = set(NAMES)
+        cmds = Commands(gs.vehicles["leader"])
+        gs.cs[0, CS.R + 2] = 1.0  # its reference: the planned 1.0 m
+        gs.cs[0, CS.OWN + CH.P + 2] = 1.29  # within planned + 0.3 m: nothing
+        gs._supervise(T)
+        assert gs.events == [] and cmds.sent == []
+        gs.cs[0, CS.OWN + CH.P + 2] = 1.31  # climbing away (ArduCopter's 29 m climb began so)
+        gs._supervise(T + 0.005)
+        (what, why), *rest = acts(gs)["leader"]
+        assert what == "ceiling" and "at 1.31 m, allowed 1.30 m" in why
+        assert ("autopilot_land", why) in rest and cmds.sent == ["land"]  # its own LAND, now
+        assert gs.landing["leader"].handed and not gs.landing["follower1"].handed
+        assert ("leader", why) == gs.interventions[0][1:]  # the flight is not "completed"
+
+
+def test_a_critical_statustext_fails_the_flight(tmp_path):
+    gs = station(tmp_path)
+    gs.confirmed = {"leader"}
+    tm = gs.vehicles["leader"].tm
+    now = time.monotonic()
+    tm.texts.append((now, 2, "Arming denied: not landed"))  # a refusal: not an alarm
+    tm.texts.append((now + 0.001, 6, "Landing detected"))
+    gs._watch_alarms(T)
+    assert gs.alarms == []
+    tm.texts.append((now + 0.002, 2, "Attitude failure (roll)"))  # PX4, flipping
+    tm.texts.append((now + 0.003, 4, "Failsafe activated"))
+    gs._watch_alarms(T)
+    assert [a[2] for a in gs.alarms] == ["Attitude failure (roll)", "Failsafe activated"]
+    gs._watch_alarms(T + 0.005)  # each text judged once
+    assert len(gs.alarms) == 2
+
+
+def test_a_hard_touchdown_fails_the_flight(tmp_path):
+    gs = station(tmp_path)
+    t, z = 0.0, 1.0
+    while z > 0.0:  # falling from 1 m at 3.2 m/s (PX4, landing on a drifted estimate)
+        gs._touchdown("leader", T + t, t, z)
+        t, z = t + 0.005, z - 3.2 * 0.005
+    gs._touchdown("leader", T + t, t, 0.0)
+    assert gs.alarms and "hard touchdown at 3.20 m/s" in gs.alarms[0][2]
+    assert ("touchdown", "3.20 m/s") in acts(gs)["leader"]
+
+
+def test_a_landing_is_handed_over_at_the_floor_and_disarmed_on_both_words(tmp_path):
+    from formflight.interfaces.link.mavlink import LANDED_IN_AIR, LANDED_ON_GROUND
+
+    gs = station(tmp_path)
+    gs.confirmed = set(NAMES)
+    v = gs.vehicles["leader"]
+    cmds = Commands(v)
+    v.tm.armed = True
+    gs.cs[0, CS.PHASE] = PH_LAND
+    gs.cs[0, CS.OWN + CH.P + 2] = 0.03  # 3 cm above its pad
+    assert not gs._ending(0, "leader", PH_LAND, T)  # one low sample: not yet
+    assert gs._ending(0, "leader", PH_LAND, T + 0.11)  # 0.1 s low: its autopilot's LAND
+    assert cmds.sent == ["land"] and gs.landing["leader"].why == "landing: the last centimetres"
+    v.tm.landed_state, v.tm.t_landed_state = LANDED_IN_AIR, gs.last_poll
+    for k in range(1, 100):  # mocap says down, its land detector does not: no disarm
+        gs._ending(0, "leader", PH_LAND, T + 0.1 + 0.005 * k)
+    assert "disarm" not in cmds.sent
+    v.tm.landed_state = LANDED_ON_GROUND  # now both agree: disarmed after GROUND_CONFIRM_S
+    t = T + 1.0
+    while "disarm" not in cmds.sent and t < T + 3.0:
+        gs._ending(0, "leader", PH_LAND, t)
+        t += 0.005
+    assert "disarm" in cmds.sent and t - (T + 1.0) >= 0.3
+    v.tm.armed = False  # its heartbeat agrees
+    gs._ending(0, "leader", PH_LAND, t)
+    assert gs.landing["leader"].done
+
+
+def test_preflight_waits_for_the_autopilots_own_checks(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = on_pads(gs)
+    gs.vehicles["follower1"].tm.prearm_ok = False  # PX4 while its estimator converges
+    gs.vehicles["follower1"].tm.texts.append((time.monotonic(), 2, "Preflight Fail: ekf2 missing data"))
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=2.0)
+    msg = str(exc.value)
+    assert "follower1: its own pre-arm checks do not pass (SYS_STATUS); it says: Preflight Fail" in msg
+    gs.vehicles["follower1"].tm.prearm_ok = True
+    gs.preflight(timeout_s=30.0)
+
+
+def test_estimates_as_mocap_refuse_a_height_that_drifts(tmp_path):
+    gs = station(tmp_path)
+    gs.vehicles = on_pads(gs)
+    gs.vehicles["leader"].tm.params["EKF2_BARO_CTRL"] = 1.0  # PX4's default: the barometer fused
+    with pytest.raises(UserError) as exc:
+        gs.preflight(timeout_s=30.0)
+    msg = str(exc.value)
+    assert "--mocap mavlink flies on each autopilot's own position estimate" in msg
+    assert "leader: EKF2_BARO_CTRL = 1: the barometer is fused into the height" in msg
+    assert "follower1" not in msg
+
+
+def test_every_exit_leaves_a_neutral_command_and_a_land(tmp_path):
+    gs = station(tmp_path)
+    for name in NAMES:
+        gs.vehicles[name].tm.armed = True
+    sent = {n: Commands(gs.vehicles[n]).sent for n in NAMES}
+    gs.vehicles["follower1"].tm.armed = False  # landed and disarmed already: left alone
+    left = gs._leave_safe(T)
+    assert sent["leader"][:2] == ["neutral", "land"] and sent["follower1"] == []
+    assert left == ["leader"] and gs.landing["leader"].why == "the flight loop ended"

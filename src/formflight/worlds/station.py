@@ -77,13 +77,30 @@ from ..ground.safety import (
     separation_rule,
 )
 from ..interfaces.link import failsafe, tuning
-from ..interfaces.link.mavlink import APM_STREAMS, MAV_CMD_TAKEOFF, MavlinkVehicle, link_budget
+from ..interfaces.link.mavlink import (
+    APM_STREAMS,
+    LANDED_NAMES,
+    LANDED_ON_GROUND,
+    MAV_CMD_TAKEOFF,
+    MavlinkVehicle,
+    is_alarm,
+    link_budget,
+)
+from ..interfaces.link.params import raw_hex
 from ..interfaces.mocap.plausibility import implausible
 from ..log import LOG, LOG_FIELDS
 from ..realtime import raise_priority
 from ..ui import console
 from ..vehicle.airframe import VP
 from ..vehicle.dynamics import quat_to_euler
+from .landing import (
+    DISARM_REPEAT_S,
+    HARD_TOUCHDOWN_M_S,
+    LAND_REPEAT_S,
+    LANDED_STATE_FRESH_S,
+    Landing,
+    ceiling_m,
+)
 from .packing import pack_safety, run_info, run_meta, setup
 from .state import new_state
 
@@ -93,10 +110,19 @@ if TYPE_CHECKING:
 
     from ..scenario import Scenario
 
-DISARM_TIMEOUT_S = 5.0  # after landing, how long the vehicles have to confirm disarming
+#: after every vehicle is handed to its autopilot's LAND, how long they have to be confirmed
+#: disarmed [s] (measured: PX4's land detector says ON_GROUND 1-3 s after touchdown,
+#: ArduCopter's 1-2 s; docs/lab-guide.md)
+DISARM_TIMEOUT_S = 10.0
 #: telemetry the station asks each autopilot for [Hz] ("attitude": ATTITUDE_QUATERNION on
 #: PX4, ATTITUDE on ArduPilot), and the least it accepts in pre-flight [Hz]
 TELEMETRY_HZ = {"LOCAL_POSITION_NED": 50.0, "attitude": 50.0, "SYS_STATUS": 2.0}
+#: asked for but not required: the autopilot's land detector (an autopilot without it is
+#: disarmed by its own LAND)
+OPTIONAL_TELEMETRY_HZ = {"EXTENDED_SYS_STATE": 10.0}
+#: AUTOPILOT_VERSION (how integer parameters are encoded) is waited for this long before the
+#: dialect's own encoding is assumed [s]
+VERSION_WAIT_S = 3.0
 MIN_TELEMETRY_HZ = {"LOCAL_POSITION_NED": 10.0, "attitude": 10.0, "SYS_STATUS": 0.5}
 PAD_TOLERANCE_M = 0.3  # pre-flight: a vehicle must stand within this of its pad (horizontally)
 ON_FLOOR_M = 0.3
@@ -108,6 +134,8 @@ ESTIMATE_ERROR_M = 0.2
 #: take-off, and in flight (for longer than the grace time it lands) [m, s]
 ESTIMATE_PREFLIGHT_M = 0.3
 ESTIMATE_FLIGHT_M = 0.5
+#: an estimate whose height alone is off by more than this [m] has the wrong EKF origin altitude
+ORIGIN_ALTITUDE_M = 5.0
 ESTIMATE_GRACE_S = 0.5  # pre-flight: ... and no higher than this (it is on the floor, not held up)
 #: a refused arm or mode change is retried with the next command (every 0.5 s); after this
 #: many refusals of one vehicle the flight is aborted before take-off (everyone lands)
@@ -117,6 +145,10 @@ MAX_REFUSALS = 6
 ARM_TIMEOUT_S = 5.0
 #: when the formation begins every vehicle must be within this of its take-off height [m]
 TAKEOFF_TOLERANCE_M = 0.10
+#: the longest the schedule waits at the end of the take-off for every vehicle to reach its
+#: height [s] (PX4 in position mode: COM_SPOOLUP_TIME 1 s + MPC_TKO_RAMP_T 3 s, measured on
+#: its SITL build; ArduCopter: 1.9 s from MAV_CMD_NAV_TAKEOFF to lift-off)
+TAKEOFF_WAIT_S = 8.0
 #: a vehicle reported out of the command mode (or disarmed) in flight for this long is left
 #: to its autopilot: every heartbeat in it said so (two, at 1 Hz)
 TAKEN_CONFIRM_S = 1.5
@@ -429,6 +461,8 @@ class GroundStation:
         self.aborted = ""  # why the flight was aborted ("" if it was not)
         self.bad_estimate_since: dict[str, float] = {}  # host time an estimate began to disagree
         self.hold_s = 0.0  # how long the schedule waited for arming confirmations [s]
+        self.takeoff_hold_s = 0.0  # ... and at the end of the take-off for the heights [s]
+        self.takeoff_reached = False  # every vehicle reached its take-off height
         self.t0 = 0.0
         self.missed_ticks = 0
         self.writer: FlightLogWriter | None = None
@@ -436,6 +470,13 @@ class GroundStation:
         self.warm_s = 0.0  # compiling or loading the controller, before any contact [s]
         self.niceness = os.nice(0)  # the process's scheduling niceness in flight
         self.last_poll = -math.inf  # when the links were last read [s, monotonic]
+        #: each vehicle's end of flight: the hand-over to its autopilot's LAND, the touchdown
+        #: meter, the landed test (:mod:`formflight.worlds.landing`)
+        self.landing = {n: Landing() for n in self.names}
+        #: what marks a flight failed besides the rules: the autopilots' critical STATUSTEXTs
+        #: and hard touchdowns, as (t, vehicle, text)
+        self.alarms: list[tuple[float, str, str]] = []
+        self.text_seen = dict.fromkeys(self.names, -math.inf)  # the newest STATUSTEXT judged [s, host]
 
     # ---- events ---------------------------------------------------------------------
     def _event(self, t: float, vehicle: str, what: str, value: object = "") -> None:
@@ -568,6 +609,9 @@ class GroundStation:
 
         last_hb = -math.inf
         asked = dict.fromkeys(self.names, 0)  # telemetry requests sent, per vehicle
+        target_told: set[str] = set()  # vehicles whose autopilot the relay knows
+        optional_asked: set[str] = set()  # vehicles asked for OPTIONAL_TELEMETRY_HZ
+        judged = False  # the parameters were read and found flyable
         while time.monotonic() - t0 < timeout_s:
             beat = time.monotonic() - last_hb >= 1.0  # a ground station's heartbeat: 1 Hz
             for name, v in self.vehicles.items():
@@ -581,6 +625,11 @@ class GroundStation:
                     unread = [n for n in self._params_needed(v) if n not in v.tm.params]
                     if unread:
                         v.request_params(unread)
+                    if v.tm.capabilities is None:
+                        v.request_version()  # how it encodes integer parameters
+                    if name not in optional_asked:  # its land detector, once
+                        v.request_streams(OPTIONAL_TELEMETRY_HZ)
+                        optional_asked.add(name)
                 if v.dialect == "px4":
                     v.send_attitude((1.0, 0.0, 0.0, 0.0), 0.0)  # stream before OFFBOARD (PX4 needs it)
             if beat:
@@ -598,16 +647,29 @@ class GroundStation:
                     if dest:
                         self.mocap.relay_dest(name, dest[0], dest[1])
                         relay_told.add(name)
+                    ap = self.vehicles[name].autopilot
+                    if ap is not None and name not in target_told:  # for its LAND, should we die
+                        self.mocap.relay_target(name, ap[0], ap[1])
+                        target_told.add(name)
             now = time.monotonic()
             links_ok = all(now - v.tm.t_heartbeat < 2.0 for v in self.vehicles.values())
             telemetry_ok = not any(self._slow_telemetry(v, now) for v in self.vehicles.values())
             params_ok = all(
                 all(n in v.tm.params for n in self._params_needed(v)) for v in self.vehicles.values()
             )
-            if links_ok and telemetry_ok and params_ok and not slow_bodies(now) and now - t0 >= 1.5:
-                refused = self._check_failsafes() + self._check_tuning()  # every parameter at once
+            # the autopilots' own readiness (their pre-arm checks), and how they encode integers
+            ready_ok = not self._not_ready()
+            version_ok = now - t0 >= VERSION_WAIT_S or all(
+                v.tm.capabilities is not None for v in self.vehicles.values()
+            )
+            if links_ok and params_ok and version_ok and not judged:
+                # every parameter at once, as soon as all are read: a refusal does not wait
+                # for the autopilot to be ready (a vehicle that is never ready says so later)
+                refused = self._check_failsafes() + self._check_tuning() + self._check_height_source()
                 if refused:
                     raise UserError("refused before take-off: " + "; ".join(refused))
+                judged = True
+            if judged and telemetry_ok and ready_ok and not slow_bodies(now) and now - t0 >= 1.5:
                 self._check_start(where)
                 return
             time.sleep(0.02)
@@ -626,6 +688,12 @@ class GroundStation:
             unread = [n for n in self._params_needed(v) if n not in v.tm.params]
             if unread:
                 problems.append(f"{name}: parameters {', '.join(unread)} not read (no PARAM_VALUE)")
+        for name in self._not_ready():
+            text = next((tx for _, sev, tx in reversed(self.vehicles[name].tm.texts) if sev <= 4), "")
+            problems.append(
+                f"{name}: its own pre-arm checks do not pass (SYS_STATUS)"
+                + (f"; it says: {text}" if text else "")
+            )
         for name, why in rejected.items():
             problems.append(f"implausible poses of {name} ({why})")
         if self.mocap is not None and self.mocap.error:
@@ -682,12 +750,37 @@ class GroundStation:
             "docs/lab-guide.md): " + "; ".join(found)
         ]
 
-    @staticmethod
-    def _params_needed(v: MavlinkVehicle) -> tuple[str, ...]:
+    def _params_needed(self, v: MavlinkVehicle) -> tuple[str, ...]:
         """The parameters read from ``v`` before take-off: failsafes, thrust semantics, hover
         thrust and attitude gains (:mod:`formflight.interfaces.link.failsafe`,
-        :mod:`formflight.interfaces.link.tuning`)."""
-        return failsafe.PARAMS[v.dialect] + tuning.PARAMS[v.dialect]
+        :mod:`formflight.interfaces.link.tuning`), and with its own estimate as the mocap
+        (``--mocap mavlink``) its height source."""
+        own = failsafe.HEIGHT_PARAMS[v.dialect] if self.mocap is None else ()
+        return failsafe.PARAMS[v.dialect] + tuning.PARAMS[v.dialect] + own
+
+    def _not_ready(self) -> list[str]:
+        """The vehicles whose autopilot reports its own pre-arm checks failing (SYS_STATUS
+        MAV_SYS_STATUS_PREARM_CHECK): arming them now would be refused (PX4: "Arming denied:
+        Resolve system health failures first" while its estimator converges)."""
+        return [n for n, v in self.vehicles.items() if v.tm.prearm_ok is False]
+
+    def _check_height_source(self) -> list[str]:
+        """With the autopilots' estimates as the mocap (``--mocap mavlink``): the refusal for
+        a height source that drifts (:func:`formflight.interfaces.link.failsafe.height_problems`),
+        or nothing."""
+        if self.mocap is not None:
+            return []
+        found = [
+            f"{name}: {p}"
+            for name, v in self.vehicles.items()
+            for p in failsafe.height_problems(v.dialect, v.tm.params)
+        ]
+        if not found:
+            return []
+        return [
+            "--mocap mavlink flies on each autopilot's own position estimate, and its height "
+            "would drift (docs/lab-guide.md): " + "; ".join(found)
+        ]
 
     def _check_tuning(self) -> list[str]:
         """The refusal for a command mode the autopilot would misread (ArduCopter attitude
@@ -722,15 +815,28 @@ class GroundStation:
         off = math.dist(est, mocap_p)
         if off <= bound_m:
             return ""
-        hint = (
-            "EK3_SRC1_POSXY/POSZ = 6, VISO_TYPE = 1"
-            if self.vehicles[name].dialect == "ardupilot"
-            else "EKF2_EV_CTRL, EKF2_HGT_REF = 3 (vision)"
-        )
+        ardupilot = self.vehicles[name].dialect == "ardupilot"
+        dz = est[2] - mocap_p[2]
+        if abs(dz) > ORIGIN_ALTITUDE_M and math.dist(est[:2], mocap_p[:2]) <= bound_m:
+            # only the height is off, by tens or hundreds of metres: an EKF origin whose
+            # altitude is the site's (PX4 SIH with its origin at 488 m: local z -488 m)
+            hint = (
+                f"its height is {dz:+.1f} m off while x and y agree: the EKF origin's altitude is not "
+                "the lab floor's; set the origin (SET_GPS_GLOBAL_ORIGIN) with the altitude the "
+                "estimator's height reference measures at the floor"
+                + (", before EKF3 takes its own" if ardupilot else ", and EKF2_HGT_REF = 3 (vision)")
+                + " (docs/lab-guide.md, 'The EKF origin')"
+            )
+        else:
+            hint = "is vision fused? " + (
+                "EK3_SRC1_POSXY/POSZ = 6, VISO_TYPE = 1"
+                if ardupilot
+                else "EKF2_EV_CTRL, EKF2_HGT_REF = 3 (vision)"
+            )
         return (
             f"{name}'s own position estimate ({est[0]:.2f}, {est[1]:.2f}, {est[2]:.2f}) m is {off:.2f} m "
             f"from mocap ({mocap_p[0]:.2f}, {mocap_p[1]:.2f}, {mocap_p[2]:.2f}) m (allowed {bound_m:g} m; "
-            f"is vision fused? {hint})"
+            f"{hint})"
         )
 
     def _check_start(self, where: dict[str, np.ndarray]) -> None:
@@ -740,6 +846,7 @@ class GroundStation:
         estimates that share no frame. ``where``: each vehicle's newest position [m]."""
         problems = []
         for i, name in enumerate(self.names):
+            self.landing[name].ground_z = float(where[name][2])  # the height it lands back to
             bad = self._estimate_problem(name, where[name], ESTIMATE_PREFLIGHT_M)
             if bad:
                 problems.append(bad)
@@ -909,24 +1016,9 @@ class GroundStation:
                     consume_sample(
                         self.cs, cp, i, ts, p[0], p[1], p[2], q[0], q[1], q[2], q[3], self.ev, self.evn
                     )
+                    self._touchdown(name, t, ts, float(p[2]))
                 self._supervise(t)
-                # the schedule waits before take-off until every autopilot confirms it is armed
-                # and in the command mode (mission time = flight time - the wait)
-                waiting = [
-                    n for n in self.names if n not in self.confirmed and n not in self.lost | self.killed
-                ]
-                if waiting and not self.aborted and t - self.hold_s >= mp[MP.T_TAKEOFF] - dt:
-                    if self.hold_s == 0.0:
-                        self._event(t, waiting[0], "hold_for_arming", ", ".join(waiting))
-                    self.hold_s = t - (mp[MP.T_TAKEOFF] - dt)
-                    if self.hold_s > ARM_TIMEOUT_S:
-                        self.aborted = (
-                            f"{', '.join(waiting)} not armed in the command mode after "
-                            f"{ARM_TIMEOUT_S:g} s of waiting"
-                        )
-                        for j in range(len(self.names)):
-                            self._land(j, t, f"aborted: {self.aborted}")
-                t_mission = t - self.hold_s
+                t_mission = self._hold_schedule(t, dt)
                 control_tick(self.cs, cp, tp, mp, t_mission, dt, self.ev, self.evn)
                 if self.law is not None:  # a user's law flies the followers in formation
                     for i in range(len(self.names)):
@@ -941,8 +1033,8 @@ class GroundStation:
                     self.newest_host = None
                 if k % link_every == 0:
                     for i, name in enumerate(self.names):
-                        if name in self.lost or name in self.killed:
-                            continue
+                        if name in self.lost or name in self.killed or self.landing[name].handed:
+                            continue  # a handed-over vehicle flies its autopilot's own LAND
                         self._send_command(i, name)
                     if frame_host is not None:  # frame arrival -> every vehicle's command sent
                         self.send_latency.append(time.monotonic() - frame_host)
@@ -958,6 +1050,8 @@ class GroundStation:
                     v = self.vehicles[name]
                     if name in self.lost or name in self.killed:
                         continue
+                    if self._ending(i, name, ph, t):
+                        continue  # handed to its autopilot's LAND: landed, disarmed by its state
                     mission = self._flies_itself(i, ph)
                     in_mode = v.tm.armed and (v.in_mission_mode() if mission else v.in_command_mode())
                     if in_mode:
@@ -972,12 +1066,7 @@ class GroundStation:
                         self._autopilot_takeoff(i, name, t)
                     if t - last_cmd[i] < 0.5:
                         continue
-                    if ph == PH_LANDED and v.tm.armed:
-                        v.arm(False)
-                        last_cmd[i] = t
-                    elif ph == PH_LAND and not v.tm.armed and self.cs[i, CS.OWN + CH.P + 2] < 0.2:
-                        pass  # touched down and disarmed by its own land detector: landed
-                    elif ph not in (0, PH_LANDED) and name in self.confirmed:
+                    if ph not in (0, PH_LANDED) and name in self.confirmed:
                         if (
                             i == 0
                             and self.external
@@ -1003,6 +1092,7 @@ class GroundStation:
                 self.last_poll = time.monotonic()
                 for i, name in enumerate(self.names):
                     self._refusals(i, name, t)
+                self._watch_alarms(t)
                 if t - last_hb >= 1.0:
                     for v in self.vehicles.values():
                         v.heartbeat()
@@ -1013,26 +1103,28 @@ class GroundStation:
                 if self.live and t >= next_status:
                     self._status(t)
                     next_status = t + 0.5
-                landed = [
-                    int(self.cs[i, CS.PHASE]) == PH_LANDED or n in self.killed or n in self.lost
-                    for i, n in enumerate(self.names)
-                ]
+                # landing: handed to its autopilot's LAND (or lost to it, or killed)
+                landing = [n in self.killed or n in self.lost or self.landing[n].handed for n in self.names]
                 armed = [  # a vehicle whose link is lost cannot confirm anything: not waited for
                     n
                     for n in self.names
                     if n not in self.killed and n not in self.silent and self.vehicles[n].tm.armed
                 ]
-                if all(landed) and (t - self.hold_s > mp[MP.T_TAKEOFF] or self.aborted):
+                done = all(n in self.killed or n in self.lost or self.landing[n].done for n in self.names)
+                if all(landing) and (t - self.hold_s > mp[MP.T_TAKEOFF] or self.aborted):
                     # done once every vehicle's own heartbeat says disarmed (commands repeat above)
                     t_all_landed = t if t_all_landed is None else t_all_landed
-                    if not armed:
+                    if not armed and done:
                         reason = "all vehicles landed"
                         break
                     if t - t_all_landed > DISARM_TIMEOUT_S:
                         reason = f"landed, but {', '.join(armed)} did not confirm disarming"
                         refused = [self.last_refusal[n] for n in armed if n in self.last_refusal]
+                        said = self.landing[armed[-1]].reported
                         if refused:
                             reason += f" (last refusal: {refused[-1]})"
+                        elif said >= 0:  # never disarmed by the station: its detector disagreed
+                            reason += f" (its land detector: {LANDED_NAMES.get(said, str(said))})"
                         self._event(t, armed[0], "disarm_unconfirmed", reason)
                         break
                 else:
@@ -1045,9 +1137,18 @@ class GroundStation:
             if self.live_view is not None:
                 self.live_view.stop()
             signal.signal(signal.SIGINT, old)
-            if relaying and self.mocap is not None:  # the relay's own counts
+            left = self._leave_safe(time.monotonic() - self.t0)  # never a non-neutral last command
+            if relaying and self.mocap is not None and not left:  # the relay's own counts
                 for name, count in self.mocap.stop_relay().items():
                     self.vehicles[name].sent_by_kind["vision"] = count
+            elif relaying and self.mocap is not None:
+                # vehicles still armed: the relay lands them and sends vision until disarm
+                self._event(
+                    time.monotonic() - self.t0,
+                    left[0],
+                    "left_to_relay",
+                    f"{', '.join(left)} still armed: the vision relay lands them and goes on until disarm",
+                )
             writer.close(
                 {
                     "link_stats": self.link_stats(),
@@ -1059,6 +1160,7 @@ class GroundStation:
                     "compile_s": self.warm_s,
                     "niceness": self.niceness,
                     "hold_for_arming_s": self.hold_s,
+                    "hold_for_takeoff_s": self.takeoff_hold_s,
                     "failsafe_params": {n: dict(v.tm.params) for n, v in self.vehicles.items()},
                     "unsafe_failsafes": self.unsafe_failsafes,
                     "hover_thrust": dict(zip(self.names, self.hover.tolist(), strict=True)),
@@ -1068,9 +1170,27 @@ class GroundStation:
                     "refusals": {
                         n: [list(r) for r in v.tm.refusals] for n, v in self.vehicles.items() if v.tm.refusals
                     },
+                    "parameter_values": {  # as they arrived: for traces of each firmware's encoding
+                        n: {
+                            k: [raw_hex(x), typ, v.tm.params.get(k)]
+                            for k, (x, typ) in v.tm.params_raw.items()
+                        }
+                        for n, v in self.vehicles.items()
+                    },
+                    "parameter_encoding": {
+                        n: "bytewise" if v.tm.bytewise else "c-cast" for n, v in self.vehicles.items()
+                    },
+                    "handed_to_autopilot_land": {
+                        n: [ln.handed_at, ln.why] for n, ln in self.landing.items() if ln.handed
+                    },
+                    "touchdown_m_s": {n: ln.touchdown_m_s for n, ln in self.landing.items()},
+                    "disarmed_by": {n: ln.disarmed_by for n, ln in self.landing.items()},
+                    "alarms": [list(a) for a in self.alarms],
                 }
             )
-            if self.mocap is not None:
+            if self.mocap is not None and left:
+                self.mocap.detach()
+            elif self.mocap is not None:
                 self.mocap.close()
         completed = (
             reason == "all vehicles landed"
@@ -1078,13 +1198,224 @@ class GroundStation:
             and not self.lost
             and not self.interventions
             and not self.aborted
+            and not self.alarms
         )
         if self.aborted:
             reason += f" (aborted: {self.aborted})"
+        elif self.alarms:
+            _, who, text = self.alarms[0]
+            reason += f" (failed: {who}: {text})"
         elif self.interventions:
             _, who, cause = self.interventions[0]
             reason += f" (first safety action: {who} land, {cause})"
         return FlightResult(completed, reason, self.events, self.log_dir)
+
+    def _hold_schedule(self, t: float, dt: float) -> float:
+        """The mission time [s] for flight time ``t``: the schedule waits (its clock stops)
+        before the take-off until every autopilot confirms it is armed and in the command
+        mode, and at the end of the take-off until every vehicle is within
+        :data:`TAKEOFF_TOLERANCE_M` of its take-off height: an autopilot's own take-off
+        (PX4: COM_SPOOLUP_TIME, then MPC_TKO_RAMP_T; ArduCopter: TKOFF_SLEW_TIME after
+        MAV_CMD_NAV_TAKEOFF) is given the time it needs. Each wait is bounded
+        (:data:`ARM_TIMEOUT_S`, :data:`TAKEOFF_WAIT_S`): past it the flight is aborted."""
+        mp = self.st.mp
+        gone = self.lost | self.killed
+        waiting = [n for n in self.names if n not in self.confirmed and n not in gone]
+        if waiting and not self.aborted and t - self.hold_s >= mp[MP.T_TAKEOFF] - dt:
+            if self.hold_s == 0.0:
+                self._event(t, waiting[0], "hold_for_arming", ", ".join(waiting))
+            self.hold_s = t - (mp[MP.T_TAKEOFF] - dt) - self.takeoff_hold_s
+            if self.hold_s > ARM_TIMEOUT_S:
+                self._abort(
+                    t,
+                    f"{', '.join(waiting)} not armed in the command mode after "
+                    f"{ARM_TIMEOUT_S:g} s of waiting",
+                )
+        climbing = [
+            n
+            for i, n in enumerate(self.names)
+            if n not in gone
+            and abs(float(self.cs[i, CS.OWN + CH.P + 2]) - float(self.st.cp[i, CP.HEIGHT]))
+            > TAKEOFF_TOLERANCE_M
+        ]
+        total = self.hold_s + self.takeoff_hold_s
+        at_join = not self.takeoff_reached and not waiting and t - total >= mp[MP.T_JOIN] - dt
+        if at_join and not climbing:
+            self.takeoff_reached = True  # once: the wait is for the take-off only
+        elif at_join and not self.aborted:
+            if self.takeoff_hold_s == 0.0:
+                self._event(t, climbing[0], "hold_for_takeoff", ", ".join(climbing))
+            self.takeoff_hold_s = t - (mp[MP.T_JOIN] - dt) - self.hold_s
+            if self.takeoff_hold_s > TAKEOFF_WAIT_S:
+                i = self.names.index(climbing[0])
+                z, h = float(self.cs[i, CS.OWN + CH.P + 2]), float(self.st.cp[i, CP.HEIGHT])
+                why = (
+                    f"{climbing[0]} did not reach its take-off height {h:.2f} m: at {z:.2f} m after "
+                    f"{TAKEOFF_WAIT_S:g} s of waiting at the end of the take-off"
+                )
+                self._event(t, climbing[0], "no_progress", why)
+                self._abort(t, why)
+        return t - self.hold_s - self.takeoff_hold_s
+
+    def _abort(self, t: float, why: str) -> None:
+        """Abort the flight (``fly`` exits non-zero naming ``why``): every vehicle lands, the
+        descent flown slowly by the station and the last centimetres by its autopilot's LAND
+        (an autopilot's own LAND from the air touches down too fast: PX4's MPC_LAND_SPEED is
+        at least 0.6 m/s, measured 0.35-0.38 m/s at contact on its SITL build)."""
+        if self.aborted:
+            return
+        self.aborted = why
+        for j in range(len(self.names)):
+            self._land(j, t, f"aborted: {why}")
+
+    def _ceiling(self, i: int, name: str, t: float, z: float) -> None:
+        """The height ceiling rule: a vehicle above its planned height plus
+        ``landing.CEILING_MARGIN_M`` (:func:`formflight.worlds.landing.ceiling_m`) is handed to
+        its autopilot's LAND at once, in every command mode (as the geofence, it lands that
+        vehicle alone; a leader's landing lands its followers)."""
+        ln = self.landing[name]
+        if ln.handed:
+            return
+        top = ceiling_m(float(self.st.cp[i, CP.HEIGHT]), float(self.cs[i, CS.R + 2]))
+        if z <= top:
+            return
+        why = f"above its ceiling: at {z:.2f} m, allowed {top:.2f} m (planned height + margin)"
+        self._event(t, name, "ceiling", why)
+        self.interventions.append((t, name, why))
+        self._handover(i, t, why)
+
+    def _handover(self, i: int, t: float, why: str) -> None:
+        """Hand vehicle ``i`` to its autopilot's own LAND (:mod:`formflight.worlds.landing`):
+        from now on the station sends it no setpoint, repeats the LAND request until it is
+        accepted and disarms it once its land detector and mocap agree it is down."""
+        name = self.names[i]
+        ln = self.landing[name]
+        if ln.handed or name in self.killed:
+            return
+        ln.handed_at, ln.why = t, why
+        v = self.vehicles[name]
+        if name in self.silent or not (v.tm.armed or name in self.confirmed):
+            return  # nothing to land (never armed), or nothing can reach it
+        self._event(t, name, "autopilot_land", why)
+        v.land()
+        ln.last_request = t
+
+    def _ending(self, i: int, name: str, ph: int, t: float) -> bool:
+        """The end of vehicle ``i``'s flight, per tick: a landing vehicle that stands at its
+        take-off height (:meth:`Landing.low_enough`) is handed over; a handed-over one is
+        driven to disarmed (:meth:`_autoland_step`). True once handed over: the station's
+        arming and mode logic leave it alone."""
+        ln = self.landing[name]
+        if not ln.handed and ph in (PH_LAND, PH_LANDED):
+            z = float(self.cs[i, CS.OWN + CH.P + 2])
+            if ln.low_enough(t, z) or ph == PH_LANDED:
+                self._handover(i, t, "landing: the last centimetres")
+        if not ln.handed:
+            return False
+        self._autoland_step(i, name, t)
+        return True
+
+    def _autoland_step(self, i: int, name: str, t: float) -> None:
+        """A handed-over vehicle: done once its heartbeat says disarmed; until then its LAND
+        request is repeated until accepted, and it is disarmed by the station once the
+        autopilot's land detector (a fresh EXTENDED_SYS_STATE ON_GROUND) and mocap agree
+        (:meth:`Landing.on_ground`). Without a land detector report its own LAND disarms it."""
+        ln, v = self.landing[name], self.vehicles[name]
+        if ln.done:
+            return
+        if not v.tm.armed:
+            ln.done = True
+            station = ln.disarms_sent > 0 and any(c == 400 and r == 0 for c, r in v.tm.acks[-8:])
+            ln.disarmed_by = "station" if station else "autopilot"
+            self._event(t, name, "disarmed", f"by the {ln.disarmed_by}")
+            return
+        if not v.land_accepted() and t - ln.last_request >= LAND_REPEAT_S:
+            v.land()
+            ln.last_request = t
+        fresh = self.last_poll - v.tm.t_landed_state <= LANDED_STATE_FRESH_S
+        detector = fresh and v.tm.landed_state == LANDED_ON_GROUND
+        if fresh and v.tm.landed_state != ln.reported:  # its land detector's word, logged
+            ln.reported = v.tm.landed_state
+            self._event(t, name, "land_detector", LANDED_NAMES.get(ln.reported, str(ln.reported)))
+        z = float(self.cs[i, CS.OWN + CH.P + 2])
+        vz = float(self.cs[i, CS.OWN + CH.OUT1 + 2])
+        if ln.on_ground(t, z, vz, detector) and t - ln.last_disarm >= DISARM_REPEAT_S:
+            v.arm(False)
+            ln.last_disarm = t
+            ln.disarms_sent += 1
+
+    def _touchdown(self, name: str, t: float, ts: float, z: float) -> None:
+        """Feed the touchdown meter one accepted pose (frame time ``ts`` [s], height ``z``
+        [m]); a first contact after flight faster than ``landing.HARD_TOUCHDOWN_M_S`` marks the
+        flight failed."""
+        speed = self.landing[name].touchdown(ts, z)
+        if speed is None:
+            return
+        self._event(t, name, "touchdown", f"{speed:.2f} m/s")
+        if speed > HARD_TOUCHDOWN_M_S:
+            self.alarms.append(
+                (t, name, f"hard touchdown at {speed:.2f} m/s (more than {HARD_TOUCHDOWN_M_S:g} m/s)")
+            )
+
+    def _watch_alarms(self, t: float) -> None:
+        """Each new STATUSTEXT of an armed vehicle's autopilot that says the flight went wrong
+        (:func:`formflight.interfaces.link.mavlink.is_alarm`: a crash, its own failsafe, an
+        attitude failure) is logged and marks the flight failed."""
+        for name, v in self.vehicles.items():
+            texts = v.tm.texts
+            if not texts or texts[-1][0] <= self.text_seen[name]:
+                continue
+            for tt, severity, text in texts:
+                if tt > self.text_seen[name] and name in self.confirmed and is_alarm(severity, text):
+                    self.alarms.append((t, name, text))
+                    self._event(t, name, "autopilot_alarm", text)
+            self.text_seen[name] = texts[-1][0]
+
+    def _still_armed(self) -> list[str]:
+        """Vehicles the station can reach whose heartbeat says armed and that it has not seen
+        disarmed after landing."""
+        return [
+            n
+            for n in self.names
+            if n not in self.killed
+            and n not in self.silent
+            and self.vehicles[n].tm.armed
+            and not self.landing[n].done
+        ]
+
+    def _leave_safe(self, t: float) -> list[str]:
+        """On every way out of the flight loop (its end, an abort, an exception): each vehicle
+        still armed and reachable gets a neutral command (level at hover thrust, or a hold
+        where it is: ``MavlinkVehicle.send_neutral``) and its autopilot's LAND, repeated for
+        up to a second until accepted. Returns the vehicles still armed (the vision relay
+        then lands them and keeps vision flowing until they disarm)."""
+        relay = self.mocap is not None and self.mocap.relaying
+
+        def relay_flies(name: str) -> bool:  # flown down by the relay's position targets
+            i = self.names.index(name)
+            up = float(self.cs[i, CS.OWN + CH.P + 2]) - self.landing[name].ground_z > 0.1
+            return relay and up and not self.landing[name].handed and not self.vehicles[name].lands_gently
+
+        todo = self._still_armed()
+        deadline = time.monotonic() + 1.0
+        while todo and time.monotonic() < deadline:
+            for name in todo:
+                v, i = self.vehicles[name], self.names.index(name)
+                ln = self.landing[name]
+                if not ln.handed:
+                    v.send_neutral(self.cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 3], float(self.hover[i]))
+                if not relay_flies(name):
+                    v.land()
+            time.sleep(0.1)
+            for v in self.vehicles.values():
+                v.poll()
+            todo = [
+                n for n in self._still_armed() if not relay_flies(n) and not self.vehicles[n].land_accepted()
+            ]
+        for name in self._still_armed():
+            if not self.landing[name].handed:
+                self.landing[name].handed_at, self.landing[name].why = t, "the flight loop ended"
+        return self._still_armed()
 
     def _check_progress(self, i: int, name: str, ph: int, t: float) -> None:
         """Verify, not assume, that the take-off happened: when the join begins a vehicle must
@@ -1104,10 +1435,8 @@ class GroundStation:
                 f"began (allowed {TAKEOFF_TOLERANCE_M:g} m)"
             )
         if why:
-            self.aborted = why
             self._event(t, name, "no_progress", why)
-            for j in range(len(self.names)):
-                self._land(j, t, f"aborted: {why}")
+            self._abort(t, why)
 
     def _refusals(self, i: int, name: str, t: float) -> None:
         """Report each command the autopilot refused (its COMMAND_ACK result and STATUSTEXT
@@ -1126,9 +1455,7 @@ class GroundStation:
                 self.arm_refusals[name] += 1
                 too_many = self.arm_refusals[name] >= MAX_REFUSALS
                 if too_many and not self.aborted and name not in self.confirmed:
-                    self.aborted = f"{name}'s {text} ({self.arm_refusals[name]} times)"
-                    for j in range(len(self.names)):
-                        self._land(j, t, f"aborted: {self.aborted}")
+                    self._abort(t, f"{name}'s {text} ({self.arm_refusals[name]} times)")
 
     def link_stats(self) -> dict[str, dict[str, int]]:
         """Per vehicle: valid messages from its autopilot, malformed frames, and messages
@@ -1179,9 +1506,11 @@ class GroundStation:
     def _send_command(self, i: int, name: str) -> None:
         """The command of the selected mode: attitude + thrust (the paper's split; thrust
         as a fraction, scaled by the autopilot's hover thrust), the commanded acceleration, or
-        the reference with velocity/acceleration feed-forward. On the ground and while landed
-        the attitude form carries idle or zero thrust; in ArduCopter's GUIDED nothing is sent
-        until the autopilot's own take-off is over (a target would abandon it)."""
+        the reference with velocity/acceleration feed-forward. On the ground before take-off
+        the attitude form carries idle thrust; once the controller calls a vehicle landed
+        nothing more is sent (it is handed to its autopilot's LAND within
+        ``landing.HANDOVER_S``: the station never cuts thrust itself); in ArduCopter's GUIDED
+        nothing is sent until the autopilot's own take-off is over (a target would abandon it)."""
         v = self.vehicles[name]
         cs = self.cs
         ph = int(cs[i, CS.PHASE])
@@ -1189,13 +1518,20 @@ class GroundStation:
             return
         if self._flies_itself(i, ph) and v.in_mission_mode():
             return  # an external leader on its own mission: nothing from the station
-        if self.command == "attitude" or ph in (0, 1, PH_LANDED):
+        if ph == PH_LANDED:
+            return  # the controller says motors off: only the autopilot's LAND may cut thrust
+        if self.command == "attitude" or ph in (0, 1):
             v.send_attitude(  # plain floats (ten vehicles: ten calls every link tick)
                 cs[i, CS.CMD + CMD.Q : CS.CMD + CMD.Q + 4].tolist(),
                 float(self.hover[i] * cs[i, CS.CMD + CMD.THRUST] / self.weight[i]),
             )
         elif self.command == "acceleration":
-            v.send_acceleration(cs[i, CS.ACC : CS.ACC + 3])
+            own = CS.OWN + CH.P
+            v.send_acceleration(
+                cs[i, CS.ACC : CS.ACC + 3],
+                cs[i, own : own + 3],
+                cs[i, CS.OWN + CH.OUT1 : CS.OWN + CH.OUT1 + 3],
+            )
         else:
             v.send_velocity_acceleration(
                 cs[i, CS.R : CS.R + 3], cs[i, CS.RV : CS.RV + 3], cs[i, CS.RA : CS.RA + 3]
@@ -1243,6 +1579,7 @@ class GroundStation:
                 continue  # its autopilot is landing it; its mocap pose is no longer trusted
             # plain floats: this runs for every vehicle on every tick
             x, y, z = p = self.cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 3].tolist()
+            self._ceiling(i, name, t, z)
             # the autopilot's own estimate must agree with mocap: its position loop and its
             # failsafe landing fly on it
             bad = self._estimate_problem(name, p, ESTIMATE_FLIGHT_M)

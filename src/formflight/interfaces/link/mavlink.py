@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from ...errors import UserError
+from . import params as param_codec
 from .frames import (
     enu_to_ned,
     euler_to_quat_frd,
@@ -49,6 +50,24 @@ PX4_OFFBOARD = 6  # PX4 custom main mode
 APM_GUIDED, APM_GUIDED_NOGPS, APM_LAND, APM_RTL = 4, 20, 9, 6
 MASK_POSITION_YAW = 2552
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_REQUEST_MESSAGE = 512
+MSG_AUTOPILOT_VERSION = 148
+#: MAV_LANDED_STATE (EXTENDED_SYS_STATE.landed_state): the autopilot's own land detector
+LANDED_UNDEFINED, LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 0, 1, 2, 3, 4
+LANDED_NAMES = {0: "undefined", 1: "on ground", 2: "in air", 3: "taking off", 4: "landing"}
+#: SYS_STATUS sensor bit: the autopilot's own pre-arm checks pass (both firmwares set it)
+SENSOR_PREARM_CHECK = 0x10000000
+#: STATUSTEXT severities (MAV_SEVERITY): emergency, alert, critical, error, warning
+SEV_CRITICAL, SEV_WARNING = 2, 4
+#: words of an autopilot's STATUSTEXT that mean the flight went wrong (a crash or a failsafe
+#: of its own), whatever its severity up to warning: PX4 "Attitude failure (roll)",
+#: "Failsafe activated", "Critical navigation failure"; ArduCopter "Crash: Disarming",
+#: "GCS Failsafe", "EKF Failsafe", "Potential Thrust Loss"
+ALARM_WORDS = ("crash", "failsafe", "attitude failure", "flip", "thrust loss", "navigation failure",
+               "parachute", "terminat", "free fall", "freefall", "motor failure", "emergency")  # fmt: skip
+#: ... and the texts of severity critical or worse that are not alarms: refusals of a command
+#: (answered by its COMMAND_ACK, handled as refusals) and pre-arm reports
+NOT_ALARMS = ("denied", "rejected", "refused", "prearm", "pre-arm", "arm:", "not landed", "preflight")
 #: ArduPilot's stream group (MAV_DATA_STREAM) for each message the station needs, and the
 #: parameter that sets its rate on serial port 0 (``SRn_`` for port n; GCS_Mavlink.cpp)
 APM_STREAMS = {
@@ -65,6 +84,18 @@ MSG_BYTES = {
     "VISION_POSITION_ESTIMATE": 48,
     "HEARTBEAT": 21,
 }
+
+
+def is_alarm(severity: int, text: str) -> bool:
+    """Whether an autopilot's STATUSTEXT says the flight went wrong: one of
+    :data:`ALARM_WORDS` at warning severity or worse, or anything critical or worse that is
+    not a refusal or a pre-arm report (:data:`NOT_ALARMS`)."""
+    if severity > SEV_WARNING:
+        return False
+    low = text.lower()
+    if any(w in low for w in ALARM_WORDS):
+        return True
+    return severity <= SEV_CRITICAL and not any(w in low for w in NOT_ALARMS)
 
 
 def mavutil() -> Any:
@@ -180,8 +211,23 @@ class Telemetry:
     texts: deque[tuple[float, int, str]] = field(default_factory=lambda: deque(maxlen=64))
     #: refused commands (host time, what was asked, result name, the autopilot's reason)
     refusals: list[tuple[float, str, str, str]] = field(default_factory=list)
-    #: parameters read (PARAM_VALUE), by name
+    #: parameters read (PARAM_VALUE), by name, decoded as the autopilot encodes them
+    #: (:mod:`formflight.interfaces.link.params`)
     params: dict[str, float] = field(default_factory=dict)
+    #: each parameter as it arrived: (param_value float, param_type), for re-decoding once
+    #: AUTOPILOT_VERSION says how integers are encoded, and for the flight log
+    params_raw: dict[str, tuple[float, int]] = field(default_factory=dict)
+    #: integers in PARAM_VALUE bytewise (PX4) or cast (ArduPilot): the dialect's own until
+    #: AUTOPILOT_VERSION's capabilities say (``capabilities`` is then set, else None)
+    bytewise: bool = False
+    capabilities: int | None = None
+    #: the autopilot's land detector (EXTENDED_SYS_STATE.landed_state, LANDED_*) and when it
+    #: last said so [s, host]; LANDED_UNDEFINED until it reports
+    landed_state: int = 0
+    t_landed_state: float = -math.inf
+    #: the autopilot's own pre-arm checks (SYS_STATUS SENSOR_PREARM_CHECK): None until a
+    #: SYS_STATUS reports the bit as present
+    prearm_ok: bool | None = None
     #: host arrival times of the newest messages, by message type (rates for pre-flight)
     arrivals: dict[str, deque[float]] = field(default_factory=dict)
 
@@ -228,6 +274,26 @@ class MavlinkVehicle:
         #: estimates, commands (COMMAND_LONG), heartbeats
         self.sent_by_kind = {"setpoint": 0, "vision": 0, "command": 0, "heartbeat": 0}
         self._boot = time.monotonic()
+        self.tm.bytewise = param_codec.DIALECT_BYTEWISE[dialect]
+        self.land_asked: int | None = None  # index in tm.acks of the first LAND request
+
+    def _capabilities(self, capabilities: int) -> None:
+        """AUTOPILOT_VERSION's capability bits: how integer parameters are encoded. The
+        parameters read before it are decoded again."""
+        self.tm.capabilities = capabilities
+        self.tm.bytewise = param_codec.bytewise_from_capabilities(capabilities, self.tm.bytewise)
+        for name, (value, typ) in self.tm.params_raw.items():
+            self.tm.params[name] = param_codec.decode(value, typ, self.tm.bytewise)
+
+    def request_version(self) -> None:
+        """MAV_CMD_REQUEST_MESSAGE for AUTOPILOT_VERSION (its capabilities: parameter encoding)."""
+        self._command(MAV_CMD_REQUEST_MESSAGE, float(MSG_AUTOPILOT_VERSION), what="request AUTOPILOT_VERSION")
+
+    def alarms_since(self, t0: float) -> list[str]:
+        """The autopilot's STATUSTEXTs since host time ``t0`` [s] that say the flight went
+        wrong: :data:`ALARM_WORDS` at warning or worse, or anything critical or worse that is
+        not a refusal or pre-arm report (:data:`NOT_ALARMS`)."""
+        return [text for tt, severity, text in self.tm.texts if tt >= t0 and is_alarm(severity, text)]
 
     def _count(self, kind: str) -> None:
         self.sent += 1
@@ -315,6 +381,8 @@ class MavlinkVehicle:
                 self.tm.quaternion = quat_ned_to_enu(euler_to_quat_frd(m.roll, m.pitch, m.yaw))
             elif typ == "SYS_STATUS":
                 self.tm.battery_v = m.voltage_battery / 1000.0 if m.voltage_battery != 65535 else math.nan
+                if int(m.onboard_control_sensors_present) & SENSOR_PREARM_CHECK:
+                    self.tm.prearm_ok = bool(int(m.onboard_control_sensors_health) & SENSOR_PREARM_CHECK)
             elif typ == "COMMAND_ACK":
                 cmd, res = int(m.command), int(m.result)
                 self.tm.acks.append((cmd, res))
@@ -324,8 +392,14 @@ class MavlinkVehicle:
             elif typ == "PARAM_VALUE":
                 pid = (
                     m.param_id.decode(errors="replace") if isinstance(m.param_id, bytes) else str(m.param_id)
-                )
-                self.tm.params[pid.rstrip("\x00")] = float(m.param_value)
+                ).rstrip("\x00")
+                self.tm.params_raw[pid] = (float(m.param_value), int(m.param_type))
+                self.tm.params[pid] = param_codec.decode(m.param_value, m.param_type, self.tm.bytewise)
+            elif typ == "AUTOPILOT_VERSION":
+                self._capabilities(int(m.capabilities))
+            elif typ == "EXTENDED_SYS_STATE":
+                self.tm.landed_state = int(m.landed_state)
+                self.tm.t_landed_state = t
             elif typ == "STATUSTEXT":
                 text = m.text.decode(errors="replace") if isinstance(m.text, bytes) else str(m.text)
                 self.tm.texts.append((t, int(m.severity), text.rstrip("\x00").strip()))
@@ -432,8 +506,55 @@ class MavlinkVehicle:
         return self.tm.custom_mode == APM_AUTO
 
     def land(self) -> None:
-        """The autopilot's own landing (no position control from the station needed)."""
+        """The autopilot's own landing (no position control from the station needed):
+        MAV_CMD_DO_SET_MODE to its LAND mode (PX4 AUTO.LAND, ``px4_custom_mode.h``: main 4,
+        sub 6; ArduCopter LAND, 9), which both firmwares honour from any armed mode, then
+        MAV_CMD_NAV_LAND as well (PX4 ``Commander.cpp``, ArduCopter ``GCS_Mavlink.cpp``).
+        Repeat until :meth:`in_land_mode` (a lost datagram must not leave it flying)."""
+        if self.land_asked is None:
+            self.land_asked = len(self.tm.acks)  # the acks from here on answer the LAND requests
+        if self.dialect == "px4":
+            self._command(MAV_CMD_SET_MODE, 1.0, float(PX4_AUTO), 6.0, what="mode LAND")
+        else:
+            self._command(MAV_CMD_SET_MODE, 1.0, float(APM_LAND), what="mode LAND")
         self._command(MAV_CMD_LAND, what="land")
+
+    @property
+    def lands_gently(self) -> bool:
+        """Whether the autopilot's own LAND, asked in the air, touches down slowly (under
+        0.3 m/s): ArduCopter at LAND_SPEED (30 cm/s in the lab guide), not PX4, whose
+        MPC_LAND_SPEED is at least 0.6 m/s (0.35-0.38 m/s at contact measured on its SITL
+        build). A vehicle that does not is flown down by position targets first (the vision
+        relay, when the station dies: :mod:`formflight.interfaces.mocap.relay`)."""
+        return self.dialect == "ardupilot"
+
+    def in_land_mode(self) -> bool:
+        """Whether the last HEARTBEAT says the vehicle is in its own LAND mode."""
+        if self.dialect == "px4":
+            return self.tm.custom_mode == PX4_AUTO_LAND
+        return self.tm.custom_mode == APM_LAND
+
+    def land_accepted(self) -> bool:
+        """Whether the autopilot accepted the last LAND request (its COMMAND_ACK) or its
+        heartbeat already shows LAND: the station may stop sending setpoints."""
+        if self.in_land_mode():
+            return True
+        if self.land_asked is None:
+            return False
+        return any(
+            cmd in (MAV_CMD_SET_MODE, MAV_CMD_LAND) and res == 0
+            for cmd, res in self.tm.acks[self.land_asked :]
+        )
+
+    def send_neutral(self, p_enu: Vector, hover_frac: float) -> None:
+        """The command that leaves the vehicle safe if nothing follows it: in attitude mode
+        level at the hover thrust ``hover_frac`` (0..1); otherwise a position target at
+        ``p_enu`` [m] with zero velocity and acceleration (held by the firmware for as long
+        as it is in the mode: neither GUID_TIMEOUT nor a zero acceleration lets it coast)."""
+        if self.command == "attitude":
+            self.send_attitude((1.0, 0.0, 0.0, 0.0), hover_frac)
+        else:
+            self.send_velocity_acceleration(p_enu, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
 
     def kill(self) -> None:
         """Motors off now: force-disarm (works in flight on PX4 and ArduPilot)."""
@@ -482,8 +603,20 @@ class MavlinkVehicle:
         )
         self._count("setpoint")
 
-    def send_acceleration(self, a_enu: Vector, yaw_enu: float = 0.0) -> None:
-        """SET_POSITION_TARGET_LOCAL_NED with acceleration + yaw only (mask 2111)."""
+    def send_acceleration(self, a_enu: Vector, p_enu: Vector, v_enu: Vector, yaw_enu: float = 0.0) -> None:
+        """The commanded acceleration ``a_enu`` [m/s^2, gravity excluded], as the autopilot
+        will fly it: PX4 takes an acceleration-only target (mask 2111) as the acceleration
+        setpoint of its offboard control. ArduCopter does not: GUIDED integrates an
+        acceleration-only target into a position and velocity target and its own position
+        loop then pulls the vehicle onto that drifting path (``mode_guided.cpp``
+        accel_control_run, ``AC_PosControl.cpp`` input_accel_xy/z; on its SITL build the
+        station's landing went bang-bang between +-5 m/s^2 and touched down at 1.26 m/s). So
+        ArduCopter gets a whole kinematic target (mask 2048): the vehicle's own position
+        ``p_enu`` [m] and velocity ``v_enu`` [m/s] (mocap) with the acceleration: its position
+        and velocity errors are zero and the acceleration is flown as the feed-forward."""
+        if self.dialect == "ardupilot":
+            self.send_velocity_acceleration(p_enu, v_enu, a_enu, yaw_enu)
+            return
         ax, ay, az = enu_to_ned(a_enu)
         self.mav.set_position_target_local_ned_send(
             self._ms(), self.target, 1, 1, 2111, 0, 0, 0, 0, 0, 0, ax, ay, az, yaw_enu_to_ned(yaw_enu), 0
@@ -495,11 +628,13 @@ class MavlinkVehicle:
         descriptor (inherited by the mocap reader process), ``"udp"`` (datagrams) or
         ``"stream"`` (serial, TCP), and for UDP where it sends: a ``udpout:`` link's
         destination, a ``udpin:`` link's vehicle once heard (None before: see
-        :meth:`heard_from`)."""
+        :meth:`heard_from`); its dialect and autopilot (system, component) once heard, for
+        the relay's LAND should the station die."""
         fd = int(self.conn.port.fileno())
+        own = {"dialect": self.dialect, "target": list(self.autopilot) if self.autopilot else None}
         if self.kind != "udp":
-            return {"fd": fd, "kind": "stream", "dest": None}
-        return {"fd": fd, "kind": "udp", "dest": self.heard_from()}
+            return {"fd": fd, "kind": "stream", "dest": None, **own}
+        return {"fd": fd, "kind": "udp", "dest": self.heard_from(), **own}
 
     def heard_from(self) -> list | None:
         """UDP: the address this link sends to ([host, port]; a ``udpin:`` link's is the

@@ -12,9 +12,24 @@ sees one peer (the same UDP source address, the same serial line). A UDP datagra
 never interleaved with the station's own messages.
 
 While the station lives the relay only sends (the station reads the links). When the
-station is gone (the reader's pipe breaks), the relay also reads each link and stops
-sending to a vehicle once its HEARTBEAT says it is disarmed; it exits when every vehicle
-is disarmed, or after ``linger_s`` (default :data:`LINGER_S`) whatever happens.
+station is gone (the reader's pipe breaks: killed, crashed, or ended with vehicles still
+armed), the relay at once lands each vehicle where it is, instead of leaving it on its last
+setpoint until a firmware timeout (PX4 COM_OF_LOSS_T, ArduCopter GUID_TIMEOUT then
+FS_GCS_TIMEOUT: 1.1-5.3 m of drift measured on both firmwares' software-in-the-loop builds):
+
+- ArduCopter: its own LAND (MAV_CMD_DO_SET_MODE to LAND, and MAV_CMD_NAV_LAND), which holds
+  position and descends at LAND_SPEED (30 cm/s with the lab guide's parameters);
+- PX4: its own AUTO.LAND descends at MPC_LAND_SPEED, at least 0.6 m/s (0.38 m/s at contact,
+  measured), so the relay first holds it in OFFBOARD with position targets where it was and
+  brings the target down at :data:`DESCENT_M_S` (SET_POSITION_TARGET_LOCAL_NED at
+  :data:`SETPOINT_HZ`), and asks for AUTO.LAND once the vehicle stands within
+  :data:`FLOOR_DZ_M` of the height it took off from: the last centimetres and the land
+  detector are PX4's.
+
+A LAND request is repeated every :data:`LAND_REPEAT_S` until the vehicle's HEARTBEAT shows
+it landing or disarmed. It keeps sending vision, reads each link
+and stops sending to a vehicle once its HEARTBEAT says it is disarmed; it exits when every
+vehicle is disarmed, or after ``linger_s`` (default :data:`LINGER_S`) whatever happens.
 
 Poses pass :func:`formflight.interfaces.mocap.plausibility.implausible` first (the station's rule,
 with the relay's own velocity from the last two poses); a body that is lost or implausible
@@ -36,6 +51,16 @@ from ..link.frames import enu_to_ned, quat_enu_to_ned, quat_to_euler_frd
 from .plausibility import implausible
 
 LINGER_S = 60.0  # the longest the relay outlives the station [s]
+LAND_REPEAT_S = 0.25  # an orphaned relay repeats each vehicle's LAND request this often [s]
+#: the LAND mode of each dialect: (MAV_CMD_DO_SET_MODE param2, param3) and the HEARTBEAT
+#: custom_mode that shows it (PX4 ``px4_custom_mode.h``: main AUTO 4, sub LAND 6;
+#: ArduCopter ``mode.h``: LAND 9)
+LAND_MODES = {"px4": ((4.0, 6.0), (4 << 16) | (6 << 24)), "ardupilot": ((9.0, 0.0), 9)}
+MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_LAND = 176, 21
+DESCENT_M_S = 0.15  # PX4, station gone: the relay's descent speed [m/s] (the station's own)
+SETPOINT_HZ = 20.0  # ... and its position targets' rate (PX4 needs > 2 Hz in OFFBOARD)
+FLOOR_DZ_M = 0.05  # ... down to this above the take-off height [m], then AUTO.LAND
+MASK_POSITION_YAW = 2552  # SET_POSITION_TARGET_LOCAL_NED: position + yaw
 
 
 @dataclass
@@ -53,6 +78,18 @@ class RelayLink:
     vref: tuple | None = None  # (t, p): the pose the velocity is differenced from
     sent: int = 0
     done: bool = False  # disarmed after the station died: nothing more is sent
+    #: the vehicle's (system, component) and dialect, for its LAND when the station is gone
+    target: tuple[int, int] | None = None
+    dialect: str = "px4"
+    landing: bool = False  # its HEARTBEAT shows its LAND mode (after the station died)
+    next_land: float = -math.inf  # when its LAND request is next due [s, host]
+    land_requests: int = 0
+    ground_z: float | None = None  # the body's height when first seen (on its pad) [m]
+    #: PX4, station gone: the descent (x, y, z at the start [m, mocap frame], yaw [rad, NED],
+    #: host start time [s]) while it is flown by position targets; None otherwise
+    descent: tuple[float, float, float, float, float] | None = None
+    next_setpoint: float = -math.inf
+    low_since: float | None = None
 
 
 @dataclass
@@ -95,6 +132,13 @@ class VisionRelay:
                 ln.sock = socket.socket(fileno=ln.fd)
                 ln.sock.setblocking(False)
 
+    def set_target(self, index: int, system: int, component: int) -> None:
+        """The autopilot behind body ``index``'s link (the station learns it from its
+        HEARTBEAT and tells the relay)."""
+        ln = self.links[index]
+        if ln is not None:
+            ln.target = (int(system), int(component))
+
     def set_dest(self, index: int, host: str, port: int) -> None:
         """Where body ``index``'s UDP link sends (a ``udpin:`` link learns it from the vehicle)."""
         ln = self.links[index]
@@ -118,6 +162,10 @@ class VisionRelay:
             ln.vel = ((p[0] - pr[0]) / dt, (p[1] - pr[1]) / dt, (p[2] - pr[2]) / dt)
             ln.vref = (t, p)
         ln.prev = (t, p, q)
+        if ln.ground_z is None:
+            ln.ground_z = p[2]
+        if ln.descent is not None:
+            self._descend(ln, t, p)
         if t < ln.next_t:
             return
         ln.next_t = max(ln.next_t + 1.0 / self.rate_hz, t)  # on schedule, no burst after a gap
@@ -141,12 +189,82 @@ class VisionRelay:
                 ln.done = True
 
     def orphan(self) -> None:
-        """The station is gone: from now on read the links, and stop at disarm or linger."""
+        """The station is gone: land every vehicle now (:meth:`land_all`), from now on read
+        the links, and stop at disarm or linger."""
         if self.orphaned_at is None:
             self.orphaned_at = time.monotonic()
             for ln in self.links:
                 if ln is not None and ln.sock is None:
                     os.set_blocking(ln.fd, False)
+            self._start_descents()
+            self.land_all()
+
+    def _send(self, ln: RelayLink, msg: Any) -> None:
+        data = msg.pack(ln.mav)
+        with contextlib.suppress(OSError):
+            if ln.sock is not None and ln.dest is not None:
+                ln.sock.sendto(data, ln.dest)
+            elif ln.sock is None:
+                os.write(ln.fd, data)
+
+    def _start_descents(self) -> None:
+        """PX4, station gone: hold each vehicle where it is and bring it down slowly."""
+        now = time.monotonic()
+        for ln in self.links:
+            if ln is None or ln.done or ln.dialect != "px4" or ln.prev is None or ln.target is None:
+                continue
+            _, p, q = ln.prev
+            yaw = quat_to_euler_frd(quat_enu_to_ned(q))[2]
+            ln.descent = (p[0], p[1], p[2], yaw, now)
+
+    def _descend(self, ln: RelayLink, t: float, p: tuple[float, float, float]) -> None:
+        """One pose of a PX4 vehicle in its relay-flown descent: a position target where it
+        was, the height coming down at :data:`DESCENT_M_S`; AUTO.LAND once it has stood within
+        :data:`FLOOR_DZ_M` of its take-off height for 0.1 s."""
+        assert ln.descent is not None and ln.target is not None
+        x0, y0, z0, yaw, t0 = ln.descent
+        floor = ln.ground_z if ln.ground_z is not None else 0.0
+        if p[2] - floor <= FLOOR_DZ_M:
+            ln.low_since = t if ln.low_since is None else ln.low_since
+            if t - ln.low_since >= 0.1:
+                ln.descent = None  # on the floor: AUTO.LAND from here (land_all)
+                ln.next_land = -math.inf
+                return
+        else:
+            ln.low_since = None
+        if t < ln.next_setpoint:
+            return
+        ln.next_setpoint = t + 1.0 / SETPOINT_HZ
+        z = max(floor - FLOOR_DZ_M, z0 - DESCENT_M_S * (time.monotonic() - t0))
+        n, e, d = enu_to_ned((x0, y0, z))
+        sysid, comp = ln.target
+        msg = self._mu.MAVLink_set_position_target_local_ned_message(
+            int(t * 1000) & 0xFFFFFFFF, sysid, comp, 1, MASK_POSITION_YAW, n, e, d, 0, 0, 0, 0, 0, 0, yaw, 0
+        )
+        self._send(ln, msg)
+
+    def land_all(self) -> None:
+        """After :meth:`orphan`: ask each vehicle that is neither disarmed nor landing yet
+        for its own LAND, every :data:`LAND_REPEAT_S` (MAV_CMD_DO_SET_MODE to the dialect's
+        LAND mode, and MAV_CMD_NAV_LAND)."""
+        now = time.monotonic()
+        for ln in self.links:
+            if ln is None or ln.done or ln.landing or ln.target is None or now < ln.next_land:
+                continue
+            if ln.descent is not None:
+                continue  # PX4: flown down by position targets first
+            ln.next_land = now + LAND_REPEAT_S
+            ln.land_requests += 1
+            (p2, p3), _ = LAND_MODES[ln.dialect]
+            sysid, comp = ln.target
+            mu = self._mu
+            self._send(
+                ln,
+                mu.MAVLink_command_long_message(sysid, comp, MAV_CMD_DO_SET_MODE, 0, 1.0, p2, p3, 0, 0, 0, 0),
+            )
+            self._send(
+                ln, mu.MAVLink_command_long_message(sysid, comp, MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
+            )
 
     def poll_links(self) -> None:
         """After :meth:`orphan`: read what the vehicles sent; a vehicle whose autopilot's
@@ -172,8 +290,15 @@ class VisionRelay:
                     autopilot = (
                         m.get_type() == "HEARTBEAT" and int(m.autopilot) != self._mu.MAV_AUTOPILOT_INVALID
                     )
-                    if autopilot and not m.base_mode & self._mu.MAV_MODE_FLAG_SAFETY_ARMED:
+                    if not autopilot:
+                        continue
+                    if ln.target is None:  # never told by the station: the first autopilot heard
+                        ln.target = (m.get_srcSystem(), m.get_srcComponent())
+                    if not m.base_mode & self._mu.MAV_MODE_FLAG_SAFETY_ARMED:
                         ln.done = True
+                    elif int(m.custom_mode) == LAND_MODES[ln.dialect][1]:
+                        ln.landing = True
+        self.land_all()
 
     def finished(self) -> bool:
         """Orphaned, and every vehicle disarmed or ``linger_s`` over."""
@@ -196,7 +321,11 @@ def relay_from_spec(spec: dict, key: bytes | None) -> VisionRelay:
             links.append(None)
             continue
         dest = item.get("dest")
-        links.append(RelayLink(int(item["fd"]), item["kind"], (str(dest[0]), int(dest[1])) if dest else None))
+        ln = RelayLink(int(item["fd"]), item["kind"], (str(dest[0]), int(dest[1])) if dest else None)
+        ln.dialect = str(item.get("dialect", "px4"))
+        if item.get("target"):
+            ln.target = (int(item["target"][0]), int(item["target"][1]))
+        links.append(ln)
     return VisionRelay(
         float(spec["rate_hz"]),
         links,

@@ -9,6 +9,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ...ground.control import CP
+from ...interfaces.link import params as param_codec
 from ...interfaces.link import tuning
 from ...interfaces.link.mavlink import (
     APM_AUTO,
@@ -56,6 +57,23 @@ class ArduPilot(Firmware):
         "LAND_SPEED": 50.0,
         "DISARM_DELAY": 10.0,
     }
+    #: the integer parameters' types (``AP_Param``: AP_Int8/16/32), cast to float in
+    #: PARAM_VALUE (``GCS_Param.cpp``; AUTOPILOT_VERSION has
+    #: MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+    param_types: ClassVar[dict[str, int]] = {
+        **dict.fromkeys(("FS_GCS_ENABLE", "FENCE_ENABLE", "FENCE_ACTION", "EK3_SRC1_POSZ"), param_codec.INT8),
+        **dict.fromkeys(("LAND_SPEED",), param_codec.INT16),
+        **dict.fromkeys(("RTL_ALT", "GUID_OPTIONS"), param_codec.INT32),
+    }
+    bytewise = False
+    capabilities = param_codec.CAP_PARAM_ENCODE_C_CAST
+    #: ``land_detector.cpp``: LAND_DETECTOR_TRIGGER_SEC (1 s) at minimum throttle, once the
+    #: descent has brought the throttle down: 1.9-2.3 s from the floor contact to ON_GROUND
+    #: measured on its SITL build (tests/data/firmware/land.csv); LAND disarms once the motors
+    #: have spooled down to ground idle (``mode_land.cpp``; 0.5-0.8 s later measured)
+    land_detect_s = 2.1
+    land_disarm_s = 0.5
+    prearm_present = True
 
     @staticmethod
     def min_throttle(params: dict[str, float]) -> float:

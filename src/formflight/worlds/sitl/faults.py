@@ -30,8 +30,10 @@ FAULTS = {
     "garbage": "the vehicle's endpoint sends 3 s of malformed MAVLink to the ground station",
     "link-stop": "the vehicle's link goes silent both ways (a radio out of range): no telemetry, "
     "no commands; its own setpoint-loss failsafe lands it",
-    "disarm-refused": "every (non-forced) disarm is refused as the firmware refuses it in the air "
-    "(PX4: TEMPORARILY_REJECTED + 'Disarming denied: not landed'; ArduPilot: FAILED); it stays armed",
+    "disarm-refused": "its land detector never agrees it has landed (ArduCopter after an attitude "
+    "landing: 11-16 s measured): EXTENDED_SYS_STATE never says ON_GROUND, its LAND does not disarm "
+    "it, and every (non-forced) disarm is refused as in the air (PX4: TEMPORARILY_REJECTED + "
+    "'Disarming denied: not landed'; ArduPilot: FAILED); it stays armed",
     "estimate-jump": "the vehicle's own position estimate (LOCAL_POSITION_NED) jumps 1 m up and stays "
     "there (a vision fusion that starts wrong)",
     "no-streams": "the vehicle streams nothing but HEARTBEAT and ignores every request for "

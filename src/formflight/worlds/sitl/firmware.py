@@ -23,6 +23,7 @@ import numpy as np
 from ...ground.control import CP, acceleration_to_attitude
 from ...ground.trajectory import plan
 from ...interfaces.link import failsafe, tuning
+from ...interfaces.link import params as param_codec
 from ...interfaces.link.frames import (
     enu_to_ned,
     ned_to_enu,
@@ -60,7 +61,15 @@ if TYPE_CHECKING:
 
 _ZERO3 = np.zeros(3)  # no feed-forward (read only)
 #: message ids of the streams the lab can send (MAV_CMD_SET_MESSAGE_INTERVAL's param1)
-STREAM_IDS = {32: "LOCAL_POSITION_NED", 31: "ATTITUDE_QUATERNION", 30: "ATTITUDE", 1: "SYS_STATUS"}
+STREAM_IDS = {
+    32: "LOCAL_POSITION_NED",
+    31: "ATTITUDE_QUATERNION",
+    30: "ATTITUDE",
+    1: "SYS_STATUS",
+    245: "EXTENDED_SYS_STATE",
+}
+MAV_CMD_REQUEST_MESSAGE, MSG_AUTOPILOT_VERSION = 512, 148
+SENSOR_PREARM_CHECK = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK
 TAKEOFF_DEFAULT_M = 1.0  # when MAV_CMD_NAV_TAKEOFF gives no height (PX4's MIS_TAKEOFF_ALT is 2.5 m)
 ONBOARD_HZ = 100.0  # the onboard position loop's rate in the emulator [Hz]
 
@@ -95,6 +104,20 @@ class Firmware(ABC):
     default_streams: ClassVar[dict[str, float]]
     #: onboard parameters the station does not read but the emulator flies by (defaults)
     onboard_defaults: ClassVar[dict[str, float]]
+    #: MAV_PARAM_TYPE of each integer parameter (the rest are REAL32), as the firmware
+    #: declares it (``tests/data/param_values.csv``, recorded from each firmware)
+    param_types: ClassVar[dict[str, int]]
+    #: whether PARAM_VALUE carries integers bytewise (PX4) or cast (ArduPilot), and the
+    #: AUTOPILOT_VERSION capability bits that say so
+    bytewise: ClassVar[bool]
+    capabilities: ClassVar[int]
+    #: the land detector: on the floor this long [s] before it reports ON_GROUND (and allows
+    #: a disarm), and in LAND this long after that before it disarms itself [s]
+    land_detect_s: ClassVar[float]
+    land_disarm_s: ClassVar[float]
+    #: SYS_STATUS marks its pre-arm check bit as present (ArduPilot) or only sets it in
+    #: health (PX4)
+    prearm_present: ClassVar[bool]
 
     def __init__(self, lab: Lab) -> None:
         self.lab = lab
@@ -214,6 +237,13 @@ class Firmware(ABC):
         """A message the shared handling does not know: each dialect's own, or ignored."""
 
     # ---- shared behaviour ------------------------------------------------------------
+    def prearm_bits(self, v: SitlVehicle, t: float) -> tuple[int, int]:
+        """SYS_STATUS (sensors present, health) of its pre-arm check bit: set in health when
+        it could arm (it has a position estimate: :meth:`arm_check`); ArduPilot marks the
+        bit present too (``GCS.cpp``), PX4 only sets it in health (``SYS_STATUS.hpp``)."""
+        health = 0 if self.arm_check(v, t) else SENSOR_PREARM_CHECK
+        return (SENSOR_PREARM_CHECK if self.prearm_present else 0), health
+
     def say(self, v: SitlVehicle, what: str) -> None:
         console.print(f"{v.name}: {what}")
 
@@ -229,6 +259,19 @@ class Firmware(ABC):
 
     def on_floor(self, v: SitlVehicle) -> bool:
         return bool(self.lab.x[v.index, X.GROUND] > 0.5)
+
+    def landed(self, v: SitlVehicle, t: float) -> bool:
+        """The land detector at lab time ``t`` [s]: disarmed, or armed on the floor for
+        :attr:`land_detect_s` (its report: EXTENDED_SYS_STATE ON_GROUND)."""
+        if self.lab.faults.active("disarm-refused", v.name, t):
+            return False  # a land detector that never agrees (ArduCopter after attitude landings)
+        return not v.armed or t - v.floor_since >= self.land_detect_s
+
+    def param_value(self, v: SitlVehicle, name: str) -> tuple[float, int]:
+        """PARAM_VALUE's (float field, param_type) for parameter ``name``, encoded as the
+        firmware encodes it (:mod:`formflight.interfaces.link.params`)."""
+        typ = self.param_types.get(name, param_codec.REAL32)
+        return param_codec.encode(v.params[name], typ, self.bytewise), typ
 
     def ack(self, v: SitlVehicle, cmd: int, ok: bool) -> None:
         res = self.mu.mavlink.MAV_RESULT_ACCEPTED if ok else self.mu.mavlink.MAV_RESULT_DENIED
@@ -336,14 +379,9 @@ class Firmware(ABC):
             name = name.rstrip("\x00")
             if name in v.params:  # an unknown name gets no answer (as on both firmwares)
                 names = sorted(v.params)
+                value, typ = self.param_value(v, name)
                 with contextlib.suppress(OSError):
-                    v.conn.mav.param_value_send(
-                        name.encode(),
-                        v.params[name],
-                        self.mu.mavlink.MAV_PARAM_TYPE_REAL32,
-                        len(names),
-                        names.index(name),
-                    )
+                    v.conn.mav.param_value_send(name.encode(), value, typ, len(names), names.index(name))
         else:
             self.other_message(v, m, typ, t)
 
@@ -371,7 +409,7 @@ class Firmware(ABC):
                     faults.t_first_arm = t
             else:
                 forced = int(m.param2) == FORCE_DISARM
-                ok = self.on_floor(v) or forced
+                ok = self.landed(v, t) or forced  # its land detector must agree
                 if not forced and (not ok or faults.active("disarm-refused", v.name, t)):
                     self.refuse_arming(v, cmd, arm=False)  # its land detector disagrees
                     return
@@ -408,6 +446,12 @@ class Firmware(ABC):
             hz = 0.0 if us < 0 else self.default_streams.get(typ, 0.0) if us == 0 else 1e6 / us
             self.set_stream(v, typ, hz, t)
             self.ack(v, cmd, True)
+        elif cmd == MAV_CMD_REQUEST_MESSAGE and int(m.param1) == MSG_AUTOPILOT_VERSION:
+            self.ack(v, cmd, True)
+            with contextlib.suppress(OSError):
+                v.conn.mav.autopilot_version_send(
+                    self.capabilities, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0
+                )
         elif cmd == MAV_CMD_TERMINATE:
             v.armed, v.mode = False, MODE_MANUAL
             self.ack(v, cmd, True)
@@ -435,6 +479,10 @@ class Firmware(ABC):
         mass, g = lab.st.cp[i, CP.MASS], lab.st.cp[i, CP.G]
         tilt, az_min, az_max = loop.tilt_rad, loop.az_min, loop.az_max
         self.failsafes(v, t)
+        if not (v.armed and self.on_floor(v)):
+            v.floor_since = math.inf
+        elif v.floor_since == math.inf:
+            v.floor_since = t
         if not v.armed:
             push_setpoint(lab.lring, lab.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
             return
@@ -452,8 +500,9 @@ class Firmware(ABC):
             return
         if v.mode == MODE_LAND:
             speed = self.land_speed(v)
-            if self.on_floor(v) and v.target is not None and v.target[2] < 0.0:
-                v.armed, v.mode = False, MODE_MANUAL  # landed: disarm
+            settled = self.landed(v, t) and t - v.floor_since >= self.land_detect_s + self.land_disarm_s
+            if settled and v.target is not None and v.target[2] < 0.0:
+                v.armed, v.mode = False, MODE_MANUAL  # its land detector says landed: disarm
                 self.say(v, f"landed, disarmed at ({x[i, X.P]:.2f}, {x[i, X.P + 1]:.2f}) m")
                 push_setpoint(lab.lring, lab.lcount, i, t, (1.0, 0.0, 0.0, 0.0), 0.0, False)
                 return
@@ -550,7 +599,15 @@ class Firmware(ABC):
             else:
                 mav.attitude_send(ms, *quat_to_euler_frd(q), w[0], -w[1], -w[2])
         elif typ == "SYS_STATUS":
-            mav.sys_status_send(0, 0, 0, 500, 16000, -1, 90, 0, 0, 0, 0, 0, 0)
+            present, health = self.prearm_bits(v, t)
+            mav.sys_status_send(present, present, health, 500, 16000, -1, 90, 0, 0, 0, 0, 0, 0)
+        elif typ == "EXTENDED_SYS_STATE":
+            ml = self.mu.mavlink
+            if self.landed(v, t):
+                state = ml.MAV_LANDED_STATE_ON_GROUND
+            else:
+                state = ml.MAV_LANDED_STATE_LANDING if v.mode == MODE_LAND else ml.MAV_LANDED_STATE_IN_AIR
+            mav.extended_sys_state_send(0, state)
         elif typ == "HEARTBEAT":
             ml = self.mu.mavlink
             base = (ml.MAV_MODE_FLAG_SAFETY_ARMED if v.armed else 0) | ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

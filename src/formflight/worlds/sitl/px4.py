@@ -6,6 +6,7 @@ import math
 from typing import Any, ClassVar
 
 from ...ground.control import CP
+from ...interfaces.link import params as param_codec
 from ...interfaces.link.mavlink import (
     PX4_AUTO,
     PX4_AUTO_LAND,
@@ -17,6 +18,10 @@ from ...interfaces.link.mavlink import (
 )
 from .firmware import Firmware
 from .vehicle import MODE_LAND, MODE_MISSION, MODE_OFFBOARD, MODE_RTL, MODE_TAKEOFF, SitlVehicle
+
+PX4_SUB_LAND = 6  # px4_custom_mode.h: PX4_CUSTOM_SUB_MODE_AUTO_LAND
+#: AUTOPILOT_VERSION.capabilities as PX4 sends it (recorded: tests/data/param_values.csv)
+PX4_CAPABILITIES = param_codec.CAP_PARAM_ENCODE_BYTEWISE
 
 
 class Px4(Firmware):
@@ -47,6 +52,22 @@ class Px4(Firmware):
         "MPC_THR_MIN": 0.12,
         "MPC_LAND_SPEED": 0.7,
     }
+    #: integer parameters are INT32 (``param.h``: PX4 has INT32 and FLOAT only), sent
+    #: bytewise (``mavlink_parameters.cpp``; AUTOPILOT_VERSION has
+    #: MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE, ``mavlink_main.cpp``)
+    param_types: ClassVar[dict[str, int]] = dict.fromkeys(
+        ("COM_OBL_RC_ACT", "NAV_DLL_ACT", "NAV_RCL_ACT", "GF_ACTION", "EKF2_HGT_REF", "EKF2_BARO_CTRL"),
+        param_codec.INT32,
+    )
+    bytewise = True
+    capabilities = PX4_CAPABILITIES
+    #: ``MulticopterLandDetector.cpp``: ground contact, maybe landed, landed, each held for
+    #: LNDMC_TRIG_TIME: 2.3-4.6 s from the floor contact to ON_GROUND in AUTO.LAND, 3.4 s
+    #: the median (measured on its SITL build: tests/data/firmware/land.csv); then
+    #: COM_DISARM_LAND (2 s) to its own disarm
+    land_detect_s = 3.4
+    land_disarm_s = 2.0
+    prearm_present = False
 
     @staticmethod
     def min_throttle(params: dict[str, float]) -> float:
@@ -83,6 +104,9 @@ class Px4(Firmware):
         AUTO.MISSION in flight (``px4_custom_mode.h``: main 4, sub 4)."""
         if want == PX4_AUTO and sub == PX4_SUB_MISSION:
             return self.enter_mission(v, t)
+        if want == PX4_AUTO and sub == PX4_SUB_LAND:
+            self.start_land(v, t)
+            return True
         if want != PX4_OFFBOARD:
             return False
         v.nogps = False

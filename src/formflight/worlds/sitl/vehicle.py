@@ -63,6 +63,7 @@ class SitlVehicle:
     blind: bool = False  # landing without a position estimate (no vision): no horizontal hold
     level_hold: bool = False  # ArduCopter's GUID_TIMEOUT passed: level, hold height
     mode_since: float = 0.0  # when the current offboard/guided mode was entered [s]
+    floor_since: float = math.inf  # armed on the floor since [s] (its land detector's clock)
     events: list = field(default_factory=list)
     loop: PositionLoop | None = None  # the onboard position controller (Firmware.position_loop)
 
