@@ -1,14 +1,17 @@
 """Ground-station timing on loopback: control-loop jitter and mocap-frame-to-command latency
 with 2 and 10 vehicles over a whole flight (60 s of formation by default).
 
-Usage: python benchmarks/bench_station.py [--duration 60] [--vehicles 2 10]
+Usage: python benchmarks/bench_station.py [--duration 60] [--vehicles 2 10] [--live]
 Starts ``formflight sitl`` with the scenario in a subprocess, flies it with the ground
 station in this process (real motioncapture OptiTrack client, MAVLink 2 over UDP), and
 reports p50/p99 of the wake-up delay (the loop is mocap-driven: a tick starts when a frame
 arrives), of the latency from a frame's arrival at the host to the command computed from
 it and to the last vehicle's command sent (on link ticks), the tick rate, and missed ticks
 (no frame for two periods after the first second).
-Writes benchmarks/results/station.json.
+With ``--live`` every flight is flown twice, interleaved, with and without the live view
+(``fly --live``: the Foxglove WebSocket server in its process, fed each tick without
+blocking), and the table gives both and their ratio. Writes benchmarks/results/station.json
+(``station_live.json`` with ``--live``).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from _common import ring_scenario, table, write_json
 from formflight.worlds.station import GroundStation
 
 
-def run(n: int, duration: float, port: int, nice: int = 0) -> dict:
+def run(n: int, duration: float, port: int, nice: int = 0, live: bool = False) -> dict:
     sc = ring_scenario(n, duration)
     with tempfile.TemporaryDirectory() as tmp:
         scen = Path(tmp) / "ring.toml"
@@ -61,7 +64,13 @@ def run(n: int, duration: float, port: int, nice: int = 0) -> dict:
         gs = GroundStation(
             sc, f"optitrack://127.0.0.1:{port + 50}?interface=127.0.0.1", links, Path(tmp) / "log", live=False
         )
+        if live:
+            from formflight.studies.live import LiveFeed
+
+            gs.feed = LiveFeed(gs.names, gs.safety_row(), {}, port=0)
         res = gs.fly()
+        if gs.feed is not None:
+            gs.feed.close()
         sitl.terminate()
         sitl.wait()
     late = np.array(gs.tick_lateness) * 1e3
@@ -70,6 +79,8 @@ def run(n: int, duration: float, port: int, nice: int = 0) -> dict:
     span = gs.tick_times[-1] - gs.tick_times[0] if len(gs.tick_times) > 1 else 0.0
     return {
         "vehicles": n,
+        "live": live,
+        "live_dropped": gs.feed.dropped if gs.feed is not None else 0,
         "completed": res.completed,
         "ticks": len(late),
         "missed_ticks": gs.missed_ticks,
@@ -94,8 +105,14 @@ def main() -> None:
         help="run the simulated lab at this nice level (on a 2-core machine it competes with the "
         "station for the CPU; in a real lab it is not on the station's PC)",
     )
+    ap.add_argument("--live", action="store_true", help="each flight with and without the live view")
     args = ap.parse_args()
-    rows = [run(n, args.duration, 26000 + 100 * k, args.sitl_nice) for k, n in enumerate(args.vehicles)]
+    modes = (False, True) if args.live else (False,)
+    rows = [
+        run(n, args.duration, 26000 + 100 * k + 10 * j, args.sitl_nice, live)
+        for k, n in enumerate(args.vehicles)
+        for j, live in enumerate(modes)
+    ]
     for r in rows:
         r["sitl_nice"] = args.sitl_nice
     print(table(rows, list(rows[0])))
@@ -103,7 +120,15 @@ def main() -> None:
         "wake: frame arrival -> tick start; latency: frame arrival -> command computed; sent: "
         "frame arrival -> every vehicle's command handed to its socket (link ticks); host clock"
     )
+    if args.live:
+        for off, on in zip(rows[::2], rows[1::2], strict=True):
+            for key in ("latency_p50_ms", "latency_p99_ms", "sent_p50_ms"):
+                on[f"{key}_ratio"] = round(on[key] / off[key], 3) if off[key] else None
+        cols = ["vehicles", "live", "latency_p50_ms", "latency_p99_ms", "sent_p50_ms", "live_dropped"]
+        cols += ["latency_p50_ms_ratio", "latency_p99_ms_ratio", "sent_p50_ms_ratio"]
+        print(table([{c: r.get(c, "-") for c in cols} for r in rows], cols))
     name = "station" if not args.sitl_nice else f"station_sitl_nice{args.sitl_nice}"
+    name += "_live" if args.live else ""
     p = write_json(name, {"duration_s": args.duration, "rows": rows})
     print(f"wrote {p}")
     os._exit(0)  # the mocap reader thread may be blocked inside motioncapture

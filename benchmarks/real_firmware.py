@@ -492,9 +492,14 @@ def flight_measures(log_dir: Path, sc: object, names: list[str]) -> dict:
     except Exception:  # no formation phase was flown
         out["rms_m"] = None
     ev = events_of(log_dir)
-    out["disarmed_by_station"] = all(
-        any(e[1] == n and e[2] == "disarmed" and "station" in e[3] for e in ev) for n in names
-    )
+    by = [
+        next((e[3].replace("by the ", "") for e in ev if e[1] == n and e[2] == "disarmed"), "-")
+        for n in names
+    ]
+    # "station": its disarm; "autopilot": the LAND the station handed it to disarmed it first
+    # (ArduCopter's LAND disarms within a tenth of a second of its land detector); "-": neither
+    out["disarmed_by"] = ",".join(by)
+    out["disarmed_by_station"] = all(b in ("station", "autopilot") for b in by)
     return out
 
 
@@ -639,7 +644,7 @@ def verdict(case: Case, row: dict) -> str:
     if row.get("completed") and (row.get("exit") != 0 or not row.get("disarmed_by_station")):
         bad.append("'flight completed' but not every vehicle landed and disarmed by the station")
     if not row.get("disarmed_by_station"):
-        bad.append("not every vehicle disarmed by the station")
+        bad.append("not every vehicle disarmed by the station or the LAND it handed it to")
     return "; ".join(bad) or "ok"
 
 
@@ -653,7 +658,7 @@ COLUMNS = (
     "takeoff_overshoot_m",
     "rms_m",
     "touchdown_m_s",
-    "disarmed_by_station",
+    "disarmed_by",
     "kill_drift_m",
     "verdict",
 )

@@ -3,6 +3,7 @@
 import os
 import socket
 import sys
+import time
 
 import pytest
 
@@ -108,7 +109,18 @@ def _heartbeat(armed: bool, custom_mode: int) -> bytes:
     return mav.heartbeat_encode(2, 12, 128 if armed else 0, custom_mode, 4).pack(mav)
 
 
-def test_an_orphaned_relay_lands_an_ardupilot_vehicle_at_once(monkeypatch):
+def _fly_down(relay, rx, t: float, z: float, x: float = 0.05) -> float:
+    """Poses of a vehicle coming down at 0.2 m/s to 2 cm, then 0.2 s on the floor; the reader
+    polls the links after every frame. Returns the time reached [s]."""
+    while z > 0.02 or t < 6.0:
+        t += 0.005
+        z = max(0.02, z - 0.001)
+        relay.frame(t, 0, (x, 0.0, z), LEVEL)
+        relay.poll_links()
+    return t
+
+
+def test_an_orphaned_relay_lands_an_ardupilot_vehicle_at_once():
     relay, tx, rx = _relay_pair("ardupilot")
     for k in range(10):  # flying at 1 m, 0.5 m/s along x
         relay.frame(0.005 * k, 0, (0.0025 * k, 0.0, 1.0), LEVEL)
@@ -128,6 +140,62 @@ def test_an_orphaned_relay_lands_an_ardupilot_vehicle_at_once(monkeypatch):
     rx.sendto(_heartbeat(False, 9), tx.getsockname())
     relay.poll_links()
     assert relay.finished()
+
+
+@pytest.fixture
+def guided_descent(monkeypatch):
+    """ArduCopter flown down in GUIDED first (the variant measured on its SITL build)."""
+    from formflight.interfaces.mocap import relay as relay_mod
+
+    monkeypatch.setattr(relay_mod, "POSITION_MODES", {"ardupilot": (4.0, 4)})
+    monkeypatch.setattr(relay_mod, "DESCENDS", ("px4", "ardupilot"))
+
+
+def test_an_orphaned_relay_flies_an_ardupilot_vehicle_down_in_guided(guided_descent):
+    relay, tx, rx = _relay_pair("ardupilot")
+    relay.frame(0.0, 0, (0.0, 0.0, 0.0), LEVEL)  # on its pad
+    for k in range(1, 21):  # flying at 1 m
+        relay.frame(0.005 * k, 0, (0.0025 * k, 0.0, min(1.0, 0.05 * k)), LEVEL)
+    _received(rx)  # the vision so far
+    relay.orphan()  # the station is gone: GUIDED (GUIDED_NOGPS ignores position targets)
+    cmds = [(m.command, m.param2) for m in _received(rx) if m.get_type() == "COMMAND_LONG"]
+    assert cmds == [(176, 4.0)]
+    rx.sendto(_heartbeat(True, 4), tx.getsockname())  # its heartbeat shows GUIDED
+    relay.poll_links()
+    t = 0.1
+    for _ in range(40):
+        t += 0.005
+        relay.frame(t, 0, (0.05, 0.0, 1.0), LEVEL)
+        relay.poll_links()
+    got = _received(rx)
+    assert [m for m in got if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert any(m.get_type() == "VISION_POSITION_ESTIMATE" for m in got)  # vision goes on
+    _fly_down(relay, rx, t, 1.0)
+    cmds = [(m.command, m.param2) for m in _received(rx) if m.get_type() == "COMMAND_LONG"]
+    assert cmds[:2] == [(176, 9.0), (21, 0.0)]  # on the floor: its LAND (ArduCopter 9), NAV_LAND
+    rx.sendto(_heartbeat(True, 9), tx.getsockname())
+    relay.poll_links()
+    assert relay.links[0].landing and not relay.finished()
+    rx.sendto(_heartbeat(False, 9), tx.getsockname())  # disarmed: nothing more
+    relay.poll_links()
+    assert relay.finished()
+
+
+def test_an_orphaned_relay_lands_at_once_when_guided_never_shows(monkeypatch, guided_descent):
+    from formflight.interfaces.mocap import relay as relay_mod
+
+    monkeypatch.setattr(relay_mod, "POSITION_MODE_WAIT_S", 0.2)
+    relay, tx, rx = _relay_pair("ardupilot")
+    for k in range(20):
+        relay.frame(0.005 * k, 0, (0.0, 0.0, 1.0), LEVEL)
+    relay.orphan()
+    rx.sendto(_heartbeat(True, 20), tx.getsockname())  # still GUIDED_NOGPS: refused
+    time.sleep(0.3)
+    for k in range(20, 40):
+        relay.frame(0.005 * k, 0, (0.0, 0.0, 1.0), LEVEL)
+        relay.poll_links()
+    cmds = [(m.command, m.param2) for m in _received(rx) if m.get_type() == "COMMAND_LONG"]
+    assert (176, 9.0) in cmds and (21, 0.0) in cmds  # its own LAND, there and then
 
 
 def test_an_orphaned_relay_flies_a_px4_vehicle_down_slowly_then_asks_for_land():

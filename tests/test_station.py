@@ -150,6 +150,25 @@ def test_nominal_flight_matches_the_simulator(tmp_path, sim_short_px4):
     from formflight.cli import main
 
     assert main(["plot", str(tmp_path / "log"), "--out", str(tmp_path / "plots")]) == 0
+    # ... and it was written as run.mcap too, on the station's clock: Foxglove's schemas for
+    # the scene, the transforms and the events, read back with the mcap reader, and its
+    # poses are the log's
+    from mcap.reader import make_reader
+
+    from formflight.studies.mcap import read_mcap
+
+    assert "wrote " in out and "run.mcap" in out
+    with (tmp_path / "log" / "run.mcap").open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    schemas = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert (
+        schemas["/scene/vehicles"] == "foxglove.SceneUpdate" and schemas["/tf"] == "foxglove.FrameTransforms"
+    )
+    assert schemas["/events"] == "foxglove.Log"
+    back = read_mcap(tmp_path / "log" / "run.mcap")
+    for name in ("leader", "follower1"):
+        assert np.array_equal(back.position(name), log.position(name))
+    assert np.array_equal(back.t, log.t)
     assert (tmp_path / "plots" / "trajectory.png").stat().st_size > 0
 
 

@@ -146,10 +146,11 @@ def test_ceiling_is_part_of_the_fence(tmp_path):
     gs = station(tmp_path)
     gs.cs[1, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (0.0, 1.0, 2.60)  # ceiling fence 2.55 m, arena 2.7 m
     gs._supervise(T)
-    # 2.60 m is far above the follower's planned 1.0 m too: the height ceiling rule hands it
-    # to its autopilot's LAND first (test_the_height_ceiling_lands_at_once_in_every_mode)
+    # 2.60 m is far above the follower's planned 1.0 m too: the height ceiling rule lands it
+    # first (test_the_height_ceiling_lands_at_once_in_every_mode), and the fence, judged
+    # after it, finds it landing already
     assert [a[0] for a in acts(gs)["follower1"]] == ["ceiling", "land"]
-    assert acts(gs)["follower1"][1] == ("land", "geofence at (0.00, 1.00, 2.60) m")
+    assert acts(gs)["follower1"][1][1].startswith("above its ceiling: at 2.60 m")
     assert acts(gs)["leader"] == []  # a follower's landing does not land the leader
 
 
@@ -572,12 +573,17 @@ class Commands:
         v.land_accepted = lambda: False
 
 
-def test_the_height_ceiling_lands_at_once_in_every_mode(tmp_path):
-    for command in ("attitude", "acceleration", "position"):
+@pytest.mark.parametrize("command", ["attitude", "acceleration", "position"])
+def test_the_height_ceiling_lands_at_once_in_every_mode(tmp_path, command):
+    for dialect in ("ardupilot", "px4"):
         gs = station(tmp_path)
         gs.command = command
         gs.confirmed = set(NAMES)
-        cmds = Commands(gs.vehicles["leader"])
+        v = gs.vehicles["leader"]
+        v.dialect = dialect
+        cmds = Commands(v)
+        targets: list[tuple] = []
+        v.send_position = lambda p, yaw=0.0, got=targets: got.append(tuple(p))
         gs.cs[0, CS.R + 2] = 1.0  # its reference: the planned 1.0 m
         gs.cs[0, CS.OWN + CH.P + 2] = 1.29  # within planned + 0.3 m: nothing
         gs._supervise(T)
@@ -586,9 +592,17 @@ def test_the_height_ceiling_lands_at_once_in_every_mode(tmp_path):
         gs._supervise(T + 0.005)
         (what, why), *rest = acts(gs)["leader"]
         assert what == "ceiling" and "at 1.31 m, allowed 1.30 m" in why
-        assert ("autopilot_land", why) in rest and cmds.sent == ["land"]  # its own LAND, now
-        assert gs.landing["leader"].handed and not gs.landing["follower1"].handed
         assert ("leader", why) == gs.interventions[0][1:]  # the flight is not "completed"
+        if dialect == "ardupilot":  # its own LAND, now (it descends at LAND_SPEED, 0.3 m/s)
+            assert ("autopilot_land", why) in rest and cmds.sent == ["land"]
+            assert gs.landing["leader"].handed and not gs.landing["follower1"].handed
+        else:  # PX4's AUTO.LAND is too fast from the air: held there, flown down by targets
+            assert ("land", why) in rest and cmds.sent == [] and not gs.landing["leader"].handed
+            gs.cs[0, CS.PHASE] = PH_LAND
+            gs.t0 = time.monotonic() - (T + 1.005)  # one second after the rule fired
+            gs._send_command(0, "leader")
+            # from its planned height (1.0 m), 0.15 m/s down
+            assert targets[-1] == pytest.approx((1.0, 0.0, 1.0 - 0.15), abs=0.01)
 
 
 def test_a_critical_statustext_fails_the_flight(tmp_path):

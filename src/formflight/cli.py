@@ -22,6 +22,7 @@ if TYPE_CHECKING:
 
     from .log import FlightLog
     from .studies.drawing import DrawHere, Drawing
+    from .studies.live import LiveFeed
     from .worlds.station import GroundStation
 
 #: the summary prints a vehicle's fitted circle only when its path stays within this
@@ -178,6 +179,14 @@ def _simulate(args: argparse.Namespace, drawing: Drawing | DrawHere | None) -> i
     if args.animate:
         files.append(_animate(res.log, out, args.speed, res.world.sf))
     console.print(f"wrote {out / 'metrics.json'} and {len(files)} more files to {out}/")
+    if args.live is not None:  # the run replayed to a viewer, paced at --speed
+        from .studies.live import replay
+
+        feed = _open_feed(args.live, res.log.names, res.world.sf, list(sc.arena.z_m))
+        try:
+            replay(feed, res.log, args.speed)
+        finally:
+            feed.close()
     return 0
 
 
@@ -336,6 +345,10 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
         lab.add_radios(
             parse_radio(args.radio), args.mavlink_base_port + 1000 if args.mavlink_base_port else 0
         )
+    if args.live is not None:  # the lab's true states, live
+        from .worlds.packing import pack_safety
+
+        lab.feed = _open_feed(args.live, list(sc.names), pack_safety(sc), list(sc.arena.z_m))
     signal.signal(signal.SIGINT, lab.stop)
     signal.signal(signal.SIGTERM, lab.stop)
     console.print(f"formflight sitl: {len(lab.vehicles)} vehicles ({args.autopilot}), scenario {sc.name}")
@@ -348,6 +361,8 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
         lab.run(args.duration)
     finally:
         lab.close()
+        if lab.feed is not None:
+            lab.feed.close()
     for v in lab.vehicles:
         console.print(
             f"{v.name}: received {v.setpoints} setpoints, {v.vision} vision estimates, {v.bad_data} malformed"
@@ -396,6 +411,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         vision_hz=args.vision_rate,
         allow_unsafe_failsafe=args.allow_unsafe_failsafe,
     )
+    gs.feed = _live_feed(args, gs)
     try:
         res = gs.fly(args.duration)
     except UserError as exc:
@@ -408,7 +424,47 @@ def _cmd_fly(args: argparse.Namespace) -> int:
                 f"{st['foreign']} messages from other systems ignored"
             )
     console.print(f"flight {'completed' if res.completed else 'ended'}: {res.reason}; log in {res.log_dir}/")
+    if not args.no_mcap and res.log_dir is not None:
+        _flight_mcap(res.log_dir, gs)
     return _leave(gs, 0 if res.completed else 1)
+
+
+def _live_feed(args: argparse.Namespace, gs: GroundStation) -> LiveFeed | None:
+    """``--live [PORT]``: the live view's server (``studies.live``) for the station's flight
+    (its vehicles and safety thresholds), or None."""
+    if args.live is None:
+        return None
+    return _open_feed(args.live, gs.names, gs.safety_row(), list(gs.sc.arena.z_m))
+
+
+def _open_feed(port: int, names: list[str], safety_row: np.ndarray, arena_z: list[float]) -> LiveFeed:
+    """A live view's server on 127.0.0.1:``port`` (0: a free one), announced with its port."""
+    if not 0 <= port <= 65535:
+        raise UserError(f"--live = {port}: a port 0-65535 (0: a free one)")
+    from .studies.live import LiveFeed
+
+    feed = LiveFeed(names, safety_row, {"arena": {"z": arena_z}}, port=port)
+    console.print(
+        f"live view: ws://127.0.0.1:{feed.port} (Foxglove or Lichtblick: Open connection, "
+        "Foxglove WebSocket; layout docs/foxglove-layout.json)"
+    )
+    sys.stdout.flush()
+    return feed
+
+
+def _flight_mcap(log_dir: Path, gs: GroundStation) -> None:
+    """The flight as ``run.mcap`` beside its CSV log, with the station's own safety
+    thresholds (its clock: flight time from the first tick); the flight's verdict does not
+    depend on it, so a failure to write it is one warning line."""
+    from .log import read_log
+    from .studies.mcap import write_mcap
+
+    try:
+        path = write_mcap(read_log(log_dir), log_dir / "run.mcap", safety=gs.safety_row())
+    except (UserError, ValueError, OSError) as exc:
+        err_console.print(f"[bold yellow]warning:[/] no run.mcap: {escape(str(exc))}", highlight=False)
+        return
+    console.print(f"wrote {path} (open it in Foxglove with docs/foxglove-layout.json)")
 
 
 def _leave(gs: GroundStation, rc: int) -> int:
@@ -416,7 +472,22 @@ def _leave(gs: GroundStation, rc: int) -> int:
     stopped at the end of the flight; needed when the flight was refused before take-off)."""
     if gs.mocap is not None:
         gs.mocap.close()
+    if gs.feed is not None:
+        gs.feed.close()
     return rc
+
+
+def _live_option(s: argparse.ArgumentParser, what: str) -> None:
+    """``--live [PORT]`` (fly, sitl, simulate)."""
+    s.add_argument(
+        "--live",
+        type=int,
+        nargs="?",
+        const=8765,
+        metavar="PORT",
+        help=f"serve {what} live over the Foxglove WebSocket protocol on 127.0.0.1:PORT "
+        "(default 8765; 0: a free port)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -436,6 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
         "and its foxglove-layout.json",
     )
     _animation_options(s)
+    _live_option(s, "the run once simulated, replayed at --speed,")
     s.add_argument(
         "--log-hz",
         type=float,
@@ -457,6 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("sitl", help="a simulated lab on loopback: MAVLink vehicles and a NatNet mocap server")
     s.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
+    _live_option(s, "the vehicles' true states")
     s.add_argument(
         "--vehicles",
         type=int,
@@ -584,6 +657,10 @@ def build_parser() -> argparse.ArgumentParser:
         "safety.mocap_timeout_s, 0.1: 20 frames at 200 Hz)",
     )
     s.add_argument(
+        "--no-mcap", action="store_true", help="skip run.mcap (the flight for Foxglove / Lichtblick)"
+    )
+    _live_option(s, "the flight")
+    s.add_argument(
         "--allow-unsafe-failsafe",
         action="store_true",
         help="fly even when an autopilot's link-loss or geofence failsafe would climb out of the arena "
@@ -633,7 +710,7 @@ def _animation_options(s: argparse.ArgumentParser) -> None:
         "--speed",
         type=float,
         default=1.0,
-        help="with --animate: play the run this many times faster than real time (default 1)",
+        help="with --animate or --live: play the run this many times faster than real time (default 1)",
     )
 
 

@@ -45,6 +45,9 @@ HARD_TOUCHDOWN_M_S = 0.5
 #: the touchdown meter's window: the vertical speed over the last this long before contact [s]
 TOUCHDOWN_WINDOW_S = 0.05
 CONTACT_DZ_M = 0.02  # contact: within this of the take-off height [m]
+#: a descent flown by position targets (the ceiling rule, the vision relay) [m/s]: the
+#: station's own final landing speed (``mission.LAND_FINAL_SPEED_M_S``)
+DESCENT_M_S = 0.15
 
 
 @dataclass
@@ -64,6 +67,9 @@ class Landing:
     disarmed_by: str = ""  # "station" (its disarm was the last command) or "autopilot"
     airborne: bool = False  # has been above the contact height since arming
     reported: int = -1  # the land detector's last word logged (MAV_LANDED_STATE)
+    #: the ceiling rule's descent for an autopilot whose own LAND is not gentle: (x, y, z
+    #: [m, mocap frame], flight time [s]) where it began, or None
+    descent: tuple[float, float, float, float] | None = None
     touchdown_m_s: float | None = None  # vertical speed at the first contact after flight [m/s]
     samples: deque = field(default_factory=lambda: deque(maxlen=64))  # (t, z) of recent poses
 

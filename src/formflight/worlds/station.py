@@ -94,6 +94,8 @@ from ..ui import console
 from ..vehicle.airframe import VP
 from ..vehicle.dynamics import quat_to_euler
 from .landing import (
+    CEILING_MARGIN_M,
+    DESCENT_M_S,
     DISARM_REPEAT_S,
     HARD_TOUCHDOWN_M_S,
     LAND_REPEAT_S,
@@ -324,6 +326,14 @@ class FlightLogWriter:
             os.replace(tmp, path)
 
 
+def _percentiles_ms(samples: Sequence[float]) -> dict[str, float] | None:
+    """p50 and p99 of ``samples`` [s] in milliseconds (None without samples)."""
+    if not samples:
+        return None
+    p50, p99 = np.percentile(np.asarray(samples), (50, 99)) * 1e3
+    return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+
+
 def warm_kernels(st: Any) -> None:
     """Call the station's compiled controller once on scratch arrays of the scenario setup
     ``st`` (``packing.setup``): a first call compiles, later ones load from the disk cache
@@ -359,7 +369,11 @@ class GroundStation:
         command: str = "attitude",
         vision_hz: float = 30.0,
         allow_unsafe_failsafe: bool = False,
+        feed: Any = None,
     ) -> None:
+        #: a live view fed each tick's log rows and every event (``studies.live.LiveFeed``:
+        #: ``offer(t, rows)``, ``event(t, vehicle, what, value)``, neither blocking), or None
+        self.feed = feed
         self.preflight_timeout_s = preflight_timeout_s
         self.allow_unsafe_failsafe = allow_unsafe_failsafe
         self.unsafe_failsafes: list[str] = []  # warned about and flown anyway (meta.json)
@@ -483,6 +497,8 @@ class GroundStation:
         self.events.append((t, vehicle, what, value))
         if self.writer:
             self.writer.event(t, vehicle, what, value)
+        if self.feed is not None:
+            self.feed.event(t, vehicle, what, value)
         console.print(f"[{t:7.2f} s] {vehicle}: {what} {value}")
 
     def _land(self, i: int, t: float, cause: str) -> None:
@@ -1159,6 +1175,13 @@ class GroundStation:
                     "preflight_s": self.preflight_s,
                     "compile_s": self.warm_s,
                     "niceness": self.niceness,
+                    # frame arrival -> command computed [ms] (the live view must not move it)
+                    "cmd_latency_ms": _percentiles_ms(self.cmd_latency),
+                    "live_view": (
+                        {"offered": self.feed.offered, "dropped": self.feed.dropped}
+                        if self.feed is not None
+                        else None
+                    ),
                     "hold_for_arming_s": self.hold_s,
                     "hold_for_takeoff_s": self.takeoff_hold_s,
                     "failsafe_params": {n: dict(v.tm.params) for n, v in self.vehicles.items()},
@@ -1282,7 +1305,16 @@ class GroundStation:
         why = f"above its ceiling: at {z:.2f} m, allowed {top:.2f} m (planned height + margin)"
         self._event(t, name, "ceiling", why)
         self.interventions.append((t, name, why))
-        self._handover(i, t, why)
+        if self.vehicles[name].lands_gently:
+            self._handover(i, t, why)
+        elif ln.descent is None:
+            # its own LAND from the air is too fast (PX4: 0.44 m/s at contact, measured):
+            # held where it is and flown down by position targets, whatever the command
+            # mode, then handed over on the floor
+            # (from its planned height, not from where it is: pulled down at once)
+            x, y = (float(c) for c in self.cs[i, CS.OWN + CH.P : CS.OWN + CH.P + 2])
+            ln.descent = (x, y, min(z, top - CEILING_MARGIN_M), t)
+            self._land(i, t, why)
 
     def _handover(self, i: int, t: float, why: str) -> None:
         """Hand vehicle ``i`` to its autopilot's own LAND (:mod:`formflight.worlds.landing`):
@@ -1500,7 +1532,9 @@ class GroundStation:
             self.takeoff_accepted.add(name)
             self._event(t, name, "autopilot_takeoff", "accepted")
             return
-        v.takeoff(float(self.st.cp[i, CP.HEIGHT]))
+        # its take-off height is above where it stands (ArduCopter: above its home), not in
+        # the mocap frame: a body whose origin stands 10 cm above the floor climbed 10 cm too high
+        v.takeoff(float(self.st.cp[i, CP.HEIGHT]) - self.landing[name].ground_z)
         self.takeoff_sent[name] = t
 
     def _send_command(self, i: int, name: str) -> None:
@@ -1520,6 +1554,12 @@ class GroundStation:
             return  # an external leader on its own mission: nothing from the station
         if ph == PH_LANDED:
             return  # the controller says motors off: only the autopilot's LAND may cut thrust
+        ln = self.landing[name]
+        if ln.descent is not None:  # the ceiling rule's descent: position targets, coming down
+            x0, y0, z0, t0 = ln.descent
+            now = time.monotonic() - self.t0
+            v.send_position((x0, y0, max(ln.ground_z - 0.05, z0 - DESCENT_M_S * (now - t0))))
+            return
         if self.command == "attitude" or ph in (0, 1):
             v.send_attitude(  # plain floats (ten vehicles: ten calls every link tick)
                 cs[i, CS.CMD + CMD.Q : CS.CMD + CMD.Q + 4].tolist(),
@@ -1532,6 +1572,12 @@ class GroundStation:
                 cs[i, own : own + 3],
                 cs[i, CS.OWN + CH.OUT1 : CS.OWN + CH.OUT1 + 3],
             )
+        elif ph == PH_TAKEOFF:
+            # the autopilot's own take-off: a position target at the take-off height, no
+            # feed-forward. PX4 spools up (COM_SPOOLUP_TIME) and ramps (MPC_TKO_RAMP_T) for
+            # 4 s before it follows; fed the station's climb profile meanwhile, its loops
+            # wound up and overshot by 0.27-0.34 m (measured on its SITL build)
+            v.send_position((cs[i, CS.R], cs[i, CS.R + 1], self.st.cp[i, CP.HEIGHT]))
         else:
             v.send_velocity_acceleration(
                 cs[i, CS.R : CS.R + 3], cs[i, CS.RV : CS.RV + 3], cs[i, CS.RA : CS.RA + 3]
@@ -1619,6 +1665,11 @@ class GroundStation:
             self._sf_of = s
         return self._sf
 
+    def safety_row(self) -> np.ndarray:
+        """The flight's packed safety thresholds (``SF``: the geofence and arena boxes the
+        rules used), for the flight's MCAP scene."""
+        return self._safety_row().copy()
+
     def _safety_settings(self) -> tuple[float, ...]:
         """:meth:`_safety_row` by value, as Python floats (``safety_params``): what the rules
         take on every tick."""
@@ -1648,6 +1699,8 @@ class GroundStation:
         L[:, LOG.V : LOG.V + 3] = L[:, LOG.VEST : LOG.VEST + 3]
         if self.writer is not None:
             self.writer.rows(t, self.names, L)
+        if self.feed is not None:
+            self.feed.offer(t, L)
 
     def _status(self, t: float) -> None:
         """Refresh the live view: one row per vehicle."""

@@ -17,14 +17,16 @@ armed), the relay at once lands each vehicle where it is, instead of leaving it 
 setpoint until a firmware timeout (PX4 COM_OF_LOSS_T, ArduCopter GUID_TIMEOUT then
 FS_GCS_TIMEOUT: 1.1-5.3 m of drift measured on both firmwares' software-in-the-loop builds):
 
-- ArduCopter: its own LAND (MAV_CMD_DO_SET_MODE to LAND, and MAV_CMD_NAV_LAND), which holds
-  position and descends at LAND_SPEED (30 cm/s with the lab guide's parameters);
-- PX4: its own AUTO.LAND descends at MPC_LAND_SPEED, at least 0.6 m/s (0.38 m/s at contact,
-  measured), so the relay first holds it in OFFBOARD with position targets where it was and
-  brings the target down at :data:`DESCENT_M_S` (SET_POSITION_TARGET_LOCAL_NED at
-  :data:`SETPOINT_HZ`), and asks for AUTO.LAND once the vehicle stands within
-  :data:`FLOOR_DZ_M` of the height it took off from: the last centimetres and the land
-  detector are PX4's.
+- PX4 (:data:`DESCENDS`) is held where it was by position targets in OFFBOARD
+  (SET_POSITION_TARGET_LOCAL_NED at :data:`SETPOINT_HZ`) whose height comes down at
+  :data:`DESCENT_M_S`, and handed to its AUTO.LAND once it stands within :data:`FLOOR_DZ_M`
+  of the height it took off from: its AUTO.LAND from the air touches down too fast
+  (MPC_LAND_SPEED is at least 0.6 m/s; 0.38 m/s at contact measured);
+- ArduCopter, and a vehicle whose autopilot the relay does not know, gets its own LAND at
+  once (MAV_CMD_DO_SET_MODE to PX4 AUTO.LAND or ArduCopter LAND, and MAV_CMD_NAV_LAND),
+  which holds position and descends at LAND_SPEED (30 cm/s with the lab guide's
+  parameters). (The machinery to fly a dialect down in a position mode first,
+  :data:`POSITION_MODES`, is there for one that needs a mode change.)
 
 A LAND request is repeated every :data:`LAND_REPEAT_S` until the vehicle's HEARTBEAT shows
 it landing or disarmed. It keeps sending vision, reads each link
@@ -61,6 +63,16 @@ DESCENT_M_S = 0.15  # PX4, station gone: the relay's descent speed [m/s] (the st
 SETPOINT_HZ = 20.0  # ... and its position targets' rate (PX4 needs > 2 Hz in OFFBOARD)
 FLOOR_DZ_M = 0.05  # ... down to this above the take-off height [m], then AUTO.LAND
 MASK_POSITION_YAW = 2552  # SET_POSITION_TARGET_LOCAL_NED: position + yaw
+#: the mode that flies position targets where the command mode may not (ArduCopter's
+#: GUIDED_NOGPS takes attitude targets only): (MAV_CMD_DO_SET_MODE param2, the HEARTBEAT
+#: custom_mode that shows it); PX4's OFFBOARD takes them in every command mode
+POSITION_MODES: dict[str, tuple[float, int]] = {}  # none needed (see DESCENDS)
+#: the dialects the relay flies down itself; ArduCopter gets its LAND at once: flown down in
+#: GUIDED (POSITION_MODES {"ardupilot": (4.0, 4)}) it touched down at 0.15 m/s on its SITL
+#: build, but the emulator then never landed it (not understood yet: tests/test_station.py's
+#: kill test timed out), so its LAND (0.29-0.33 m/s at LAND_SPEED 30 cm/s) stays
+DESCENDS = ("px4",)
+POSITION_MODE_WAIT_S = 2.5  # ... the longest its heartbeat may take to show it [s]
 
 
 @dataclass
@@ -90,6 +102,9 @@ class RelayLink:
     descent: tuple[float, float, float, float, float] | None = None
     next_setpoint: float = -math.inf
     low_since: float | None = None
+    mode: int = -1  # its heartbeat's custom mode (after the station died)
+    mode_asked: float | None = None  # when its position mode was first asked [s, host]
+    next_mode_request: float = -math.inf
 
 
 @dataclass
@@ -208,22 +223,41 @@ class VisionRelay:
                 os.write(ln.fd, data)
 
     def _start_descents(self) -> None:
-        """PX4, station gone: hold each vehicle where it is and bring it down slowly."""
+        """Station gone: hold each vehicle where it is and bring it down slowly (ArduCopter
+        switched to GUIDED first: GUIDED_NOGPS ignores position targets)."""
         now = time.monotonic()
         for ln in self.links:
-            if ln is None or ln.done or ln.dialect != "px4" or ln.prev is None or ln.target is None:
+            if ln is None or ln.done or ln.prev is None or ln.target is None or ln.dialect not in DESCENDS:
                 continue
             _, p, q = ln.prev
             yaw = quat_to_euler_frd(quat_enu_to_ned(q))[2]
             ln.descent = (p[0], p[1], p[2], yaw, now)
+            if ln.dialect in POSITION_MODES:
+                self._ask_position_mode(ln, now)
+
+    def _ask_position_mode(self, ln: RelayLink, now: float) -> None:
+        assert ln.target is not None
+        p2, _ = POSITION_MODES[ln.dialect]
+        command = self._mu.MAVLink_command_long_message
+        self._send(ln, command(*ln.target, MAV_CMD_DO_SET_MODE, 0, 1.0, p2, 0, 0, 0, 0, 0))
+        ln.mode_asked = ln.mode_asked if ln.mode_asked is not None else now
+        ln.next_mode_request = now + LAND_REPEAT_S
 
     def _descend(self, ln: RelayLink, t: float, p: tuple[float, float, float]) -> None:
-        """One pose of a PX4 vehicle in its relay-flown descent: a position target where it
+        """One pose of a vehicle in its relay-flown descent: a position target where it
         was, the height coming down at :data:`DESCENT_M_S`; AUTO.LAND once it has stood within
-        :data:`FLOOR_DZ_M` of its take-off height for 0.1 s."""
+        :data:`FLOOR_DZ_M` of its take-off height for 0.1 s (ArduCopter: once GUIDED shows)."""
         assert ln.descent is not None and ln.target is not None
         x0, y0, z0, yaw, t0 = ln.descent
         floor = ln.ground_z if ln.ground_z is not None else 0.0
+        now = time.monotonic()
+        if ln.dialect in POSITION_MODES and ln.mode != POSITION_MODES[ln.dialect][1]:
+            if ln.mode_asked is not None and now - ln.mode_asked > POSITION_MODE_WAIT_S:
+                ln.descent = None  # its position mode never showed: its own LAND instead
+                ln.next_land = -math.inf
+                return
+            if now >= ln.next_mode_request:
+                self._ask_position_mode(ln, now)
         if p[2] - floor <= FLOOR_DZ_M:
             ln.low_since = t if ln.low_since is None else ln.low_since
             if t - ln.low_since >= 0.1:
@@ -298,6 +332,7 @@ class VisionRelay:
                         ln.done = True
                     elif int(m.custom_mode) == LAND_MODES[ln.dialect][1]:
                         ln.landing = True
+                    ln.mode = int(m.custom_mode)
         self.land_all()
 
     def finished(self) -> bool:

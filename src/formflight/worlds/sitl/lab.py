@@ -12,7 +12,7 @@ import math
 import select
 import threading
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -134,6 +134,9 @@ class SitlLab:
         self._warm_up()
         self._stop = False
         self.max_gap_s = 0.0  # longest pass of the real-time loop after the first arm [s]
+        #: a live view fed the true states at the mocap rate (``studies.live.LiveFeed``:
+        #: ``offer_truth(t, x, armed)``, never blocking), or None
+        self.feed: Any = None
 
     def _endpoint(self, i: int, base_port: int, signing_key: bytes | None) -> tuple[int, object]:
         """Vehicle ``i``'s MAVLink endpoint: (the port bound, the connection)."""
@@ -286,6 +289,8 @@ class SitlLab:
             if t >= next_mocap:
                 self.faults.apply(t, self.st.names, self.x, self.st.vp, self.st.cp, self.vehicles, self.mu)
                 self.mocap.capture(self.x, t, self.faults)
+                if self.feed is not None:  # a live view of the truth (sitl --live)
+                    self.feed.offer_truth(t, self.x, [v.armed for v in self.vehicles])
                 next_mocap += 1.0 / f_mocap
                 if next_mocap < t:  # fell behind: skip frames rather than send a burst
                     next_mocap = t + 1.0 / f_mocap
