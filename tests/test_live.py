@@ -60,6 +60,13 @@ class Viewer:
                     self.got.append((log_time, msg[13:]))
         return self.got
 
+    def receive_until(self, count: int, timeout: float) -> list[tuple[int, bytes]]:
+        """Receive until ``count`` messages have come on the subscription (or ``timeout``)."""
+        deadline = time.monotonic() + timeout
+        while len(self.got) < count and time.monotonic() < deadline:
+            self.receive_for(min(0.5, deadline - time.monotonic()))
+        return self.got
+
     def close(self) -> None:
         self.ws.close()
 
@@ -81,17 +88,24 @@ def test_a_feed_serves_the_mcap_channels_and_the_rows_it_was_offered():
         assert chans["/tf"]["schemaName"] == "foxglove.FrameTransforms"
         assert chans["/vehicles/leader/state"]["schemaName"] == fmcap.STATE_SCHEMA
         viewer.subscribe("/vehicles/leader/state")
-        time.sleep(0.5)
+        # the subscription is live once a row offered after it arrives (no wait on the clock)
+        t, deadline = 0.0, time.monotonic() + 30.0
+        while not viewer.got and time.monotonic() < deadline:
+            t += 1 / FEED_HZ
+            feed.offer(100.0 + t, rows)  # before the rows under test, on the feed's grid
+            viewer.receive_for(0.05)
+        assert viewer.got, "no message after subscribing"
+        first = len(viewer.got)
         for k in range(1, 11):  # ten rows, 1 / FEED_HZ apart: each is passed on
             rows[0, LF["x_meas"]] = 0.1 * k
-            feed.offer(k / FEED_HZ, rows)
-            time.sleep(0.02)
-        got = viewer.receive_for(2.0)
+            feed.offer(1000.0 + k / FEED_HZ, rows)
+        got = viewer.receive_until(first + 10, timeout=30.0)
         xs = [state_values(p)[1 + LF["x_meas"]] for _, p in got]
         assert xs[-10:] == pytest.approx([0.1 * k for k in range(1, 11)])
-        assert [t for t, _ in got][-1] == round(10 / FEED_HZ * 1e9)  # the run's own time
-        feed.offer(10 / FEED_HZ + 1e-4, rows)  # sooner than 1 / FEED_HZ after the last: skipped
-        assert feed.offered == 11 and feed.dropped == 0
+        assert [t for t, _ in got][-1] == round((1000.0 + 10 / FEED_HZ) * 1e9)  # the run's own time
+        offered = feed.offered
+        feed.offer(1000.0 + 10 / FEED_HZ + 1e-4, rows)  # sooner than 1 / FEED_HZ after the last: skipped
+        assert feed.offered == offered and feed.dropped == 0
     finally:
         viewer.close()
         feed.close()

@@ -3,7 +3,6 @@
 import os
 import socket
 import sys
-import time
 
 import pytest
 
@@ -184,13 +183,12 @@ def test_an_orphaned_relay_flies_an_ardupilot_vehicle_down_in_guided(guided_desc
 def test_an_orphaned_relay_lands_at_once_when_guided_never_shows(monkeypatch, guided_descent):
     from formflight.interfaces.mocap import relay as relay_mod
 
-    monkeypatch.setattr(relay_mod, "POSITION_MODE_WAIT_S", 0.2)
+    monkeypatch.setattr(relay_mod, "POSITION_MODE_WAIT_S", -1.0)  # over as soon as it is asked
     relay, tx, rx = _relay_pair("ardupilot")
     for k in range(20):
         relay.frame(0.005 * k, 0, (0.0, 0.0, 1.0), LEVEL)
     relay.orphan()
     rx.sendto(_heartbeat(True, 20), tx.getsockname())  # still GUIDED_NOGPS: refused
-    time.sleep(0.3)
     for k in range(20, 40):
         relay.frame(0.005 * k, 0, (0.0, 0.0, 1.0), LEVEL)
         relay.poll_links()

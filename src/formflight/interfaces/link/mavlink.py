@@ -40,7 +40,8 @@ os.environ.setdefault("MAVLINK20", "1")
 MAV_CMD_ARM, MAV_CMD_SET_MODE, MAV_CMD_LAND, MAV_CMD_TERMINATE = 400, 176, 21, 185
 MAV_CMD_TAKEOFF = 22  # MAV_CMD_NAV_TAKEOFF
 PX4_AUTO_TAKEOFF = (4 << 16) | (2 << 24)  # PX4 custom mode: main AUTO, sub TAKEOFF
-PX4_AUTO_LAND = (4 << 16) | (6 << 24)  # main AUTO, sub LAND (px4_custom_mode.h)
+PX4_SUB_LAND = 6  # px4_custom_mode.h: PX4_CUSTOM_SUB_MODE_AUTO_LAND
+PX4_AUTO_LAND = (4 << 16) | (PX4_SUB_LAND << 24)  # main AUTO, sub LAND (px4_custom_mode.h)
 PX4_AUTO_RTL = (4 << 16) | (5 << 24)  # main AUTO, sub RTL
 PX4_AUTO, PX4_SUB_MISSION = 4, 4  # main AUTO, sub MISSION (px4_custom_mode.h)
 PX4_AUTO_MISSION = (PX4_AUTO << 16) | (PX4_SUB_MISSION << 24)
@@ -514,7 +515,7 @@ class MavlinkVehicle:
         if self.land_asked is None:
             self.land_asked = len(self.tm.acks)  # the acks from here on answer the LAND requests
         if self.dialect == "px4":
-            self._command(MAV_CMD_SET_MODE, 1.0, float(PX4_AUTO), 6.0, what="mode LAND")
+            self._command(MAV_CMD_SET_MODE, 1.0, float(PX4_AUTO), float(PX4_SUB_LAND), what="mode LAND")
         else:
             self._command(MAV_CMD_SET_MODE, 1.0, float(APM_LAND), what="mode LAND")
         self._command(MAV_CMD_LAND, what="land")

@@ -50,6 +50,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..link.frames import enu_to_ned, quat_enu_to_ned, quat_to_euler_frd
+from ..link.mavlink import APM_LAND, PX4_AUTO, PX4_AUTO_LAND, PX4_SUB_LAND
+from ..link.mavlink import MAV_CMD_LAND as MAV_CMD_NAV_LAND
+from ..link.mavlink import MAV_CMD_SET_MODE as MAV_CMD_DO_SET_MODE
 from .plausibility import implausible
 
 LINGER_S = 60.0  # the longest the relay outlives the station [s]
@@ -57,8 +60,10 @@ LAND_REPEAT_S = 0.25  # an orphaned relay repeats each vehicle's LAND request th
 #: the LAND mode of each dialect: (MAV_CMD_DO_SET_MODE param2, param3) and the HEARTBEAT
 #: custom_mode that shows it (PX4 ``px4_custom_mode.h``: main AUTO 4, sub LAND 6;
 #: ArduCopter ``mode.h``: LAND 9)
-LAND_MODES = {"px4": ((4.0, 6.0), (4 << 16) | (6 << 24)), "ardupilot": ((9.0, 0.0), 9)}
-MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_LAND = 176, 21
+LAND_MODES = {
+    "px4": ((float(PX4_AUTO), float(PX4_SUB_LAND)), PX4_AUTO_LAND),
+    "ardupilot": ((float(APM_LAND), 0.0), APM_LAND),
+}
 DESCENT_M_S = 0.15  # PX4, station gone: the relay's descent speed [m/s] (the station's own)
 SETPOINT_HZ = 20.0  # ... and its position targets' rate (PX4 needs > 2 Hz in OFFBOARD)
 FLOOR_DZ_M = 0.05  # ... down to this above the take-off height [m], then AUTO.LAND

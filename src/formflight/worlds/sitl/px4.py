@@ -14,12 +14,12 @@ from ...interfaces.link.mavlink import (
     PX4_AUTO_RTL,
     PX4_AUTO_TAKEOFF,
     PX4_OFFBOARD,
+    PX4_SUB_LAND,
     PX4_SUB_MISSION,
 )
 from .firmware import Firmware
 from .vehicle import MODE_LAND, MODE_MISSION, MODE_OFFBOARD, MODE_RTL, MODE_TAKEOFF, SitlVehicle
 
-PX4_SUB_LAND = 6  # px4_custom_mode.h: PX4_CUSTOM_SUB_MODE_AUTO_LAND
 #: AUTOPILOT_VERSION.capabilities as PX4 sends it (recorded: tests/data/param_values.csv)
 PX4_CAPABILITIES = param_codec.CAP_PARAM_ENCODE_BYTEWISE
 
