@@ -62,9 +62,15 @@ class Lab:
         vehicles: int | None = None,
         lab_params: bool = True,
         matched_gains: bool = True,
+        lockstep: bool | None = None,
     ) -> None:
         cmd = [sys.executable, "-m", "formflight.cli", "sitl", scen, "--mavlink-base-port", "0"]
         cmd += ["--mocap-port", "0", "--duration", "600", *extra]
+        if lockstep is None:  # serial lines and radios deliver late: they run in real time
+            lockstep = not {"--serial", "--radio"} & set(extra)
+        self.lockstep = lockstep
+        if lockstep:
+            cmd.append("--lockstep")
         if lab_params:  # the parameters the lab guide tells a lab to set
             cmd.append("--guide-params")
         if matched_gains:
@@ -101,12 +107,15 @@ class Lab:
         assert self.has("ready"), "sitl exited: " + self.output
         self.vehicle_args: list[str] = []
         self.mocap = ""
+        self.clock = ""  # lockstep://HOST:PORT in lockstep, else "" (real time)
         for ln in self.lines:
             ln = ln.strip()
             if ln.startswith("--vehicle "):
                 self.vehicle_args += ["--vehicle", ln.split(" ", 1)[1]]
             if ln.startswith("--mocap "):
                 self.mocap = ln.split(" ", 1)[1]
+            if ln.startswith("--clock "):
+                self.clock = ln.split(" ", 1)[1]
 
     def _read(self) -> None:
         assert self.proc.stdout is not None
@@ -159,6 +168,8 @@ class Flight:
         cmd = [sys.executable, "-m", "formflight.cli", "fly", scen, "--mocap", mocap or lab.mocap]
         cmd += [*(lab.vehicle_args if vehicle_args is None else vehicle_args), "--log", str(self.log_dir)]
         cmd += ["--mocap-timeout", str(MOCAP_TIMEOUT_S)]
+        if lab.clock:  # the lab's own clock: lab and station step together
+            cmd += ["--clock", lab.clock]
         self.proc = subprocess.Popen(
             [*cmd, *extra],
             stdout=subprocess.PIPE,

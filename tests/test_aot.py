@@ -204,11 +204,12 @@ from formflight import _jit
 from formflight.scenario import load_scenario
 from formflight.worlds import station
 from formflight.worlds.packing import setup
+from formflight.worlds.station import tick
 assert "numba" not in sys.modules and not _jit.active()
-assert type(station.consume_sample) is _jit.Kernel
+assert type(tick.consume_sample) is _jit.Kernel
 station.warm_kernels(setup(load_scenario("paper")))  # none of these is exported
 assert _jit.active() and "numba" in sys.modules
-assert type(station.consume_sample).__name__ == "CPUDispatcher", type(station.consume_sample)
+assert type(tick.consume_sample).__name__ == "CPUDispatcher", type(tick.consume_sample)
 print("ok")
 """
 

@@ -28,6 +28,7 @@ FOUNDATION = {
     "cache",
     "precompile",
     "realtime",
+    "clock",
 }
 
 
@@ -96,6 +97,7 @@ def test_the_graph_sees_the_package():
         "interfaces.link.mavlink",
     } <= set(GRAPH)
     assert "worlds.packing" in GRAPH["worlds.station"] and "worlds.loop" in GRAPH["worlds.sim"]
+    assert "worlds.station.tick" in GRAPH  # the station is a package of its own parts
     assert {"vehicle.airframe", "vehicle.dynamics", "vehicle.autopilot"} <= VEHICLE
     top = {m for m in GRAPH if "." not in m} - {
         "__init__",
@@ -125,7 +127,7 @@ def test_the_ground_law_imports_no_world_and_no_study(mod):
 
 def test_the_station_does_not_load_the_simulator():
     # what every world packs and builds from, and the station's own end of flight
-    shared = {"worlds", "worlds.packing", "worlds.state", "worlds.landing"}
+    shared = {"worlds", "worlds.packing", "worlds.state", "worlds.landing", *_in("worlds.station")}
     assert not _reachable("worlds.station") & ((WORLDS - shared) | STUDIES), sorted(
         _reachable("worlds.station")
     )

@@ -75,7 +75,7 @@ def test_link_budget_numbers():
 
 
 def test_implausible_mocap_rejected():
-    from formflight.worlds.station import implausible
+    from formflight.interfaces.mocap.plausibility import implausible
 
     q = np.array([1.0, 0, 0, 0])
     p = np.array([0.5, 0.2, 1.0])

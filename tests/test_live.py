@@ -113,7 +113,9 @@ def test_a_feed_serves_the_mcap_channels_and_the_rows_it_was_offered():
 
 @pytest.mark.xdist_group("flights-b")
 def test_a_viewer_follows_a_loopback_flight_live(tmp_path):
-    with Lab(scen=FAULTS) as lab:
+    # real time: a live view is watched on the wall clock (in lockstep this short flight
+    # would be over before a viewer had subscribed)
+    with Lab(scen=FAULTS, lockstep=False) as lab:
         fl = Flight(lab, tmp_path / "log", "--live", "0", scen=FAULTS)
         fl.wait_event("leader", "phase", "takeoff")
         port = None

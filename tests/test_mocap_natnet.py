@@ -88,3 +88,43 @@ def test_the_data_port_is_free_and_outside_the_range_port_0_draws_from():
     finally:
         for s in held:
             s.close()
+
+
+def test_in_lockstep_the_reader_gets_every_frame_the_lab_sent_stamped_in_lab_time():
+    """A lockstep lab (``SitlLab(lockstep=True)``) and the real client: after each advance
+    the reader has, or soon has, every frame the lab says it sent (``wait_frames``), and
+    each sample carries the lab time of the step it was parsed in, not a host time."""
+    import threading
+
+    from formflight.clock import make_clock
+    from formflight.scenario import load_scenario
+    from formflight.worlds.sitl import SitlLab
+
+    lab = SitlLab(load_scenario("paper"), base_port=0, mocap_port=0, estimator="onboard", lockstep=True)
+    th = threading.Thread(target=lab.run, daemon=True)
+    th.start()
+    clock = make_clock(lab.clock_url)
+    port = lab.natnet.command_port
+    src = MotionCaptureSource(f"optitrack://127.0.0.1:{port}?interface=127.0.0.1", lab.st.names, clock=clock)
+    try:
+        src.start()
+        t0 = time.monotonic()
+        while not src.connected and not src.error and time.monotonic() - t0 < 60.0:
+            src.wait(0.05)  # connected before the first step: no frame is sent before it listens
+        assert src.connected, src.error
+        stamps = set()
+        for k in range(1, 101):
+            clock.sleep_until(k / 200)
+            assert src.wait_frames(clock.frames_sent, timeout=30.0), (k, src.frames, clock.frames_sent)
+            got = src.drain()
+            assert {s.name for s in got} == set(lab.st.names)  # one frame a step, every body
+            stamps |= {s.t for s in got}
+            assert all(s.t == clock.now() for s in got)
+        assert src.frames == clock.frames_sent == 100
+        assert len(stamps) == 100 and src.last_seen("leader") == 0.5
+        assert not src.wait_frames(clock.frames_sent + 1, timeout=0.2)  # nothing more without a step
+    finally:
+        src.close()
+        clock.stop()
+        th.join(10)
+        lab.close()

@@ -144,10 +144,13 @@ def test_an_orphaned_relay_lands_an_ardupilot_vehicle_at_once():
 @pytest.fixture
 def guided_descent(monkeypatch):
     """ArduCopter flown down in GUIDED first (the variant measured on its SITL build)."""
-    from formflight.interfaces.mocap import relay as relay_mod
+    from dataclasses import replace
 
-    monkeypatch.setattr(relay_mod, "POSITION_MODES", {"ardupilot": (4.0, 4)})
-    monkeypatch.setattr(relay_mod, "DESCENDS", ("px4", "ardupilot"))
+    from formflight.interfaces.link import ardupilot, registry
+
+    guided = replace(ardupilot.DIALECT, descends_by_position=True, relay_position_mode=ardupilot.GUIDED)
+    assert (guided.relay_position_mode.main, guided.relay_position_mode.shows) == (4, 4)
+    monkeypatch.setitem(registry.DIALECTS, "ardupilot", guided)
 
 
 def test_an_orphaned_relay_flies_an_ardupilot_vehicle_down_in_guided(guided_descent):

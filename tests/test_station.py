@@ -517,7 +517,8 @@ def test_a_vehicle_stuck_on_its_pad_aborts_the_flight(tmp_path):
 @group_c
 @pytest.mark.parametrize("dialect", ["px4", "ardupilot"])
 def test_station_killed_vehicles_land_in_place(tmp_path, dialect):
-    with Lab("--autopilot", dialect, scen=FAULTS) as lab:
+    # real time: with the station killed only the lab and the relay are left, on the wall clock
+    with Lab("--autopilot", dialect, scen=FAULTS, lockstep=False) as lab:
         fl = Flight(lab, tmp_path / "log", "--autopilot", dialect, scen=FAULTS)
         t_form = fl.wait_event("leader", "phase", "formation")[0]
         fl.signal(signal.SIGKILL)
@@ -565,7 +566,9 @@ def relay_processes(mocap_port: str) -> list[int]:
 
 @group_b
 def test_estop_lands_all(tmp_path):
-    with Lab(scen=FAULTS) as lab:
+    # real time: the operator's Ctrl-C comes on the wall clock, at a moment the test picks by
+    # watching the flight's events; in lockstep the flight would run on past it
+    with Lab(scen=FAULTS, lockstep=False) as lab:
         fl = Flight(lab, tmp_path / "log", scen=FAULTS)
         fl.wait_event("leader", "phase", "formation")
         fl.signal(signal.SIGINT)
@@ -582,7 +585,9 @@ def test_estop_lands_all(tmp_path):
 
 @group_b
 def test_second_estop_kills(tmp_path):
-    with Lab(scen=FAULTS) as lab:
+    # real time: the second Ctrl-C must come while the vehicles are still in the air (as
+    # test_estop_lands_all)
+    with Lab(scen=FAULTS, lockstep=False) as lab:
         fl = Flight(lab, tmp_path / "log", scen=FAULTS)
         fl.wait_event("leader", "phase", "formation")
         fl.signal(signal.SIGINT)

@@ -6,7 +6,6 @@ sends (land, kill) go nowhere, and what it decided is read from the station's st
 events."""
 
 import math
-import time
 from collections import deque
 
 import numpy as np
@@ -19,6 +18,9 @@ from formflight.ground.mission import CS, PH_ARMED, PH_FORMATION, PH_HOLD, PH_LA
 from formflight.interfaces.link import tuning
 from formflight.interfaces.link.failsafe import DEFAULTS, LAB_VALUES
 from formflight.interfaces.link.mavlink import Telemetry
+from formflight.interfaces.link.registry import get_dialect
+from formflight.interfaces.mocap.plausibility import implausible
+from formflight.interfaces.poses import Pose
 from formflight.scenario import load_scenario, with_overrides
 from formflight.worlds.station import (
     ESTIMATE_ERROR_M,
@@ -26,11 +28,30 @@ from formflight.worlds.station import (
     OPTIONAL_TELEMETRY_HZ,
     GroundStation,
     SafetyConfig,
-    implausible,
+    Status,
 )
 from lab import FAULTS
 
 T = 10.0  # flight time of the supervised tick [s]
+
+
+class StepClock:
+    """A clock that moves only when waited on (``formflight.clock``'s interface): the
+    pre-flight checks' waits (a second of rates, the version's 3 s) take no wall time."""
+
+    lockstep = False
+
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, t: float) -> None:
+        self.t = max(self.t, t)
+
+
+CLOCK = StepClock()  # shared by every station and fake here: one time axis
 NAMES = ("leader", "follower1")
 
 
@@ -38,20 +59,47 @@ def station(tmp_path, sc=None, **safety) -> GroundStation:
     sc = sc or load_scenario(FAULTS)
     links = {n: "udp:127.0.0.1:9" for n in NAMES}
     cfg = SafetyConfig.from_scenario(sc, min_separation_m=0.6 * sc.formation.min_separation_m, **safety)
-    gs = GroundStation(sc, "mavlink", links, tmp_path / "log", safety=cfg, live=False)
+    gs = GroundStation(sc, "mavlink", links, tmp_path / "log", safety=cfg, live=False, clock=CLOCK)
     # "mavlink" spares the tests a mocap reader process; the rules are checked as with mocap
     # (the margin for estimates has a test of its own)
     gs.safety = cfg
     # airborne in formation, every pose and link fresh, 1.41 m apart
-    gs.t0 = time.monotonic() - T
+    gs.t0 = CLOCK.now() - T
     now = gs.last_poll = gs.t0 + T  # the links were read this tick
-    for i, name in enumerate(NAMES):
-        gs.cs[i, CS.PHASE] = PH_FORMATION
-        gs.accepted[name] = now
-        gs.vehicles[name].tm.t_rx = now
+    for r in gs.fleet:
+        gs.cs[r.index, CS.PHASE] = PH_FORMATION
+        r.accepted = now
+        r.link.tm.t_rx = now
     gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (1.0, 0.0, 1.0)
     gs.cs[1, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (0.0, 1.0, 1.0)
     return gs
+
+
+def use_links(gs: GroundStation, links: dict) -> None:
+    """Fly ``links`` (fakes of ``MavlinkVehicle``) in place of the station's own."""
+    for r in gs.fleet:
+        r.link = links[r.name]
+    gs.vehicles = dict(links)
+
+
+def status(gs: GroundStation, *wanted: Status) -> set[str]:
+    return set(gs.fleet.with_status(*wanted))
+
+
+def lost(gs: GroundStation) -> set[str]:
+    """The vehicles left to their autopilot (mocap or link lost, or taken)."""
+    return status(gs, Status.LOST, Status.SILENT, Status.TAKEN)
+
+
+def confirm(gs: GroundStation, *names: str) -> None:
+    """As if telemetry had shown ``names`` armed in the command mode."""
+    for n in names:
+        gs.fleet.named(n).confirmed = True
+
+
+def watch_alarms(gs: GroundStation, t: float) -> None:
+    for r in gs.fleet:
+        gs.commander.alarms(r, t)
 
 
 def acts(gs: GroundStation) -> dict[str, list[tuple[str, str]]]:
@@ -64,7 +112,7 @@ def acts(gs: GroundStation) -> dict[str, list[tuple[str, str]]]:
 
 def test_a_healthy_formation_is_left_alone(tmp_path):
     gs = station(tmp_path)
-    gs._supervise(T)
+    gs.supervisor.supervise(T)
     assert gs.events == [] and list(gs.cs[:, CS.FORCE]) == [-1.0, -1.0]
 
 
@@ -73,25 +121,25 @@ def test_a_healthy_formation_is_left_alone(tmp_path):
 )
 def test_mocap_loss_and_what_the_others_do(tmp_path, on_loss, leader_force):
     gs = station(tmp_path, others_on_loss=on_loss)
-    gs.accepted["follower1"] -= 0.5  # no plausible pose for 0.5 s > 0.1 s
-    gs._supervise(T)
+    gs.fleet.named("follower1").accepted -= 0.5  # no plausible pose for 0.5 s > 0.1 s
+    gs.supervisor.supervise(T)
     a = acts(gs)
     assert a["follower1"][0][0] == "mocap_lost" and "0.50 s without a plausible pose" in a["follower1"][0][1]
     # its LAND: MAV_CMD_DO_SET_MODE to the LAND mode, then MAV_CMD_NAV_LAND
-    assert gs.lost == {"follower1"} and gs.vehicles["follower1"].sent_by_kind["command"] == 2
+    assert lost(gs) == {"follower1"} and gs.vehicles["follower1"].sent_by_kind["command"] == 2
     assert int(gs.cs[0, CS.FORCE]) == leader_force
     expected = {"land": [("land", "follower1 lost mocap")], "hold": [("hold", "follower1 lost mocap")]}
     assert a["leader"] == expected.get(on_loss, [])
     assert len(a["follower1"]) == 1  # the lost vehicle is left to its autopilot's LAND
-    gs._supervise(T + 0.005)  # decided once: nothing repeats on the next tick
+    gs.supervisor.supervise(T + 0.005)  # decided once: nothing repeats on the next tick
     assert acts(gs) == a
 
 
 def test_rejected_poses_are_named_when_a_body_is_lost(tmp_path):
     gs = station(tmp_path)
-    gs.accepted["leader"] -= 0.2
-    gs.last_rejection["leader"] = "jump of 2.00 m"
-    gs._supervise(T)
+    gs.fleet.named("leader").accepted -= 0.2
+    gs.fleet.named("leader").rejection = "jump of 2.00 m"
+    gs.supervisor.supervise(T)
     assert "(poses rejected: jump of 2.00 m)" in acts(gs)["leader"][0][1]
     # the leader's landing lands the follower (its references come from the leader)
     assert acts(gs)["follower1"] == [("land", "leader lost mocap")]
@@ -100,10 +148,10 @@ def test_rejected_poses_are_named_when_a_body_is_lost(tmp_path):
 def test_link_loss_on_the_station_side(tmp_path):
     gs = station(tmp_path)
     gs.vehicles["follower1"].tm.t_rx -= 2.0  # 2 s without a valid message > 1.5 s
-    gs._supervise(T)
+    gs.supervisor.supervise(T)
     a = acts(gs)
     assert a["follower1"] == [("link_lost", "2.00 s without a message")]
-    assert gs.lost == {"follower1"} and gs.silent == {"follower1"}
+    assert lost(gs) == {"follower1"} and status(gs, Status.SILENT) == {"follower1"}
     assert a["leader"] == [("land", "follower1 lost its link")]
 
 
@@ -114,22 +162,24 @@ def test_a_stalled_station_does_not_blame_the_links(tmp_path):
     gs.last_poll = gs.t0 + T - 2.0
     for name in NAMES:
         gs.vehicles[name].tm.t_rx = gs.last_poll - 0.01
-    gs._supervise(T)
-    assert gs.events == [] and gs.lost == set()
+    gs.supervisor.supervise(T)
+    assert gs.events == [] and lost(gs) == set()
 
 
 def test_geofence_lands_and_so_does_the_arena_edge(tmp_path):
     gs = station(tmp_path)
     gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (2.40, 0.0, 1.0)  # fence at 2.35 m, arena at 2.5 m
-    gs._supervise(T)
+    gs.supervisor.supervise(T)
     assert acts(gs)["leader"] == [("land", "geofence at (2.40, 0.00, 1.00) m")]
     assert acts(gs)["follower1"] == [("land", "leader landing (geofence at (2.40, 0.00, 1.00) m)")]
     gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (2.60, 0.0, 1.0)
-    gs._supervise(T + 0.005)
-    assert not gs.killed and int(gs.cs[0, CS.FORCE]) == PH_LAND  # still landing: nothing falls
+    gs.supervisor.supervise(T + 0.005)
+    assert (
+        not status(gs, Status.KILLED) and int(gs.cs[0, CS.FORCE]) == PH_LAND
+    )  # still landing: nothing falls
     gs = station(tmp_path)
     gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (2.60, 0.0, 1.0)
-    gs._supervise(T)
+    gs.supervisor.supervise(T)
     assert acts(gs)["leader"] == [("land", "outside the arena at (2.60, 0.00, 1.00) m")]
 
 
@@ -137,47 +187,47 @@ def test_the_arena_edge_kills_when_the_scenario_says_so(tmp_path):
     sc = with_overrides(load_scenario(FAULTS), {"arena.exit_action": "kill"})
     gs = station(tmp_path, sc=sc)
     gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (2.60, 0.0, 1.0)
-    gs._supervise(T)
+    gs.supervisor.supervise(T)
     assert acts(gs)["leader"][0] == ("kill", "outside the arena at (2.60, 0.00, 1.00) m")
-    assert gs.killed == {"leader"} and gs.vehicles["leader"].sent_by_kind["command"] == 1
+    assert status(gs, Status.KILLED) == {"leader"} and gs.vehicles["leader"].sent_by_kind["command"] == 1
 
 
 def test_ceiling_is_part_of_the_fence(tmp_path):
     gs = station(tmp_path)
     gs.cs[1, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (0.0, 1.0, 2.60)  # ceiling fence 2.55 m, arena 2.7 m
-    gs._supervise(T)
-    # 2.60 m is far above the follower's planned 1.0 m too: the height ceiling rule lands it
-    # first (test_the_height_ceiling_lands_at_once_in_every_mode), and the fence, judged
-    # after it, finds it landing already
-    assert [a[0] for a in acts(gs)["follower1"]] == ["ceiling", "land"]
-    assert acts(gs)["follower1"][1][1].startswith("above its ceiling: at 2.60 m")
+    gs.supervisor.supervise(T)
+    # 2.60 m is far above the follower's planned 1.0 m too: the geofence and the height
+    # ceiling rule both hold; the first in the rule table (the geofence) lands it, once
+    assert acts(gs)["follower1"] == [("land", "geofence at (0.00, 1.00, 2.60) m")]
     assert acts(gs)["leader"] == []  # a follower's landing does not land the leader
+    gs.supervisor.supervise(T + 0.005)
+    assert len(acts(gs)["follower1"]) == 1
 
 
 def test_separation_lands_everyone(tmp_path):
     gs = station(tmp_path)
     gs.cs[1, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (1.3, 0.0, 1.0)  # 0.30 m from the leader < 0.48 m
-    gs._supervise(T)
+    gs.supervisor.supervise(T)
     for name in NAMES:  # the follower's landing is recorded as the leader's, with its cause
         what, why = acts(gs)[name][0]
         assert what == "land" and "separation leader-follower1 0.30 m < 0.48 m" in why
     # a vehicle on the floor (below 0.2 m) is not judged on separation
     gs = station(tmp_path)
     gs.cs[1, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (1.3, 0.0, 0.1)
-    gs._supervise(T)
+    gs.supervisor.supervise(T)
     assert gs.events == []
 
 
 def test_estops_land_then_kill(tmp_path):
     gs = station(tmp_path)
     gs.on_sigint()
-    gs._supervise(T)
+    gs.supervisor.supervise(T)
     for name in NAMES:
         assert [(w, "operator e-stop" in why) for w, why in acts(gs)[name]] == [("land", True)]
-    assert not gs.killed
+    assert not status(gs, Status.KILLED)
     gs.on_sigint()
-    gs._supervise(T + 0.005)
-    assert gs.killed == set(NAMES)
+    gs.supervisor.supervise(T + 0.005)
+    assert status(gs, Status.KILLED) == set(NAMES)
     assert all(acts(gs)[n][-1] == ("kill", "operator e-stop (second)") for n in NAMES)
 
 
@@ -185,8 +235,8 @@ def test_fence_and_watchdogs_wait_for_take_off(tmp_path):
     gs = station(tmp_path)
     gs.cs[:, CS.PHASE] = PH_ARMED  # on the pads
     gs.cs[0, CS.OWN + CH.P : CS.OWN + CH.P + 3] = (2.60, 0.0, 0.0)
-    gs.accepted["leader"] -= 5.0
-    gs._supervise(T)
+    gs.fleet.named("leader").accepted -= 5.0
+    gs.supervisor.supervise(T)
     assert gs.events == []
 
 
@@ -210,7 +260,7 @@ class FakeVehicle:
     url, baud = "udp:127.0.0.1:9", None
 
     def __init__(self, position, name: str = "leader", dialect: str = "px4") -> None:
-        self.name, self.dialect = name, dialect
+        self.name, self.dialect = name, get_dialect(dialect)
         self.tm = Telemetry(position=position, quaternion=(1.0, 0.0, 0.0, 0.0))
         # configured as the lab guide says
         self.tm.params = {**DEFAULTS[dialect], **LAB_VALUES[dialect], **tuning.DEFAULTS[dialect]}
@@ -231,7 +281,7 @@ class FakeVehicle:
         pass
 
     def poll(self) -> int:
-        now = time.monotonic()
+        now = CLOCK.now()
         self.tm.t_heartbeat = self.tm.t_rx = self.tm.t_position = self.tm.t_position_stamp = now
         for typ in ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATTITUDE", "SYS_STATUS"):
             self.tm.arrivals[typ] = deque(now - 0.02 * k for k in range(50))
@@ -249,10 +299,13 @@ class FakeVehicle:
 
 def test_preflight_refuses_implausible_poses(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = {
-        "leader": FakeVehicle((1.0, 0.0, 0.0), "leader"),
-        "follower1": FakeVehicle((math.nan, 0.0, 0.0), "follower1"),
-    }
+    use_links(
+        gs,
+        {
+            "leader": FakeVehicle((1.0, 0.0, 0.0), "leader"),
+            "follower1": FakeVehicle((math.nan, 0.0, 0.0), "follower1"),
+        },
+    )
     with pytest.raises(UserError) as exc:
         gs.preflight(timeout_s=1.0)
     msg = str(exc.value)
@@ -286,12 +339,15 @@ def test_refused_arm_is_reported_then_aborts_the_flight(tmp_path):
     refusals = gs.vehicles["leader"].tm.refusals
     for k in range(MAX_REFUSALS):
         refusals.append((T + 0.5 * k, "arm", "TEMPORARILY_REJECTED", "Arming denied: no vision"))
-        gs._refusals(0, "leader", T + 0.5 * k)
+        gs.commander.refusals(gs.fleet[0], T + 0.5 * k)
         if k < MAX_REFUSALS - 1:
-            assert gs.aborted == "" and list(gs.cs[:, CS.FORCE]) == [-1.0, -1.0]
+            assert gs.journal.aborted == "" and list(gs.cs[:, CS.FORCE]) == [-1.0, -1.0]
     # logged once (the same refusal in a row), then the abort lands everyone
     assert acts(gs)["leader"][0] == ("refused", "arm TEMPORARILY_REJECTED: Arming denied: no vision")
-    assert gs.aborted == f"leader's arm TEMPORARILY_REJECTED: Arming denied: no vision ({MAX_REFUSALS} times)"
+    assert (
+        gs.journal.aborted
+        == f"leader's arm TEMPORARILY_REJECTED: Arming denied: no vision ({MAX_REFUSALS} times)"
+    )
     assert [int(f) for f in gs.cs[:, CS.FORCE]] == [PH_LAND, PH_LAND]
 
 
@@ -300,8 +356,8 @@ def test_a_refused_disarm_is_reported_and_never_aborts(tmp_path):
     tm = gs.vehicles["follower1"].tm
     for k in range(2 * MAX_REFUSALS):
         tm.refusals.append((T + k, "disarm", "FAILED", ""))
-    gs._refusals(1, "follower1", T)
-    assert acts(gs)["follower1"] == [("refused", "disarm FAILED")] and gs.aborted == ""
+    gs.commander.refusals(gs.fleet[1], T)
+    assert acts(gs)["follower1"] == [("refused", "disarm FAILED")] and gs.journal.aborted == ""
 
 
 def on_pads(gs: GroundStation) -> dict[str, FakeVehicle]:
@@ -310,15 +366,15 @@ def on_pads(gs: GroundStation) -> dict[str, FakeVehicle]:
 
 def test_preflight_passes_with_every_vehicle_on_its_pad(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = on_pads(gs)
+    use_links(gs, on_pads(gs))
     gs.preflight(timeout_s=30.0)  # returns once the checks pass (about 1.5 s)
 
 
 def test_preflight_refuses_a_vehicle_off_its_pad(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = on_pads(gs)
+    use_links(gs, on_pads(gs))
     pad = gs.st.pads[1]
-    gs.vehicles["follower1"] = FakeVehicle((pad[0] + 0.5, pad[1], 0.0), "follower1")
+    use_links(gs, {**gs.vehicles, "follower1": FakeVehicle((pad[0] + 0.5, pad[1], 0.0), "follower1")})
     with pytest.raises(UserError) as exc:
         gs.preflight(timeout_s=30.0)
     msg = str(exc.value)
@@ -330,7 +386,7 @@ def test_preflight_refuses_a_vehicle_off_its_pad(tmp_path):
 def test_preflight_refuses_vehicles_without_a_common_frame(tmp_path):
     # each autopilot's estimate starts at its own origin (ArduPilot without a common frame)
     gs = station(tmp_path)
-    gs.vehicles = {n: FakeVehicle((0.0, 0.0, 0.0), n) for n in NAMES}
+    use_links(gs, {n: FakeVehicle((0.0, 0.0, 0.0), n) for n in NAMES})
     with pytest.raises(UserError) as exc:
         gs.preflight(timeout_s=30.0)
     msg = str(exc.value)
@@ -340,7 +396,7 @@ def test_preflight_refuses_vehicles_without_a_common_frame(tmp_path):
 
 def test_preflight_asks_for_telemetry_and_names_what_never_comes(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = on_pads(gs)
+    use_links(gs, on_pads(gs))
     quiet = gs.vehicles["follower1"]
     quiet.poll = lambda: 0  # heard once (below), then nothing but its heartbeat's freshness
     quiet.tm.t_heartbeat = math.inf
@@ -366,32 +422,36 @@ def test_estimates_as_mocap_widen_the_separation_rule(tmp_path):
     assert gs.vision_hz == 0.0  # and nothing is echoed back as vision
 
 
-class FakeMocap:
-    """A mocap source with every body at a fixed position, five frames per read."""
+class FakePoses:
+    """A pose source (``formflight.interfaces.poses.PoseSource``) measured independently of
+    the autopilots, with every body at a fixed position, five frames per read."""
 
-    error, connected = "", True
+    describe, independent, error_m, relaying = "fake mocap", True, 0.0, False
+    frame_dt, expected_hz = 0.005, 200.0
 
     def __init__(self, poses: dict[str, tuple[float, float, float]]) -> None:
         self.poses = poses
 
-    relaying = False  # (vision_hz is 0 with these stations: no relay is asked for)
+    def start(self, vehicles, vision_hz, max_speed_m_s, key) -> None:
+        pass
 
-    def start(self, relay=None, key=None) -> "FakeMocap":
-        return self
+    def introduce(self, vehicles) -> None:
+        pass
 
-    def drain(self) -> list:
-        from formflight.interfaces.mocap.lab import MocapSample
-
-        now = time.monotonic()
+    def drain(self, t0=None) -> list[Pose]:
+        now = CLOCK.now()
         q = np.array([1.0, 0.0, 0.0, 0.0])
         return [
-            MocapSample(now - 0.005 * k, n, np.array(p, dtype=float), q)
+            Pose(n, now - 0.005 * k, now - 0.005 * k, np.array(p, dtype=float), q)
             for k in range(5)
             for n, p in self.poses.items()
         ]
 
-    def wait(self, timeout: float) -> bool:
-        return True  # frames are always pending (each drain returns five)
+    def problems(self) -> list[str]:
+        return []
+
+    def step_to(self, clock, t: float) -> None:
+        clock.sleep_until(t)
 
     def close(self) -> None:
         pass
@@ -399,9 +459,9 @@ class FakeMocap:
 
 def test_preflight_refuses_an_estimate_that_disagrees_with_mocap(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = on_pads(gs)
+    use_links(gs, on_pads(gs))
     pads = {n: (*gs.st.pads[i], 0.0) for i, n in enumerate(NAMES)}
-    gs.mocap = FakeMocap(pads)
+    gs.poses = FakePoses(pads)
     gs.preflight(timeout_s=30.0)  # estimates on the pads: agree with mocap, accepted
     p = pads["leader"]
     # PX4 SIH with its EKF origin at the site's altitude (489.4 m): only the height is off
@@ -421,16 +481,16 @@ def test_preflight_refuses_an_estimate_that_disagrees_with_mocap(tmp_path):
 
 def test_an_estimate_that_drifts_from_mocap_in_flight_lands_the_vehicle(tmp_path):
     gs = station(tmp_path)
-    gs.mocap = FakeMocap({})
+    gs.poses = FakePoses({})
     tm = gs.vehicles["follower1"].tm
     tm.position, tm.t_position = (0.0, 1.0, 1.6), gs.last_poll  # 0.6 m above its mocap pose
-    gs._supervise(T)
+    gs.supervisor.supervise(T)
     assert gs.events == []  # not yet: it must disagree for longer than the grace time
     for later in (0.3, 0.6):
         gs.last_poll = tm.t_position = gs.t0 + T + later
         for name in NAMES:
-            gs.accepted[name] = gs.vehicles[name].tm.t_rx = gs.last_poll
-        gs._supervise(T + later)
+            gs.fleet.named(name).accepted = gs.vehicles[name].tm.t_rx = gs.last_poll
+        gs.supervisor.supervise(T + later)
     (what, why), *_ = acts(gs)["follower1"]
     assert what == "land" and why.startswith(
         "follower1's own position estimate (0.00, 1.00, 1.60) m is 0.60 m"
@@ -440,7 +500,7 @@ def test_an_estimate_that_drifts_from_mocap_in_flight_lands_the_vehicle(tmp_path
 
 def test_preflight_refuses_unsafe_failsafe_parameters_unless_allowed(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = on_pads(gs)
+    use_links(gs, on_pads(gs))
     gs.vehicles["follower1"].tm.params["NAV_RCL_ACT"] = 2.0  # PX4's default: Return on RC loss
     with pytest.raises(UserError) as exc:
         gs.preflight(timeout_s=30.0)
@@ -454,7 +514,7 @@ def test_preflight_refuses_unsafe_failsafe_parameters_unless_allowed(tmp_path):
 
 def test_preflight_reads_missing_parameters(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = on_pads(gs)
+    use_links(gs, on_pads(gs))
     del gs.vehicles["leader"].tm.params["GF_ACTION"]
     with pytest.raises(UserError, match=r"leader: parameters GF_ACTION not read \(no PARAM_VALUE\)"):
         gs.preflight(timeout_s=2.5)
@@ -468,24 +528,26 @@ def test_take_off_progress_is_verified(tmp_path):
 
     gs = station(tmp_path)
     gs.cs[0, CS.OWN + CH.P + 2], gs.cs[1, CS.OWN + CH.P + 2] = 0.9, 0.9  # 1.0 m take-off height
-    for i, name in enumerate(NAMES):
-        gs._check_progress(i, name, PH_JOIN, T)
-        gs._check_progress(i, name, PH_FORMATION, T)
-    assert gs.aborted == "" and gs.events == []
+    for i in range(len(NAMES)):
+        gs.schedule.check_progress(i, PH_JOIN, T)
+        gs.schedule.check_progress(i, PH_FORMATION, T)
+    assert gs.journal.aborted == "" and gs.events == []
     gs = station(tmp_path)
     gs.cs[1, CS.OWN + CH.P + 2] = 0.04  # still on its pad when the take-off ended
-    gs._check_progress(1, "follower1", PH_JOIN, T)
-    assert gs.aborted == "follower1 did not leave the pad: at 0.04 m when the take-off to 1.00 m ended"
+    gs.schedule.check_progress(1, PH_JOIN, T)
+    assert (
+        gs.journal.aborted == "follower1 did not leave the pad: at 0.04 m when the take-off to 1.00 m ended"
+    )
     assert [int(f) for f in gs.cs[:, CS.FORCE]] == [PH_LAND, PH_LAND]
     gs = station(tmp_path)
     gs.cs[0, CS.OWN + CH.P + 2] = 1.0 + TAKEOFF_TOLERANCE_M + 0.05  # overshot (thrust read as a climb rate)
-    gs._check_progress(0, "leader", PH_FORMATION, T)
-    assert gs.aborted.startswith("leader did not reach its take-off height 1.00 m: at 1.15 m")
+    gs.schedule.check_progress(0, PH_FORMATION, T)
+    assert gs.journal.aborted.startswith("leader did not reach its take-off height 1.00 m: at 1.15 m")
 
 
 def test_preflight_refuses_ardupilot_attitude_thrust_read_as_a_climb_rate(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = {n: FakeVehicle((*gs.st.pads[i], 0.0), n, "ardupilot") for i, n in enumerate(NAMES)}
+    use_links(gs, {n: FakeVehicle((*gs.st.pads[i], 0.0), n, "ardupilot") for i, n in enumerate(NAMES)})
     gs.vehicles["leader"].tm.params["GUID_OPTIONS"] = 0.0  # ArduCopter's default
     with pytest.raises(UserError) as exc:
         gs.preflight(timeout_s=30.0)
@@ -501,22 +563,22 @@ def test_the_thrust_fraction_is_scaled_by_the_hover_thrust_read(tmp_path):
     from formflight.ground.mission import CS
 
     gs = station(tmp_path)
-    gs.vehicles = on_pads(gs)
+    use_links(gs, on_pads(gs))
     gs.vehicles["leader"].tm.params["MPC_THR_HOVER"] = 0.4
     gs.preflight(timeout_s=30.0)
     assert list(gs.hover) == [0.4, 0.5]  # read, not assumed from the scenario's thrust
     gs.cs[:, CS.PHASE] = PH_ARMED
     gs.cs[:, CS.CMD + CMD.Q : CS.CMD + CMD.THRUST] = (1.0, 0.0, 0.0, 0.0)
-    gs.cs[:, CS.CMD + CMD.THRUST] = 1.1 * gs.weight  # 1.1 m g
-    for i, name in enumerate(NAMES):
-        gs._send_command(i, name)
+    gs.cs[:, CS.CMD + CMD.THRUST] = [1.1 * r.weight for r in gs.fleet]  # 1.1 m g
+    for r in gs.fleet:
+        gs.commander.send(r, T)
     assert gs.vehicles["leader"].attitudes[-1][1] == pytest.approx(0.44)
     assert gs.vehicles["follower1"].attitudes[-1][1] == pytest.approx(0.55)
 
 
 def test_attitude_gains_unlike_the_scenarios_are_named(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = on_pads(gs)
+    use_links(gs, on_pads(gs))
     gs.vehicles["follower1"].tm.params["MC_ROLL_P"] = gs.vehicles["follower1"].tm.params["MC_PITCH_P"] = 12.0
     gs.preflight(timeout_s=30.0)  # a warning, not a refusal: simulate predicts either
     assert len(gs.gain_advice) == 1 and gs.gain_advice[0].startswith("leader: MC_ROLL_P = 4, MC_PITCH_P = 4")
@@ -527,30 +589,36 @@ def test_a_vehicle_its_autopilot_took_is_left_to_it_once_every_heartbeat_says_so
     from formflight.worlds.station import TAKEN_CONFIRM_S
 
     gs = station(tmp_path)
-    gs.confirmed = set(NAMES)
-    gs._check_taken(1, "follower1", T, in_mode=False)  # one report: not acted on
-    gs._check_taken(1, "follower1", T + 1.0, in_mode=True)  # back in the mode
-    assert gs.lost == set() and acts(gs)["follower1"] == [
+    confirm(gs, *NAMES)
+    gs.commander._check_taken(gs.fleet[1], T, in_mode=False)  # one report: not acted on
+    gs.commander._check_taken(gs.fleet[1], T + 1.0, in_mode=True)  # back in the mode
+    assert lost(gs) == set() and acts(gs)["follower1"] == [
         ("mode_report", "out of the command mode for 1.00 s, then back")
     ]
     gs.vehicles["follower1"].tm.armed = True
     gs.vehicles["follower1"].tm.custom_mode = 3 << 16  # PX4 POSCTL: its pilot switched it
     for k in range(4):
-        gs._check_taken(1, "follower1", T + 2.0 + 0.5 * k, in_mode=False)
-    assert gs.lost == {"follower1"} and gs.taken == {"follower1"}
+        gs.commander._check_taken(gs.fleet[1], T + 2.0 + 0.5 * k, in_mode=False)
+    assert lost(gs) == {"follower1"} and status(gs, Status.TAKEN) == {"follower1"}
     what, why = acts(gs)["follower1"][1]
     assert what == "taken_by_autopilot" and why.startswith(
         "left the command mode (custom mode 196608) for 1.50 s"
     )
+    # the others follow the loss rule: the rules' decision, on the supervisor's next tick
+    gs.last_poll = gs.t0 + T + 3.5
+    for r in gs.fleet:
+        r.accepted = r.link.tm.t_rx = gs.last_poll
+    gs.supervisor.supervise(T + 3.5)
     assert TAKEN_CONFIRM_S == 1.5 and acts(gs)["leader"] == [("land", "follower1 taken by its autopilot")]
-    assert len(acts(gs)["follower1"]) == 2  # decided once
+    gs.supervisor.supervise(T + 3.505)
+    assert len(acts(gs)["follower1"]) == 2 and len(acts(gs)["leader"]) == 1  # decided once
 
 
 def test_every_parameter_problem_is_named_at_once(tmp_path):
     # ArduCopter as it comes: its GCS failsafe off and its attitude thrust a climb rate; one
     # refusal names both, so a lab fixes them in one go
     gs = station(tmp_path)
-    gs.vehicles = {n: FakeVehicle((*gs.st.pads[i], 0.0), n, "ardupilot") for i, n in enumerate(NAMES)}
+    use_links(gs, {n: FakeVehicle((*gs.st.pads[i], 0.0), n, "ardupilot") for i, n in enumerate(NAMES)})
     for v in gs.vehicles.values():
         v.tm.params.update(FS_GCS_ENABLE=0.0, GUID_OPTIONS=0.0)
     with pytest.raises(UserError) as exc:
@@ -578,58 +646,57 @@ def test_the_height_ceiling_lands_at_once_in_every_mode(tmp_path, command):
     for dialect in ("ardupilot", "px4"):
         gs = station(tmp_path)
         gs.command = command
-        gs.confirmed = set(NAMES)
+        confirm(gs, *NAMES)
         v = gs.vehicles["leader"]
-        v.dialect = dialect
+        v.dialect = get_dialect(dialect)
         cmds = Commands(v)
         targets: list[tuple] = []
         v.send_position = lambda p, yaw=0.0, got=targets: got.append(tuple(p))
         gs.cs[0, CS.R + 2] = 1.0  # its reference: the planned 1.0 m
         gs.cs[0, CS.OWN + CH.P + 2] = 1.29  # within planned + 0.3 m: nothing
-        gs._supervise(T)
+        gs.supervisor.supervise(T)
         assert gs.events == [] and cmds.sent == []
         gs.cs[0, CS.OWN + CH.P + 2] = 1.31  # climbing away (ArduCopter's 29 m climb began so)
-        gs._supervise(T + 0.005)
+        gs.supervisor.supervise(T + 0.005)
         (what, why), *rest = acts(gs)["leader"]
         assert what == "ceiling" and "at 1.31 m, allowed 1.30 m" in why
-        assert ("leader", why) == gs.interventions[0][1:]  # the flight is not "completed"
+        assert ("leader", why) == gs.journal.interventions[0][1:]  # the flight is not "completed"
         if dialect == "ardupilot":  # its own LAND, now (it descends at LAND_SPEED, 0.3 m/s)
             assert ("autopilot_land", why) in rest and cmds.sent == ["land"]
-            assert gs.landing["leader"].handed and not gs.landing["follower1"].handed
+            assert gs.fleet.named("leader").landing.handed and not gs.fleet.named("follower1").landing.handed
         else:  # PX4's AUTO.LAND is too fast from the air: held there, flown down by targets
-            assert ("land", why) in rest and cmds.sent == [] and not gs.landing["leader"].handed
+            assert ("land", why) in rest and cmds.sent == [] and not gs.fleet.named("leader").landing.handed
             gs.cs[0, CS.PHASE] = PH_LAND
-            gs.t0 = time.monotonic() - (T + 1.005)  # one second after the rule fired
-            gs._send_command(0, "leader")
+            gs.commander.send(gs.fleet[0], T + 1.005)  # one second after the rule fired
             # from its planned height (1.0 m), 0.15 m/s down
             assert targets[-1] == pytest.approx((1.0, 0.0, 1.0 - 0.15), abs=0.01)
 
 
 def test_a_critical_statustext_fails_the_flight(tmp_path):
     gs = station(tmp_path)
-    gs.confirmed = {"leader"}
+    confirm(gs, "leader")
     tm = gs.vehicles["leader"].tm
-    now = time.monotonic()
+    now = CLOCK.now()
     tm.texts.append((now, 2, "Arming denied: not landed"))  # a refusal: not an alarm
     tm.texts.append((now + 0.001, 6, "Landing detected"))
-    gs._watch_alarms(T)
-    assert gs.alarms == []
+    watch_alarms(gs, T)
+    assert gs.journal.alarms == []
     tm.texts.append((now + 0.002, 2, "Attitude failure (roll)"))  # PX4, flipping
     tm.texts.append((now + 0.003, 4, "Failsafe activated"))
-    gs._watch_alarms(T)
-    assert [a[2] for a in gs.alarms] == ["Attitude failure (roll)", "Failsafe activated"]
-    gs._watch_alarms(T + 0.005)  # each text judged once
-    assert len(gs.alarms) == 2
+    watch_alarms(gs, T)
+    assert [a[2] for a in gs.journal.alarms] == ["Attitude failure (roll)", "Failsafe activated"]
+    watch_alarms(gs, T + 0.005)  # each text judged once
+    assert len(gs.journal.alarms) == 2
 
 
 def test_a_hard_touchdown_fails_the_flight(tmp_path):
     gs = station(tmp_path)
     t, z = 0.0, 1.0
     while z > 0.0:  # falling from 1 m at 3.2 m/s (PX4, landing on a drifted estimate)
-        gs._touchdown("leader", T + t, t, z)
+        gs.landings.touchdown(gs.fleet[0], T + t, t, z)
         t, z = t + 0.005, z - 3.2 * 0.005
-    gs._touchdown("leader", T + t, t, 0.0)
-    assert gs.alarms and "hard touchdown at 3.20 m/s" in gs.alarms[0][2]
+    gs.landings.touchdown(gs.fleet[0], T + t, t, 0.0)
+    assert gs.journal.alarms and "hard touchdown at 3.20 m/s" in gs.journal.alarms[0][2]
     assert ("touchdown", "3.20 m/s") in acts(gs)["leader"]
 
 
@@ -637,35 +704,35 @@ def test_a_landing_is_handed_over_at_the_floor_and_disarmed_on_both_words(tmp_pa
     from formflight.interfaces.link.mavlink import LANDED_IN_AIR, LANDED_ON_GROUND
 
     gs = station(tmp_path)
-    gs.confirmed = set(NAMES)
+    confirm(gs, *NAMES)
     v = gs.vehicles["leader"]
     cmds = Commands(v)
     v.tm.armed = True
     gs.cs[0, CS.PHASE] = PH_LAND
     gs.cs[0, CS.OWN + CH.P + 2] = 0.03  # 3 cm above its pad
-    assert not gs._ending(0, "leader", PH_LAND, T)  # one low sample: not yet
-    assert gs._ending(0, "leader", PH_LAND, T + 0.11)  # 0.1 s low: its autopilot's LAND
-    assert cmds.sent == ["land"] and gs.landing["leader"].why == "landing: the last centimetres"
+    assert not gs.landings.ending(gs.fleet[0], PH_LAND, T)  # one low sample: not yet
+    assert gs.landings.ending(gs.fleet[0], PH_LAND, T + 0.11)  # 0.1 s low: its autopilot's LAND
+    assert cmds.sent == ["land"] and gs.fleet.named("leader").landing.why == "landing: the last centimetres"
     v.tm.landed_state, v.tm.t_landed_state = LANDED_IN_AIR, gs.last_poll
     for k in range(1, 100):  # mocap says down, its land detector does not: no disarm
-        gs._ending(0, "leader", PH_LAND, T + 0.1 + 0.005 * k)
+        gs.landings.ending(gs.fleet[0], PH_LAND, T + 0.1 + 0.005 * k)
     assert "disarm" not in cmds.sent
     v.tm.landed_state = LANDED_ON_GROUND  # now both agree: disarmed after GROUND_CONFIRM_S
     t = T + 1.0
     while "disarm" not in cmds.sent and t < T + 3.0:
-        gs._ending(0, "leader", PH_LAND, t)
+        gs.landings.ending(gs.fleet[0], PH_LAND, t)
         t += 0.005
     assert "disarm" in cmds.sent and t - (T + 1.0) >= 0.3
     v.tm.armed = False  # its heartbeat agrees
-    gs._ending(0, "leader", PH_LAND, t)
-    assert gs.landing["leader"].done
+    gs.landings.ending(gs.fleet[0], PH_LAND, t)
+    assert gs.fleet.named("leader").landing.done
 
 
 def test_preflight_waits_for_the_autopilots_own_checks(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = on_pads(gs)
+    use_links(gs, on_pads(gs))
     gs.vehicles["follower1"].tm.prearm_ok = False  # PX4 while its estimator converges
-    gs.vehicles["follower1"].tm.texts.append((time.monotonic(), 2, "Preflight Fail: ekf2 missing data"))
+    gs.vehicles["follower1"].tm.texts.append((CLOCK.now(), 2, "Preflight Fail: ekf2 missing data"))
     with pytest.raises(UserError) as exc:
         gs.preflight(timeout_s=2.0)
     msg = str(exc.value)
@@ -676,7 +743,7 @@ def test_preflight_waits_for_the_autopilots_own_checks(tmp_path):
 
 def test_estimates_as_mocap_refuse_a_height_that_drifts(tmp_path):
     gs = station(tmp_path)
-    gs.vehicles = on_pads(gs)
+    use_links(gs, on_pads(gs))
     gs.vehicles["leader"].tm.params["EKF2_BARO_CTRL"] = 1.0  # PX4's default: the barometer fused
     with pytest.raises(UserError) as exc:
         gs.preflight(timeout_s=30.0)
@@ -692,6 +759,6 @@ def test_every_exit_leaves_a_neutral_command_and_a_land(tmp_path):
         gs.vehicles[name].tm.armed = True
     sent = {n: Commands(gs.vehicles[n]).sent for n in NAMES}
     gs.vehicles["follower1"].tm.armed = False  # landed and disarmed already: left alone
-    left = gs._leave_safe(T)
+    left = gs.landings.leave_safe(T)
     assert sent["leader"][:2] == ["neutral", "land"] and sent["follower1"] == []
-    assert left == ["leader"] and gs.landing["leader"].why == "the flight loop ended"
+    assert left == ["leader"] and gs.fleet.named("leader").landing.why == "the flight loop ended"

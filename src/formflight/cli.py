@@ -21,8 +21,10 @@ if TYPE_CHECKING:
     import numpy as np
 
     from .log import FlightLog
+    from .scenario import Scenario
     from .studies.drawing import DrawHere, Drawing
     from .studies.live import LiveFeed
+    from .worlds.sitl import SitlLab
     from .worlds.station import GroundStation
 
 #: the summary prints a vehicle's fitted circle only when its path stays within this
@@ -276,14 +278,10 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_sitl(args: argparse.Namespace) -> int:
-    """``formflight sitl``: serve a simulated lab until Ctrl-C."""
-    import signal
-
-    from .interfaces.link import failsafe, tuning
-    from .interfaces.link.mavlink import load_signing_key
+def _sitl_scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario ``sitl`` serves: ``args.scenario``, with ``--vehicles`` followers placed
+    in its formation shape, or evenly spaced on eq 14 at its first follower's distance [m]."""
     from .scenario import load_scenario, with_overrides
-    from .worlds.sitl import SitlLab, parse_fault
 
     sc = load_scenario(args.scenario)
     if args.vehicles is not None and args.vehicles != len(sc.names):
@@ -303,6 +301,18 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
                 for k in range(1, args.vehicles)
             ]
         sc = with_overrides(sc, {"followers": fol}, source="command line")
+    return sc
+
+
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    """``formflight sitl``: serve a simulated lab until Ctrl-C."""
+    import signal
+
+    from .interfaces.link import failsafe, tuning
+    from .interfaces.link.mavlink import load_signing_key
+    from .worlds.sitl import SitlLab, parse_fault
+
+    sc = _sitl_scenario(args)
     if args.host not in ("127.0.0.1", "localhost", "::1") and not args.allow_remote:
         raise UserError(
             f"--host = {args.host!r}: the lab binds to loopback; pass --allow-remote to bind elsewhere"
@@ -334,6 +344,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
         hover_throttle=args.hover_throttle,
         estimator=args.estimator,
         px4_ports=args.px4_ports,
+        lockstep=args.lockstep,
     )
     if args.radio and args.serial:
         raise UserError("--radio and --serial: the radio relay is a UDP relay; choose one")
@@ -355,6 +366,8 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     for e in lab.endpoints():
         console.print(f"  --vehicle {e}")
     console.print(f"  --mocap optitrack://{lab.host}:{lab.natnet.command_port}?interface={lab.host}")
+    if lab.clock_url is not None:  # lockstep: lab time moves only when that station asks
+        console.print(f"  --clock {lab.clock_url}")
     console.print("ready (Ctrl-C to stop)")
     sys.stdout.flush()
     try:
@@ -363,6 +376,13 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
         lab.close()
         if lab.feed is not None:
             lab.feed.close()
+    _sitl_report(lab)
+    return 0
+
+
+def _sitl_report(lab: SitlLab) -> None:
+    """What ``sitl`` prints when it stops: each vehicle's counters, then how the loop kept
+    time (real time: its longest pass and the stale frames; lockstep: where lab time ended)."""
     for v in lab.vehicles:
         console.print(
             f"{v.name}: received {v.setpoints} setpoints, {v.vision} vision estimates, {v.bad_data} malformed"
@@ -370,18 +390,26 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
             + (f", {v.refused} disarms refused" if v.refused else "")
             + (f", {v.ignored} targets ignored" if v.ignored else "")
         )
+    if lab.lockstep is not None:
+        console.print(
+            f"sitl stopped at lab time {lab.t_lab:.3f} s (lockstep: {lab.lockstep.requests} steps"
+            + (f"; {lab.ended}" if lab.ended else "")
+            + f"; {lab.mocap.frames_sent} mocap frames sent)"
+        )
+        return
     console.print(
         f"sitl stopped (longest loop pass in flight: {1000 * lab.max_gap_s:.0f} ms; "
         f"{lab.stale_frames} stale mocap frames dropped)"
     )
-    return 0
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
+    from .clock import make_clock
     from .scenario import load_scenario
     from .worlds.station import GroundStation, SafetyConfig
 
     sc = load_scenario(args.scenario)
+    clock = make_clock(args.clock)  # the wall clock, or a lockstep session with a simulated lab
     links = {}
     for item in args.vehicle:
         if "=" not in item:
@@ -410,6 +438,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         command=args.command,
         vision_hz=args.vision_rate,
         allow_unsafe_failsafe=args.allow_unsafe_failsafe,
+        clock=clock,
     )
     gs.feed = _live_feed(args, gs)
     try:
@@ -470,8 +499,7 @@ def _flight_mcap(log_dir: Path, gs: GroundStation) -> None:
 def _leave(gs: GroundStation, rc: int) -> int:
     """Exit code of ``fly``, after stopping the mocap reader process (a no-op if it already
     stopped at the end of the flight; needed when the flight was refused before take-off)."""
-    if gs.mocap is not None:
-        gs.mocap.close()
+    gs.poses.close()
     if gs.feed is not None:
         gs.feed.close()
     return rc
@@ -601,6 +629,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="the vehicles' position source: vision (default: only VISION_POSITION_ESTIMATE, as in a "
         "mocap lab; none for 1 s and they have no position) or onboard (their own, e.g. GPS)",
     )
+    s.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="run in lockstep with one ground station instead of on the wall clock: lab time moves "
+        "only when `fly --clock lockstep://HOST:PORT` (the printed --clock line) asks, so a loopback "
+        "flight runs as fast as the machine allows and the same on a busy machine (tests, fast "
+        "deterministic loopback flights); --duration is then lab time; UDP links only (no --serial, "
+        "no --radio); stops when no request comes for 60 s. Real labs and real firmware always run "
+        "in real time",
+    )
     s.set_defaults(func=_cmd_sitl)
 
     s = sub.add_parser("fly", help="fly a scenario: mocap in, formation control, MAVLink out")
@@ -671,6 +709,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["land", "hold", "continue"],
         help="what the other vehicles do when one loses mocap or its link (default: the "
         "scenario's safety.on_loss, land)",
+    )
+    s.add_argument(
+        "--clock",
+        metavar="lockstep://HOST:PORT",
+        help="the station's clock (default: real time, the wall clock): lockstep://HOST:PORT flies "
+        "in lockstep with `formflight sitl --lockstep` (the address it prints), in simulated time "
+        "that moves only as the station asks: for tests and fast deterministic loopback flights. "
+        "Real labs and real firmware always run in real time",
     )
     s.set_defaults(func=_cmd_fly)
 

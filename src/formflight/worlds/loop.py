@@ -41,7 +41,7 @@ from ..ground.mission import (
     control_tick_for,
     controller_log_row,
 )
-from ..ground.safety import RULE_ARENA, SF, act, fence_rule, judge, log_onsets, safety_params
+from ..ground.safety import RULE_ARENA, SF, act, decisions, fence_rule, judge, log_onsets, safety_params
 from ..interfaces.link.simulated import LC, LR, send
 from ..interfaces.mocap.simulated import MR, capture_frame
 from ..log import LOG
@@ -305,6 +305,46 @@ def _write_log(
             row[LOG.F + a] = x[i, X.F + a]
 
 
+@inline_kernel
+def _first_instants(
+    clock: np.ndarray, fm: float, fc: float, fl: float, fa: float, flog: float
+) -> tuple[float, float, float, float, float]:
+    """The next instant [s] of each event of :func:`advance` (mocap frame, control tick, link
+    packet, autopilot tick, log tick) from the event counts in ``clock`` (CLK.SIZE,) and
+    the rates [Hz]: count / rate."""
+    return (
+        clock[CLK.KM] / fm,
+        clock[CLK.KC] / fc,
+        clock[CLK.KL] / fl,
+        clock[CLK.KA] / fa,
+        clock[CLK.KLOG] / flog,
+    )
+
+
+@inline_kernel
+def _next_at(clock: np.ndarray, k: int, f: float) -> float:
+    """One more event of count ``clock[k]`` (``CLK.KM``, ``CLK.KC``, ...) done: the instant
+    of the next one [s] at rate ``f`` [Hz]."""
+    clock[k] += 1
+    return clock[k] / f
+
+
+@inline_kernel
+def _arena_exits(
+    x: np.ndarray, sp: np.ndarray, sft: tuple[float, ...], t: float, ev: np.ndarray, evn: np.ndarray
+) -> None:
+    """The truth leaving the arena, at a control tick at t [s]: the one fence test
+    (:func:`formflight.ground.safety.fence_rule`, ``sft``: its thresholds) on the true
+    positions ``x[:, X.P]`` [m; world]; an ``arena_exit`` event (value: the height [m]) when
+    a vehicle leaves, and ``sp[:, SP.OUTSIDE]`` kept (1: outside)."""
+    for i in range(x.shape[0]):
+        rule, _ = fence_rule(sft, x[i, X.P], x[i, X.P + 1], x[i, X.P + 2])
+        out = rule == RULE_ARENA
+        if out and sp[i, SP.OUTSIDE] < 0.5:
+            log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X.P + 2])
+        sp[i, SP.OUTSIDE] = 1.0 if out else 0.0
+
+
 @kernel
 def advance(
     t_stop: float,
@@ -348,21 +388,13 @@ def advance(
     their code, so it and each stage compile independently (``formflight.precompile``).
     The indirect calls cost 4-7 % of the loop at two vehicles, less with more (each call
     serves every vehicle); ``docs/performance.md`` has the measurements."""
-    n = x.shape[0]
     sft = safety_params(sf)  # the fence, by value (no array to count references of)
-    dt = gp[GP.DT]
     fm, fc, fl, fa, flog = gp[GP.FM], gp[GP.FC], gp[GP.FL], gp[GP.FA], gp[GP.FLOG]
-    mlat, llat = gp[GP.MLAT], gp[GP.LLAT]
-    model = int(gp[GP.MODEL])
-    inv_dt = 1.0 / dt
+    mlat, llat, model, inv_dt = gp[GP.MLAT], gp[GP.LLAT], int(gp[GP.MODEL]), 1.0 / gp[GP.DT]
     t = tnow[0]
     eps = 1e-9
-    # next instant of each event: k / f, recomputed only when that event fires
-    t_m = clock[CLK.KM] / fm
-    t_c = clock[CLK.KC] / fc
-    t_l = clock[CLK.KL] / fl
-    t_a = clock[CLK.KA] / fa
-    t_g = clock[CLK.KLOG] / flog
+    # next instant of each event: k / f, recomputed only when that event fires (_next_at)
+    t_m, t_c, t_l, t_a, t_g = _first_instants(clock, fm, fc, fl, fa, flog)
     while t < t_stop - eps:
         t_ev = min(t_m, t_c, t_l, t_a, t_g, t_stop)
         if t_ev > t + eps:
@@ -370,45 +402,36 @@ def advance(
         t = t_ev
         if t >= t_m - eps:
             capture(x, mring, clock[CLK.KM], t_m, mnoise, mmiss)
-            clock[CLK.KM] += 1
-            t_m = clock[CLK.KM] / fm
+            t_m = _next_at(clock, CLK.KM, fm)
         if t >= t_c - eps:
-            for i in range(n):
+            for i in range(x.shape[0]):
                 consume(cs, cp, mring, i, t, mlat, clock[CLK.KM], ev, evn)
             if safety(cs, sf, t):  # the safety rules, before control as in the station
                 log_onsets(cs, t, ev, evn)
             control(cs, cp, tp, mp, t, 1.0 / fc, ev, evn)
-            for i in range(n):  # the truth leaving the arena: the one fence test, on the true state
-                rule, _ = fence_rule(sft, x[i, X.P], x[i, X.P + 1], x[i, X.P + 2])
-                out = rule == RULE_ARENA
-                if out and sp[i, SP.OUTSIDE] < 0.5:
-                    log_event(ev, evn, t, i, EV_ARENA_EXIT, x[i, X.P + 2])
-                sp[i, SP.OUTSIDE] = 1.0 if out else 0.0
-            clock[CLK.KC] += 1
-            t_c = clock[CLK.KC] / fc
+            _arena_exits(x, sp, sft, t, ev, evn)
+            t_c = _next_at(clock, CLK.KC, fc)
         if t >= t_l - eps:
             send_packet(cs, CS.CMD, lring, lcount, clock[CLK.KL], t, llat, lloss)
-            clock[CLK.KL] += 1
-            t_l = clock[CLK.KL] / fl
+            t_l = _next_at(clock, CLK.KL, fl)
         if t >= t_a - eps:
             if autopilot(x, vp, op, sp, fcmd, lring, lcount, t, 1.0 / fa):
                 autopilot_events(sp, t, ev, evn)
-            clock[CLK.KA] += 1
-            t_a = clock[CLK.KA] / fa
+            t_a = _next_at(clock, CLK.KA, fa)
         if t >= t_g - eps:
             k = clock[CLK.NLOG]
             if k < log.shape[0]:
                 write_log(x, cs, sp, log_t, log, k, t)
                 clock[CLK.NLOG] = k + 1
-            clock[CLK.KLOG] += 1
-            t_g = clock[CLK.KLOG] / flog
+            t_g = _next_at(clock, CLK.KLOG, flog)
     tnow[0] = t
 
 
 @stage_kernel
 def _safety(cs: np.ndarray, sf: np.ndarray, t: float) -> int:
     """The safety rules at a control tick (:mod:`formflight.ground.safety`): ``judge``, and,
-    with ``SF.ACT``, ``act`` while a rule holds; returns 1 when any vehicle's rules changed
+    with ``SF.ACT``, while a rule holds, its ``decisions`` applied to the controller's
+    forced phases (``act``); returns 1 when any vehicle's rules changed
     (the loop then logs the onsets). A stage of its own, called through a pointer as the
     others are, so that it compiles apart from :func:`advance` (on the helper process on a
     cold cache): inlined into advance the rules made its compile several seconds longer. It
@@ -417,7 +440,8 @@ def _safety(cs: np.ndarray, sf: np.ndarray, t: float) -> int:
     sft = safety_params(sf)  # by value into the rules (no array to count references of)
     changed, holds = judge(cs, sft, t)
     if holds and sft[SF.ACT] > 0.5:
-        act(cs, sft)
+        actions, _, _ = decisions(cs, sft, 0)  # no e-stop in a simulation
+        act(cs, actions)
     return 1 if changed else 0
 
 

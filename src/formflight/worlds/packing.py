@@ -111,7 +111,6 @@ def run_info(sc: Scenario, st: Setup, seed: int) -> RunInfo:
 def setup(sc: Scenario) -> Setup:
     """Build the deterministic arrays of a scenario (see :class:`Setup`)."""
     names = sc.names
-    n = len(names)
     mp = schedule(sc)
     # vehicles
     model = MODEL_PAPER if sc.vehicle.model == "paper" else MODEL_FULL
@@ -119,32 +118,35 @@ def setup(sc: Scenario) -> Setup:
         sc.vehicle.params(sc.vehicles.get(name), sc.disturbances.get(name, sc.disturbance)) for name in names
     ]
     vp = pack_vehicles(params)
-
-    # controller
-    c = sc.control
-    cp = np.zeros((n, CP.SIZE))
     pads = sc.pads()
+    op = pack_autopilot([sc.autopilot.params() for _ in names])
+    return Setup(
+        names=names,
+        params=params,
+        model=model,
+        vp=vp,
+        cp=_controller_rows(sc, params, mp, pads),
+        op=op,
+        mp=mp,
+        tp=sc.pack_path(),
+        pads=pads,
+        sf=pack_safety(sc),
+    )
+
+
+def _controller_rows(
+    sc: Scenario, params: list[VehicleParams], mp: np.ndarray, pads: np.ndarray
+) -> np.ndarray:
+    """The controller's (N, CP.SIZE) parameter rows of scenario ``sc``: gains and limits of
+    ``[control]``, each vehicle's mass and gravity (``params``), role and formation place
+    (:func:`_role`; ``mp``: the schedule), pad ``pads`` (N, 2) [m] and filters."""
+    c = sc.control
+    cp = np.zeros((len(params), CP.SIZE))
     w = sc.weights
     tables = sc.shape_tables()
     heading0 = sc.initial_heading if sc.formation.geometry == "heading" else 0.0
-    for i in range(n):
-        if i == 0:
-            role = dict(ROLE=ROLE_LEADER, HEIGHT=sc.leader_height)
-        else:
-            f = sc.followers[i - 1]
-            role = dict(
-                ROLE=ROLE_FOLLOWER,
-                ALPHA=math.radians(f.angle_deg or 0.0),
-                DLF=sc.d_lc + (f.distance_m or 0.0),
-                HEIGHT=sc.follower_height(i - 1),
-                HEAD0=heading0,
-            )
-            if tables:  # the shape schedule, its times on the simulation clock
-                table = tables[i - 1].copy()
-                table[1:, 0] += mp[MP.T_FORM]
-                rows = cp[i, CP.span("SH")][: SH.SIZE * len(table)].reshape(len(table), SH.SIZE)
-                SH.pack(rows, T=table[:, 0], DUR=table[:, 1], OFF=table[:, 2:4])
-                role["NSH"] = len(table)
+    for i in range(len(params)):
+        role = _role(sc, i, cp[i], mp, tables, heading0)
         CP.pack(
             cp[i],
             KP=c.kp,
@@ -182,21 +184,34 @@ def setup(sc: Scenario) -> Setup:
             KFR=max(sc.mocap.noise_m, 1e-4) ** 2,  # a floor: a noise-free mocap still has quantisation
             **role,
         )
+    return cp
 
-    op = pack_autopilot([sc.autopilot.params() for _ in range(n)])
 
-    return Setup(
-        names=names,
-        params=params,
-        model=model,
-        vp=vp,
-        cp=cp,
-        op=op,
-        mp=mp,
-        tp=sc.pack_path(),
-        pads=pads,
-        sf=pack_safety(sc),
+def _role(
+    sc: Scenario, i: int, row: np.ndarray, mp: np.ndarray, tables: list[np.ndarray], heading0: float
+) -> dict[str, float]:
+    """Vehicle ``i``'s role fields of its ``CP`` row: the leader's height; a follower's
+    place in the formation (angle [rad], distance [m], height [m], initial heading [rad]:
+    ``heading0``), and its schedule of shapes (``tables``, from ``sc.shape_tables()``),
+    packed into ``row``'s ``SH`` span with its times moved onto the simulation clock
+    (``mp``: the schedule)."""
+    if i == 0:
+        return dict(ROLE=ROLE_LEADER, HEIGHT=sc.leader_height)
+    f = sc.followers[i - 1]
+    role = dict(
+        ROLE=ROLE_FOLLOWER,
+        ALPHA=math.radians(f.angle_deg or 0.0),
+        DLF=sc.d_lc + (f.distance_m or 0.0),
+        HEIGHT=sc.follower_height(i - 1),
+        HEAD0=heading0,
     )
+    if tables:  # the shape schedule, its times on the simulation clock
+        table = tables[i - 1].copy()
+        table[1:, 0] += mp[MP.T_FORM]
+        rows = row[CP.span("SH")][: SH.SIZE * len(table)].reshape(len(table), SH.SIZE)
+        SH.pack(rows, T=table[:, 0], DUR=table[:, 1], OFF=table[:, 2:4])
+        role["NSH"] = len(table)
+    return role
 
 
 def run_meta(sc: Scenario, info: RunInfo) -> dict:

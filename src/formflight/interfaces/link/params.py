@@ -12,12 +12,14 @@ AUTOPILOT_VERSION's ``capabilities``:
 
 Measured on both firmwares' software-in-the-loop builds (``tests/data/param_values.csv``).
 Before AUTOPILOT_VERSION arrives the station assumes the dialect's own encoding
-(:data:`DIALECT_BYTEWISE`); floats (REAL32) are the same in both.
+(``Dialect.params_bytewise``, by name :data:`DIALECT_BYTEWISE`); floats (REAL32) are the same in both.
 """
 
 from __future__ import annotations
 
 import struct
+
+from .registry import DIALECTS
 
 UINT8, INT8, UINT16, INT16, UINT32, INT32, UINT64, INT64, REAL32, REAL64 = range(1, 11)
 CAP_PARAM_ENCODE_BYTEWISE = 16  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
@@ -25,7 +27,7 @@ CAP_PARAM_ENCODE_C_CAST = 131072  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
 #: the struct format of each integer type's bytes, little-endian (MAVLink's byte order)
 _INT_FORMATS = {UINT8: "<B", INT8: "<b", UINT16: "<H", INT16: "<h", UINT32: "<I", INT32: "<i"}
 #: how each dialect encodes integers when it has not (yet) said so in AUTOPILOT_VERSION
-DIALECT_BYTEWISE = {"px4": True, "ardupilot": False}
+DIALECT_BYTEWISE = {n: d.params_bytewise for n, d in DIALECTS.items()}
 
 
 def bytewise_from_capabilities(capabilities: int, default: bool) -> bool:

@@ -39,7 +39,7 @@ import subprocess
 import sys
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 from urllib.parse import parse_qs, urlparse
@@ -51,13 +51,17 @@ from ...errors import UserError
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
 
+    from ...clock import Clock
+    from .relay import VisionRelay
+
 SYSTEMS = {"vicon": "vicon", "optitrack": "optitrack", "qualisys": "qualisys", "vrpn": "vrpn", "mock": "mock"}
 _R_YUP = (math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0)  # +90 deg about x: y-up -> z-up
 
 
 @dataclass
 class MocapSample:
-    """One body in one frame: host time [s, monotonic], position [m; z-up world] (3,),
+    """One body in one frame: its time stamp [s] (host time, monotonic; with a lockstep
+    clock the lab time at which the station parsed it), position [m; z-up world] (3,),
     quaternion (w, x, y, z; body -> world)."""
 
     t: float
@@ -131,6 +135,12 @@ class MotionCaptureSource:
     thread reads the pipe (:meth:`wait`, :meth:`drain`): no reader thread, so a frame wakes
     the control loop directly, without a hand-over of the GIL.
 
+    ``clock``: the station's clock. With a lockstep clock (``clock.lockstep``) a sample is
+    stamped with ``clock.now()`` [s, lab time] when it is parsed here, instead of the
+    child's host time (which means nothing in simulated time): parse the frames of a step
+    right after it (:meth:`wait_frames`), before the clock moves on. Without one, or with
+    the wall clock, the stamps are the child's host times, as ever.
+
     Attributes:
         names: the rigid bodies the station wants (others are ignored).
         error: the reader's last error text ("" when fine).
@@ -138,8 +148,9 @@ class MotionCaptureSource:
         frames: frames received (with or without wanted bodies).
     """
 
-    def __init__(self, url: str, names: list[str]) -> None:
+    def __init__(self, url: str, names: list[str], clock: Clock | None = None) -> None:
         self.url = url
+        self.clock = clock if clock is not None and clock.lockstep else None  # None: host stamps
         self.system, self.options, self.axes = parse_mocap_url(url)
         self.names = list(names)
         self.error = ""
@@ -170,6 +181,7 @@ class MotionCaptureSource:
         fds: tuple[int, ...] = ()
         if relay is not None:
             spec["relay"] = relay
+            spec["frame_clock"] = self.clock is not None  # lockstep: the relay on lab time
             fds = tuple(ln["fd"] for ln in relay["links"] if ln is not None)
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "formflight.interfaces.mocap.lab", json.dumps(spec)],
@@ -263,6 +275,8 @@ class MotionCaptureSource:
                 end = pos + 11 + count * _BODY.size
                 if len(buf) < end:
                     break
+                if self.clock is not None:
+                    t = self.clock.now()
                 for k in range(count):
                     idx, *v = _BODY.unpack_from(buf, pos + 11 + k * _BODY.size)
                     name = self.names[idx]
@@ -294,6 +308,22 @@ class MotionCaptureSource:
             if readable and (self._pump() or self._fd < 0):
                 return bool(self._queue)
 
+    def wait_frames(self, n: int, timeout: float) -> bool:
+        """Block up to ``timeout`` [s, wall time] until :attr:`frames` (F records, with or
+        without wanted bodies) is at least ``n``; True if it is. In lockstep: ``n`` is the
+        lab's ``frames_sent`` after a step (every frame the lab has sent reaches the
+        reader, when it was connected before the first step)."""
+        self._pump()
+        deadline = time.monotonic() + max(0.0, timeout)
+        while self.frames < n:
+            left = deadline - time.monotonic()
+            if left <= 0.0 or self._fd < 0:
+                return False
+            readable, _, _ = select.select([self._fd], [], [], left)
+            if readable:
+                self._pump()
+        return True
+
     def drain(self) -> list[MocapSample]:
         """All samples that arrived since the last call, oldest first."""
         self._pump()
@@ -302,12 +332,14 @@ class MotionCaptureSource:
         return out
 
     def last_seen(self, name: str) -> float:
-        """Host time [s] a body was last seen (-inf if never)."""
+        """The time stamp [s] of a body's last sample (host time; lab time with a lockstep
+        clock; -inf if never seen)."""
         return self._last_seen.get(name, -math.inf)
 
-    def stop_relay(self, timeout: float = 1.0) -> dict[str, int]:
+    def stop_relay(self, timeout: float = 1.0, step: Callable[[], None] | None = None) -> dict[str, int]:
         """Stop the relay (the flight is over) and return its final counts per body (waits up
-        to ``timeout`` [s] for them; the last reported counts if they do not come)."""
+        to ``timeout`` [s] for them; the last reported counts if they do not come). The child
+        sends them with its next frame: in lockstep, ``step`` lets the lab send one."""
         if not self.relaying:
             return dict(self.relayed)
         self.relaying = False
@@ -315,6 +347,8 @@ class MotionCaptureSource:
         self._control({"stop": True})
         deadline = time.monotonic() + timeout
         while self._count_records == seen and self._fd >= 0 and time.monotonic() < deadline:
+            if step is not None:
+                step()
             self.wait(0.05)
             self._queue.clear()
         return dict(self.relayed)
@@ -399,25 +433,77 @@ def _read_control(blocking_s: float = 0.0) -> list[dict]:
     return out
 
 
+def _start_relay(spec: dict) -> tuple[VisionRelay | None, list[dict]]:
+    """The child's vision relay (None without one) and the control lines already read.
+    With a relay: the signing key from the first control line, and the :data:`ALARM_S`
+    alarm armed (a child blocked with no frames and no parent still ends); without one, the
+    child dies with its parent."""
+    if not spec.get("relay"):
+        _die_with_parent()
+        return None, []
+    from .relay import relay_from_spec
+
+    pending = _read_control(blocking_s=10.0)  # the key first; more may have come with it
+    first = pending.pop(0) if pending else {}
+    key = bytes.fromhex(first["key"]) if first.get("key") else None
+    relay = relay_from_spec(spec["relay"], key)
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)
+    signal.alarm(ALARM_S)
+    return relay, pending
+
+
+def _body_records(
+    bodies: dict, index: dict[str, int], axes: str, relay: VisionRelay | None, t: float
+) -> list[bytes]:
+    """The wanted bodies of one frame as pipe records (``_BODY``: index, position [m],
+    quaternion w, x, y, z; z-up), each also handed to the relay (host time ``t`` [s])."""
+    rec = []
+    for name, rb in bodies.items():
+        k = index.get(name)
+        if k is None:
+            continue
+        r = rb.rotation
+        if axes == "z-up":  # plain floats: half the time of the general path, per body
+            x, y, z = rb.position.tolist()
+            q = (r.w, r.x, r.y, r.z)
+        else:
+            pz, qz = to_z_up(rb.position, (r.w, r.x, r.y, r.z), axes)
+            x, y, z = pz.tolist()
+            q = tuple(qz.tolist())
+        rec.append(_BODY.pack(k, x, y, z, *q))
+        if relay is not None:
+            relay.frame(t, k, (float(x), float(y), float(z)), tuple(float(c) for c in q))
+    return rec
+
+
+def _relay_control(relay: VisionRelay, lines: list[dict]) -> bool:
+    """Carry out the station's control lines (``dest``, ``target``, ``stop``); True when
+    one was a stop (the final counts are then due at once)."""
+    stopped = False
+    for line in lines:
+        if line.get("dest"):
+            relay.set_dest(*line["dest"])
+        if line.get("target"):
+            relay.set_target(*line["target"])
+        if line.get("stop"):
+            relay.stop()
+            stopped = True
+    return stopped
+
+
 def reader_main(spec: dict) -> int:
     """The child: connect, then write every frame's wanted bodies to stdout (see module
-    doc); with a relay, also forward them to the vehicles, and outlive the station."""
-    relay = None
-    if spec.get("relay"):
-        from .relay import relay_from_spec
+    doc); with a relay, also forward them to the vehicles, and outlive the station.
 
-        pending = _read_control(blocking_s=10.0)  # the key first; more may have come with it
-        first = pending.pop(0) if pending else {}
-        key = bytes.fromhex(first["key"]) if first.get("key") else None
-        relay = relay_from_spec(spec["relay"], key)
-        signal.signal(signal.SIGALRM, signal.SIG_DFL)
-        signal.alarm(ALARM_S)
-    else:
-        pending = []
-        _die_with_parent()
+    In a lockstep session (``spec["frame_clock"]``) the relay goes by the frames' own
+    clock (their count times the frame period), not the host's, so it sends at its rate in
+    lab time however fast the lab runs; and it sends a frame's vision before the frame's
+    record is written to the pipe, so by the time the station has the frame (and asks the
+    lab to step on) the vision is in the vehicle's socket: the lab reads it in the next
+    step, the same step in every run. (A frame the lab dropped does not advance that clock.)"""
+    relay, pending = _start_relay(spec)
     out = sys.stdout.buffer
-    names = list(spec["names"])
-    index = {n: k for k, n in enumerate(names)}
+    index = {n: k for k, n in enumerate(spec["names"])}
 
     def fail(text: str) -> int:
         b = text.encode()[:65000]
@@ -436,31 +522,20 @@ def reader_main(spec: dict) -> int:
     out.flush()
     gc.collect()
     gc.freeze()
-    axes = spec["axes"]
     next_count = 0.0
+    # in lockstep the frames' own clock (count x period): the relay's rate and plausibility
+    # then go by lab time, however fast the lab runs
+    frame_dt = spec["relay"]["frame_dt"] if spec.get("frame_clock") and spec.get("relay") else 0.0
+    frames = 0
     while True:
         try:
             mc.waitForNextFrame()
-            t = time.monotonic()
+            frames += 1
+            t = frames * frame_dt if frame_dt else time.monotonic()
             bodies = mc.rigidBodies
         except Exception as exc:
             return fail(f"{spec['system']} stream error: {exc}")
-        rec = []
-        for name, rb in bodies.items():
-            k = index.get(name)
-            if k is None:
-                continue
-            r = rb.rotation
-            if axes == "z-up":  # plain floats: half the time of the general path, per body
-                x, y, z = rb.position.tolist()
-                q = (r.w, r.x, r.y, r.z)
-            else:
-                pz, qz = to_z_up(rb.position, (r.w, r.x, r.y, r.z), axes)
-                x, y, z = pz.tolist()
-                q = tuple(qz.tolist())
-            rec.append(_BODY.pack(k, x, y, z, *q))
-            if relay is not None:
-                relay.frame(t, k, (float(x), float(y), float(z)), tuple(float(c) for c in q))
+        rec = _body_records(bodies, index, spec["axes"], relay, t)
         if relay is not None:
             signal.alarm(ALARM_S)
             if relay.orphaned_at is not None:
@@ -469,14 +544,8 @@ def reader_main(spec: dict) -> int:
                     return 0
                 continue
             lines, pending = pending + _read_control(), []
-            for line in lines:
-                if line.get("dest"):
-                    relay.set_dest(*line["dest"])
-                if line.get("target"):
-                    relay.set_target(*line["target"])
-                if line.get("stop"):
-                    relay.stop()
-                    next_count = 0.0  # the final counts, now
+            if _relay_control(relay, lines):
+                next_count = 0.0  # the final counts, now
         try:
             out.write(b"F" + struct.pack("<dH", t, len(rec)) + b"".join(rec))
             if relay is not None and t >= next_count:

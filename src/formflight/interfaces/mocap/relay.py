@@ -17,7 +17,7 @@ armed), the relay at once lands each vehicle where it is, instead of leaving it 
 setpoint until a firmware timeout (PX4 COM_OF_LOSS_T, ArduCopter GUID_TIMEOUT then
 FS_GCS_TIMEOUT: 1.1-5.3 m of drift measured on both firmwares' software-in-the-loop builds):
 
-- PX4 (:data:`DESCENDS`) is held where it was by position targets in OFFBOARD
+- PX4 (its dialect ``descends_by_position``) is held where it was by position targets in OFFBOARD
   (SET_POSITION_TARGET_LOCAL_NED at :data:`SETPOINT_HZ`) whose height comes down at
   :data:`DESCENT_M_S`, and handed to its AUTO.LAND once it stands within :data:`FLOOR_DZ_M`
   of the height it took off from: its AUTO.LAND from the air touches down too fast
@@ -25,8 +25,11 @@ FS_GCS_TIMEOUT: 1.1-5.3 m of drift measured on both firmwares' software-in-the-l
 - ArduCopter, and a vehicle whose autopilot the relay does not know, gets its own LAND at
   once (MAV_CMD_DO_SET_MODE to PX4 AUTO.LAND or ArduCopter LAND, and MAV_CMD_NAV_LAND),
   which holds position and descends at LAND_SPEED (30 cm/s with the lab guide's
-  parameters). (The machinery to fly a dialect down in a position mode first,
-  :data:`POSITION_MODES`, is there for one that needs a mode change.)
+  parameters). (The machinery to fly a dialect down in a position mode first, its
+  ``relay_position_mode``, is there for one that needs a mode change.)
+
+What each autopilot needs is its dialect's (:mod:`formflight.interfaces.link.dialect`): its
+LAND mode and commands, whether it is flown down, in which mode.
 
 A LAND request is repeated every :data:`LAND_REPEAT_S` until the vehicle's HEARTBEAT shows
 it landing or disarmed. It keeps sending vision, reads each link
@@ -49,35 +52,42 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from ...errors import UserError
+from ..link.dialect import Command, Dialect, Mode
 from ..link.frames import enu_to_ned, quat_enu_to_ned, quat_to_euler_frd
-from ..link.mavlink import APM_LAND, PX4_AUTO, PX4_AUTO_LAND, PX4_SUB_LAND
-from ..link.mavlink import MAV_CMD_LAND as MAV_CMD_NAV_LAND
-from ..link.mavlink import MAV_CMD_SET_MODE as MAV_CMD_DO_SET_MODE
+from ..link.protocol import MAV_CMD_LAND as MAV_CMD_NAV_LAND
+from ..link.registry import get_dialect
 from .plausibility import implausible
 
 LINGER_S = 60.0  # the longest the relay outlives the station [s]
 LAND_REPEAT_S = 0.25  # an orphaned relay repeats each vehicle's LAND request this often [s]
-#: the LAND mode of each dialect: (MAV_CMD_DO_SET_MODE param2, param3) and the HEARTBEAT
-#: custom_mode that shows it (PX4 ``px4_custom_mode.h``: main AUTO 4, sub LAND 6;
-#: ArduCopter ``mode.h``: LAND 9)
-LAND_MODES = {
-    "px4": ((float(PX4_AUTO), float(PX4_SUB_LAND)), PX4_AUTO_LAND),
-    "ardupilot": ((float(APM_LAND), 0.0), APM_LAND),
-}
 DESCENT_M_S = 0.15  # PX4, station gone: the relay's descent speed [m/s] (the station's own)
 SETPOINT_HZ = 20.0  # ... and its position targets' rate (PX4 needs > 2 Hz in OFFBOARD)
 FLOOR_DZ_M = 0.05  # ... down to this above the take-off height [m], then AUTO.LAND
 MASK_POSITION_YAW = 2552  # SET_POSITION_TARGET_LOCAL_NED: position + yaw
-#: the mode that flies position targets where the command mode may not (ArduCopter's
-#: GUIDED_NOGPS takes attitude targets only): (MAV_CMD_DO_SET_MODE param2, the HEARTBEAT
-#: custom_mode that shows it); PX4's OFFBOARD takes them in every command mode
-POSITION_MODES: dict[str, tuple[float, int]] = {}  # none needed (see DESCENDS)
-#: the dialects the relay flies down itself; ArduCopter gets its LAND at once: flown down in
-#: GUIDED (POSITION_MODES {"ardupilot": (4.0, 4)}) it touched down at 0.15 m/s on its SITL
-#: build, but the emulator then never landed it (not understood yet: tests/test_station.py's
-#: kill test timed out), so its LAND (0.29-0.33 m/s at LAND_SPEED 30 cm/s) stays
-DESCENDS = ("px4",)
-POSITION_MODE_WAIT_S = 2.5  # ... the longest its heartbeat may take to show it [s]
+#: the longest a vehicle's heartbeat may take to show its dialect's ``relay_position_mode``
+#: (the mode that flies position targets where the command mode may not: ArduCopter's
+#: GUIDED_NOGPS takes attitude targets only) [s]
+POSITION_MODE_WAIT_S = 2.5
+
+
+def dialect_of(ln: RelayLink) -> Dialect | None:
+    """The dialect of a relayed vehicle, or None if the relay does not know it (it then gets
+    MAV_CMD_NAV_LAND alone, and is followed until it disarms)."""
+    try:
+        return get_dialect(ln.dialect)
+    except UserError:
+        return None
+
+
+def _position_mode(ln: RelayLink) -> Mode | None:
+    d = dialect_of(ln)
+    return d.relay_position_mode if d is not None else None
+
+
+def _land_commands(ln: RelayLink) -> list[Command]:
+    d = dialect_of(ln)
+    return d.land_commands() if d is not None else [Command(MAV_CMD_NAV_LAND, (), "land")]
 
 
 @dataclass
@@ -95,7 +105,7 @@ class RelayLink:
     vref: tuple | None = None  # (t, p): the pose the velocity is differenced from
     sent: int = 0
     done: bool = False  # disarmed after the station died: nothing more is sent
-    #: the vehicle's (system, component) and dialect, for its LAND when the station is gone
+    #: the vehicle's (system, component) and dialect's name, for its LAND when the station is gone
     target: tuple[int, int] | None = None
     dialect: str = "px4"
     landing: bool = False  # its HEARTBEAT shows its LAND mode (after the station died)
@@ -232,19 +242,29 @@ class VisionRelay:
         switched to GUIDED first: GUIDED_NOGPS ignores position targets)."""
         now = time.monotonic()
         for ln in self.links:
-            if ln is None or ln.done or ln.prev is None or ln.target is None or ln.dialect not in DESCENDS:
+            if ln is None or ln.done or ln.prev is None or ln.target is None:
+                continue
+            d = dialect_of(ln)
+            if d is None or not d.descends_by_position:
                 continue
             _, p, q = ln.prev
             yaw = quat_to_euler_frd(quat_enu_to_ned(q))[2]
             ln.descent = (p[0], p[1], p[2], yaw, now)
-            if ln.dialect in POSITION_MODES:
+            if d.relay_position_mode is not None:
                 self._ask_position_mode(ln, now)
 
-    def _ask_position_mode(self, ln: RelayLink, now: float) -> None:
+    def _commands(self, ln: RelayLink, commands: list[Command]) -> None:
+        """Send the dialect's ``commands`` (COMMAND_LONG) to the vehicle of ``ln``."""
         assert ln.target is not None
-        p2, _ = POSITION_MODES[ln.dialect]
-        command = self._mu.MAVLink_command_long_message
-        self._send(ln, command(*ln.target, MAV_CMD_DO_SET_MODE, 0, 1.0, p2, 0, 0, 0, 0, 0))
+        sysid, comp = ln.target
+        for c in commands:
+            p = [*c.params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+            self._send(ln, self._mu.MAVLink_command_long_message(sysid, comp, c.id, 0, *p))
+
+    def _ask_position_mode(self, ln: RelayLink, now: float) -> None:
+        d, mode = dialect_of(ln), _position_mode(ln)
+        assert d is not None and mode is not None
+        self._commands(ln, d.mode_commands(mode))
         ln.mode_asked = ln.mode_asked if ln.mode_asked is not None else now
         ln.next_mode_request = now + LAND_REPEAT_S
 
@@ -256,7 +276,8 @@ class VisionRelay:
         x0, y0, z0, yaw, t0 = ln.descent
         floor = ln.ground_z if ln.ground_z is not None else 0.0
         now = time.monotonic()
-        if ln.dialect in POSITION_MODES and ln.mode != POSITION_MODES[ln.dialect][1]:
+        mode = _position_mode(ln)
+        if mode is not None and not mode.shown_by(ln.mode):
             if ln.mode_asked is not None and now - ln.mode_asked > POSITION_MODE_WAIT_S:
                 ln.descent = None  # its position mode never showed: its own LAND instead
                 ln.next_land = -math.inf
@@ -294,16 +315,7 @@ class VisionRelay:
                 continue  # PX4: flown down by position targets first
             ln.next_land = now + LAND_REPEAT_S
             ln.land_requests += 1
-            (p2, p3), _ = LAND_MODES[ln.dialect]
-            sysid, comp = ln.target
-            mu = self._mu
-            self._send(
-                ln,
-                mu.MAVLink_command_long_message(sysid, comp, MAV_CMD_DO_SET_MODE, 0, 1.0, p2, p3, 0, 0, 0, 0),
-            )
-            self._send(
-                ln, mu.MAVLink_command_long_message(sysid, comp, MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
-            )
+            self._commands(ln, _land_commands(ln))
 
     def poll_links(self) -> None:
         """After :meth:`orphan`: read what the vehicles sent; a vehicle whose autopilot's
@@ -335,10 +347,16 @@ class VisionRelay:
                         ln.target = (m.get_srcSystem(), m.get_srcComponent())
                     if not m.base_mode & self._mu.MAV_MODE_FLAG_SAFETY_ARMED:
                         ln.done = True
-                    elif int(m.custom_mode) == LAND_MODES[ln.dialect][1]:
+                    elif self._lands(ln, int(m.custom_mode)):
                         ln.landing = True
                     ln.mode = int(m.custom_mode)
         self.land_all()
+
+    @staticmethod
+    def _lands(ln: RelayLink, custom_mode: int) -> bool:
+        """Whether a HEARTBEAT's ``custom_mode`` shows the vehicle's own LAND mode."""
+        d = dialect_of(ln)
+        return d is not None and d.land_mode.shown_by(custom_mode)
 
     def finished(self) -> bool:
         """Orphaned, and every vehicle disarmed or ``linger_s`` over."""

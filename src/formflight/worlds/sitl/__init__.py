@@ -13,11 +13,12 @@ VISION_POSITION_ESTIMATE; PARAM_REQUEST_READ; telemetry as each firmware streams
 (:data:`DEFAULT_STREAMS`), changed by MAV_CMD_SET_MESSAGE_INTERVAL (511) and, on ArduPilot,
 REQUEST_DATA_STREAM. On UDP a vehicle answers the last sender of valid MAVLink.
 
-The parts: the lab's real-time loop (:mod:`.lab`), the firmware each vehicle runs
-(:mod:`.firmware`, what both share; :mod:`.px4` and :mod:`.ardupilot`, what differs), the
-faults it injects (:mod:`.faults`), the mocap server (:mod:`.mocap_server`) and the
-vehicles' endpoints (:mod:`.endpoints`). What each firmware does, and the source file it is
-taken from, is in the methods that do it and tabled in
+The parts: the lab's loop (:mod:`.lab`, on the wall clock or in lockstep with one station:
+:mod:`.lockstep`), the firmware each vehicle runs (what both share: its MAVLink in
+:mod:`.firmware`, its on-board behaviour in :mod:`.onboard`; :mod:`.px4` and
+:mod:`.ardupilot`, what differs), the faults it injects (:mod:`.faults`), the mocap server
+(:mod:`.mocap_server`) and the vehicles' endpoints (:mod:`.endpoints`). What each firmware
+does, and the source file it is taken from, is in the methods that do it and tabled in
 docs/lab-guide.md ("What formflight sitl takes from each firmware"): OFFBOARD refused without
 a setpoint stream; GUIDED_NOGPS ignoring position targets; GUIDED ignoring them on the floor
 until a take-off command; thrust as a climb rate unless GUID_OPTIONS bit 3; the firmware's
@@ -27,7 +28,8 @@ setpoint-loss and GCS failsafes as their parameters say (RTL climbing to its alt
 blind landing without vision.
 
 Physics and the onboard attitude loop are formflight's (``loop.advance_vehicles``), locked to
-the wall clock.
+the wall clock, or with ``lockstep=True`` (``sitl --lockstep``) stepped in simulated time as
+one ground station asks (``fly --clock lockstep://HOST:PORT``, :mod:`formflight.clock`).
 """
 
 from .faults import FAULTS, Fault, parse_fault

@@ -1,7 +1,12 @@
-"""The simulated lab's real-time loop: N emulated vehicles (their physics and onboard
-attitude loop from the simulator, :func:`formflight.worlds.loop.advance_vehicles`, locked to
-the wall clock), each running its firmware (:mod:`.firmware`) on its MAVLink endpoint
-(:mod:`.endpoints`), the faults (:mod:`.faults`) and the mocap server (:mod:`.mocap_server`).
+"""The simulated lab's loop: N emulated vehicles (their physics and onboard attitude loop
+from the simulator, :func:`formflight.worlds.loop.advance_vehicles`), each running its
+firmware (:mod:`.firmware`) on its MAVLink endpoint (:mod:`.endpoints`), the faults
+(:mod:`.faults`) and the mocap server (:mod:`.mocap_server`).
+
+The loop is one step function (``SitlLab._step``: a pass at a given lab time, returning when
+the next event is due) driven two ways: locked to the wall clock (``run``), or in lockstep
+with one ground station (``run_lockstep``, :mod:`.lockstep`), where lab time moves only when
+the station asks and each pass falls exactly on its scheduled event.
 """
 
 from __future__ import annotations
@@ -16,11 +21,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ...clock import REQ_ADVANCE, REQ_STOP
 from ...errors import UserError
 from ...ground.control import CP, acceleration_to_attitude
 from ...interfaces.link import tuning
 from ...interfaces.link.mavlink import mavutil
 from ...realtime import raise_priority
+from ...ui import console
 from ...vehicle.airframe import VP
 from ...vehicle.autopilot import OP
 from ...vehicle.dynamics import X
@@ -31,6 +38,7 @@ from .ardupilot import ArduPilot
 from .endpoints import pty_link_class, udp_server_class
 from .faults import Fault, FaultInjector
 from .firmware import ONBOARD_HZ, Firmware
+from .lockstep import LockstepServer
 from .mocap_server import MocapServer
 from .px4 import Px4
 from .vehicle import SitlVehicle
@@ -66,6 +74,10 @@ class SitlLab:
         estimator: "vision" (the vehicle's position comes only from VISION_POSITION_ESTIMATE,
             a mocap lab's setup: without vision for 1 s it has none) or "onboard" (it has
             its own, e.g. GPS: ``fly --mocap mavlink``, ``--vision-rate 0``).
+        lockstep: run in lockstep with one station (``fly --clock lockstep://HOST:PORT``,
+            the address :attr:`clock_url` names) instead of on the wall clock: lab time
+            moves only when the station asks (:meth:`run_lockstep`). UDP endpoints only
+            (no ``serial``, no radio relays: neither delivers synchronously).
     """
 
     def __init__(
@@ -83,7 +95,10 @@ class SitlLab:
         hover_throttle: float | None = None,
         estimator: str = "vision",
         px4_ports: bool = False,
+        lockstep: bool = False,
     ) -> None:
+        if lockstep and serial:
+            raise UserError("--lockstep and --serial: lockstep needs the UDP endpoints; choose one")
         self.mu = mavutil()
         self.sc = sc
         self.st = setup(sc)
@@ -133,6 +148,13 @@ class SitlLab:
         self.natnet = self.mocap.natnet
         self._warm_up()
         self._stop = False
+        self.t_lab = 0.0  # lab time of the last loop pass [s]
+        self._dt_ctrl = 1.0 / ONBOARD_HZ
+        self._next_ctrl = self._next_mocap = 0.0  # when the onboard loop and the mocap are due [s]
+        self._k_ctrl = self._k_mocap = 0  # their passes so far (the next is due at k / rate)
+        #: the lockstep socket (``lockstep=True``), or None: the wall clock
+        self.lockstep = LockstepServer(host) if lockstep else None
+        self.ended = ""  # why a lockstep session ended ("" while it runs)
         self.max_gap_s = 0.0  # longest pass of the real-time loop after the first arm [s]
         #: a live view fed the true states at the mocap rate (``studies.live.LiveFeed``:
         #: ``offer_truth(t, x, armed)``, never blocking), or None
@@ -217,6 +239,8 @@ class SitlLab:
         byte budget against them."""
         from ...interfaces.link.radio import RadioRelay
 
+        if self.lockstep is not None:
+            raise UserError("--radio and --lockstep: the radio relay runs on the wall clock; choose one")
         self.radio = spec
         self.relays = [
             RadioRelay(spec, base_port + k if base_port else 0, v.port, self.host, seed=k)
@@ -236,11 +260,18 @@ class SitlLab:
             ]
         return [f"{v.name}=udp:{self.host}:{v.port}" for v in self.vehicles]
 
+    @property
+    def clock_url(self) -> str | None:
+        """``lockstep://HOST:PORT`` for ``fly --clock`` (None: a real-time lab)."""
+        return self.lockstep.url if self.lockstep is not None else None
+
     def stop(self, *_args: object) -> None:
+        """Stop the loop at its next pass (a signal handler: SIGINT, SIGTERM)."""
         self._stop = True
 
-    def _receive(self, t0: float) -> None:
-        """Every message waiting on every endpoint, to its vehicle's firmware."""
+    def _receive(self, t: float) -> None:
+        """Every message waiting on every endpoint, to its vehicle's firmware, at lab time
+        ``t`` [s] (the loop pass's)."""
         for v in self.vehicles:
             while True:
                 try:
@@ -252,26 +283,66 @@ class SitlLab:
                     break
                 if not self.serial and msg.get_type() != "BAD_DATA":
                     v.peer = v.conn.sender  # a sender of valid MAVLink: the station
-                self.firmware.handle(v, msg, time.monotonic() - t0)
+                self.firmware.handle(v, msg, t)
             if v.peer is not None and v.conn.clients != {v.peer}:
                 # pymavlink's UDP server sends to every address it has heard a datagram
                 # from, garbage included; the vehicle answers the last sender of valid
                 # MAVLink only
                 v.conn.clients = {v.peer}
 
-    def run(self, duration_s: float | None = None) -> None:
-        """Run in real time until stopped (SIGINT/SIGTERM) or ``duration_s`` elapses."""
+    def _step(self, t: float) -> float:
+        """One pass of the lab's loop at lab time ``t`` [s], the same in real time and in
+        lockstep: physics and the onboard attitude loop to ``t``, touchdowns, the messages
+        waiting, the onboard position loop when due (:data:`ONBOARD_HZ`), a mocap capture
+        when due (the mocap rate; faults first), the frames whose latency has passed, the
+        telemetry due. Returns the lab time [s] of the next scheduled event (overdue
+        telemetry of a silent link, which every pass checks anyway, aside)."""
+        fw = self.firmware
+        self._advance(t)
+        self.t_lab = max(self.t_lab, t)
+        self._touchdowns()
+        self._receive(t)
+        if t >= self._next_ctrl:
+            for v in self.vehicles:
+                fw.onboard(v, t, self._dt_ctrl)
+            self._k_ctrl += 1
+            self._next_ctrl = self._k_ctrl / ONBOARD_HZ  # on a grid: no drift from summing
+        if t >= self._next_mocap:
+            self.faults.apply(t, self.st.names, self.x, self.st.vp, self.st.cp, self.vehicles, self.mu)
+            self.mocap.capture(self.x, t, self.faults)
+            if self.feed is not None:  # a live view of the truth (sitl --live)
+                self.feed.offer_truth(t, self.x, [v.armed for v in self.vehicles])
+            rate = self.mocap.rate_hz
+            self._k_mocap += 1
+            if self._k_mocap / rate < t:  # fell behind (real time): skip frames rather than send a burst
+                self._k_mocap = math.floor(t * rate) + 1
+            self._next_mocap = self._k_mocap / rate
+        self.mocap.release(t)
+        for v in self.vehicles:
+            fw.telemetry(v, t)
+        due = [d for v in self.vehicles for d in v.next_send.values() if d > t]
+        return min(self._next_ctrl, self._next_mocap, min(due, default=math.inf), self.mocap.next_release())
+
+    def _start_loop(self) -> None:
+        """Before the first pass: the schedule at lab time 0, the collector out of the way."""
         if threading.current_thread() is threading.main_thread():
             raise_priority()  # a process of its own (``formflight sitl``): its loop first
         gc.collect()
         gc.freeze()  # start-up objects (numba, pymavlink) out of the collector's way: no long pauses
+        self._next_ctrl = self._next_mocap = 0.0
+        self._k_ctrl = self._k_mocap = 0
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Run until stopped (SIGINT/SIGTERM, :meth:`stop`) or ``duration_s`` [s of lab time]
+        elapses: on the wall clock, or in lockstep (:meth:`run_lockstep`) when the lab was
+        made with ``lockstep=True``."""
+        if self.lockstep is not None:
+            self.run_lockstep(duration_s)
+            return
+        self._start_loop()
         t0 = time.monotonic()
-        next_ctrl = next_mocap = 0.0
-        dt_ctrl = 1.0 / ONBOARD_HZ
-        f_mocap = self.mocap.rate_hz
-        fds = [v.conn.master if self.serial else v.conn.port.fileno() for v in self.vehicles]
         last = 0.0
-        fw = self.firmware
+        fds = [v.conn.master if self.serial else v.conn.port.fileno() for v in self.vehicles]
         while not self._stop:
             t = time.monotonic() - t0
             if duration_s is not None and t > duration_s:
@@ -279,26 +350,7 @@ class SitlLab:
             if t - last > self.max_gap_s and self.t_first_arm is not None:
                 self.max_gap_s = t - last  # the longest the loop was away (not scheduled, or busy)
             last = t
-            self._advance(t)
-            self._touchdowns()
-            self._receive(t0)
-            if t >= next_ctrl:
-                for v in self.vehicles:
-                    fw.onboard(v, t, dt_ctrl)
-                next_ctrl += dt_ctrl
-            if t >= next_mocap:
-                self.faults.apply(t, self.st.names, self.x, self.st.vp, self.st.cp, self.vehicles, self.mu)
-                self.mocap.capture(self.x, t, self.faults)
-                if self.feed is not None:  # a live view of the truth (sitl --live)
-                    self.feed.offer_truth(t, self.x, [v.armed for v in self.vehicles])
-                next_mocap += 1.0 / f_mocap
-                if next_mocap < t:  # fell behind: skip frames rather than send a burst
-                    next_mocap = t + 1.0 / f_mocap
-            self.mocap.release(t)
-            for v in self.vehicles:
-                fw.telemetry(v, t)
-            next_tel = min(min(v.next_send.values(), default=math.inf) for v in self.vehicles)
-            nxt = min(next_ctrl, next_mocap, next_tel, self.mocap.next_release()) + t0
+            nxt = self._step(t) + t0
             # sleep until the next scheduled event or a message, whichever comes first (a
             # fixed short sleep would wake the loop thousands of times a second for nothing)
             wait = max(0.0, min(0.01, nxt - time.monotonic()))
@@ -306,8 +358,56 @@ class SitlLab:
                 with contextlib.suppress(OSError, ValueError):
                     select.select(fds, [], [], wait)
 
+    def advance_to(self, t_target: float) -> None:
+        """Lockstep: step the lab from its time now to lab time ``t_target`` [s] through every
+        scheduled event on the way, exactly as the real-time loop would have passed them. The
+        messages already waiting are handled first, at the lab's time now (what the station
+        sent before it asked). Nothing happens between the events (no message can arrive
+        that was not waiting, the vision relay's aside), so this is the real-time loop with
+        a perfect scheduler."""
+        t = self.t_lab
+        nxt = self._step(t)
+        while nxt <= t_target:
+            t = nxt
+            nxt = self._step(t)
+        if t_target > t:
+            self._step(t_target)
+
+    def run_lockstep(self, duration_s: float | None = None, idle_timeout_s: float = 60.0) -> None:
+        """Serve lockstep requests (:mod:`.lockstep`) until stopped (SIGINT/SIGTERM, a stop
+        request), ``duration_s`` [s of lab time] is reached, or no request has come for
+        ``idle_timeout_s`` [s of wall time] (the station is gone); each advance is answered
+        once the lab is there and has sent everything due."""
+        server = self.lockstep
+        if server is None:
+            raise RuntimeError("run_lockstep: this lab was made without lockstep=True")
+        self._start_loop()
+        last_request = time.monotonic()
+        while not self._stop:
+            req = server.next_request(0.2)
+            if req is None:
+                if time.monotonic() - last_request > idle_timeout_s:
+                    console.print(f"no lockstep request for {idle_timeout_s:g} s: the station is gone")
+                    self.ended = "idle"
+                    break
+                continue
+            last_request = time.monotonic()
+            if req.op == REQ_ADVANCE:
+                end = req.t if duration_s is None else min(req.t, duration_s)
+                self.advance_to(end)
+            else:
+                self._step(self.t_lab)  # the last messages, handled and answered
+            over = req.op == REQ_STOP or (duration_s is not None and self.t_lab >= duration_s)
+            server.reply(req, self.t_lab, self.mocap.frames_sent, over)
+            if over:
+                self.ended = "stop request" if req.op == REQ_STOP else "duration"
+                break
+
     def close(self) -> None:
+        """Close the mocap server, the radio relays, the lockstep socket and the endpoints."""
         self.mocap.close()
+        if self.lockstep is not None:
+            self.lockstep.close()
         for r in getattr(self, "relays", []):
             r.close()
         for v in self.vehicles:

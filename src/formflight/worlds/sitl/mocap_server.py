@@ -41,6 +41,7 @@ class MocapServer:
         self.occluded = np.zeros(len(names), dtype=int)  # frames each body stays occluded
         self.rate_hz = sc.mocap.rate_hz or sc.rates.mocap_hz
         self.stale_frames = 0  # frames dropped as stale after a stall of this process
+        self.frames_sent = 0  # frames sent over NatNet in total (a lockstep reply carries it)
 
     def capture(self, x: np.ndarray, t: float, faults: FaultInjector) -> None:
         """Capture a frame of the true states ``x`` (N, X.SIZE) at lab time ``t`` [s]:
@@ -73,12 +74,15 @@ class MocapServer:
         before the fresh one, it would put 0.1 s of motion between two frames 5 ms apart,
         which no mocap system does (it would have sent every frame, or none)."""
         late = 1.5 / self.rate_hz
-        while self.queue and self.queue[0][0] <= t:
+        # (1 ns of slack: a frame due at t by the schedule's arithmetic is not held back a
+        # pass by a rounding error, which in lockstep would add a period of latency)
+        while self.queue and self.queue[0][0] <= t + 1e-9:
             ts, ps = self.queue.popleft()
             if t - ts > late and self.queue:
                 self.stale_frames += 1
                 continue
             self.natnet.send_frame(ps, ts)
+            self.frames_sent += 1
 
     @property
     def command_port(self) -> int:
