@@ -6,29 +6,49 @@ import time
 import numpy as np
 import pytest
 
+from formflight.clock import Clock, RealClock, make_clock
 from formflight.interfaces.link.mavlink import MavlinkVehicle, load_signing_key
 from formflight.scenario import load_scenario
 from formflight.worlds.sitl import SitlLab
 
-pytestmark = pytest.mark.xdist_group("sitl")  # real time, in this process: one test at a time
+pytestmark = pytest.mark.xdist_group("sitl")  # a lab in this process: one test at a time
+
+#: the clock the tests step the lab with: lockstep with the newest lab (a serial line
+#: delivers late, so a serial lab runs on the wall clock)
+_clock: list[Clock] = [RealClock()]
 
 
 def lab(**kw):
-    """A lab on ports the system chooses, run in a thread for at most 120 s (vehicles with
-    an onboard position estimate unless ``estimator="vision"`` is asked for)."""
-    lab = SitlLab(load_scenario("paper"), base_port=0, mocap_port=0, **{"estimator": "onboard", **kw})
+    """A lab on ports the system chooses, run in a thread for at most 120 s of its time
+    (vehicles with an onboard position estimate unless ``estimator="vision"`` is asked
+    for), in lockstep with this test (:func:`wait` steps it) unless it has serial lines."""
+    lockstep = not kw.get("serial")
+    lab = SitlLab(
+        load_scenario("paper"),
+        base_port=0,
+        mocap_port=0,
+        **{"estimator": "onboard", "lockstep": lockstep, **kw},
+    )
     th = threading.Thread(target=lab.run, kwargs={"duration_s": 120.0}, daemon=True)
     th.start()
+    _clock[0] = make_clock(lab.clock_url) if lockstep else RealClock()
     return lab, th
 
 
+def _step() -> None:
+    """Let 20 ms pass: of the lab's time in lockstep (at once), of the wall's otherwise."""
+    clock = _clock[0]
+    clock.sleep_until(clock.now() + 0.02)
+
+
 def wait(cond, timeout=60.0):
-    """Poll ``cond`` until true (generous timeout: it costs nothing when the event comes)."""
+    """Step until ``cond`` is true (a generous wall-time timeout: it costs nothing when the
+    event comes)."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if cond():
             return True
-        time.sleep(0.02)
+        _step()
     return False
 
 
@@ -40,12 +60,17 @@ def stream_until(v, send, cond, timeout=60.0):
         v.poll()
         if cond():
             return True
-        time.sleep(0.02)
+        _step()
     return False
 
 
+def new_link(*args, **kw) -> MavlinkVehicle:
+    """A ground station's link, its stamps on the lab's clock."""
+    return MavlinkVehicle(*args, clock=lambda: _clock[0].now(), **kw)
+
+
 def gs(lab_, i=0, key=None):
-    v = MavlinkVehicle(lab_.vehicles[i].name, f"udp:127.0.0.1:{lab_.vehicles[i].port}", signing_key=key)
+    v = new_link(lab_.vehicles[i].name, f"udp:127.0.0.1:{lab_.vehicles[i].port}", signing_key=key)
     assert lab_.vehicles[i].port != 0  # the port the system chose, read back
     v.heartbeat()
     assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
@@ -141,13 +166,12 @@ def test_fault_specs_are_checked():
 
 
 def test_serial_endpoint_answers_like_the_udp_one():
-    from formflight.interfaces.link.mavlink import MavlinkVehicle
 
     lab_, th = lab(serial=True)
     try:
         dev = lab_.vehicles[0].conn.device
         assert lab_.endpoints()[0] == f"leader=serial:{dev}:57600"
-        v = MavlinkVehicle("leader", f"serial:{dev}:57600")
+        v = new_link("leader", f"serial:{dev}:57600")
         v.heartbeat()
         assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
         v.arm(True)
@@ -164,7 +188,7 @@ def test_takeoff_and_land_commands(dialect):
     try:
         # position commands: ArduPilot's mode is GUIDED (GUIDED_NOGPS takes no take-off)
         url = f"udp:127.0.0.1:{lb.vehicles[0].port}"
-        v = MavlinkVehicle(lb.vehicles[0].name, url, dialect=dialect, command="position")
+        v = new_link(lb.vehicles[0].name, url, dialect=dialect, command="position")
         v.heartbeat()
         assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
         v.request_streams({"LOCAL_POSITION_NED": 50.0})  # ArduPilot streams only when asked
@@ -199,7 +223,7 @@ def test_ardupilot_streams_only_when_asked():
     SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM each start a stream at the asked rate."""
     lb, th = lab(dialect="ardupilot")
     try:
-        v = MavlinkVehicle("leader", f"udp:127.0.0.1:{lb.vehicles[0].port}", dialect="ardupilot")
+        v = new_link("leader", f"udp:127.0.0.1:{lb.vehicles[0].port}", dialect="ardupilot")
         v.heartbeat()
         assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
         hb = v.tm.rx_messages
@@ -227,8 +251,8 @@ def test_px4_streams_its_onboard_defaults_and_a_quiet_vehicle_nothing():
         assert (
             lb.vehicles[0].rates == Px4.default_streams and lb.vehicles[0].rates["LOCAL_POSITION_NED"] == 30
         )
-        lead = MavlinkVehicle("leader", f"udp:127.0.0.1:{lb.vehicles[0].port}")
-        quiet = MavlinkVehicle("follower1", f"udp:127.0.0.1:{lb.vehicles[1].port}")
+        lead = new_link("leader", f"udp:127.0.0.1:{lb.vehicles[0].port}")
+        quiet = new_link("follower1", f"udp:127.0.0.1:{lb.vehicles[1].port}")
         for v in (lead, quiet):
             v.heartbeat()
         assert wait(
@@ -252,7 +276,7 @@ def ask_position(v):
 
 
 def link(lb, i=0, dialect="px4", command="attitude"):
-    v = MavlinkVehicle(lb.vehicles[i].name, f"udp:127.0.0.1:{lb.vehicles[i].port}", dialect, command=command)
+    v = new_link(lb.vehicles[i].name, f"udp:127.0.0.1:{lb.vehicles[i].port}", dialect, command=command)
     v.heartbeat()
     assert wait(lambda: (v.poll(), v.tm.t_heartbeat > 0)[1])
     return v

@@ -15,6 +15,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from .errors import UserError
+from .interfaces.link.registry import dialect_names
 from .ui import console, err_console, progress
 
 if TYPE_CHECKING:
@@ -659,7 +660,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--duration", type=float, help="formation-phase duration [s] (default: the scenario's)")
     s.add_argument("--log", default="flight_log", help="flight-log folder (default: flight_log/)")
-    s.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
+    s.add_argument("--autopilot", choices=list(dialect_names()), default="px4")  # the station's dialects
     s.add_argument(
         "--geofence-margin",
         type=float,

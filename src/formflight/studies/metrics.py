@@ -15,7 +15,7 @@ import numpy as np
 
 from ..ground.formation import FormationPlan, formation_errors
 from ..ground.mission import PH_LANDED
-from ..ground.safety import RULE_NAMES
+from ..ground.safety import SIMULATED_RULE_NAMES
 from ..log import LF, FlightLog
 from .spectral import butter_highpass_sos, sosfiltfilt, welch
 
@@ -142,14 +142,14 @@ def safety_counts(log: FlightLog) -> dict:
     the top sums the rules; ``acted`` says whether the run acted on them
     (``safety.in_simulation = "act"``) or only counted them."""
     out: dict = {"acted": log.meta.get("safety_in_simulation") == "act"}
-    for rule in RULE_NAMES:
+    for rule in SIMULATED_RULE_NAMES:
         hits = [(t, who) for t, who, what, value in log.events if what == "safety" and value == rule]
         out[rule] = {
             "onsets": len(hits),
             "vehicles": sorted({who for _, who in hits}),
             "first_s": float(hits[0][0]) if hits else math.nan,
         }
-    out["onsets"] = sum(out[rule]["onsets"] for rule in RULE_NAMES)
+    out["onsets"] = sum(out[rule]["onsets"] for rule in SIMULATED_RULE_NAMES)
     return out
 
 
