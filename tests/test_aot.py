@@ -27,15 +27,18 @@ from formflight.vehicle.autopilot import init_autopilot
 from formflight.worlds.loop import WORLD_FIELDS
 from formflight.worlds.sim import build_world
 
-pytestmark = pytest.mark.xdist_group("aot")  # one worker builds it and runs these
+#: one worker builds it and runs these; the build takes a minute or two of a core, and on a
+#: machine busy with other work (two CPU-bound loops beside the suite) several times that
+pytestmark = [pytest.mark.xdist_group("aot"), pytest.mark.timeout(1200)]
 
 
 def _lowest_priority() -> None:
-    """These runs' processes (the build, the CLI runs) at the lowest CPU priority: the suite's
-    real-time flights on the other workers keep their share of the two cores (their
+    """These runs' processes (the build, the CLI runs) at a lower CPU priority: the suite's
+    few real-time flights on the other worker keep their share of the two cores (their
     simulated mocap pauses when starved, and a pause longer than the flights' mocap timeout
-    lands everyone: ``tests/lab.py``)."""
-    os.nice(19)
+    lands everyone: ``tests/lab.py``). Not the lowest: beside other busy programs a niceness
+    of 19 gets almost nothing (a weight of 15 against 1024), and the build would not end."""
+    os.nice(5)
 
 
 def _run(cmd: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:

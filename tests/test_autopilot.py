@@ -101,3 +101,66 @@ def test_ground_station_disarm_is_logged(st):
     tick(st, r, 0.5)
     assert r["sp"][1, SP.ARMED] == 0.0
     assert events(r) == [(0.5, 1.0, EV_VEHICLE_DISARMED, 0.0)]
+
+
+def test_the_attitude_setpoint_reaches_the_loop_att_delay_s_late(paper):
+    """A transport delay (autopilot.att_delay_s): a tilted setpoint moves the motors only
+    once it is that old; the default 0 acts at once and leaves the ring untouched."""
+    from formflight.scenario import with_overrides
+
+    delay = 0.1
+    late = setup(with_overrides(paper, {"autopilot.att_delay_s": delay}))
+    now = setup(paper)
+    assert late.op[0, OP.ATT_DELAY] == delay and now.op[0, OP.ATT_DELAY] == 0.0
+    tilt = euler_to_quat(0.2, 0.0, 0.0)
+    spread = {}
+    for name, st in (("late", late), ("now", now)):
+        r = rig(st)
+        push_setpoint(r["lring"], r["lcount"], 0, 0.0, LEVEL, 6.0, True)
+        tick(st, r, 0.0)
+        push_setpoint(r["lring"], r["lcount"], 0, DT, tilt, 6.0, True)
+        rows = []
+        for k in range(1, 60):
+            tick(st, r, k * DT)
+            rows.append(np.ptp(r["fcmd"][0]))  # a roll torque splits the motors
+        spread[name] = np.array(rows)
+        if name == "now":
+            assert np.all(r["sp"][:, SP.QHEAD] == 0.0)  # no delay: the ring is not used
+        else:
+            assert r["sp"][0, SP.QHEAD] == 60.0
+    n = round(delay / DT)  # 50 ticks
+    assert spread["now"][0] > 0.01
+    assert np.all(spread["late"][:n] < 1e-12) and spread["late"][n] > 0.01
+    assert np.allclose(spread["late"][n : n + 6], spread["now"][:6], rtol=0, atol=1e-12)
+
+
+def test_the_simulated_lab_flies_the_delay_too(paper):
+    """The simulated lab steps the vehicles alone (worlds.loop.advance_vehicles, its
+    setpoints pushed from MAVLink): with att_delay_s its vehicle rolls as the undelayed one
+    does, that much later."""
+    from formflight.scenario import with_overrides
+    from formflight.vehicle.dynamics import quat_to_euler
+    from formflight.worlds.loop import advance_vehicles
+    from formflight.worlds.state import world_params
+
+    rolls = {}
+    for delay in (0.0, 0.1):
+        sc = with_overrides(paper, {"autopilot.att_delay_s": delay})
+        st = setup(sc)
+        s = new_state(st, events=16, link_ring=64)
+        s.x[:, X.GROUND] = 0.0  # in the air, level, hovering
+        s.x[:, X.P + 2] = 1.0
+        s.x[:, X.Q : X.Q + 4] = LEVEL
+        hover = st.vp[0, VP.MASS] * st.vp[0, VP.G]
+        gp = world_params(sc, st)
+        args = (s.x, st.vp, st.op, s.sp, s.fcmd, s.lring, s.lcount, s.gusts, s.ev, s.evn, s.clock, s.tnow, gp)
+        push_setpoint(s.lring, s.lcount, 0, 0.0, LEVEL, hover, True)
+        advance_vehicles(0.2, *args)
+        push_setpoint(s.lring, s.lcount, 0, 0.2, euler_to_quat(0.1, 0.0, 0.0), hover, True)
+        out = []
+        for k in range(1, 201):
+            advance_vehicles(0.2 + k * 0.002, *args)
+            out.append(quat_to_euler(*s.x[0, X.Q : X.Q + 4])[0])
+        rolls[delay] = np.array(out)
+    assert np.all(np.abs(rolls[0.1][:49]) < 1e-9) and rolls[0.0][49] > 0.01
+    assert np.allclose(rolls[0.1][50:], rolls[0.0][:150], rtol=0, atol=1e-6)

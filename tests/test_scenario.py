@@ -222,3 +222,45 @@ def test_an_external_leader_flies_a_hidden_path_and_needs_an_estimate():
     plain = scenario_from_dict(paper_dict())
     assert sc.pack_path().tolist() == plain.pack_path().tolist()  # flies the path it names
     assert sc.d_lc == plain.d_lc
+
+
+def test_att_delay_is_validated_with_the_allowed_range():
+    d = paper_dict()
+    assert scenario_from_dict(d).autopilot.att_delay_s == 0.0  # the default: no delay
+    d["autopilot"] = {"att_delay_s": 0.6}
+    e = err(d)
+    assert e.key == "autopilot.att_delay_s" and e.value == 0.6 and "less than or equal to 0.5" in e.allowed
+    d["autopilot"] = {"att_delay_s": -0.1}
+    assert "greater than or equal to 0" in err(d).allowed
+    d["autopilot"] = {"att_delay_s": 0.4}
+    d["rates"] = {"autopilot_hz": 1000.0}  # 400 periods: more than the onboard ring holds
+    e = err(d)
+    assert e.key == "autopilot.att_delay_s" and "at most 255 autopilot periods, 0.255 s" in e.allowed
+
+
+def test_overlays_merge_tables_in_order_and_name_the_file(tmp_path):
+    from formflight.scenario import with_overlays
+
+    a = tmp_path / "a.toml"
+    a.write_text(
+        "[autopilot]\natt_rp = 7.5\natt_delay_s = 0.15\n[vehicles.follower1]\nthrust_to_weight = 2.4\n"
+    )
+    b = tmp_path / "b.toml"
+    b.write_text("[autopilot]\natt_delay_s = 0.05\n")
+    paper = load_scenario("paper")
+    sc = with_overlays(paper, [a, b])
+    assert (sc.autopilot.att_rp, sc.autopilot.att_delay_s) == (7.5, 0.05)  # b wins where both set
+    assert sc.autopilot.rate_rp == paper.autopilot.rate_rp and sc.name == paper.name  # the rest kept
+    assert sc.vehicles["follower1"].thrust_to_weight == 2.4
+    b.write_text("[vehicles.follower9]\nthrust_to_weight = 2.4\n")
+    with pytest.raises(ScenarioError, match=r"b.toml: vehicles.follower9"):
+        with_overlays(paper, [b])
+    b.write_text("[vehicle]\nthrust_to_weight = 'strong'\n")
+    with pytest.raises(ScenarioError, match=r"b.toml: vehicle.thrust_to_weight = 'strong'"):
+        with_overlays(paper, [b])
+    b.write_text("[autopilot\n")
+    with pytest.raises(ScenarioError, match="is not valid TOML"):
+        with_overlays(paper, [b])
+    b.write_text("")
+    with pytest.raises(ScenarioError, match="is empty"):
+        with_overlays(paper, [b])

@@ -121,11 +121,11 @@ def _simulate(args: argparse.Namespace, drawing: Drawing | DrawHere | None) -> i
 
     from . import _jit
     from .log import start_write_log
-    from .scenario import load_scenario, with_overrides
+    from .scenario import load_scenario, with_overlays, with_overrides
     from .studies.metrics import compute_metrics
     from .worlds.sim import simulate
 
-    sc = load_scenario(args.scenario)
+    sc = with_overlays(load_scenario(args.scenario), args.overlay)
     overrides = {}
     if args.duration is not None:
         overrides["duration_s"] = args.duration
@@ -406,10 +406,10 @@ def _sitl_report(lab: SitlLab) -> None:
 
 def _cmd_fly(args: argparse.Namespace) -> int:
     from .clock import make_clock
-    from .scenario import load_scenario
+    from .scenario import load_scenario, with_overlays
     from .worlds.station import GroundStation, SafetyConfig
 
-    sc = load_scenario(args.scenario)
+    sc = with_overlays(load_scenario(args.scenario), args.overlay)
     clock = make_clock(args.clock)  # the wall clock, or a lockstep session with a simulated lab
     links = {}
     for item in args.vehicle:
@@ -528,6 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="out", help="output folder (default: out/)")
     s.add_argument("--duration", type=float, help="formation-phase duration [s] (default: the scenario's)")
     s.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
+    _overlay_option(s)
     s.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     s.add_argument(
         "--no-mcap",
@@ -637,13 +638,14 @@ def build_parser() -> argparse.ArgumentParser:
         "only when `fly --clock lockstep://HOST:PORT` (the printed --clock line) asks, so a loopback "
         "flight runs as fast as the machine allows and the same on a busy machine (tests, fast "
         "deterministic loopback flights); --duration is then lab time; UDP links only (no --serial, "
-        "no --radio); stops when no request comes for 60 s. Real labs and real firmware always run "
+        "no --radio); it waits for a station for as long as it takes. Real labs and real firmware always run "
         "in real time",
     )
     s.set_defaults(func=_cmd_sitl)
 
     s = sub.add_parser("fly", help="fly a scenario: mocap in, formation control, MAVLink out")
     s.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
+    _overlay_option(s)
     s.add_argument(
         "--mocap",
         required=True,
@@ -733,9 +735,30 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("scenario", nargs="?", default="paper", help="path or shipped name (default: paper)")
     c.add_argument("--out", default="out/compare", help="output folder (default: out/compare)")
     c.add_argument("--seeds", type=int, default=8, help="seeds per variant (default: 8)")
+    _overlay_option(c)
     c.add_argument("--duration", type=float, help="formation-phase duration [s]")
     c.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="threads (default: 2)")
     c.set_defaults(func=_cmd_compare)
+    s = sub.add_parser(
+        "identify",
+        help="fit each vehicle's attitude response (delay, time constant), hover thrust and vertical "
+        "response from a `fly` flight log; write a scenario overlay and plots",
+    )
+    s.add_argument("log", help="a `fly` flight-log folder (flight.csv, meta.json)")
+    s.add_argument("--out", help="output folder (default: the log folder)")
+    s.add_argument(
+        "--scenario", help="scenario for the vehicles' mass and gravity (default: the one meta.json names)"
+    )
+    s.add_argument(
+        "--bootstrap", type=int, default=100, help="bootstrap replicas for the uncertainties (default 100)"
+    )
+    s.add_argument(
+        "--pose-latency",
+        type=float,
+        default=0.0,
+        help="the measured attitude's own latency, mocap to station [s], taken off the delay (default 0)",
+    )
+    s.set_defaults(func=_cmd_identify)
     s = sub.add_parser("sweep", help="Monte Carlo / grid sweep from a spec file, local or on Dask")
     s.add_argument("spec", help="sweep spec (TOML)")
     s.add_argument("--out", default="out/sweep", help="output folder (default: out/sweep); reruns resume")
@@ -744,6 +767,42 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--scheduler", help="address of a running dask.distributed scheduler")
     s.set_defaults(func=_cmd_sweep)
     return p
+
+
+def _overlay_option(s: argparse.ArgumentParser) -> None:
+    """``--overlay FILE`` (repeatable): scenario tables merged over the scenario."""
+    s.add_argument(
+        "--overlay",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a TOML file of scenario tables merged over the scenario, e.g. the overlay `formflight "
+        "identify` writes (repeatable; later files win)",
+    )
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    """``formflight identify LOG``: the vehicles of a flight log, fitted (studies/identify.py)."""
+    from .studies.identify import identify_log, identity_table, write_identity
+
+    if args.bootstrap < 0:
+        raise UserError(f"--bootstrap = {args.bootstrap}: must be a whole number >= 0")
+    if not 0.0 <= args.pose_latency <= 0.5:
+        raise UserError(f"--pose-latency = {args.pose_latency}: allowed 0 to 0.5 s")
+    log = Path(args.log)
+    with progress(f"identifying {log.name}") as prog:
+        task = prog.add_task("fit", total=1.0)
+        ident = identify_log(
+            log,
+            scenario=args.scenario,
+            bootstrap=args.bootstrap,
+            pose_latency_s=args.pose_latency,
+            progress=lambda d, n: prog.update(task, completed=d / n),
+        )
+    console.print(identity_table(ident))
+    paths = write_identity(ident, output_dir(args.out) if args.out else log)
+    console.print(f"wrote {', '.join(p.name for p in paths)} to {paths[0].parent}/")
+    return 0
 
 
 def _animation_options(s: argparse.ArgumentParser) -> None:
@@ -801,12 +860,12 @@ def _cmd_warm(args: argparse.Namespace) -> int:
 # the commands' modules are imported when a command runs, never to build the parser: `--help`
 # and usage errors import no numba, scipy, pydantic or matplotlib (benchmarks/bench_startup.py)
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from .scenario import load_scenario, with_overrides
+    from .scenario import load_scenario, with_overlays, with_overrides
     from .studies.compare import compare_markdown, run_compare, write_compare
 
     if args.seeds < 1:
         raise UserError(f"--seeds = {args.seeds}: must be a whole number >= 1")
-    sc = load_scenario(args.scenario)
+    sc = with_overlays(load_scenario(args.scenario), args.overlay)
     if args.duration is not None:
         sc = with_overrides(sc, {"duration_s": args.duration}, source="command line")
     seeds = list(range(sc.seed, sc.seed + args.seeds))

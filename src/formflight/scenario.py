@@ -288,6 +288,9 @@ class Autopilot(_Section):
     rate_max_rad_s: float = Field(6.0, gt=0, le=50)
     failsafe_s: float = Field(1.0, gt=0, le=60)
     failsafe_thrust_frac: float = Field(0.9, gt=0, lt=1)
+    #: transport delay of the attitude setpoint into the onboard attitude loop [s] (measured
+    #: on real firmware by ``formflight identify``; docs/model.md); 0: none
+    att_delay_s: float = Field(0.0, ge=0, le=0.5)
 
     def params(self) -> AutopilotParams:
         """The onboard loop's gains and failsafe of one vehicle."""
@@ -577,6 +580,7 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
     """Cross-field checks that a schema cannot express (weights, settle time, unique names,
     the formation inside the arena, separation of references and pads)."""
     c = sc.control
+    _check_att_delay(sc, source)
     try:
         validate_weights(sc.weights, c.velocity_filter if c.velocity_filter != "none" else "fir")
     except ValueError as exc:
@@ -735,6 +739,22 @@ def check_scenario(sc: Scenario, source: str = "scenario") -> None:
                     f"formation.min_separation_m = {sc.formation.min_separation_m} m apart",
                     source,
                 )
+
+
+def _check_att_delay(sc: Scenario, source: str) -> None:
+    """``autopilot.att_delay_s`` fits the onboard ring of setpoints at ``rates.autopilot_hz``:
+    at most ``ATT_DELAY_TICKS - 1`` autopilot periods (0.51 s at the default 500 Hz)."""
+    from .vehicle.autopilot import ATT_DELAY_TICKS
+
+    delay, hz = sc.autopilot.att_delay_s, sc.rates.autopilot_hz
+    if round(delay * hz) > ATT_DELAY_TICKS - 1:
+        raise ScenarioError(
+            "autopilot.att_delay_s",
+            delay,
+            f"at most {ATT_DELAY_TICKS - 1} autopilot periods, {(ATT_DELAY_TICKS - 1) / hz:.3g} s at "
+            f"rates.autopilot_hz = {hz:g} (the onboard ring of setpoints)",
+            source,
+        )
 
 
 def _check_formation(sc: Scenario, source: str) -> None:
@@ -896,3 +916,47 @@ def with_overrides(sc: Scenario, overrides: dict[str, Any], source: str = "overr
     for key, value in overrides.items():
         set_dotted(data, key, value)
     return scenario_from_dict(data, source)
+
+
+def read_overlay(path: str | Path) -> dict[str, Any]:
+    """An overlay file (TOML): tables of scenario keys to merge over a scenario, e.g. the
+    ``[autopilot]`` and ``[vehicle]`` / ``[vehicles.NAME]`` tables ``formflight identify``
+    writes. Any scenario key may appear (``name`` is kept from the scenario).
+
+    Raises:
+        ScenarioError: no such file, not valid TOML, or empty, naming the file.
+    """
+    p = Path(path)
+    if not p.is_file():
+        what = "is a folder" if p.is_dir() else "no such file"
+        raise ScenarioError(
+            "--overlay", str(path), f"{what}; an overlay is a TOML file of scenario tables", "formflight"
+        )
+    try:
+        data = tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ScenarioError("(file)", str(path), f"is not valid TOML: {exc}", str(path)) from None
+    if not data:
+        raise ScenarioError("(file)", str(path), "is empty; an overlay holds scenario tables", str(path))
+    return data
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> None:
+    """Merge ``over`` into ``base`` in place: tables key by key, anything else replaced."""
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = value
+
+
+def with_overlays(sc: Scenario, paths: list[str] | list[Path]) -> Scenario:
+    """A copy of ``sc`` with each overlay file (:func:`read_overlay`) merged over it in
+    order (tables key by key, so a later file wins), each result validated: a bad key or
+    value is reported naming the overlay file, the key, the value and what is allowed."""
+    for path in paths:
+        data = sc.model_dump(mode="python", exclude_none=True)
+        _merge(data, read_overlay(path))
+        data["name"] = sc.name
+        sc = scenario_from_dict(data, str(path))
+    return sc

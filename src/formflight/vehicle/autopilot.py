@@ -4,6 +4,11 @@ motors. It has its own link-loss failsafe, as a real autopilot does: when no set
 arrived for ``failsafe_s`` (default 1 s, PX4's COM_OF_LOSS_T) it levels and descends at a
 fixed thrust fraction, and disarms once on the floor.
 
+The attitude setpoint can reach the attitude loop late (``att_delay_s``, a transport delay
+that real firmware shows: docs/model.md, "The attitude loop's delay"): every tick records
+the commanded setpoint in a ring of the last :data:`ATT_DELAY_TICKS` ticks and the loop
+acts on the one ``round(att_delay_s / dt)`` ticks old. The default 0 skips the ring.
+
 Attitude gains are chosen for a ~12 rad/s attitude loop over a ~30 rad/s rate loop with the
 20 ms motor lag (a stock PX4 tune of a 450-size frame is of that order).
 """
@@ -32,9 +37,15 @@ OP = layout(
         ("KRATE_RP", 1), ("KRATE_Y", 1), ("KIRATE", 1),  # rate P gains [1/s], rate I gain [1/s^2]
         ("RATE_MAX", 1),  # rate setpoint limit [rad/s]
         ("FAILSAFE_S", 1), ("FAILSAFE_THRUST", 1),  # link-loss time [s], descent thrust (fraction of m g)
+        ("ATT_DELAY", 1),  # attitude-setpoint transport delay [s] (0: none)
     ],
 )
 # fmt: on
+#: ticks of attitude setpoints the onboard ring keeps: the longest delay is one less (at the
+#: default 500 Hz autopilot rate, 0.51 s; ``scenario.check_scenario`` enforces it)
+ATT_DELAY_TICKS = 256
+#: one entry of the ring of past attitude setpoints (``SP.QHIST``)
+QD = layout("QDLayout", "a past attitude setpoint", [("Q", 4)])  # quaternion (body -> world)
 #: onboard (autopilot) state: row of an (N, SP.SIZE) float64 array
 # fmt: off
 SP = layout(
@@ -50,6 +61,8 @@ SP = layout(
         ("GUST", 1),  # simulator bookkeeping: index of the next gust event
         ("OUTSIDE", 1),  # simulator bookkeeping: vehicle outside the arena
         ("EVENTS", 1),  # events of this tick not yet logged (bits: AP_EV_*; autopilot_events logs them)
+        ("QHEAD", 1),  # ticks recorded into QHIST so far (with a delay only)
+        ("QHIST", (QD, ATT_DELAY_TICKS)),  # ring of the commanded attitude setpoints, one per tick
     ],
 )
 # fmt: on
@@ -70,6 +83,8 @@ class AutopilotParams:
         rate_max_rad_s: rate setpoint limit [rad/s].
         failsafe_s: link-loss time before the failsafe descent [s].
         failsafe_thrust_frac: thrust during the failsafe descent, fraction of m g.
+        att_delay_s: transport delay of the attitude setpoint into the attitude loop [s]
+            (not in the paper: measured on PX4 and ArduCopter, docs/model.md); 0: none.
     """
 
     att_rp: float
@@ -80,6 +95,7 @@ class AutopilotParams:
     rate_max_rad_s: float
     failsafe_s: float
     failsafe_thrust_frac: float
+    att_delay_s: float = 0.0
 
 
 @inline_kernel
@@ -153,17 +169,41 @@ def pack_autopilot(params: list[AutopilotParams]) -> np.ndarray:
             RATE_MAX=p.rate_max_rad_s,
             FAILSAFE_S=p.failsafe_s,
             FAILSAFE_THRUST=p.failsafe_thrust_frac,
+            ATT_DELAY=p.att_delay_s,
         )
     return op
 
 
 @kernel
 def init_autopilot(sp: np.ndarray) -> None:
-    """Disarmed, level setpoint, no packet yet."""
+    """Disarmed, level setpoint, no packet yet, a ring of level setpoints."""
     for i in range(sp.shape[0]):
         for k in range(SP.SIZE):
             sp[i, k] = 0.0
         sp[i, SP.Q] = 1.0
+        for k in range(ATT_DELAY_TICKS):
+            sp[i, SP.QHIST + QD.SIZE * k + QD.Q] = 1.0
+
+
+@inline_kernel
+def delayed_setpoint(op: np.ndarray, sp: np.ndarray, i: int, dt: float) -> tuple[float, float, float, float]:
+    """Vehicle ``i``'s attitude setpoint as the attitude loop sees it: the commanded one
+    (``sp[i, SP.Q]``) of ``d = round(att_delay_s / dt)`` ticks ago, a transport delay (not in
+    the paper; docs/model.md). Records this tick's commanded setpoint into the ring
+    ``SP.QHIST`` (:data:`ATT_DELAY_TICKS` entries, ``SP.QHEAD`` counts them); until ``d``
+    ticks are recorded, the oldest one. ``dt``: the autopilot period [s].
+
+    Returns:
+        the delayed setpoint quaternion (w, x, y, z) [body -> world].
+    """
+    k = int(sp[i, SP.QHEAD])
+    b = SP.QHIST + QD.SIZE * (k % ATT_DELAY_TICKS)
+    for a in range(4):
+        sp[i, b + QD.Q + a] = sp[i, SP.Q + a]
+    sp[i, SP.QHEAD] = k + 1.0
+    d = min(ATT_DELAY_TICKS - 1, int(op[i, OP.ATT_DELAY] / dt + 0.5))
+    j = SP.QHIST + QD.SIZE * (max(k - d, 0) % ATT_DELAY_TICKS) + QD.Q
+    return sp[i, j], sp[i, j + 1], sp[i, j + 2], sp[i, j + 3]
 
 
 @stage_kernel
@@ -178,7 +218,8 @@ def autopilot_tick(
     t: float,
     dt: float,
 ) -> int:
-    """One onboard tick at time t [s] for every vehicle: receive, failsafe, attitude loop,
+    """One onboard tick at time t [s] for every vehicle: receive, the attitude setpoint's
+    delay (:func:`delayed_setpoint`, with ``att_delay_s`` > 0), failsafe, attitude loop,
     allocation. Writes motor thrust commands (N, 4) [N] into ``fcmd``.
 
     Returns how many vehicles have events of this tick (disarmed, failsafe), kept in
@@ -206,6 +247,8 @@ def autopilot_tick(
             sp[i, SP.FAILSAFE] = 1.0
             sp[i, SP.EVENTS] += AP_EV_FAILSAFE
         qw, qx, qy, qz = sp[i, SP.Q], sp[i, SP.Q + 1], sp[i, SP.Q + 2], sp[i, SP.Q + 3]
+        if op[i, OP.ATT_DELAY] > 0.0:  # the default 0 takes no part of the ring
+            qw, qx, qy, qz = delayed_setpoint(op, sp, i, dt)
         thrust = sp[i, SP.THRUST]
         if armed and sp[i, SP.FAILSAFE] > 0.5:
             if x[i, X.GROUND] > 0.5:

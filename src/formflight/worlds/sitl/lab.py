@@ -373,10 +373,11 @@ class SitlLab:
         if t_target > t:
             self._step(t_target)
 
-    def run_lockstep(self, duration_s: float | None = None, idle_timeout_s: float = 60.0) -> None:
+    def run_lockstep(self, duration_s: float | None = None, idle_timeout_s: float | None = None) -> None:
         """Serve lockstep requests (:mod:`.lockstep`) until stopped (SIGINT/SIGTERM, a stop
-        request), ``duration_s`` [s of lab time] is reached, or no request has come for
-        ``idle_timeout_s`` [s of wall time] (the station is gone); each advance is answered
+        request), ``duration_s`` [s of lab time] is reached, or, with ``idle_timeout_s`` [s of
+        wall time], no request has come for that long (default: it waits for a station as
+        long as it takes: one may compile its controller first, or fly again later); each advance is answered
         once the lab is there and has sent everything due."""
         server = self.lockstep
         if server is None:
@@ -386,7 +387,7 @@ class SitlLab:
         while not self._stop:
             req = server.next_request(0.2)
             if req is None:
-                if time.monotonic() - last_request > idle_timeout_s:
+                if idle_timeout_s is not None and time.monotonic() - last_request > idle_timeout_s:
                     console.print(f"no lockstep request for {idle_timeout_s:g} s: the station is gone")
                     self.ended = "idle"
                     break
