@@ -20,5 +20,14 @@ def test_ruff_clean():
 
 
 def test_mypy_clean():
-    r = subprocess.run([sys.executable, "-m", "mypy"], cwd=ROOT, capture_output=True, text=True, timeout=280)
+    # its cache outside the checkout, per Python: a fresh clone of a source checked before
+    # reuses what is unchanged (mypy compares each file's hash when its mtime differs)
+    cache = Path.home() / ".cache" / "formflight" / f"mypy-{sys.version_info[0]}.{sys.version_info[1]}"
+    r = subprocess.run(
+        [sys.executable, "-m", "mypy", "--cache-dir", str(cache)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=280,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
