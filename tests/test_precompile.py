@@ -48,6 +48,7 @@ print(json.dumps(out))
 
 
 @pytest.mark.skipif(not precompile._wanted(), reason="needs POSIX, two cores and the JIT")
+@pytest.mark.timeout(900)  # a whole cold compile: 40-55 s here, 300 s beside two CPU-bound loops
 def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"), FORMFLIGHT_PRECOMPILE="1")
     r = subprocess.run(

@@ -111,6 +111,25 @@ def m_hold(tmp_path) -> float:
     return meta(tmp_path)["hold_for_arming_s"]
 
 
+# ---- lockstep: the same flight, bit for bit ----------------------------------------------
+
+
+@group_c
+def test_a_lockstep_flight_is_the_same_flight_every_time(tmp_path):
+    # lab and station on the lab's simulated time (sitl --lockstep, fly --clock): the log is
+    # the same to the byte, however busy the machine (the vision relay goes by the frames'
+    # own clock, so even what the vehicles fused is the same)
+    logs, vision = [], []
+    for k in range(2):
+        rc, out, err, lab_out = fly_in_lab(tmp_path / str(k), scen=FAULTS)
+        assert rc == 0, out + err
+        logs.append((tmp_path / str(k) / "log" / "flight.csv").read_bytes())
+        vision.append(received(lab_out, "leader"))
+        assert json.loads((tmp_path / str(k) / "log" / "meta.json").read_text())["clock"] == "lockstep"
+    assert logs[0] == logs[1] and len(logs[0]) > 100_000
+    assert vision[0] == vision[1]
+
+
 # ---- full-length nominal flight, compared with the simulator ------------------------------
 
 
