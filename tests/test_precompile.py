@@ -48,7 +48,7 @@ print(json.dumps(out))
 
 
 @pytest.mark.skipif(not precompile._wanted(), reason="needs POSIX, two cores and the JIT")
-@pytest.mark.timeout(900)  # a whole cold compile: 40-55 s here, 300 s beside two CPU-bound loops
+@pytest.mark.timeout(2400)  # a cold compile: 40-55 s here; beside two CPU-bound loops over 600 s
 def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"), FORMFLIGHT_PRECOMPILE="1")
     r = subprocess.run(
@@ -56,7 +56,7 @@ def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
         capture_output=True,
         text=True,
         env=env,
-        timeout=600,
+        timeout=2000,  # a cold compile beside other busy programs: minutes
         # the lowest CPU priority (its helper too): two processes compiling for 20 s would
         # otherwise starve the real-time flights on the other workers (tests/test_aot.py)
         preexec_fn=lambda: os.nice(19),

@@ -127,7 +127,9 @@ def test_a_lockstep_flight_is_the_same_flight_every_time(tmp_path):
         vision.append(received(lab_out, "leader"))
         assert json.loads((tmp_path / str(k) / "log" / "meta.json").read_text())["clock"] == "lockstep"
     assert logs[0] == logs[1] and len(logs[0]) > 100_000
-    assert vision[0] == vision[1]
+    # the setpoints, and the vision sent in flight; the relay's process reads the station's
+    # "stop" beside its frames, so after the flight it may send one frame's vision more
+    assert vision[0][0] == vision[1][0] and abs(vision[0][1] - vision[1][1]) <= 1
 
 
 # ---- full-length nominal flight, compared with the simulator ------------------------------
