@@ -57,9 +57,10 @@ def test_cold_cache_compiles_each_kernel_once_and_gives_the_same_run(tmp_path):
         text=True,
         env=env,
         timeout=2000,  # a cold compile beside other busy programs: minutes
-        # the lowest CPU priority (its helper too): two processes compiling for 20 s would
-        # otherwise starve the real-time flights on the other workers (tests/test_aot.py)
-        preexec_fn=lambda: os.nice(19),
+        # a lower CPU priority (its helper too): two processes compiling for 20 s would
+        # otherwise starve the few real-time flights on the other workers; not the lowest,
+        # which beside other busy programs gets almost nothing (tests/test_aot.py)
+        preexec_fn=lambda: os.nice(5),
     )
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
