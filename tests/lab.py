@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from formflight.clock import Clock
 from formflight.log import read_log
 from formflight.scenario import load_scenario, with_overrides
 
@@ -313,3 +314,17 @@ def free_udp_base(n: int, offsets: tuple[int, ...] = (0, 40)) -> int:
             for s in held:
                 s.close()
     raise AssertionError("no free UDP port range found")
+
+
+class StepClock(Clock):
+    """A station clock that moves only when waited on (``formflight.clock``'s interface):
+    in-process tests of pre-flight and the supervisor take no wall time. ``t``: its start [s]."""
+
+    def __init__(self, t: float = 1000.0) -> None:
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, t: float) -> None:
+        self.t = max(self.t, t)

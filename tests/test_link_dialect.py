@@ -4,6 +4,7 @@ MavlinkVehicle and the vision relay without any other code knowing it."""
 
 import math
 import re
+import select
 import socket
 import time
 from dataclasses import dataclass, field
@@ -220,7 +221,7 @@ def _poll_until(v: MavlinkVehicle, cond, timeout_s: float = 30.0) -> bool:
         v.poll()
         if cond():
             return True
-        time.sleep(0.002)
+        select.select([v.conn.port], [], [], 0.05)  # until the toy autopilot's next datagram
     return False
 
 

@@ -19,20 +19,7 @@ from formflight.interfaces.poses import (
 )
 from formflight.scenario import load_scenario
 from formflight.worlds.station import GroundStation
-
-
-class StepClock:
-    lockstep = False
-
-    def __init__(self) -> None:
-        self.t = 50.0
-
-    def now(self) -> float:
-        return self.t
-
-    def sleep_until(self, t: float) -> None:
-        self.t = max(self.t, t)
-
+from lab import StepClock
 
 PLUGIN = '''
 import numpy as np
@@ -64,7 +51,7 @@ def plugin(tmp_path, monkeypatch):
 
 
 def test_a_url_chooses_the_source(plugin):
-    clock = StepClock()
+    clock = StepClock(50.0)
     assert isinstance(pose_source("mavlink", ["a"], clock, 200.0), EstimatePoses)
     assert isinstance(pose_source(plugin, ["a"], clock, 100.0), PluginPoses)
     m = pose_source("optitrack://127.0.0.1:1510?interface=127.0.0.1", ["a"], clock, 200.0)
@@ -82,12 +69,12 @@ def test_a_url_chooses_the_source(plugin):
 )
 def test_a_bad_plugin_is_named(plugin, url, says):
     with pytest.raises(UserError, match=says) as exc:
-        pose_source(url, ["a"], StepClock(), 100.0)
+        pose_source(url, ["a"], StepClock(50.0), 100.0)
     assert url in str(exc.value)
 
 
 def test_a_plugin_is_polled_and_stamped_with_the_station_clock(plugin):
-    clock = StepClock()
+    clock = StepClock(50.0)
     src = pose_source(plugin, ["leader", "follower1"], clock, 100.0)
     assert src.independent and not src.relaying and src.error_m == 0.0 and src.expected_hz == 100.0
     poses = src.drain(t0=40.0)
@@ -106,7 +93,7 @@ def test_a_plugin_flies_the_stations_preflight(plugin, tmp_path):
     sc = load_scenario("paper")
     names = sc.names
     links = {n: "udp:127.0.0.1:9" for n in names}
-    gs = GroundStation(sc, plugin, links, tmp_path / "log", live=False, clock=StepClock())
+    gs = GroundStation(sc, plugin, links, tmp_path / "log", live=False, clock=StepClock(50.0))
     assert gs.vision_hz == 30.0 and gs.safety.min_separation_m == SafetyOf(sc)  # poses independent
     with pytest.raises(UserError) as exc:
         gs.preflight(timeout_s=2.0)

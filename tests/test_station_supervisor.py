@@ -30,25 +30,9 @@ from formflight.worlds.station import (
     SafetyConfig,
     Status,
 )
-from lab import FAULTS
+from lab import FAULTS, StepClock
 
 T = 10.0  # flight time of the supervised tick [s]
-
-
-class StepClock:
-    """A clock that moves only when waited on (``formflight.clock``'s interface): the
-    pre-flight checks' waits (a second of rates, the version's 3 s) take no wall time."""
-
-    lockstep = False
-
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def now(self) -> float:
-        return self.t
-
-    def sleep_until(self, t: float) -> None:
-        self.t = max(self.t, t)
 
 
 CLOCK = StepClock()  # shared by every station and fake here: one time axis

@@ -16,23 +16,10 @@ from formflight.ground.mission import CS, PH_FORMATION, PH_JOIN, PH_LAND, PH_LAN
 from formflight.ground.safety import RULE_MOCAP_LOST, act, decisions, judge
 from formflight.scenario import load_scenario, with_overrides
 from formflight.worlds.station import GroundStation, SafetyConfig, Status
+from lab import StepClock
 
 T = 10.0  # the supervised tick's flight time [s]
 N = 4  # the leader and three followers
-
-
-class StepClock:
-    lockstep = False
-    t = 500.0
-
-    def now(self) -> float:
-        return self.t
-
-    def sleep_until(self, t: float) -> None:
-        self.t = max(self.t, t)
-
-    def stop(self) -> None:
-        pass
 
 
 def _station(on_loss: str, exit_action: str) -> GroundStation:
@@ -41,7 +28,7 @@ def _station(on_loss: str, exit_action: str) -> GroundStation:
     sc = with_overrides(load_scenario("three_followers"), {"arena.exit_action": exit_action}, source="test")
     links = {n: "udp:127.0.0.1:9" for n in sc.names}
     cfg = SafetyConfig.from_scenario(sc, others_on_loss=on_loss)
-    return GroundStation(sc, "mavlink", links, "/tmp/unused", safety=cfg, live=False, clock=StepClock())
+    return GroundStation(sc, "mavlink", links, "/tmp/unused", safety=cfg, live=False, clock=StepClock(500.0))
 
 
 STATIONS: dict[tuple[str, str], GroundStation] = {}

@@ -38,6 +38,7 @@ import select
 import socket
 import struct
 import time
+from abc import ABC, abstractmethod
 from typing import ClassVar
 from urllib.parse import urlparse
 
@@ -55,27 +56,28 @@ LOCKSTEP_TIMEOUT_S = 60.0  # wall time a step may take before the lab counts as 
 _FORM = "lockstep://HOST:PORT (the line `formflight sitl --lockstep` prints), or none for real time"
 
 
-class Clock:
-    """The station's time source. ``now()`` [s] and ``sleep_until(t)`` [s] are on the same
-    time axis (the wall clock's monotonic time, or the lab's simulated time); ``lockstep``
-    says which (a lockstep clock's time moves only through :meth:`sleep_until`)."""
+class Clock(ABC):
+    """The station's time source (abstract: :class:`RealClock`, :class:`LockstepClock`).
+    ``now()`` [s] and ``sleep_until(t)`` [s] are on the same time axis (the wall clock's
+    monotonic time, or the lab's simulated time); ``lockstep`` says which (a lockstep
+    clock's time moves only through :meth:`sleep_until`)."""
 
     lockstep: ClassVar[bool] = False
     #: lockstep: the mocap frames the lab had sent in total by the time it last replied
     frames_sent: int = 0
 
+    @abstractmethod
     def now(self) -> float:
         """The time now [s]."""
-        raise NotImplementedError
 
+    @abstractmethod
     def sleep_until(self, t: float) -> None:
         """Return once the time is ``t`` [s] or later (at once if it already is)."""
-        raise NotImplementedError
 
-    def stop(self) -> None:
+    def stop(self) -> None:  # noqa: B027  (a hook: the wall clock has nothing to end)
         """End the session with what drives the clock (nothing to end for the wall clock)."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027  (a hook: the wall clock holds nothing)
         """Release what the clock holds (nothing for the wall clock)."""
 
 

@@ -36,6 +36,7 @@ at its edge, :mod:`.frames`); units SI.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -94,7 +95,7 @@ def value_name(table: Mapping[int, str], value: float) -> str:
 
 
 @dataclass(frozen=True, eq=False)
-class Dialect:
+class Dialect(ABC):
     """One autopilot firmware as the ground station speaks to it (the module docstring is the
     contract). Instances are immutable and shared by every vehicle of that firmware."""
 
@@ -144,9 +145,10 @@ class Dialect:
 
     # ---- modes and commands -------------------------------------------------------------
 
+    @abstractmethod
     def command_mode(self, command: str) -> Mode:
-        """The mode that flies ``command`` ("attitude", "acceleration", "position") targets."""
-        raise NotImplementedError(f"dialect {self.name!r} names no command mode")
+        """The mode that flies ``command`` ("attitude", "acceleration", "position") targets
+        (every dialect names its own: the one method a new dialect must write)."""
 
     def mode_name(self, command: str) -> str:
         """The name of :meth:`command_mode` (e.g. "OFFBOARD", "GUIDED_NOGPS")."""
